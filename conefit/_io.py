@@ -802,7 +802,7 @@ def _matrix(path, key: str, value: Any) -> np.ndarray:
     try:
         array = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError(path, f"`{key}` must be numbers (a matrix or list), got {value!r}") from None
+        raise InputError(path, f"`{key}` must be numbers, got {value!r}") from None
     if _has_bool(value):
         raise InputError(path, f"`{key}` must be numbers, got {value!r}")
     return array
@@ -845,7 +845,8 @@ def write_camera(path: str | os.PathLike, camera) -> None:
     ext = os.path.splitext(os.fspath(path))[1].lower()
     if ext not in (".yaml", ".yml", ".json"):
         raise InputError(
-            path, f"unknown calibration format {ext or '(no extension)'!r}; use .yaml, .yml or .json"
+            path,
+            f"unknown calibration format {ext or '(no extension)'!r}; use .yaml, .yml or .json",
         )
     fx, fy, cx, cy = (float(np.asarray(getattr(camera, k))) for k in ("fx", "fy", "cx", "cy"))
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])

@@ -35,7 +35,7 @@ HEIGHT, WIDTH = 24, 32
 
 
 def _depth(seed=0):
-    """A 24x24 depth in metres between 0.3 and 4, with invalid pixels of every kind."""
+    """A 32x24 depth in metres between 0.3 and 4, with invalid pixels of every kind."""
     rng = np.random.default_rng(seed)
     depth = rng.uniform(0.3, 4.0, (HEIGHT, WIDTH)).astype(np.float32)
     depth[0, 0] = 0
@@ -112,7 +112,8 @@ def test_depth_uint16_tiff_is_in_units(tmp_path):
 def test_depth_npy_integer_and_float64(tmp_path):
     units = np.arange(HEIGHT * WIDTH, dtype=np.int32).reshape(HEIGHT, WIDTH)
     np.save(tmp_path / "i.npy", units)
-    np.testing.assert_allclose(read_depth(tmp_path / "i.npy", depth_scale=10), units / 10, rtol=1e-7)
+    back = read_depth(tmp_path / "i.npy", depth_scale=10)
+    np.testing.assert_allclose(back, units / 10, rtol=1e-7)
     depth = _depth().astype(np.float64)
     np.save(tmp_path / "f.npy", depth)
     np.testing.assert_array_equal(read_depth(tmp_path / "f.npy"), _valid(depth.astype(np.float32)))
@@ -189,7 +190,7 @@ def test_depth_colour_png(tmp_path):
 def test_depth_wrong_size(tmp_path):
     path = tmp_path / "d.png"
     write_depth(path, _depth())
-    message = _fails("image is 32x24 but the camera is 16x12", read_depth, path, expected_shape=(12, 16))
+    message = _fails("32x24 but the camera is 16x12", read_depth, path, expected_shape=(12, 16))
     assert message == f"{path}: image is 32x24 but the camera is 16x12"
 
 
@@ -359,7 +360,8 @@ def test_mask_jpeg(tmp_path):
 
 def test_mask_wrong_size(tmp_path):
     write_mask(tmp_path / "m.png", _mask())
-    _fails("image is 32x24 but the camera is 64x48", read_mask, tmp_path / "m.png", expected_shape=(48, 64))
+    path = tmp_path / "m.png"
+    _fails("image is 32x24 but the camera is 64x48", read_mask, path, expected_shape=(48, 64))
 
 
 def test_mask_float_npy(tmp_path):
@@ -403,7 +405,8 @@ def test_camera_round_trip(tmp_path, name):
     assert _no_temp_files(tmp_path)
     # And OpenCV itself reads what was written.
     storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    np.testing.assert_allclose(storage.getNode("camera_matrix").mat(), np.asarray(camera.K), rtol=1e-15)
+    K = storage.getNode("camera_matrix").mat()
+    np.testing.assert_allclose(K, np.asarray(camera.K), rtol=1e-15)
     assert storage.getNode("image_width").real() == WIDTH
     assert storage.getNode("distortion_coefficients").mat().shape == (1, 5)
     storage.release()
@@ -493,7 +496,8 @@ def test_camera_ros_style_yaml(tmp_path):
         "image_width: 32\nimage_height: 24\ncamera_name: cam\n"
         "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [500, 0, 16, 0, 505, 12, 0, 0, 1]\n"
         "distortion_model: plumb_bob\n"
-        "distortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [0.1, -0.05, 0.001, 0.0005, 0.01]\n"
+        "distortion_coefficients:\n  rows: 1\n  cols: 5\n"
+        "  data: [0.1, -0.05, 0.001, 0.0005, 0.01]\n"
     )
     np.testing.assert_array_equal(np.asarray(read_camera(path).K), _K)
 
@@ -547,7 +551,9 @@ def test_camera_plain_json_missing_and_unknown_keys(tmp_path):
     path = tmp_path / "c.json"
     path.write_text('{"fx": 500, "fy": 505, "cx": 16, "cy": 12, "width": 32}')
     _fails("missing key height", read_camera, path)
-    path.write_text('{"fx": 500, "fy": 505, "cx": 16, "cy": 12, "width": 32, "height": 24, "dsit": [0, 0, 0, 0]}')
+    path.write_text(
+        '{"fx": 500, "fy": 505, "cx": 16, "cy": 12, "width": 32, "height": 24, "dsit": [0, 0, 0, 0]}'
+    )
     _fails("unknown key 'dsit' \\(did you mean 'dist'\\?\\)", read_camera, path)
     path.write_text('{"foo": 1}')
     _fails("not a calibration", read_camera, path)
@@ -559,7 +565,7 @@ def test_camera_plain_json_missing_and_unknown_keys(tmp_path):
     ('{"camera_matrix": [1, 2', r"not valid JSON \(line 1"),
     ("", "empty file"),
     ("[1, 2, 3]", "the top level must be a map"),
-    ('{"camera_matrix": 1, "image_width": 32, "image_height": 24}', "`camera_matrix` must be 3x3, got a scalar"),
+    ('{"camera_matrix": 1, "image_width": 32, "image_height": 24}', "must be 3x3, got a scalar"),
 ])
 def test_camera_not_a_calibration(tmp_path, capfd, content, match):
     path = tmp_path / "c.yaml"
@@ -593,19 +599,22 @@ def test_camera_nan_focal_length(tmp_path):
 def test_camera_negative_focal_length(tmp_path):
     K = _K.copy()
     K[1, 1] = -505
-    _fails("focal length fy = -505.0 must be finite and > 0", read_camera, _sample_with(tmp_path, K=K))
+    path = _sample_with(tmp_path, K=K)
+    _fails("focal length fy = -505.0 must be finite and > 0", read_camera, path)
 
 
 def test_camera_skew(tmp_path):
     K = _K.copy()
     K[0, 1] = 0.5
-    _fails("skew K\\[0,1\\] = 0.5; cameras with skew are not supported", read_camera, _sample_with(tmp_path, K=K))
+    path = _sample_with(tmp_path, K=K)
+    _fails(r"skew K\[0,1\] = 0.5; cameras with skew are not supported", read_camera, path)
 
 
 def test_camera_bad_last_row(tmp_path):
     K = _K.copy()
     K[2, 2] = 2
-    _fails(r"must be \[\[fx, 0, cx\], \[0, fy, cy\], \[0, 0, 1\]\]", read_camera, _sample_with(tmp_path, K=K))
+    path = _sample_with(tmp_path, K=K)
+    _fails(r"must be \[\[fx, 0, cx\], \[0, fy, cy\], \[0, 0, 1\]\]", read_camera, path)
 
 
 def test_camera_matrix_not_3x3(tmp_path):
@@ -614,7 +623,8 @@ def test_camera_matrix_not_3x3(tmp_path):
 
 def test_camera_not_a_rotation(tmp_path):
     R = np.diag([1.0, 2.0, 1.0])
-    _fails(r"`R` is not a rotation: max \|R\^T R - I\| = 3", read_camera, _sample_with(tmp_path, R=R))
+    path = _sample_with(tmp_path, R=R)
+    _fails(r"`R` is not a rotation: max \|R\^T R - I\| = 3", read_camera, path)
 
 
 def test_camera_reflection(tmp_path):
@@ -713,8 +723,8 @@ def test_cone_missing_key_not_json_and_missing_file(tmp_path):
     _fails("not valid JSON", read_cone, tmp_path / "b.json")
     _fails("a cone must be a JSON object", read_cone, _write(tmp_path / "c.json", [1, 2]))
     _fails("no such file", read_cone, tmp_path / "missing.json")
-    _fails("`height` must be finite", read_cone, _write(
-        tmp_path / "d.json", {"base": [0, 0, 1], "axis": [0, 0, 1], "height": float("inf"), "radius": 1}))
+    infinite = {"base": [0, 0, 1], "axis": [0, 0, 1], "height": float("inf"), "radius": 1}
+    _fails("`height` must be finite", read_cone, _write(tmp_path / "d.json", infinite))
 
 
 def test_write_json_numpy_and_jax_values(tmp_path):
