@@ -5,6 +5,11 @@ import importlib.metadata
 from ._camera import Camera as Camera
 from ._cone import Cone as Cone
 from ._intersect import Hit as Hit, intersect as intersect
+from ._render import (
+    render_depth as render_depth,
+    render_mask as render_mask,
+    render_soft_mask as render_soft_mask,
+)
 
 
 __version__ = importlib.metadata.version("conefit")

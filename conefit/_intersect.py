@@ -92,12 +92,15 @@ def _normalise(v, fallback):
 # --- the core, on structure-of-arrays inputs --------------------------------------------------
 
 
-def _cone_frame(cone: Cone):
-    """Per-cone quantities shared by all rays: unit axis, base, apex, cos and sin of alpha."""
-    u = _split(cone.axis)
+def _cone_frame(base, axis, height, radius):
+    """Per-cone quantities shared by all rays: unit axis, base, apex, cos and sin of alpha.
+
+    `base` and `axis` are `(*batch, 3)` arrays, `height` and `radius` `*batch`.
+    """
+    u = _split(axis)
     u = _scale(1 / jnp.sqrt(_dot(u, u)), u)
-    h, r = cone.height, cone.radius
-    base = _split(cone.base)
+    h, r = height, radius
+    base = _split(base)
     apex = _add(base, _scale(h, u))
     slant = jnp.hypot(h, r)
     return dict(u=u, h=h, r=r, base=base, apex=apex, cos=h / slant, sin=r / slant)
@@ -259,6 +262,6 @@ def intersect(
             raise ValueError(f"`{name}` must have shape (*batch, 3), got {x.shape}.")
     # A tree map, not Cone(...): the fields may be tracers or cotangent-like values.
     cone = jax.tree.map(lambda x: jnp.asarray(x, dtype), cone)
-    frame = _cone_frame(cone)
+    frame = _cone_frame(cone.base, cone.axis, cone.height, cone.radius)
     t, normal, part = _intersect_soa(frame, _split(origins), _split(directions), capped)
     return Hit(t=t, normal=jnp.stack(normal, axis=-1), part=part)

@@ -1,0 +1,210 @@
+"""Depth maps, masks and soft silhouettes of a cone seen by a pinhole camera.
+
+Rays are generated inside the trace from pixel indices and intersected in the camera frame,
+where every ray starts at the origin with direction (x, y, 1): the ray parameter is then the
+camera-frame depth z, the convention of depth sensors and of OpenCV/Open3D depth images.
+
+The soft silhouette uses a fact about convex sets: a cone wholly in front of the camera is the
+convex hull of its base disc and its apex, perspective projection maps convex hulls to convex
+hulls, so the silhouette is the convex hull K of the rim's image (an ellipse E) and the apex's
+image a. Its support function is h_K(n) = max(h_E(n), n.a), and the signed distance from a
+pixel x to K is max over unit n of (n.x - h_K(n)), outside and inside alike.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from ._camera import Camera
+from ._cone import Cone, _float_dtype
+from ._intersect import _cone_frame, _intersect_soa
+
+
+# Sampled support directions; the two exact tangent lines from the apex are added to these.
+_N_DIRECTIONS = 256
+
+
+def _common_dtype(cone: Cone, camera: Camera):
+    return _float_dtype(cone.base, camera.fx)
+
+
+def _camera_frame(cone: Cone, camera: Camera, dtype):
+    """The cone's frame quantities in the camera frame (x right, y down, z forward)."""
+    cone = jax.tree.map(lambda a: jnp.asarray(a, dtype), cone)
+    camera = jax.tree.map(lambda a: jnp.asarray(a, dtype), camera)
+    base = camera.world_to_camera(cone.base)
+    axis = camera.rotate_to_camera(cone.axis)
+    return _cone_frame(base, axis, cone.height, cone.radius)
+
+
+def _hits_along(frame, x, y, capped, extended=False):
+    """Intersect camera rays (x, y, 1) with the cone: (depth z, normal, part)."""
+    zero = jnp.zeros((), x.dtype)
+    one = jnp.ones((), x.dtype)
+    return _intersect_soa(frame, (zero, zero, zero), (x, y, one), capped, extended)
+
+
+def render_depth(cone: Cone, camera: Camera, *, capped: bool = True) -> Float[Array, "height width"]:
+    """Render the camera-frame depth z of a cone.
+
+    **Arguments:**
+
+    - `cone`: a single `Cone` (no batch axes; `jax.vmap` over cones for a batch of images).
+    - `camera`: the `Camera`; with distortion, each pixel's ray is the undistorted ray.
+    - `capped`: whether the base disc is part of the surface.
+
+    **Returns:** `(camera.height, camera.width)` array of depths in metres (z along the optical
+    axis, not distance along the ray), 0 where the ray misses. Differentiable with respect to
+    the cone and camera where the pixel stays on the same surface part.
+    """
+    dtype = _common_dtype(cone, camera)
+    frame = _camera_frame(cone, camera, dtype)
+    x, y = camera.pixel_rays(dtype)
+    t, _, part = _hits_along(frame, x, y, capped)
+    return jnp.where(part > 0, t, 0)
+
+
+def render_mask(cone: Cone, camera: Camera, *, capped: bool = True) -> Bool[Array, "height width"]:
+    """Render the silhouette: a `(camera.height, camera.width)` bool array, True where a
+    pixel centre's ray hits the cone. Its derivative is zero almost everywhere: for fitting,
+    use `render_soft_mask`."""
+    dtype = _common_dtype(cone, camera)
+    frame = _camera_frame(cone, camera, dtype)
+    x, y = camera.pixel_rays(dtype)
+    _, _, part = _hits_along(frame, x, y, capped)
+    return part > 0
+
+
+def _silhouette(cone: Cone, camera: Camera, dtype):
+    """The silhouette's pieces in ideal (undistorted) pixel coordinates.
+
+    Returns a dict with the rim ellipse's centre `c` (2,), shape `S` (2, 2) (support
+    h_E(n) = n.c + sqrt(n^T S n)), the apex image `a` (2,), the two tangent-line normals
+    `tangents` (2, 2) with a flag `has_tangents`, and `in_front`, whether the cone lies wholly
+    in front of the camera (where the construction holds).
+    """
+    cone = jax.tree.map(lambda v: jnp.asarray(v, dtype), cone)
+    camera = jax.tree.map(lambda v: jnp.asarray(v, dtype), camera)
+    u = camera.rotate_to_camera(cone.axis)
+    u = u / jnp.linalg.norm(u)
+    centre = camera.world_to_camera(cone.base)
+    apex = centre + cone.height * u
+    r = cone.radius
+    # An orthonormal pair spanning the base plane (any choice: E does not depend on it).
+    helper = jnp.where(jnp.abs(u[0]) < 0.9, jnp.array([1, 0, 0], dtype), jnp.array([0, 1, 0], dtype))
+    e1 = jnp.cross(u, helper)
+    e1 = e1 / jnp.linalg.norm(e1)
+    e2 = jnp.cross(u, e1)
+    K = camera.K
+    # Homography of the unit circle (cos, sin, 1) to ideal homogeneous pixels; the rim's dual
+    # conic is H diag(1, 1, -1) H^T.
+    H = K @ jnp.stack([r * e1, r * e2, centre], axis=1)
+    D = H @ jnp.diag(jnp.array([1, 1, -1], dtype)) @ H.T
+    d33 = D[2, 2]
+    d = D[:2, 2]
+    # In front: every rim point and the apex at z > 0, with a margin of rounding; then
+    # D33 = r^2 (1 - u_z^2) - C_z^2 < 0 and E is a bounded ellipse.
+    eps = jnp.finfo(dtype).eps
+    size = cone.height + r
+    margin = 16 * eps * (jnp.linalg.norm(centre) + size)
+    rim_zmin = centre[2] - r * jnp.sqrt(jnp.maximum(1 - u[2] ** 2, 0))
+    in_front = (rim_zmin > margin) & (apex[2] > margin)
+    d33 = jnp.where(in_front, d33, -1)
+    c = d / d33
+    S = (jnp.outer(d, d) - d33 * D[:2, :2]) / d33**2
+    a = (K @ apex)[:2] / jnp.where(in_front, apex[2], 1)
+    # Tangent lines from a: unit n with n.(a - c) = sqrt(n^T S n) > 0, i.e. n^T A n = 0 with
+    # A = m m^T - S; real when a lies outside E (det A < 0).
+    m = a - c
+    A = jnp.outer(m, m) - S
+    disc = A[0, 1] ** 2 - A[0, 0] * A[1, 1]
+    has = in_front & (disc > 0)
+    root = jnp.sqrt(jnp.where(has, disc, 1))
+    big0 = jnp.abs(A[0, 0]) >= jnp.abs(A[1, 1])
+    safe = lambda x: jnp.where(x == 0, 1, x)
+
+    def normal(sign):
+        # Solve the homogeneous quadratic for the ratio of the smaller-coefficient component.
+        n_a = jnp.stack([(-A[0, 1] + sign * root) / safe(A[0, 0]), jnp.ones((), dtype)])
+        n_b = jnp.stack([jnp.ones((), dtype), (-A[0, 1] + sign * root) / safe(A[1, 1])])
+        n = jnp.where(big0, n_a, n_b)
+        n = n / jnp.linalg.norm(n)
+        return jnp.where(jnp.dot(n, m) >= 0, n, -n)
+
+    tangents = jnp.stack([normal(1.0), normal(-1.0)])
+    return dict(c=c, S=S, a=a, tangents=tangents, has_tangents=has, in_front=in_front)
+
+
+def _support(sil, n):
+    """h_K(n) for unit normals `n` (..., 2)."""
+    Sn = jnp.einsum("ij,...j->...i", sil["S"], n)
+    h_e = n @ sil["c"] + jnp.sqrt(jnp.maximum(jnp.sum(n * Sn, axis=-1), 0))
+    return jnp.maximum(h_e, n @ sil["a"])
+
+
+def _signed_distance(sil, px, py):
+    """Signed distance (pixels, negative inside) from ideal pixel coordinates to the
+    silhouette, for pixel arrays of any shape.
+
+    The maximising normal is searched without derivatives (256 sampled directions plus the
+    two exact tangent normals, so the straight sides are exact); by the envelope theorem the
+    derivative of the max is that of the selected term, which is then evaluated exactly.
+    """
+    dtype = px.dtype
+    theta = jnp.arange(_N_DIRECTIONS, dtype=dtype) * (2 * jnp.pi / _N_DIRECTIONS)
+    sampled = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=-1)
+    # Without tangents (apex image inside E), repeat a sample rather than add a wrong line.
+    tangents = jnp.where(sil["has_tangents"], sil["tangents"], sampled[:2])
+    normals = jax.lax.stop_gradient(jnp.concatenate([sampled, tangents]))
+    support = jax.lax.stop_gradient(_support(sil, normals))
+    nx, ny = normals[:, 0], normals[:, 1]
+
+    def body(k, carry):
+        best, arg = carry
+        f = nx[k] * px + ny[k] * py - support[k]
+        better = f > best
+        return jnp.where(better, f, best), jnp.where(better, k, arg)
+
+    init = (jnp.full(px.shape, -jnp.inf, dtype), jnp.zeros(px.shape, jnp.int32))
+    _, arg = jax.lax.fori_loop(0, normals.shape[0], body, jax.lax.stop_gradient(init))
+    # Differentiable evaluation at the selected normal (tangent normals are recomputed with
+    # their dependence on the cone, though by the envelope theorem it does not matter).
+    n_sel = jnp.concatenate([sampled, tangents])[arg]
+    return n_sel[..., 0] * px + n_sel[..., 1] * py - _support(sil, n_sel)
+
+
+def render_soft_mask(
+    cone: Cone, camera: Camera, *, sigma: float = 1.0
+) -> Float[Array, "height width"]:
+    """Render a differentiable silhouette: `sigmoid(-signed_distance / sigma)`.
+
+    **Arguments:**
+
+    - `cone`: a single `Cone`.
+    - `camera`: the `Camera`.
+    - `sigma`: the width of the edge in pixels: a pixel whose centre lies `sigma` pixels
+      outside the silhouette gets 0.27, `3 sigma` outside 0.047, inside symmetrically.
+
+    **Returns:** `(camera.height, camera.width)` floats in [0, 1], > 0.5 exactly where the
+    pixel centre is inside the silhouette (so thresholding at 0.5 gives `render_mask`, up to
+    pixels within rounding of the edge), with a non-zero derivative with respect to every
+    field of the cone for pixels within a few sigma of the edge, inside and outside.
+
+    The silhouette is the convex hull of the rim's image and the apex's image, measured in
+    ideal (undistorted) pixel coordinates: with lens distortion each pixel is first mapped to
+    its undistorted position, so distances, and `sigma`, are in undistorted pixels (close to
+    image pixels where the distortion is mild). A cone that reaches behind the camera plane
+    (z <= 0) has no such silhouette; there the result is the hard mask as 0/1 floats, with a
+    zero derivative.
+    """
+    dtype = _common_dtype(cone, camera)
+    sil = _silhouette(cone, camera, dtype)
+    x, y = camera.pixel_rays(dtype)
+    cam = jax.tree.map(lambda v: jnp.asarray(v, dtype), camera)
+    px, py = cam.fx * x + cam.cx, cam.fy * y + cam.cy
+    sd = _signed_distance(sil, px, py)
+    soft = jax.nn.sigmoid(-sd / sigma)
+    hard = render_mask(cone, camera).astype(dtype)
+    return jnp.where(sil["in_front"], soft, hard)
