@@ -196,7 +196,8 @@ class Camera(eqx.Module):
         The rotation's rows are the camera axes in world coordinates: z towards the target,
         x = z cross up (image right), y = z cross x (image down, so roughly `-up`).
         """
-        eye, target, up = (_as_numeric(n, v) for n, v in (("eye", eye), ("target", target), ("up", up)))
+        names = ("eye", "target", "up")
+        eye, target, up = (_as_numeric(n, v) for n, v in zip(names, (eye, target, up)))
         for name, value in (("eye", eye), ("target", target), ("up", up)):
             if jnp.shape(value) != (3,):
                 raise ValueError(f"`{name}` must have shape (3,), got {jnp.shape(value)}.")
@@ -515,4 +516,6 @@ def _check_values(arrays: dict) -> None:
         )
     det = np.linalg.det(R)
     if not det > 0:
-        raise ValueError(f"`R` must be a rotation with det(R) = +1, got det(R) = {det:.6g} (a reflection).")
+        raise ValueError(
+            f"`R` must be a rotation with det(R) = +1, got det(R) = {det:.6g} (a reflection)."
+        )

@@ -3,7 +3,7 @@
 OpenCV is the reference throughout: `cv2.projectPoints` for projection, `cv2.Rodrigues` for
 rotations and `cv2.undistortPoints` for the inverse. Its float64 arithmetic is the truth for
 both dtypes: a float32 case gives OpenCV the float32-rounded inputs, so the comparison measures
-only conefit's float32 arithmetic.
+conefit's float32 arithmetic (and the float32 rounding of R), not the rounding of the inputs.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import conefit
 from conefit import Camera
 
 
-# Kept here rather than in tests/helpers.py so that this file stands alone.
+# Kept local so that this file depends on nothing but conefit and OpenCV.
 EPS = {np.dtype(d): float(np.finfo(d).eps) for d in (np.float32, np.float64)}
 
 
@@ -29,8 +29,9 @@ def central_jvp(f, x, v, step):
 
 
 W, H = 64, 48
-# fx = 60 on a 64 x 48 image puts the corners at a normalised radius of 0.67, a 67 degree
-# diagonal field of view; the lenses below are monotone well beyond that radius.
+# fx = 60 on a 64 x 48 image puts the corners at a distorted normalised radius of 0.65 (a ~75
+# degree diagonal field of view with these lenses). Both lenses below stay monotone up to a
+# distorted radius of 0.83 or more, so every pixel has one preimage, as for a real calibration.
 INTRINSICS = dict(fx=60.0, fy=61.5, cx=31.7, cy=23.4)
 DISTORTIONS = {
     "none": None,
@@ -46,6 +47,13 @@ DISTORTIONS = {
 # root in normalised coordinates (checked against 40-digit arithmetic), so ask for 1e-15 px,
 # which takes it to float64 rounding.
 TIGHT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-15)
+
+
+# Jitted once here so that the suite compiles each computation once per shape and dtype, rather
+# than dispatching (and compiling) every primitive eagerly: the suite has to be quick on 2 cores.
+project = jax.jit(lambda camera, points: camera.project(points))
+undistort = jax.jit(lambda camera, u, v: camera.undistort(u, v))
+pixel_rays = jax.jit(lambda camera: camera.pixel_rays())
 
 
 @pytest.fixture(params=["float32", "float64"])
@@ -72,13 +80,11 @@ def _pose(seed):
 
 
 def _camera(dist_name, dtype, seed=0):
-    """A rotated, translated camera with inputs rounded to `dtype`, and its float64 twin in numpy."""
+    """A rotated, translated camera from inputs rounded to `dtype`, and those inputs in float64."""
     rvec, tvec = _pose(seed)
     rvec, tvec = rvec.astype(dtype), tvec.astype(dtype)
-    K = np.array(
-        [[INTRINSICS["fx"], 0, INTRINSICS["cx"]], [0, INTRINSICS["fy"], INTRINSICS["cy"]], [0, 0, 1]],
-        dtype=dtype,
-    )
+    f = INTRINSICS
+    K = np.array([[f["fx"], 0, f["cx"]], [0, f["fy"], f["cy"]], [0, 0, 1]], dtype=dtype)
     dist = DISTORTIONS[dist_name]
     dist = None if dist is None else dist.astype(dtype)
     camera = Camera.from_opencv(K, dist, width=W, height=H, rvec=rvec, tvec=tvec)
@@ -102,12 +108,14 @@ def _visible_points(ref, n, rng, dtype):
 
 
 def _cv_project(points, ref):
-    uv, _ = cv2.projectPoints(np.asarray(points, np.float64), ref["rvec"], ref["tvec"], ref["K"], ref["dist"])
+    points = np.asarray(points, np.float64)
+    uv, _ = cv2.projectPoints(points, ref["rvec"], ref["tvec"], ref["K"], ref["dist"])
     return uv.reshape(-1, 2)
 
 
 def _cv_undistort(uv, ref):
-    xy = cv2.undistortPoints(np.asarray(uv, np.float64).reshape(-1, 1, 2), ref["K"], ref["dist"], criteria=TIGHT)
+    uv = np.asarray(uv, np.float64).reshape(-1, 1, 2)
+    xy = cv2.undistortPoints(uv, ref["K"], ref["dist"], criteria=TIGHT)
     return xy.reshape(-1, 2)
 
 
@@ -127,31 +135,34 @@ def test_project_matches_opencv(dtype, dist_name):
     assert got.dtype == np.float64 and camera.dtype == dtype
     want = _cv_project(points, ref)
     # Rounding: world_to_camera, the division by z and the distortion polynomial are each a
-    # few operations with relative error eps on values of size |p| / z (the camera-frame
-    # coordinates relative to depth) and the result is scaled by fx, so the error in pixels is
-    # about eps * fx * (|p| + |t|) / z times a small count. 16 is that count with a margin of
-    # about 4 over the largest observed ratio (3 to 4 in float32). float64: ~1e-12 px.
+    # few operations with relative error eps on values of size (|p| + |t|) / z (camera-frame
+    # coordinates relative to depth), and the result is scaled by fx, so the error in pixels
+    # is eps * fx * (|p| + |t|) / z times a small count. The largest observed count is 0.93
+    # (5 poses x 200 points, both dtypes, every lens); 4 leaves a margin of 4. That is about
+    # 1e-4 px in float32 and 2e-13 px in float64.
     p_cam = points.astype(np.float64) @ ref["R"].T + ref["tvec"]
-    scale = INTRINSICS["fx"] * (np.linalg.norm(points, axis=1) + np.linalg.norm(ref["tvec"])) / p_cam[:, 2]
+    size = np.linalg.norm(points, axis=1) + np.linalg.norm(ref["tvec"])
+    scale = INTRINSICS["fx"] * size / p_cam[:, 2]
     err = np.abs(got - want).max(axis=1)
-    assert np.all(err <= 16 * EPS[dtype] * scale), (err / (EPS[dtype] * scale)).max()
+    assert np.all(err <= 4 * EPS[dtype] * scale), (err / (EPS[dtype] * scale)).max()
 
 
 def test_project_batch_shapes():
     camera, ref = _camera("brown5", np.float32)
     points = _visible_points(ref, 6, np.random.default_rng(2), np.float32)
-    flat = camera.project(points)
+    flat = project(camera, points)
     assert flat.shape == (6, 2)
-    assert camera.project(points[0]).shape == (2,)
-    np.testing.assert_array_equal(camera.project(points.reshape(3, 1, 2, 3)), np.asarray(flat).reshape(3, 1, 2, 2))
+    assert project(camera, points[0]).shape == (2,)
+    batched = project(camera, points.reshape(3, 1, 2, 3))
+    np.testing.assert_array_equal(batched, np.asarray(flat).reshape(3, 1, 2, 2))
 
 
 def test_project_on_camera_plane_is_finite():
     """z = 0 is divided by 1, as OpenCV does, so neither the value nor the gradient is NaN."""
     camera = Camera(**INTRINSICS, width=W, height=H, dist=DISTORTIONS["brown5"])
     point = jnp.array([0.3, -0.2, 0.0])
-    assert np.all(np.isfinite(camera.project(point)))
-    grad = jax.grad(lambda p: camera.project(p).sum())(point)
+    assert np.all(np.isfinite(project(camera, point)))
+    grad = jax.jit(jax.grad(lambda p: camera.project(p).sum()))(point)
     assert np.all(np.isfinite(grad))
 
 
@@ -159,10 +170,12 @@ def test_frames_round_trip(x64):
     camera, ref = _camera("none", np.float64)
     points = np.random.default_rng(3).normal(size=(10, 3))
     p_cam = camera.world_to_camera(points)
+    # |p| ~ 3 m and a handful of operations: 1e-14 m is ~15 eps of that.
     np.testing.assert_allclose(p_cam, points @ ref["R"].T + ref["tvec"], rtol=0, atol=1e-14)
     np.testing.assert_allclose(camera.camera_to_world(p_cam), points, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(camera.rotate_to_camera(points), points @ ref["R"].T, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(camera.rotate_to_world(camera.rotate_to_camera(points)), points, rtol=0, atol=1e-14)
+    rotated = camera.rotate_to_camera(points)
+    np.testing.assert_allclose(rotated, points @ ref["R"].T, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(camera.rotate_to_world(rotated), points, rtol=0, atol=1e-14)
     # The centre maps to the camera-frame origin; K is OpenCV's matrix.
     np.testing.assert_allclose(camera.world_to_camera(camera.center), 0, rtol=0, atol=1e-14)
     np.testing.assert_array_equal(camera.K, ref["K"])
@@ -174,52 +187,54 @@ def test_frames_round_trip(x64):
 @pytest.mark.parametrize("dist_name", ["brown5", "rational8"])
 def test_pixel_rays_match_opencv_and_round_trip(dtype, dist_name):
     camera, ref = _camera(dist_name, dtype)
-    x, y = jax.jit(lambda c: c.pixel_rays())(camera)
+    x, y = pixel_rays(camera)
     assert x.shape == y.shape == (H, W) and x.dtype == y.dtype == dtype
     got = np.stack([np.asarray(x, np.float64).ravel(), np.asarray(y, np.float64).ravel()], axis=1)
     uv = _pixel_grid()
     # Every pixel, corners included. The inverse's condition number is about 1 (the lens is
-    # monotone here), so the error is the float rounding of the normalised inputs (|x| <= 0.7)
-    # and of the residual: float64 converges to a few eps; float32 to 8 eps * (1 + |x|) with a
-    # margin of 2 over the observed error.
-    tol = 16 * EPS[dtype]
-    np.testing.assert_allclose(got, _cv_undistort(uv, ref), rtol=0, atol=tol)
+    # monotone out here) and |x|, |y| < 0.7, so the search converges to the rounding of its
+    # inputs and residual: observed at most 2 eps (5 poses, both dtypes); 8 eps leaves 4.
+    np.testing.assert_allclose(got, _cv_undistort(uv, ref), rtol=0, atol=8 * EPS[dtype])
     # Independently of cv2.undistortPoints: the ray (x, y, 1), taken to the world at a depth of
-    # 2 m, projects back onto its pixel. Pixel error = fx * the error in x, i.e. tol * fx.
+    # 2 m, projects back onto its pixel. The pixel error is fy times the error in y (plus the
+    # rounding of the trip to the world and back): observed at most 2.6 eps * fy; 8 leaves 3.
     p_cam = np.concatenate([got, np.ones((len(got), 1))], axis=1) * 2.0
     p_world = (p_cam - ref["tvec"]) @ ref["R"]
-    np.testing.assert_allclose(_cv_project(p_world, ref), uv, rtol=0, atol=tol * INTRINSICS["fy"] * 2)
+    tol = 8 * EPS[dtype] * INTRINSICS["fy"]
+    np.testing.assert_allclose(_cv_project(p_world, ref), uv, rtol=0, atol=tol)
 
 
 def test_undistort_without_distortion_is_closed_form(dtype):
     camera, _ = _camera("none", dtype)
     u, v = _pixel_grid().T.astype(dtype)
-    x, y = camera.undistort(u, v)
-    f = INTRINSICS
+    x, y = undistort(camera, u, v)
+    f = {k: dtype.type(v) for k, v in INTRINSICS.items()}
     # The one extra derivative-only Newton step adds exactly zero to the value.
     np.testing.assert_array_equal(x, (u - camera.cx) / camera.fx)
     np.testing.assert_array_equal(y, (v - camera.cy) / camera.fy)
-    xs, ys = camera.pixel_rays()
-    np.testing.assert_array_equal(xs[7, 5], (dtype.type(5) - dtype.type(f["cx"])) / dtype.type(f["fx"]))
-    np.testing.assert_array_equal(ys[7, 5], (dtype.type(7) - dtype.type(f["cy"])) / dtype.type(f["fy"]))
+    xs, ys = pixel_rays(camera)
+    np.testing.assert_array_equal(xs[7, 5], (dtype.type(5) - f["cx"]) / f["fx"])
+    np.testing.assert_array_equal(ys[7, 5], (dtype.type(7) - f["cy"]) / f["fy"])
 
 
 def test_undistort_inverts_project_on_points(x64):
     camera, ref = _camera("rational8", np.float64, seed=4)
     points = _visible_points(ref, 50, np.random.default_rng(5), np.float64)
-    uv = camera.project(points)
-    x, y = camera.undistort(uv[:, 0], uv[:, 1])
+    uv = project(camera, points)
+    x, y = undistort(camera, uv[:, 0], uv[:, 1])
     p_cam = camera.world_to_camera(points)
-    # Condition ~1 and |x| < 1: a few eps.
-    np.testing.assert_allclose(x, p_cam[:, 0] / p_cam[:, 2], rtol=0, atol=16 * EPS[np.dtype("float64")])
-    np.testing.assert_allclose(y, p_cam[:, 1] / p_cam[:, 2], rtol=0, atol=16 * EPS[np.dtype("float64")])
+    # Condition ~1 and |x| < 1: a few eps each for the projection and the search.
+    tol = 16 * EPS[np.dtype("float64")]
+    np.testing.assert_allclose(x, p_cam[:, 0] / p_cam[:, 2], rtol=0, atol=tol)
+    np.testing.assert_allclose(y, p_cam[:, 1] / p_cam[:, 2], rtol=0, atol=tol)
 
 
 def test_pixel_rays_dtype_and_no_baked_constants(x64):
     camera, _ = _camera("brown5", np.float64)
     x32, y32 = camera.pixel_rays(dtype=jnp.float32)
     assert x32.dtype == y32.dtype == jnp.float32 and x32.shape == (H, W)
-    x64_, _ = camera.pixel_rays()
+    x64_, _ = pixel_rays(camera)
+    # float32 rounding of the camera's values and of the search, at |x| < 0.7: a few eps32.
     np.testing.assert_allclose(x32, x64_, rtol=0, atol=16 * EPS[np.dtype("float32")])
     # The grid comes from arange inside the trace: no image-sized constant is captured.
     closed = jax.make_jaxpr(lambda c: c.pixel_rays())(camera)
@@ -234,14 +249,22 @@ def test_undistort_beyond_the_fold_is_finite():
     returns the best point it finds, finite, near the fold, with finite gradients.
     """
     camera = Camera(50.0, 51.0, 31.5, 23.7, W, H, dist=[-0.45, 0.2, 1e-3, -5e-4, -0.05])
-    x, y = camera.pixel_rays()
+    x, y = pixel_rays(camera)
     assert np.all(np.isfinite(x)) and np.all(np.isfinite(y))
     assert np.max(np.hypot(x, y)) < 1.5
-    grad = jax.grad(lambda c: jnp.sum(c.pixel_rays()[0]))(camera)
+    grad = jax.jit(jax.grad(lambda c: jnp.sum(c.pixel_rays()[0])))(camera)
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(grad))
 
 
 # ---------------------------------------------------------------------- autodiff
+
+
+# Central differences in float64 along directions of size ~1, on functions whose values are
+# about 10 times their derivatives: the step eps^(1/3) balances truncation (step^2 |f'''| / 6)
+# against rounding (eps |f| / step), both ~1e-10 relative to the derivative. Observed: 3e-11 to
+# 1e-9; 1e-7 leaves room for third derivatives 100 times larger than these lenses have.
+FD_STEP = 6e-6
+FD_RTOL = 1e-7
 
 
 def _perturb(camera, direction, s):
@@ -251,7 +274,8 @@ def _perturb(camera, direction, s):
 def _random_direction(camera, seed):
     rng = np.random.default_rng(seed)
     leaves, treedef = jax.tree.flatten(camera)
-    return jax.tree.unflatten(treedef, [jnp.asarray(rng.normal(size=np.shape(a)), a.dtype) for a in leaves])
+    leaves = [jnp.asarray(rng.normal(size=np.shape(a)), a.dtype) for a in leaves]
+    return jax.tree.unflatten(treedef, leaves)
 
 
 def test_project_jvp_matches_central_differences(x64):
@@ -262,15 +286,14 @@ def test_project_jvp_matches_central_differences(x64):
     # care (validation is in __init__ only), which is what jax.jvp sees too.
     dv = jnp.asarray(np.random.default_rng(8).normal(size=points.shape))
 
+    @jax.jit
     def f(s):
         return _perturb(camera, direction, s).project(points + s * dv)
 
-    _, jvp = jax.jvp(f, (0.0,), (1.0,))
-    # Step sqrt(eps) (parameters of size ~1 and the distortion's ~0.1): truncation ~step^2 and
-    # rounding ~eps/step, about 1e-8 relative to the pixel scale of ~100.
-    fd = central_jvp(f, 0.0, 1.0, 1.5e-8)
-    np.testing.assert_allclose(jvp, fd, rtol=0, atol=1e-6 * float(jnp.abs(jvp).max()))
-    grad = jax.grad(lambda c: jnp.sum(c.project(points)))(camera)
+    _, jvp = jax.jit(lambda: jax.jvp(f, (0.0,), (1.0,)))()
+    fd = central_jvp(f, 0.0, 1.0, FD_STEP)
+    np.testing.assert_allclose(jvp, fd, rtol=0, atol=FD_RTOL * float(jnp.abs(jvp).max()))
+    grad = jax.jit(jax.grad(lambda c: jnp.sum(c.project(points))))(camera)
     assert isinstance(grad, Camera)
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(grad))
 
@@ -283,16 +306,15 @@ def test_undistort_jvp_matches_central_differences(x64, dist_name):
     direction = eqx.tree_at(lambda c: c.dist, direction, direction.dist * 0.05)
     uv = jnp.asarray(np.random.default_rng(10).uniform([0, 0], [W - 1, H - 1], size=(30, 2)))
 
+    @jax.jit
     def f(s):
         x, y = _perturb(camera, direction, s).undistort(uv[:, 0] + 3 * s, uv[:, 1] - 2 * s)
         return jnp.stack([x, y])
 
-    _, jvp = jax.jvp(f, (0.0,), (1.0,))
-    fd = central_jvp(f, 0.0, 1.0, 1.5e-8)
-    # As above: ~1e-8 of the derivative's size; 1e-6 leaves room for the residual the search
-    # leaves at float64 rounding, which the finite difference divides by the step.
-    np.testing.assert_allclose(jvp, fd, rtol=0, atol=1e-6 * float(jnp.abs(jvp).max()))
-    grad = jax.grad(lambda c: jnp.sum(jnp.stack(c.undistort(uv[:, 0], uv[:, 1])) ** 2))(camera)
+    _, jvp = jax.jit(lambda: jax.jvp(f, (0.0,), (1.0,)))()
+    fd = central_jvp(f, 0.0, 1.0, FD_STEP)
+    np.testing.assert_allclose(jvp, fd, rtol=0, atol=FD_RTOL * float(jnp.abs(jvp).max()))
+    grad = jax.jit(jax.grad(lambda c: jnp.sum(jnp.stack(undistort(c, *uv.T)) ** 2)))(camera)
     assert float(jnp.abs(grad.dist).max()) > 0
 
 
@@ -305,12 +327,16 @@ def test_pixel_rays_grad_is_finite_under_jit(dtype):
         x, y = c.pixel_rays()
         return jnp.sum(weights[0] * x + weights[1] * y)
 
-    grad = jax.grad(loss)(camera)
+    grad = jax.jit(jax.grad(loss))(camera)
     assert isinstance(grad, Camera) and grad.width == W
     for leaf in jax.tree.leaves(grad):
         assert leaf.dtype == dtype and np.all(np.isfinite(leaf))
-    # Principal-point derivative of x = -sum(w_x / fx) to first order; the sign at least.
-    assert float(grad.cx) != 0 and float(grad.fx) != 0
+    if dtype == np.float64:
+        # <grad, direction> is the directional derivative of the loss (|loss| / |d loss| ~ 10).
+        direction = _random_direction(camera, 12)
+        want = central_jvp(lambda s: loss(_perturb(camera, direction, s)), 0.0, 1.0, FD_STEP)
+        got = sum(jnp.vdot(g, d) for g, d in zip(jax.tree.leaves(grad), jax.tree.leaves(direction)))
+        np.testing.assert_allclose(got, want, rtol=FD_RTOL)
 
 
 # ---------------------------------------------------------------------- constructors
@@ -320,7 +346,9 @@ def test_from_opencv_rodrigues_and_R(x64):
     rvec, tvec = _pose(12)
     R_cv, _ = cv2.Rodrigues(rvec)
     K = np.array([[70.0, 0, 30.0], [0, 71.0, 25.0], [0, 0, 1]])
-    a = Camera.from_opencv(K, [0.1, 0.01, 0, 0], width=W, height=H, rvec=rvec.reshape(3, 1), tvec=tvec.reshape(3, 1))
+    a = Camera.from_opencv(
+        K, [0.1, 0.01, 0, 0], width=W, height=H, rvec=rvec.reshape(3, 1), tvec=tvec.reshape(3, 1)
+    )
     np.testing.assert_array_equal(a.R, R_cv)
     np.testing.assert_array_equal(a.t, tvec)
     np.testing.assert_array_equal(a.dist, [0.1, 0.01, 0, 0, 0, 0, 0, 0])
@@ -331,9 +359,10 @@ def test_from_opencv_rodrigues_and_R(x64):
     np.testing.assert_array_equal(c.R, np.eye(3))
     # Traced rvec: the JAX Rodrigues agrees with OpenCV's to float64 rounding.
     traced = jax.jit(lambda r: Camera.from_opencv(K, width=W, height=H, rvec=r).R)(rvec)
-    np.testing.assert_allclose(traced, R_cv, rtol=0, atol=8 * EPS[np.dtype("float64")])
+    tol = 8 * EPS[np.dtype("float64")]
+    np.testing.assert_allclose(traced, R_cv, rtol=0, atol=tol)
     small = jax.jit(lambda r: Camera.from_opencv(K, width=W, height=H, rvec=r).R)(rvec * 1e-10)
-    np.testing.assert_allclose(small, cv2.Rodrigues(rvec * 1e-10)[0], rtol=0, atol=8 * EPS[np.dtype("float64")])
+    np.testing.assert_allclose(small, cv2.Rodrigues(rvec * 1e-10)[0], rtol=0, atol=tol)
 
 
 def test_float32_rodrigues_rotation_passes_validation():
@@ -348,12 +377,14 @@ def test_look_at(x64):
     target = np.array([0.1, 0.2, 0.3])
     up = np.array([0.0, 0.0, 1.0])
     camera = Camera.look_at(eye, target, up, **INTRINSICS, width=W, height=H)
+    # float64, |eye| ~ 2 m: 1e-14 is ~20 eps; pixels of ~50 to 1e-12.
     np.testing.assert_allclose(camera.center, eye, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(camera.project(target), [INTRINSICS["cx"], INTRINSICS["cy"]], rtol=0, atol=1e-12)
+    principal = [INTRINSICS["cx"], INTRINSICS["cy"]]
+    np.testing.assert_allclose(camera.project(target), principal, rtol=0, atol=1e-12)
     R = np.asarray(camera.R)
     np.testing.assert_allclose(R @ R.T, np.eye(3), rtol=0, atol=1e-15)
     assert np.linalg.det(R) > 0
-    # Up appears up the image (smaller v); up x forward... to the right is forward x up.
+    # `up` appears up the image (smaller v), and forward x up to the right (larger u).
     forward = (target - eye) / np.linalg.norm(target - eye)
     u0, v0 = np.asarray(camera.project(target + 0.1 * up))
     assert v0 < INTRINSICS["cy"] and abs(u0 - INTRINSICS["cx"]) < 1e-9
@@ -386,16 +417,18 @@ def test_pytree_behaviour():
     assert len(jax.tree.leaves(camera)) == 7  # fx, fy, cx, cy, R, t, dist; sizes are static
     points = jnp.asarray(_visible_points(ref, 5, np.random.default_rng(14), np.float32))
     jitted = jax.jit(lambda c, p: c.project(p))(camera, points)
+    # float32 pixels of ~50: jit may fuse (FMA) differently from eager, a few eps * 50 ~ 1e-5.
     np.testing.assert_allclose(jitted, camera.project(points), rtol=0, atol=1e-4)
     # A stack of cameras vmaps.
     other = Camera.look_at([0, 0, -3.0], [0, 0, 0], [0, -1.0, 0], 60.0, 60.0, 31.5, 23.5, W, H)
     other = jax.tree.map(lambda a: a.astype(camera.dtype), other)
     stacked = jax.tree.map(lambda *a: jnp.stack(a), camera, other)
-    uv = jax.vmap(lambda c: c.project(points))(stacked)
-    np.testing.assert_allclose(uv[1], other.project(points), rtol=0, atol=1e-4)
-    x, _ = jax.vmap(lambda c: c.pixel_rays())(stacked)
+    uv = jax.jit(jax.vmap(project, in_axes=(0, None)))(stacked, points)
+    np.testing.assert_allclose(uv[1], project(other, points), rtol=0, atol=1e-4)
+    x, _ = jax.jit(jax.vmap(pixel_rays))(stacked)
     assert x.shape == (2, H, W)
-    np.testing.assert_allclose(x[0], camera.pixel_rays()[0], rtol=0, atol=1e-6)
+    # vmap turns the search's skip-branch into a select; same float32 arithmetic, ~eps * |x|.
+    np.testing.assert_allclose(x[0], pixel_rays(camera)[0], rtol=0, atol=1e-6)
 
 
 def test_sizes_converted():
