@@ -208,3 +208,47 @@ def render_soft_mask(
     soft = jax.nn.sigmoid(-sd / sigma)
     hard = render_mask(cone, camera).astype(dtype)
     return jnp.where(sil["in_front"], soft, hard)
+
+
+def _extended_depth(frame, x, y, capped: bool):
+    """Depth of camera rays (x, y, 1) on the cone's surfaces continued past their edges.
+
+    The fitter's depth residual needs a prediction for every observed pixel, also those the
+    current model just misses, and one that is continuous where the model's rim crosses a
+    pixel. So the lateral surface is the whole lower nappe, and, where the ray meets the
+    nappe below the base plane and the cap faces the camera, the cap is the whole base plane;
+    both agree on the rim. Rays that miss the infinite nappe get no prediction.
+
+    Returns `(depth, predicted, radial)`: depth in metres, a bool mask of where it is defined,
+    and for the undefined rays the distance (metres) of the ray's point nearest the axis
+    from the nappe, which the fitter uses as a fallback residual.
+    """
+    t, _, part = _hits_along(frame, x, y, False, extended=True)
+    u, h, base, apex = frame["u"], frame["h"], frame["base"], frame["apex"]
+    lat = part > 0
+    t_lat = jnp.where(lat, t, 0)
+    along = (t_lat * x - apex[0]) * u[0] + (t_lat * y - apex[1]) * u[1] + (t_lat - apex[2]) * u[2]
+    # The base plane: (t (x, y, 1) - base) . u = 0.
+    d_u = x * u[0] + y * u[1] + u[2]
+    b_u = base[0] * u[0] + base[1] * u[1] + base[2] * u[2]
+    facing = d_u > 0  # the cap's outward normal -u faces the camera
+    t_plane = b_u / jnp.where(facing, d_u, 1)
+    use_plane = capped & facing & (t_plane > 0) & ~(lat & (along >= -h))
+    depth = jnp.where(use_plane, t_plane, t_lat)
+    predicted = use_plane | lat
+    # Fallback: the ray's closest approach to the axis line, measured off the nappe in the
+    # (radial, axial) half-plane, positive outside: rho cos(alpha) + zeta sin(alpha).
+    dlen2 = x * x + y * y + 1
+    w = (-apex[0], -apex[1], -apex[2])  # camera centre minus apex
+    w_u = w[0] * u[0] + w[1] * u[1] + w[2] * u[2]
+    w_d = w[0] * x + w[1] * y + w[2]
+    den = dlen2 - d_u * d_u
+    s = jnp.where(den > 0, (d_u * w_u - w_d) / jnp.where(den > 0, den, 1), 0)
+    s = jnp.maximum(s, 0)
+    p = (w[0] + s * x, w[1] + s * y, w[2] + s)
+    zeta = p[0] * u[0] + p[1] * u[1] + p[2] * u[2]
+    perp = (p[0] - zeta * u[0], p[1] - zeta * u[1], p[2] - zeta * u[2])
+    rho2 = perp[0] ** 2 + perp[1] ** 2 + perp[2] ** 2
+    rho = jnp.sqrt(jnp.where(rho2 > 0, rho2, 1)) * (rho2 > 0)
+    radial = rho * frame["cos"] + zeta * frame["sin"]
+    return depth, predicted, radial

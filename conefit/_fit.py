@@ -1,0 +1,627 @@
+"""Fitting a cone to a depth image: render-and-compare least squares with optimistix.
+
+Two choices carry the accuracy (measured in the prototype recorded in issue 4):
+
+- **Parameters.** apex V, unit axis u (a tangent-plane update u = normalise(u0 + B delta)),
+  log tan(alpha) = log(r / h) and log h. Depth determines the first three; where the cap is
+  hidden, sliding the base along the infinite cone changes no interior depth, so only the
+  silhouette fixes h. In base/axis/height/radius coordinates that slide is a curved valley that
+  mixes four parameters; here it is one coordinate. No gauge freedom is left (the axis has two
+  degrees of freedom, h and r are positive by construction).
+- **Residuals.** For every valid pixel, the depth of the model's surfaces continued past their
+  edges (`_render._extended_depth`) minus the observed depth: continuous where the model's rim
+  crosses a pixel, so no pixel flips between "hit" and "miss" and stalls the solver. For the
+  pixels in a band around the observed silhouette, a small weight times (soft mask - observed
+  mask): the only information along the slide, weighted low so that it hardly biases what
+  depth determines.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import cv2
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float
+
+from ._camera import Camera
+from ._cone import Cone
+from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette
+
+
+FIELDS = ("base", "axis", "height", "radius")
+
+
+class FitResult(eqx.Module):
+    """The outcome of a fit.
+
+    **Fields:**
+
+    - `cone`: the fitted `Cone` (world frame, metres; `axis` of unit length).
+    - `std`: a Cone-shaped pytree of standard deviations of each field (metres; for `axis`,
+      of each component of the unit axis), from the Gauss-Newton covariance at the solution
+      with each residual block (depth, silhouette) scaled by its own residual variance. 0 for
+      fixed fields, `inf` for fields the data do not determine.
+    - `converged`: the solver met its tolerances and every free field is determined by the
+      data. Never true for an answer the data do not support.
+    - `message`: why it stopped, in words.
+    - `steps`: solver steps taken (all rounds together).
+    - `rms`: root-mean-square depth residual at the solution, metres.
+    - `unidentified`: names of the fields the data do not determine.
+    """
+
+    cone: Cone
+    std: Cone
+    converged: bool = eqx.field(static=True)
+    message: str = eqx.field(static=True)
+    steps: int = eqx.field(static=True)
+    rms: float = eqx.field(static=True)
+    unidentified: tuple[str, ...] = eqx.field(static=True)
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def _tangent_basis(u):
+    """Two unit vectors orthogonal to the unit vector `u` and to each other."""
+    helper = jnp.where(jnp.abs(u[0]) < 0.9, jnp.array([1.0, 0, 0], u.dtype), jnp.array([0, 1.0, 0], u.dtype))
+    e1 = jnp.cross(u, helper)
+    e1 = e1 / jnp.linalg.norm(e1)
+    return jnp.stack([e1, jnp.cross(u, e1)], axis=1)  # (3, 2)
+
+
+class _Model(eqx.Module):
+    """The map from the solver's parameter vector to a Cone, with fixed fields held.
+
+    Parameter vector (free entries only, in this order): apex (3) unless `base` is fixed,
+    delta (2) unless `axis` is fixed, log(r / h) unless `radius` is fixed, log h unless
+    `height` is fixed. With `base` fixed the apex follows as base + h u.
+    """
+
+    init: Cone
+    basis: Float[Array, "3 2"]
+    free: tuple[bool, bool, bool, bool] = eqx.field(static=True)  # base, axis, radius, height
+
+    @property
+    def size(self) -> int:
+        return 3 * self.free[0] + 2 * self.free[1] + self.free[2] + self.free[3]
+
+    def initial(self, dtype) -> Array:
+        c = self.init
+        u = c.direction
+        parts = []
+        if self.free[0]:
+            parts.append(c.apex)
+        if self.free[1]:
+            parts.append(jnp.zeros(2))
+        if self.free[2]:
+            parts.append(jnp.log(c.radius / c.height)[None])
+        if self.free[3]:
+            parts.append(jnp.log(c.height)[None])
+        del u
+        return jnp.concatenate([jnp.asarray(p, dtype).reshape(-1) for p in parts])
+
+    def cone(self, theta, dtype) -> Cone:
+        c = jax.tree.map(lambda x: jnp.asarray(x, dtype), self.init)
+        theta = theta.astype(dtype)
+        i = 0
+        if self.free[0]:
+            apex = theta[0:3]
+            i = 3
+        if self.free[1]:
+            u = c.direction + self.basis.astype(dtype) @ theta[i : i + 2]
+            u = u / jnp.linalg.norm(u)
+            i += 2
+        else:
+            u = c.direction
+        if self.free[2]:
+            log_ratio = theta[i]
+            i += 1
+        if self.free[3]:
+            h = jnp.exp(theta[i])
+        else:
+            h = c.height
+        r = h * jnp.exp(log_ratio) if self.free[2] else c.radius
+        base = apex - h * u if self.free[0] else c.base
+        # Build without __init__: inside the solver these are tracers.
+        return _make_cone(base, u, h, r)
+
+
+def _make_cone(base, axis, height, radius) -> Cone:
+    cone = object.__new__(Cone)
+    object.__setattr__(cone, "base", base)
+    object.__setattr__(cone, "axis", axis)
+    object.__setattr__(cone, "height", height)
+    object.__setattr__(cone, "radius", radius)
+    return cone
+
+
+# ----------------------------------------------------------------------------- residuals
+
+
+class _Data(eqx.Module):
+    """What the residual needs, at padded static sizes (padding has zero weight)."""
+
+    camera: Camera
+    depth_x: Array  # ideal normalised ray coordinates of the valid pixels
+    depth_y: Array
+    depth_obs: Array  # observed z, metres
+    depth_w: Array  # 1 for real pixels (times robust weights), 0 for padding
+    band_px: Array  # ideal pixel coordinates of the band around the silhouette
+    band_py: Array
+    band_obs: Array  # observed mask, 0/1
+    band_w: Array
+    silhouette_weight: Array  # metres of depth that a fully wrong pixel counts as
+    sigma: Array  # soft-mask edge width, pixels
+    capped: bool = eqx.field(static=True)
+
+
+def _residuals(theta, args):
+    model, data = args
+    dtype = data.depth_obs.dtype
+    cone = model.cone(theta, dtype)
+    frame = _camera_frame(cone, data.camera, dtype)
+    depth, predicted, radial = _extended_depth(frame, data.depth_x, data.depth_y, data.capped)
+    r_depth = jnp.where(predicted, depth - data.depth_obs, radial) * data.depth_w
+    sil = _silhouette(cone, data.camera, dtype)
+    sd = _signed_distance(sil, data.band_px, data.band_py)
+    soft = jax.nn.sigmoid(-sd / data.sigma)
+    r_sil = (soft - data.band_obs) * data.band_w * data.silhouette_weight
+    # The solver works in the parameters' dtype (see `_solve`).
+    return jnp.concatenate([r_depth, r_sil]).astype(theta.dtype)
+
+
+# ----------------------------------------------------------------------------- the solve
+
+
+def _make_solver(solver, rtol, atol, verbose):
+    if solver is None or solver in ("lm", "levenberg-marquardt"):
+        cls = optx.LevenbergMarquardt
+    elif solver in ("gn", "gauss-newton"):
+        cls = optx.GaussNewton
+    elif solver == "dogleg":
+        cls = optx.Dogleg
+    elif isinstance(solver, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
+        return solver
+    else:
+        raise ValueError(
+            f"`solver` must be None, 'lm', 'gauss-newton', 'dogleg' or an optimistix "
+            f"least-squares solver, got {solver!r}."
+        )
+    kwargs = dict(rtol=rtol, atol=atol)
+    if verbose:
+        kwargs["verbose"] = True
+    if cls is not optx.LevenbergMarquardt:
+        kwargs["linear_solver"] = lx.QR()
+    return cls(**kwargs)
+
+
+def _scaled_residuals(phi, args):
+    # theta = theta0 + scale * phi: each column of the Jacobian in phi has unit norm at the
+    # start, so a step that matters to the residual is O(1) in every coordinate. Without it
+    # Levenberg-Marquardt's damping swamps the silhouette-only direction (whose column is
+    # ~1e-4 of the depth-determined ones) and stops "converged" far along the slide.
+    model, data, theta0, scale = args
+    return _residuals(theta0 + scale * phi, (model, data))
+
+
+@eqx.filter_jit
+def _solve(solver, model, data, theta0, max_steps):
+    J = jax.jacfwd(_residuals)(theta0, (model, data))
+    norms = jnp.linalg.norm(J, axis=0)
+    scale = 1 / jnp.where(norms > 0, norms, 1)
+    phi0 = jnp.zeros_like(theta0)
+    sol = optx.least_squares(
+        _scaled_residuals, solver, phi0, args=(model, data, theta0, scale),
+        max_steps=max_steps, throw=False,
+    )
+    return theta0 + scale * sol.value, sol.result, sol.stats["num_steps"]
+
+
+@eqx.filter_jit
+def _jacobian(model, data, theta):
+    return jax.jacfwd(_residuals)(theta, (model, data)), _residuals(theta, (model, data))
+
+
+@eqx.filter_jit
+def _cone_jacobian(model, theta):
+    dtype = theta.dtype
+    f = lambda th: model.cone(th, dtype)
+    return jax.jacfwd(f)(theta), f(theta)
+
+
+# ----------------------------------------------------------------------------- preparation
+
+
+def _bucket(n: int) -> int:
+    """Round up to a size from a sparse ladder (powers of 2 and 1.5 times them), so that
+    images of different sizes share compilations."""
+    size = 256
+    while size < n:
+        size = int(size * 1.5) if (size & (size - 1)) == 0 else size * 4 // 3
+    return size
+
+
+def _pad(a, n, value=0):
+    a = np.asarray(a)
+    out = np.full((n,) + a.shape[1:], value, dtype=a.dtype)
+    out[: len(a)] = a
+    return out
+
+
+@dataclasses.dataclass
+class _Observation:
+    valid: np.ndarray  # (H, W) bool
+    depth: np.ndarray  # (H, W) float64, 0 where invalid
+    ray_x: np.ndarray  # (H, W) ideal normalised coordinates
+    ray_y: np.ndarray
+    band: np.ndarray  # (H, W) bool: pixels near the observed silhouette
+    touches_border: bool
+
+
+def _observe(depth, camera: Camera, sigma: float) -> _Observation:
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"`depth` must be a 2-D (height, width) image, got shape {depth.shape}.")
+    if depth.shape != (camera.height, camera.width):
+        raise ValueError(
+            f"`depth` is {depth.shape[1]}x{depth.shape[0]} but the camera is "
+            f"{camera.width}x{camera.height} (width x height)."
+        )
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise ValueError(f"`depth` must hold floats in metres, got dtype {depth.dtype}.")
+    depth = depth.astype(np.float64)
+    valid = np.isfinite(depth) & (depth > 0)
+    depth = np.where(valid, depth, 0.0)
+    x, y = jax.jit(lambda c: c.pixel_rays())(camera)
+    m = valid.astype(np.uint8)
+    dist_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
+    dist_in = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+    width = 3 * sigma + 2
+    band = np.where(valid, dist_in <= width, dist_out <= width)
+    touches = bool(valid[0].any() or valid[-1].any() or valid[:, 0].any() or valid[:, -1].any())
+    return _Observation(valid, depth, np.asarray(x, np.float64), np.asarray(y, np.float64), band, touches)
+
+
+def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma) -> _Data:
+    vi, ui = np.nonzero(obs.valid)
+    n = _bucket(len(vi))
+    w = np.ones(len(vi)) if weights is None else weights
+    bi, bu = np.nonzero(obs.band)
+    nb = _bucket(len(bi))
+    fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
+    px = fx * obs.ray_x[bi, bu] + cx
+    py = fy * obs.ray_y[bi, bu] + cy
+    arr = lambda a: jnp.asarray(a, dtype)
+    return _Data(
+        camera=jax.tree.map(arr, camera),
+        depth_x=arr(_pad(obs.ray_x[vi, ui], n)),
+        depth_y=arr(_pad(obs.ray_y[vi, ui], n)),
+        depth_obs=arr(_pad(obs.depth[vi, ui], n)),
+        depth_w=arr(_pad(w, n)),
+        band_px=arr(_pad(px, nb)),
+        band_py=arr(_pad(py, nb)),
+        band_obs=arr(_pad(obs.valid[bi, bu].astype(np.float64), nb)),
+        band_w=arr(_pad(np.ones(len(bi)), nb)),
+        silhouette_weight=arr(silhouette_weight),
+        sigma=arr(sigma),
+        capped=capped,
+    )
+
+
+# ----------------------------------------------------------------------------- initialisation
+
+
+def _irls_weights(res, scale_floor):
+    scale = max(1.4826 * float(np.median(np.abs(res))), scale_floor)
+    x = np.abs(res) / (3 * scale)
+    return np.where(x < 1, (1 - x**2) ** 2, 0.0)  # Tukey's biweight
+
+
+def _initial_cone_camera_frame(obs: _Observation, rng) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """A starting cone from the depth image alone, in the camera frame.
+
+    Every lateral point's tangent plane passes through the apex: n . V = n . p, linear in V.
+    From the apex, the unit vectors g to the points make a constant angle with the axis,
+    g . u = -cos(alpha): a plane fit on the unit sphere. The height is the axial extent of the
+    points. Robust (Tukey) reweighting removes cap points and outliers from both fits.
+    """
+    z = obs.depth.astype(np.float32)
+    zm = cv2.medianBlur(z, 5).astype(np.float64)
+    inner = cv2.erode(obs.valid.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    P = np.stack([zm * obs.ray_x, zm * obs.ray_y, zm], axis=-1)
+    k = 2
+    Pu = np.zeros_like(P)
+    Pv = np.zeros_like(P)
+    Pu[:, k:-k] = P[:, 2 * k :] - P[:, : -2 * k]
+    Pv[k:-k, :] = P[2 * k :, :] - P[: -2 * k, :]
+    inner[:k] = inner[-k:] = False
+    inner[:, :k] = inner[:, -k:] = False
+    vi, ui = np.nonzero(inner)
+    points_all = np.stack([obs.depth * obs.ray_x, obs.depth * obs.ray_y, obs.depth], -1)[obs.valid]
+    if len(vi) < 30:
+        vi, ui = np.nonzero(obs.valid)
+    if len(vi) > 20000:
+        pick = rng.choice(len(vi), 20000, replace=False)
+        vi, ui = vi[pick], ui[pick]
+    p = P[vi, ui]
+    n = np.cross(Pu[vi, ui], Pv[vi, ui])
+    nn = np.linalg.norm(n, axis=1, keepdims=True)
+    ok = nn[:, 0] > 0
+    p, n = p[ok], n[ok] / nn[ok]
+    n = np.where(np.sum(n * p, 1, keepdims=True) > 0, -n, n)  # face the camera
+    size = float(np.linalg.norm(points_all.max(0) - points_all.min(0))) or 1.0
+
+    # Apex from the tangent planes.
+    w = np.ones(len(p))
+    b = np.sum(n * p, 1)
+    V = p.mean(0)
+    for _ in range(8):
+        A = n * w[:, None]
+        V, *_ = np.linalg.lstsq(A.T @ n + 1e-9 * np.eye(3) * w.sum(), A.T @ b, rcond=None)
+        w = _irls_weights(n @ V - b, 1e-4 * size)
+    # Axis and half-angle from the directions apex -> points.
+    g = points_all - V
+    g = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+    wg = np.ones(len(g))
+    u = -g.mean(0)
+    u /= np.linalg.norm(u)
+    for _ in range(8):
+        mean = (wg[:, None] * g).sum(0) / wg.sum()
+        cov = ((g - mean) * wg[:, None]).T @ (g - mean) / wg.sum()
+        evals, evecs = np.linalg.eigh(cov)
+        cand = evecs[:, 0]
+        # A narrow cone's directions crowd together and the plane fit is noise: then the
+        # mean direction is the axis.
+        if evals[1] < 4 * evals[0]:
+            cand = -mean / np.linalg.norm(mean)
+        u = cand if cand @ mean < 0 else -cand
+        cos_a = float(np.clip(-(g @ u) @ wg / wg.sum(), 1e-3, 1 - 1e-6))
+        wg = _irls_weights(g @ u + cos_a, 1e-4)
+        if wg.sum() < 10:
+            wg = np.ones(len(g))
+    cos_a = float(np.clip(np.median(-(g @ u)), 1e-3, 1 - 1e-6))
+    axial = -(points_all - V) @ u
+    h = float(np.percentile(axial, 99.5))
+    h = max(h, 1e-3 * size)
+    r = h * math.tan(math.acos(cos_a))
+    base = V - h * u
+    return base, u, h, r
+
+
+def _to_world(camera: Camera, base_c, u_c):
+    R = np.asarray(camera.R, np.float64)
+    t = np.asarray(camera.t, np.float64)
+    return R.T @ (base_c - t), R.T @ u_c
+
+
+def _from_world(camera: Camera, cone: Cone):
+    R = np.asarray(camera.R, np.float64)
+    t = np.asarray(camera.t, np.float64)
+    return R @ np.asarray(cone.base, np.float64) + t, R @ np.asarray(cone.direction, np.float64)
+
+
+# ----------------------------------------------------------------------------- the driver
+
+
+def _check_fixed(fixed, init):
+    if isinstance(fixed, str):
+        fixed = (fixed,)
+    fixed = tuple(fixed)
+    unknown = [f for f in fixed if f not in FIELDS]
+    if unknown:
+        raise ValueError(f"`fixed` names unknown fields {unknown}; the fields are {list(FIELDS)}.")
+    if fixed and init is None:
+        raise ValueError(f"`fixed={fixed}` needs an `init` cone to take the fixed values from.")
+    if len(set(fixed)) == len(FIELDS):
+        raise ValueError("`fixed` holds every field: there is nothing to fit.")
+    return fixed
+
+
+def _robust_weights(kind, res):
+    scale = max(1.4826 * float(np.median(np.abs(res))), 1e-12)
+    x = np.abs(res) / scale
+    if kind == "huber":
+        k = 1.345
+        return np.where(x <= k, 1.0, k / np.maximum(x, 1e-300))
+    k = 2.385  # cauchy
+    return 1 / (1 + (x / k) ** 2)
+
+
+def fit_depth(
+    depth,
+    camera: Camera,
+    *,
+    init: Cone | None = None,
+    fixed: Sequence[str] = (),
+    capped: bool = True,
+    robust: str | None = None,
+    solver=None,
+    rtol: float | None = None,
+    atol: float | None = None,
+    max_steps: int = 100,
+    sigma: float = 1.0,
+    silhouette_weight: float = 5e-5,
+    dtype=None,
+    verbose: bool = False,
+) -> FitResult:
+    """Fit a cone to one depth image.
+
+    **Arguments:**
+
+    - `depth`: `(camera.height, camera.width)` camera-frame z in metres; 0, NaN and inf mark
+      invalid pixels. Every valid pixel is taken to be on the cone: mask the background out
+      (set it to 0) first.
+    - `camera`: the `Camera` that took it.
+    - `init`: a starting `Cone`; `None` derives one from the image (tangent planes through the
+      apex, then a plane fit of the directions from the apex).
+    - `fixed`: names of Cone fields (`"base"`, `"axis"`, `"height"`, `"radius"`) held at
+      `init`'s values.
+    - `capped`: whether the base disc is part of the object (False: an open cone).
+    - `robust`: `None`, `"huber"` or `"cauchy"`: iteratively reweighted depth residuals,
+      for outlier pixels.
+    - `solver`: `None` or `"lm"` (Levenberg-Marquardt), `"gauss-newton"`, `"dogleg"`, or an
+      optimistix least-squares solver.
+    - `rtol`, `atol`: solver tolerances on the parameters (default 1e-8 for float64 data,
+      1e-5 for float32).
+    - `max_steps`: solver steps per round.
+    - `sigma`: soft-silhouette edge width, pixels.
+    - `silhouette_weight`: how many metres of depth residual a fully wrong silhouette pixel
+      counts as (default 5e-5: a twentieth of a millimetre, small enough not to bias what the
+      depth determines; the silhouette matters only along directions depth cannot see).
+    - `dtype`: the floating dtype of the residual evaluation (default: `depth`'s if it is a
+      float32/float64 array, else JAX's default float). The solver's own parameter vector is
+      JAX's default float (float64 with `jax_enable_x64`), which works around optimistix
+      0.1.0's dtype mismatch for float32 residuals under x64 and costs nothing (7 numbers).
+    - `verbose`: print the solver's progress at every step.
+
+    **Returns:** a `FitResult`.
+    """
+    fixed = _check_fixed(fixed, init)
+    if robust not in (None, "huber", "cauchy"):
+        raise ValueError(f"`robust` must be None, 'huber' or 'cauchy', got {robust!r}.")
+    if not (sigma > 0 and math.isfinite(sigma)):
+        raise ValueError(f"`sigma` must be a positive number of pixels, got {sigma}.")
+    if not (silhouette_weight > 0 and math.isfinite(silhouette_weight)):
+        raise ValueError(f"`silhouette_weight` must be positive, got {silhouette_weight}.")
+    if dtype is None:
+        dt = getattr(depth, "dtype", None)
+        dtype = dt if dt in (np.float32, np.float64) else jnp.result_type(float)
+    dtype = jnp.dtype(dtype)
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        dtype = jnp.dtype(jnp.float32)
+    param_dtype = jnp.result_type(float)
+    tol = 1e-8 if dtype == jnp.float64 else 1e-5
+    solver_ = _make_solver(solver, rtol or tol, atol or tol, verbose)
+
+    obs = _observe(depth, camera, sigma)
+    n_valid = int(obs.valid.sum())
+    if n_valid < 20:
+        raise ValueError(f"`depth` has {n_valid} valid pixels; a cone fit needs at least 20.")
+
+    rng = np.random.default_rng(0)
+    if init is None:
+        base_c, u_c, h, r = _initial_cone_camera_frame(obs, rng)
+        base_w, u_w = _to_world(camera, base_c, u_c)
+        start = Cone(base_w, u_w, h, r)
+    else:
+        start = init
+    start = jax.tree.map(lambda x: jnp.asarray(x, param_dtype), start)
+
+    free = (("base" not in fixed), ("axis" not in fixed), ("radius" not in fixed), ("height" not in fixed))
+    weights = None
+    steps = 0
+    result = optx.RESULTS.successful
+    rounds = 2 if robust is None else 5
+    current = start
+    for k in range(rounds):
+        model = _Model(current, _tangent_basis(current.direction), free)
+        data = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
+        theta, result, n = _solve(solver_, model, data, model.initial(param_dtype), max_steps)
+        steps += int(n)
+        current = model.cone(theta, param_dtype)
+        current = _make_cone(current.base, current.axis, current.height, current.radius)
+        if robust is not None:
+            res = np.asarray(_residuals(theta, (model, data)))[: n_valid]
+            weights = _robust_weights(robust, res / np.maximum(np.asarray(data.depth_w)[:n_valid], 1e-300))
+
+    # Covariance at the solution, re-linearised there (delta = 0).
+    model = _Model(current, _tangent_basis(current.direction), free)
+    data = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
+    theta = model.initial(param_dtype)
+    J, res = _jacobian(model, data, theta)
+    J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
+    nd = len(data.depth_obs)
+    depth_w = np.asarray(data.depth_w, np.float64)
+    real_d = depth_w > 0
+    rms = float(np.sqrt(np.mean((res[:nd][real_d] / depth_w[real_d]) ** 2)))
+    band_w = np.asarray(data.band_w) > 0
+    p = model.size
+    var_d = max(float(np.sum(res[:nd][real_d] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
+    var_s = max(float(np.mean(res[nd:][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
+    scale = np.concatenate([np.full(nd, 1 / math.sqrt(var_d)), np.full(len(res) - nd, 1 / math.sqrt(var_s))])
+    Jw = J * scale[:, None]
+    fisher = Jw.T @ Jw
+    Jc, cone_out = _cone_jacobian(model, theta)
+    cov_cone, std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free, obs)
+
+    ok = bool(result == optx.RESULTS.successful)
+    if not ok:
+        message = "solver stopped: " + _result_message(result)
+    elif unidentified:
+        message = "the image does not determine " + ", ".join(unidentified)
+    else:
+        message = "converged"
+    converged = ok and not unidentified and math.isfinite(rms)
+    return FitResult(
+        cone=_make_cone(*(jnp.asarray(x) for x in (cone_out.base, cone_out.axis, cone_out.height, cone_out.radius))),
+        std=std_cone,
+        converged=converged,
+        message=message,
+        steps=steps,
+        rms=rms,
+        unidentified=unidentified,
+    )
+
+
+def _result_message(result) -> str:
+    for name in ("max_steps_reached", "nonlinear_max_steps_reached"):
+        if result == optx.RESULTS._name_to_item[name]:
+            return "the maximum number of steps was reached"
+    if result == optx.RESULTS.nonlinear_divergence:
+        return "the iteration diverged"
+    return "non-finite values or a singular linear system"
+
+
+def _field_covariance(fisher, Jc, cone, free, obs):
+    """Covariance of the Cone's fields from the parameters' Fisher information, and the
+    fields the data do not determine.
+
+    A parameter direction is undetermined when it carries no information (a zero diagonal
+    entry) or is a linear combination of others (an eigenvalue of the correlation matrix,
+    the Fisher matrix scaled to unit diagonal, below eps^0.75), or when the standard
+    deviation it leaves a field exceeds a quarter of the cone's size (a quarter radian for
+    the axis). The correlation scaling matters: depth and silhouette carry information on
+    scales many orders apart, which is no sign of an undetermined direction.
+    """
+    size = float(cone.height + cone.radius)
+    diag = np.diag(fisher)
+    info = diag > 0
+    d = np.where(info, 1 / np.sqrt(np.where(info, diag, 1)), 0.0)
+    corr = fisher * d[:, None] * d[None, :]
+    evals, evecs = np.linalg.eigh(corr)
+    null = evals <= max(evals[-1], 1.0) * np.finfo(np.float64).eps ** 0.75
+    inv = np.where(null, 0.0, 1 / np.where(null, 1, evals))
+    cov = (evecs * inv) @ evecs.T * d[:, None] * d[None, :]
+    null_dirs = [evecs[:, null] * d[:, None]] + [np.eye(len(diag))[:, ~info]]
+    null_dirs = np.concatenate(null_dirs, axis=1)
+    # Param -> field Jacobians (fields flattened: base 3, axis 3, height 1, radius 1).
+    leaves = [np.asarray(Jc.base).reshape(3, -1), np.asarray(Jc.axis).reshape(3, -1),
+              np.asarray(Jc.height).reshape(1, -1), np.asarray(Jc.radius).reshape(1, -1)]
+    G = np.concatenate(leaves, 0)
+    cov_f = G @ cov @ G.T
+    std = np.sqrt(np.maximum(np.diag(cov_f), 0))
+    # Null directions, mapped to the fields they move.
+    null_move = np.abs(G @ null_dirs)
+    slices = {"base": slice(0, 3), "axis": slice(3, 6), "height": slice(6, 7), "radius": slice(7, 8)}
+    limits = {"base": 0.25 * size, "axis": 0.25, "height": 0.25 * size, "radius": 0.25 * size}
+    unidentified = []
+    for name, sl in slices.items():
+        moved = null_move.shape[1] > 0 and np.max(null_move[sl]) > 1e-6 * np.max(null_move)
+        if moved or np.max(std[sl]) > limits[name] or not np.all(np.isfinite(std[sl])):
+            unidentified.append(name)
+    std_fields = {name: std[sl] for name, sl in slices.items()}
+    for name in unidentified:
+        std_fields[name] = np.full_like(std_fields[name], np.inf)
+    std_cone = _make_cone(
+        jnp.asarray(std_fields["base"]), jnp.asarray(std_fields["axis"]),
+        jnp.asarray(std_fields["height"][0]), jnp.asarray(std_fields["radius"][0]),
+    )
+    return cov_f, std_cone, tuple(unidentified)
