@@ -168,14 +168,15 @@ def _residuals(theta, args):
     dtype = data.depth_obs.dtype
     cone = model.cone(theta, dtype)
     frame = _camera_frame(cone, data.camera, dtype)
-    depth, predicted, radial = _extended_depth(frame, data.depth_x, data.depth_y, data.capped)
-    r_depth = jnp.where(predicted, depth - data.depth_obs, radial) * data.depth_w
+    depth, gap = _extended_depth(frame, data.depth_x, data.depth_y, data.capped)
+    r_depth = (depth - data.depth_obs) * data.depth_w
+    r_gap = gap * data.depth_w
     sil = _silhouette(cone, data.camera, dtype)
     sd = _signed_distance(sil, data.band_px, data.band_py)
     soft = jax.nn.sigmoid(-sd / data.sigma)
     r_sil = (soft - data.band_obs) * data.band_w * data.silhouette_weight
     # The solver works in the parameters' dtype (see `_solve`).
-    return jnp.concatenate([r_depth, r_sil]).astype(theta.dtype)
+    return jnp.concatenate([r_depth, r_gap, r_sil]).astype(theta.dtype)
 
 
 # ----------------------------------------------------------------------------- the solve
@@ -195,34 +196,43 @@ def _make_solver(solver, rtol, atol, verbose):
             f"`solver` must be None, 'lm', 'gauss-newton', 'dogleg' or an optimistix "
             f"least-squares solver, got {solver!r}."
         )
-    kwargs = dict(rtol=rtol, atol=atol)
+    # Normal equations with Cholesky: the Jacobian has a handful of columns and is scaled to
+    # unit column norms (see `_scaled_residuals`), so squaring its condition number costs
+    # little, and it runs at twice the speed of QR on the tall matrix.
+    kwargs = dict(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
     if verbose:
         kwargs["verbose"] = True
-    if cls is not optx.LevenbergMarquardt:
-        kwargs["linear_solver"] = lx.QR()
     return cls(**kwargs)
 
 
 def _scaled_residuals(phi, args):
-    # theta = theta0 + scale * phi: each column of the Jacobian in phi has unit norm at the
-    # start, so a step that matters to the residual is O(1) in every coordinate. Without it
-    # Levenberg-Marquardt's damping swamps the silhouette-only direction (whose column is
-    # ~1e-4 of the depth-determined ones) and stops "converged" far along the slide.
-    model, data, theta0, scale = args
-    return _residuals(theta0 + scale * phi, (model, data))
+    # theta = theta0 + scale * phi and residuals divided by their rms at theta0: each column
+    # of the Jacobian in phi then has unit norm at the start, and both phi and the residuals
+    # are in units of the noise level, so one tolerance reads "a small fraction of a standard
+    # deviation" for both. Without the column scaling Levenberg-Marquardt's damping swamps
+    # the silhouette-only direction (whose column is ~1e-4 of the depth-determined ones) and
+    # stops "converged" far along the slide.
+    model, data, theta0, scale, rms0 = args
+    return _residuals(theta0 + scale * phi, (model, data)) / rms0
 
 
 @eqx.filter_jit
 def _solve(solver, model, data, theta0, max_steps):
     J = jax.jacfwd(_residuals)(theta0, (model, data))
+    r0 = _residuals(theta0, (model, data))
+    n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
+    tiny = jnp.finfo(r0.dtype).tiny
+    rms0 = jnp.maximum(jnp.sqrt(jnp.sum(r0 * r0) / n_real), jnp.sqrt(tiny))
     norms = jnp.linalg.norm(J, axis=0)
-    scale = 1 / jnp.where(norms > 0, norms, 1)
+    scale = rms0 / jnp.where(norms > 0, norms, 1)
     phi0 = jnp.zeros_like(theta0)
     sol = optx.least_squares(
-        _scaled_residuals, solver, phi0, args=(model, data, theta0, scale),
+        _scaled_residuals, solver, phi0, args=(model, data, theta0, scale, rms0),
         max_steps=max_steps, throw=False,
     )
-    return theta0 + scale * sol.value, sol.result, sol.stats["num_steps"]
+    cost0 = jnp.sum(r0 * r0)
+    r1 = _residuals(theta0 + scale * sol.value, (model, data))
+    return theta0 + scale * sol.value, sol.result, sol.stats["num_steps"], cost0, jnp.sum(r1 * r1)
 
 
 @eqx.filter_jit
@@ -325,6 +335,10 @@ def _irls_weights(res, scale_floor):
     return np.where(x < 1, (1 - x**2) ** 2, 0.0)  # Tukey's biweight
 
 
+_INIT_SMOOTH_PX = 2.0
+_INIT_BASELINE_PX = 4
+
+
 def _initial_cone_camera_frame(obs: _Observation, rng) -> tuple[np.ndarray, np.ndarray, float, float]:
     """A starting cone from the depth image alone, in the camera frame.
 
@@ -333,11 +347,17 @@ def _initial_cone_camera_frame(obs: _Observation, rng) -> tuple[np.ndarray, np.n
     g . u = -cos(alpha): a plane fit on the unit sphere. The height is the axial extent of the
     points. Robust (Tukey) reweighting removes cap points and outliers from both fits.
     """
+    # Normals from a smoothed point map: a median against outliers, then a mask-normalised
+    # Gaussian against noise (noisy normals bias the tangent-plane apex towards the camera).
     z = obs.depth.astype(np.float32)
     zm = cv2.medianBlur(z, 5).astype(np.float64)
-    inner = cv2.erode(obs.valid.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    valid_f = obs.valid.astype(np.float64)
+    blur = lambda a: cv2.GaussianBlur(a, (0, 0), _INIT_SMOOTH_PX)
+    zm = blur(zm * valid_f) / np.maximum(blur(valid_f), 1e-12)
+    k = _INIT_BASELINE_PX
+    erode = 2 * (k + int(2 * _INIT_SMOOTH_PX)) + 1
+    inner = cv2.erode(obs.valid.astype(np.uint8), np.ones((erode, erode), np.uint8)).astype(bool)
     P = np.stack([zm * obs.ray_x, zm * obs.ray_y, zm], axis=-1)
-    k = 2
     Pu = np.zeros_like(P)
     Pv = np.zeros_like(P)
     Pu[:, k:-k] = P[:, 2 * k :] - P[:, : -2 * k]
@@ -447,6 +467,7 @@ def fit_depth(
     rtol: float | None = None,
     atol: float | None = None,
     max_steps: int = 100,
+    max_rounds: int = 6,
     sigma: float = 1.0,
     silhouette_weight: float = 5e-5,
     dtype=None,
@@ -469,9 +490,13 @@ def fit_depth(
       for outlier pixels.
     - `solver`: `None` or `"lm"` (Levenberg-Marquardt), `"gauss-newton"`, `"dogleg"`, or an
       optimistix least-squares solver.
-    - `rtol`, `atol`: solver tolerances on the parameters (default 1e-8 for float64 data,
-      1e-5 for float32).
+    - `rtol`, `atol`: solver tolerances (optimistix's Cauchy test on both the parameters and
+      the residuals), in units of the residual rms at the start of each round, with the
+      parameters scaled so that a unit step changes the residuals by one rms: "stop when a
+      step moves less than this fraction of the noise level". Default 1e-6 for float64
+      residuals, 1e-3 for float32 (whose rounding of ~1e4 residuals leaves no finer level).
     - `max_steps`: solver steps per round.
+    - `max_rounds`: at most this many rounds of (re-linearise the axis, re-scale, solve).
     - `sigma`: soft-silhouette edge width, pixels.
     - `silhouette_weight`: how many metres of depth residual a fully wrong silhouette pixel
       counts as (default 5e-5: a twentieth of a millimetre, small enough not to bias what the
@@ -498,8 +523,8 @@ def fit_depth(
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         dtype = jnp.dtype(jnp.float32)
     param_dtype = jnp.result_type(float)
-    tol = 1e-8 if dtype == jnp.float64 else 1e-5
-    solver_ = _make_solver(solver, rtol or tol, atol or tol, verbose)
+    tol = 1e-6 if dtype == jnp.float64 else 1e-3
+    solver_ = _make_solver(solver, tol if rtol is None else rtol, tol if atol is None else atol, verbose)
 
     obs = _observe(depth, camera, sigma)
     n_valid = int(obs.valid.sum())
@@ -519,18 +544,30 @@ def fit_depth(
     weights = None
     steps = 0
     result = optx.RESULTS.successful
-    rounds = 2 if robust is None else 5
+    # Rounds: re-linearise the axis and re-scale the parameters at the last solution, and
+    # (robust fits) re-weight, until a round no longer lowers the cost. A round can stop early
+    # when Levenberg-Marquardt's damping makes its steps tiny without being at a minimum (the
+    # Cauchy test cannot tell the two apart); the next round starts undamped.
+    progress = 1e-10 if dtype == jnp.float64 else 1e-5
     current = start
-    for k in range(rounds):
+    data = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
+    for k in range(max_rounds):
         model = _Model(current, _tangent_basis(current.direction), free)
-        data = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
-        theta, result, n = _solve(solver_, model, data, model.initial(param_dtype), max_steps)
+        theta, result, n, cost0, cost1 = _solve(solver_, model, data, model.initial(param_dtype), max_steps)
         steps += int(n)
-        current = model.cone(theta, param_dtype)
-        current = _make_cone(current.base, current.axis, current.height, current.radius)
+        cost0, cost1 = float(cost0), float(cost1)
+        if np.all(np.isfinite(np.asarray(theta))) and cost1 <= cost0:
+            current = model.cone(theta, param_dtype)
+            current = _make_cone(current.base, current.axis, current.height, current.radius)
         if robust is not None:
-            res = np.asarray(_residuals(theta, (model, data)))[: n_valid]
-            weights = _robust_weights(robust, res / np.maximum(np.asarray(data.depth_w)[:n_valid], 1e-300))
+            res = np.asarray(_residuals(model.initial(param_dtype), (_Model(current, _tangent_basis(current.direction), free), data)))
+            w = np.maximum(np.asarray(data.depth_w)[:n_valid], 1e-300)
+            weights = _robust_weights(robust, res[:n_valid] / w)
+            data = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
+            if k < 2:
+                continue
+        if not (cost0 - cost1 > progress * cost0):
+            break
 
     # Covariance at the solution, re-linearised there (delta = 0).
     model = _Model(current, _tangent_basis(current.direction), free)
@@ -538,15 +575,17 @@ def fit_depth(
     theta = model.initial(param_dtype)
     J, res = _jacobian(model, data, theta)
     J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
+    # Residual layout: depth (nd), gap (nd), silhouette band (the rest).
     nd = len(data.depth_obs)
     depth_w = np.asarray(data.depth_w, np.float64)
     real_d = depth_w > 0
-    rms = float(np.sqrt(np.mean((res[:nd][real_d] / depth_w[real_d]) ** 2)))
+    r_depth = res[:nd][real_d] / depth_w[real_d]
+    rms = float(np.sqrt(np.mean(r_depth**2)))
     band_w = np.asarray(data.band_w) > 0
     p = model.size
-    var_d = max(float(np.sum(res[:nd][real_d] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
-    var_s = max(float(np.mean(res[nd:][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
-    scale = np.concatenate([np.full(nd, 1 / math.sqrt(var_d)), np.full(len(res) - nd, 1 / math.sqrt(var_s))])
+    var_d = max(float(np.sum(res[: 2 * nd] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
+    var_s = max(float(np.mean(res[2 * nd :][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
+    scale = np.concatenate([np.full(2 * nd, 1 / math.sqrt(var_d)), np.full(len(res) - 2 * nd, 1 / math.sqrt(var_s))])
     Jw = J * scale[:, None]
     fisher = Jw.T @ Jw
     Jc, cone_out = _cone_jacobian(model, theta)

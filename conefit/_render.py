@@ -24,6 +24,8 @@ from ._intersect import _cone_frame, _intersect_soa
 
 # Sampled support directions; the two exact tangent lines from the apex are added to these.
 _N_DIRECTIONS = 256
+# Above this many (pixel, direction) pairs the support search loops over directions.
+_VECTORISED_SEARCH_LIMIT = 1 << 22
 
 
 def _common_dtype(cone: Cone, camera: Camera):
@@ -161,14 +163,21 @@ def _signed_distance(sil, px, py):
     support = jax.lax.stop_gradient(_support(sil, normals))
     nx, ny = normals[:, 0], normals[:, 1]
 
-    def body(k, carry):
-        best, arg = carry
-        f = nx[k] * px + ny[k] * py - support[k]
-        better = f > best
-        return jnp.where(better, f, best), jnp.where(better, k, arg)
+    qx, qy = jax.lax.stop_gradient(px), jax.lax.stop_gradient(py)
+    if px.size * normals.shape[0] <= _VECTORISED_SEARCH_LIMIT:
+        # Few pixels (the fitter's silhouette band): one fused (directions, pixels) argmax.
+        f = nx[:, None] * qx.reshape(1, -1) + ny[:, None] * qy.reshape(1, -1) - support[:, None]
+        arg = jnp.argmax(f, axis=0).reshape(px.shape)
+    else:
+        # A whole image: a loop over directions keeps memory at a few images.
+        def body(k, carry):
+            best, arg = carry
+            f = nx[k] * qx + ny[k] * qy - support[k]
+            better = f > best
+            return jnp.where(better, f, best), jnp.where(better, k, arg)
 
-    init = (jnp.full(px.shape, -jnp.inf, dtype), jnp.zeros(px.shape, jnp.int32))
-    _, arg = jax.lax.fori_loop(0, normals.shape[0], body, jax.lax.stop_gradient(init))
+        init = (jnp.full(px.shape, -jnp.inf, dtype), jnp.zeros(px.shape, jnp.int32))
+        _, arg = jax.lax.fori_loop(0, normals.shape[0], body, init)
     # Differentiable evaluation at the selected normal (tangent normals are recomputed with
     # their dependence on the cone, though by the envelope theorem it does not matter).
     n_sel = jnp.concatenate([sampled, tangents])[arg]
@@ -214,41 +223,44 @@ def _extended_depth(frame, x, y, capped: bool):
     """Depth of camera rays (x, y, 1) on the cone's surfaces continued past their edges.
 
     The fitter's depth residual needs a prediction for every observed pixel, also those the
-    current model just misses, and one that is continuous where the model's rim crosses a
-    pixel. So the lateral surface is the whole lower nappe, and, where the ray meets the
-    nappe below the base plane and the cap faces the camera, the cap is the whole base plane;
-    both agree on the rim. Rays that miss the infinite nappe get no prediction.
+    current model just misses, and one that is continuous as the model moves. So the lateral
+    surface is the whole lower nappe, and, where the ray meets the nappe below the base plane
+    and the cap faces the camera, the cap is the whole base plane (the two agree on the rim).
+    A ray that misses the nappe is given the depth of its point nearest the nappe (the vertex
+    -B/A of the lateral quadratic, where the two roots meet as the ray becomes tangent) and a
+    `gap`: how far that point lies outside the nappe, measured in the meridian half-plane
+    (rho cos(alpha) + zeta sin(alpha), metres). Both are continuous through tangency, where
+    the gap is 0; for rays that hit, the gap is 0.
 
-    Returns `(depth, predicted, radial)`: depth in metres, a bool mask of where it is defined,
-    and for the undefined rays the distance (metres) of the ray's point nearest the axis
-    from the nappe, which the fitter uses as a fallback residual.
+    Returns `(depth, gap)`, metres.
     """
     t, _, part = _hits_along(frame, x, y, False, extended=True)
     u, h, base, apex = frame["u"], frame["h"], frame["base"], frame["apex"]
+    cos, sin = frame["cos"], frame["sin"]
+    dot = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    d = (x, y, jnp.ones_like(x))
     lat = part > 0
     t_lat = jnp.where(lat, t, 0)
-    along = (t_lat * x - apex[0]) * u[0] + (t_lat * y - apex[1]) * u[1] + (t_lat - apex[2]) * u[2]
+    along = dot((t_lat * x - apex[0], t_lat * y - apex[1], t_lat - apex[2]), u)
     # The base plane: (t (x, y, 1) - base) . u = 0.
-    d_u = x * u[0] + y * u[1] + u[2]
-    b_u = base[0] * u[0] + base[1] * u[1] + base[2] * u[2]
+    d_u = dot(d, u)
     facing = d_u > 0  # the cap's outward normal -u faces the camera
-    t_plane = b_u / jnp.where(facing, d_u, 1)
+    t_plane = dot(base, u) / jnp.where(facing, d_u, 1)
     use_plane = capped & facing & (t_plane > 0) & ~(lat & (along >= -h))
-    depth = jnp.where(use_plane, t_plane, t_lat)
-    predicted = use_plane | lat
-    # Fallback: the ray's closest approach to the axis line, measured off the nappe in the
-    # (radial, axial) half-plane, positive outside: rho cos(alpha) + zeta sin(alpha).
-    dlen2 = x * x + y * y + 1
-    w = (-apex[0], -apex[1], -apex[2])  # camera centre minus apex
-    w_u = w[0] * u[0] + w[1] * u[1] + w[2] * u[2]
-    w_d = w[0] * x + w[1] * y + w[2]
-    den = dlen2 - d_u * d_u
-    s = jnp.where(den > 0, (d_u * w_u - w_d) / jnp.where(den > 0, den, 1), 0)
-    s = jnp.maximum(s, 0)
-    p = (w[0] + s * x, w[1] + s * y, w[2] + s)
-    zeta = p[0] * u[0] + p[1] * u[1] + p[2] * u[2]
-    perp = (p[0] - zeta * u[0], p[1] - zeta * u[1], p[2] - zeta * u[2])
-    rho2 = perp[0] ** 2 + perp[1] ** 2 + perp[2] ** 2
-    rho = jnp.sqrt(jnp.where(rho2 > 0, rho2, 1)) * (rho2 > 0)
-    radial = rho * frame["cos"] + zeta * frame["sin"]
-    return depth, predicted, radial
+    # The vertex of the lateral quadratic, for rays that miss (origin 0, apex frame).
+    v_par = dot(apex, u)
+    d_perp = (x - d_u * u[0], y - d_u * u[1], 1 - d_u * u[2])
+    v_perp = (apex[0] - v_par * u[0], apex[1] - v_par * u[1], apex[2] - v_par * u[2])
+    qa = cos * cos * dot(d_perp, d_perp) - sin * sin * d_u * d_u
+    qb = -(cos * cos * dot(d_perp, v_perp) - sin * sin * d_u * v_par)
+    bowl = qa > 0  # otherwise the quadratic has no minimum: take the ray's point at the apex depth
+    s_vertex = jnp.where(bowl, -qb / jnp.where(bowl, qa, 1), apex[2])
+    s_vertex = jnp.maximum(s_vertex, 0)
+    zeta = s_vertex * d_u - v_par
+    perp = tuple(s_vertex * di - vi for di, vi in zip(d_perp, v_perp))
+    rho2 = dot(perp, perp)
+    rho = jnp.where(rho2 > 0, jnp.sqrt(jnp.where(rho2 > 0, rho2, 1)), 0)
+    gap = jnp.maximum(rho * cos + zeta * sin, 0)
+    hit = use_plane | lat
+    depth = jnp.where(use_plane, t_plane, jnp.where(lat, t_lat, s_vertex))
+    return depth, jnp.where(hit, 0, gap)
