@@ -174,7 +174,9 @@ def _residuals(theta, args):
     sil = _silhouette(cone, data.camera, dtype)
     sd = _signed_distance(sil, data.band_px, data.band_py)
     soft = jax.nn.sigmoid(-sd / data.sigma)
-    r_sil = (soft - data.band_obs) * data.band_w * data.silhouette_weight
+    # A cone reaching behind the camera has no closed-form silhouette: no silhouette residual
+    # (and no gradient) until the depth residuals bring it back in front.
+    r_sil = jnp.where(sil["in_front"], soft - data.band_obs, 0) * data.band_w * data.silhouette_weight
     # The solver works in the parameters' dtype (see `_solve`).
     return jnp.concatenate([r_depth, r_gap, r_sil]).astype(theta.dtype)
 
@@ -233,6 +235,12 @@ def _solve(solver, model, data, theta0, max_steps):
     cost0 = jnp.sum(r0 * r0)
     r1 = _residuals(theta0 + scale * sol.value, (model, data))
     return theta0 + scale * sol.value, sol.result, sol.stats["num_steps"], cost0, jnp.sum(r1 * r1)
+
+
+@eqx.filter_jit
+def _cost(model, data, theta):
+    r = _residuals(theta, (model, data))
+    return jnp.sum(r * r)
 
 
 @eqx.filter_jit
@@ -339,23 +347,20 @@ _INIT_SMOOTH_PX = 2.0
 _INIT_BASELINE_PX = 4
 
 
-def _initial_cone_camera_frame(obs: _Observation, rng) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """A starting cone from the depth image alone, in the camera frame.
-
-    Every lateral point's tangent plane passes through the apex: n . V = n . p, linear in V.
-    From the apex, the unit vectors g to the points make a constant angle with the axis,
-    g . u = -cos(alpha): a plane fit on the unit sphere. The height is the axial extent of the
-    points. Robust (Tukey) reweighting removes cap points and outliers from both fits.
-    """
-    # Normals from a smoothed point map: a median against outliers, then a mask-normalised
-    # Gaussian against noise (noisy normals bias the tangent-plane apex towards the camera).
+def _surface_samples(obs: _Observation, rng):
+    """Points and outward unit normals (camera frame) from a smoothed point map, plus every
+    valid point and the scene's extent."""
+    # A median against outliers, then a mask-normalised Gaussian against noise (noisy normals
+    # bias every fit below). Smoothing and baseline scale with the object's size in pixels: a
+    # 100-pixel-wide cone takes the full 2 px / 4 px, a small one keeps its few pixels.
     z = obs.depth.astype(np.float32)
     zm = cv2.medianBlur(z, 5).astype(np.float64)
     valid_f = obs.valid.astype(np.float64)
-    blur = lambda a: cv2.GaussianBlur(a, (0, 0), _INIT_SMOOTH_PX)
+    smooth = float(np.clip(0.02 * math.sqrt(obs.valid.sum()), 0.7, _INIT_SMOOTH_PX))
+    blur = lambda a: cv2.GaussianBlur(a, (0, 0), smooth)
     zm = blur(zm * valid_f) / np.maximum(blur(valid_f), 1e-12)
-    k = _INIT_BASELINE_PX
-    erode = 2 * (k + int(2 * _INIT_SMOOTH_PX)) + 1
+    k = max(1, round(_INIT_BASELINE_PX * smooth / _INIT_SMOOTH_PX))
+    erode = 2 * (k + int(2 * smooth)) + 1
     inner = cv2.erode(obs.valid.astype(np.uint8), np.ones((erode, erode), np.uint8)).astype(bool)
     P = np.stack([zm * obs.ray_x, zm * obs.ray_y, zm], axis=-1)
     Pu = np.zeros_like(P)
@@ -364,8 +369,8 @@ def _initial_cone_camera_frame(obs: _Observation, rng) -> tuple[np.ndarray, np.n
     Pv[k:-k, :] = P[2 * k :, :] - P[: -2 * k, :]
     inner[:k] = inner[-k:] = False
     inner[:, :k] = inner[:, -k:] = False
-    vi, ui = np.nonzero(inner)
     points_all = np.stack([obs.depth * obs.ray_x, obs.depth * obs.ray_y, obs.depth], -1)[obs.valid]
+    vi, ui = np.nonzero(inner)
     if len(vi) < 30:
         vi, ui = np.nonzero(obs.valid)
     if len(vi) > 20000:
@@ -378,8 +383,11 @@ def _initial_cone_camera_frame(obs: _Observation, rng) -> tuple[np.ndarray, np.n
     p, n = p[ok], n[ok] / nn[ok]
     n = np.where(np.sum(n * p, 1, keepdims=True) > 0, -n, n)  # face the camera
     size = float(np.linalg.norm(points_all.max(0) - points_all.min(0))) or 1.0
+    return p, n, points_all, size
 
-    # Apex from the tangent planes.
+
+def _apex_from_tangent_planes(p, n, size):
+    """Every lateral point's tangent plane passes through the apex: n . V = n . p."""
     w = np.ones(len(p))
     b = np.sum(n * p, 1)
     V = p.mean(0)
@@ -387,33 +395,99 @@ def _initial_cone_camera_frame(obs: _Observation, rng) -> tuple[np.ndarray, np.n
         A = n * w[:, None]
         V, *_ = np.linalg.lstsq(A.T @ n + 1e-9 * np.eye(3) * w.sum(), A.T @ b, rcond=None)
         w = _irls_weights(n @ V - b, 1e-4 * size)
-    # Axis and half-angle from the directions apex -> points.
-    g = points_all - V
+    return V
+
+
+def _axis_from_generatrices(points, V):
+    """From the apex, the unit vectors g to the points make a constant angle with the axis:
+    g . u = -cos(alpha), a plane fit on the unit sphere (the mean direction for a narrow
+    cone, whose directions crowd together)."""
+    g = points - V
     g = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
     wg = np.ones(len(g))
     u = -g.mean(0)
-    u /= np.linalg.norm(u)
     for _ in range(8):
         mean = (wg[:, None] * g).sum(0) / wg.sum()
         cov = ((g - mean) * wg[:, None]).T @ (g - mean) / wg.sum()
         evals, evecs = np.linalg.eigh(cov)
-        cand = evecs[:, 0]
-        # A narrow cone's directions crowd together and the plane fit is noise: then the
-        # mean direction is the axis.
-        if evals[1] < 4 * evals[0]:
-            cand = -mean / np.linalg.norm(mean)
+        cand = evecs[:, 0] if evals[1] >= 4 * evals[0] else -mean
         u = cand if cand @ mean < 0 else -cand
+        u = u / np.linalg.norm(u)
         cos_a = float(np.clip(-(g @ u) @ wg / wg.sum(), 1e-3, 1 - 1e-6))
         wg = _irls_weights(g @ u + cos_a, 1e-4)
         if wg.sum() < 10:
             wg = np.ones(len(g))
-    cos_a = float(np.clip(np.median(-(g @ u)), 1e-3, 1 - 1e-6))
-    axial = -(points_all - V) @ u
-    h = float(np.percentile(axial, 99.5))
-    h = max(h, 1e-3 * size)
-    r = h * math.tan(math.acos(cos_a))
-    base = V - h * u
-    return base, u, h, r
+    return u
+
+
+def _cone_given_axis(p, n, points_all, u, size):
+    """The cone with axis direction u that best explains the points and normals, or None.
+
+    Seen along u, every normal line p + s n meets the axis (normals lie in meridian planes):
+    a 2-D least-squares point. Then the radius about that axis falls linearly with the axial
+    coordinate, rho = tan(alpha) (zeta_apex - zeta): a robust line fit gives alpha and the
+    apex. The height is the points' axial extent below the apex.
+    """
+    e = np.asarray(_tangent_basis(jnp.asarray(u, jnp.float32)), np.float64)
+    e = e - np.outer(u, u @ e)
+    e = e / np.linalg.norm(e, axis=0)
+    P2, N2 = p @ e, n @ e
+    nlen = np.linalg.norm(N2, axis=1)
+    keep = nlen > 0.1  # cap normals are along u: no meridian information
+    if keep.sum() < 10:
+        return None
+    perp = np.stack([-N2[keep, 1], N2[keep, 0]], 1) / nlen[keep, None]
+    rhs = np.sum(perp * P2[keep], 1)
+    w = np.ones(keep.sum())
+    for _ in range(6):
+        c, *_ = np.linalg.lstsq(perp * w[:, None], rhs * w, rcond=None)
+        w = _irls_weights(perp @ c - rhs, 1e-4 * size)
+    q = points_all @ e - c
+    rho = np.linalg.norm(q, axis=1)
+    zeta = points_all @ u
+    w = np.ones(len(rho))
+    for _ in range(6):
+        A = np.stack([np.ones_like(zeta), -zeta], 1) * w[:, None]
+        (a0, slope), *_ = np.linalg.lstsq(A, rho * w, rcond=None)
+        w = _irls_weights(a0 - slope * zeta - rho, 1e-4 * size)
+    if not (slope > 1e-3 and np.isfinite(slope)):
+        return None
+    zeta_apex = a0 / slope
+    apex = e @ c + zeta_apex * u
+    h = float(zeta_apex - np.percentile(zeta, 0.5))
+    if not (h > 1e-3 * size):
+        return None
+    return apex - h * u, u, h, h * slope
+
+
+def _initial_candidates(obs: _Observation, rng):
+    """Starting cones (camera frame) from the depth image alone, to be ranked by cost.
+
+    Axis candidates, each with both signs: the plane fit of the directions from the
+    tangent-plane apex; the normal of the plane the normals lie on (n . u = sin(alpha));
+    the points' principal directions. For each, `_cone_given_axis` fills in the rest; the
+    tangent-plane apex with its axis is a candidate of its own.
+    """
+    p, n, points_all, size = _surface_samples(obs, rng)
+    candidates = []
+    V = _apex_from_tangent_planes(p, n, size)
+    u_g = _axis_from_generatrices(points_all, V)
+    g = points_all - V
+    cos_a = float(np.clip(np.median(-(g @ u_g) / np.maximum(np.linalg.norm(g, axis=1), 1e-12)), 1e-3, 1 - 1e-6))
+    h = max(float(np.percentile(-(g @ u_g), 99.5)), 1e-3 * size)
+    candidates.append((V - h * u_g, u_g, h, h * math.tan(math.acos(cos_a))))
+    axes = [u_g]
+    cov_n = np.cov(n.T)
+    axes.append(np.linalg.eigh(cov_n)[1][:, 0])
+    axes.append(n.mean(0) / max(np.linalg.norm(n.mean(0)), 1e-12))
+    evecs = np.linalg.eigh(np.cov(points_all.T))[1]
+    axes += [evecs[:, 2], evecs[:, 0]]
+    for a in axes:
+        for u in (a, -a):
+            cone = _cone_given_axis(p, n, points_all, u / np.linalg.norm(u), size)
+            if cone is not None:
+                candidates.append(cone)
+    return [c for c in candidates if all(np.all(np.isfinite(x)) for x in c)]
 
 
 def _to_world(camera: Camera, base_c, u_c):
@@ -532,15 +606,25 @@ def fit_depth(
         raise ValueError(f"`depth` has {n_valid} valid pixels; a cone fit needs at least 20.")
 
     rng = np.random.default_rng(0)
+    free = (("base" not in fixed), ("axis" not in fixed), ("radius" not in fixed), ("height" not in fixed))
+    data = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma)
     if init is None:
-        base_c, u_c, h, r = _initial_cone_camera_frame(obs, rng)
-        base_w, u_w = _to_world(camera, base_c, u_c)
-        start = Cone(base_w, u_w, h, r)
+        # Rank the candidates by the fit's own cost at their start.
+        best, best_cost = None, np.inf
+        for base_c, u_c, h, r in _initial_candidates(obs, rng):
+            base_w, u_w = _to_world(camera, base_c, u_c)
+            cand = _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w, h, r)))
+            model = _Model(cand, _tangent_basis(cand.direction), free)
+            cost = float(_cost(model, data, model.initial(param_dtype)))
+            if cost < best_cost:
+                best, best_cost = cand, cost
+        if best is None:
+            raise ValueError("`depth`: no starting cone could be derived from the image; pass `init`.")
+        start = best
     else:
         start = init
     start = jax.tree.map(lambda x: jnp.asarray(x, param_dtype), start)
 
-    free = (("base" not in fixed), ("axis" not in fixed), ("radius" not in fixed), ("height" not in fixed))
     weights = None
     steps = 0
     result = optx.RESULTS.successful
@@ -550,7 +634,6 @@ def fit_depth(
     # Cauchy test cannot tell the two apart); the next round starts undamped.
     progress = 1e-10 if dtype == jnp.float64 else 1e-5
     current = start
-    data = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
     for k in range(max_rounds):
         model = _Model(current, _tangent_basis(current.direction), free)
         theta, result, n, cost0, cost1 = _solve(solver_, model, data, model.initial(param_dtype), max_steps)
@@ -589,10 +672,20 @@ def fit_depth(
     Jw = J * scale[:, None]
     fisher = Jw.T @ Jw
     Jc, cone_out = _cone_jacobian(model, theta)
-    cov_cone, std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free, obs)
+    finite = np.all(np.isfinite(fisher)) and all(
+        np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves((Jc, cone_out))
+    ) and math.isfinite(rms)
+    if finite:
+        cov_cone, std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
+    else:  # the iteration ran into a degenerate cone: nothing is determined
+        unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
+        std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
 
     ok = bool(result == optx.RESULTS.successful)
-    if not ok:
+    if not finite:
+        ok = False
+        message = "the fit diverged to a degenerate cone; try an `init`"
+    elif not ok:
         message = "solver stopped: " + _result_message(result)
     elif unidentified:
         message = "the image does not determine " + ", ".join(unidentified)
@@ -619,7 +712,7 @@ def _result_message(result) -> str:
     return "non-finite values or a singular linear system"
 
 
-def _field_covariance(fisher, Jc, cone, free, obs):
+def _field_covariance(fisher, Jc, cone, free):
     """Covariance of the Cone's fields from the parameters' Fisher information, and the
     fields the data do not determine.
 

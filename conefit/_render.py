@@ -142,7 +142,10 @@ def _silhouette(cone: Cone, camera: Camera, dtype):
 def _support(sil, n):
     """h_K(n) for unit normals `n` (..., 2)."""
     Sn = jnp.einsum("ij,...j->...i", sil["S"], n)
-    h_e = n @ sil["c"] + jnp.sqrt(jnp.maximum(jnp.sum(n * Sn, axis=-1), 0))
+    nSn = jnp.sum(n * Sn, axis=-1)
+    # Double where: sqrt'(0) = inf would turn a degenerate (flat) ellipse's gradient into NaN.
+    pos = nSn > 0
+    h_e = n @ sil["c"] + jnp.where(pos, jnp.sqrt(jnp.where(pos, nSn, 1)), 0)
     return jnp.maximum(h_e, n @ sil["a"])
 
 
