@@ -263,5 +263,12 @@ def intersect(
     # A tree map, not Cone(...): the fields may be tracers or cotangent-like values.
     cone = jax.tree.map(lambda x: jnp.asarray(x, dtype), cone)
     frame = _cone_frame(cone.base, cone.axis, cone.height, cone.radius)
-    t, normal, part = _intersect_soa(frame, _split(origins), _split(directions), capped)
+    out = _intersect_soa(frame, _split(origins), _split(directions), capped)
+    # XLA's CPU backend fuses the stack of the three normal components with the whole
+    # intersection and recomputes it per component in an unvectorised loop (measured: 460 ms
+    # instead of 2 ms for 640x480 rays, benchmarks/profile_render.py). A run-time cond makes
+    # it materialise the parts first (both branches are the identity).
+    t, normal, part = jax.lax.cond(
+        jnp.all(frame["h"] > 0), lambda x: x, lambda x: x, out
+    )
     return Hit(t=t, normal=jnp.stack(normal, axis=-1), part=part)
