@@ -434,9 +434,10 @@ def _cmd_demo(args) -> int:
     if not args.quiet:
         true = cone_to_dict(truth)
         print(f"{camera.width}x{camera.height} depth, noise {sigma * 1e3:g} mm, no initial guess")
-        print(f"{'':<7}{'truth':<30}fit")
+        print(f"{'':<7}{'truth':<30}fit ± one standard deviation")
         for name in (*_FIELDS, "apex"):
-            print(f"{name:<7}{_format_value(true[name]):<30}{_format_value(record[name])}")
+            std = f" ± {_format_value(record['std'][name])}" if name in record["std"] else ""
+            print(f"{name:<7}{_format_value(true[name]):<30}{_format_value(record[name])}{std}")
         print(_fit_summary(record)[-1])
         if args.overlay is not None:
             print(f"overlay -> {args.overlay}")

@@ -308,11 +308,15 @@ def _observe(depth, camera: Camera, sigma: float) -> _Observation:
     return _Observation(valid, depth, np.asarray(x, np.float64), np.asarray(y, np.float64), band, touches)
 
 
-def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma) -> _Data:
+def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, stride=1) -> _Data:
+    """Residual inputs for every valid pixel and band pixel, or every `stride`-th of them
+    (the coarse stage: the same least-squares problem on a uniform subsample)."""
     vi, ui = np.nonzero(obs.valid)
-    n = _bucket(len(vi))
     w = np.ones(len(vi)) if weights is None else weights
+    vi, ui, w = vi[::stride], ui[::stride], w[::stride]
+    n = _bucket(len(vi))
     bi, bu = np.nonzero(obs.band)
+    bi, bu = bi[::stride], bu[::stride]
     nb = _bucket(len(bi))
     fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
     px = fx * obs.ray_x[bi, bu] + cx
@@ -343,6 +347,7 @@ def _irls_weights(res, scale_floor):
     return np.where(x < 1, (1 - x**2) ** 2, 0.0)  # Tukey's biweight
 
 
+_COARSE_PIXELS = 2000
 _INIT_SMOOTH_PX = 2.0
 _INIT_BASELINE_PX = 4
 
@@ -607,6 +612,10 @@ def fit_depth(
 
     rng = np.random.default_rng(0)
     free = (("base" not in fixed), ("axis" not in fixed), ("radius" not in fixed), ("height" not in fixed))
+    # Coarse to fine: rank the starts and take the first round on about _COARSE_PIXELS
+    # pixels, then refine on all of them (the first round from a rough start takes most steps).
+    stride = max(1, n_valid // _COARSE_PIXELS)
+    coarse = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma, stride)
     data = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma)
     if init is None:
         # Rank the candidates by the fit's own cost at their start.
@@ -615,7 +624,7 @@ def fit_depth(
             base_w, u_w = _to_world(camera, base_c, u_c)
             cand = _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w, h, r)))
             model = _Model(cand, _tangent_basis(cand.direction), free)
-            cost = float(_cost(model, data, model.initial(param_dtype)))
+            cost = float(_cost(model, coarse, model.initial(param_dtype)))
             if cost < best_cost:
                 best, best_cost = cand, cost
         if best is None:
@@ -634,6 +643,13 @@ def fit_depth(
     # Cauchy test cannot tell the two apart); the next round starts undamped.
     progress = 1e-10 if dtype == jnp.float64 else 1e-5
     current = start
+    if stride > 1:
+        model = _Model(current, _tangent_basis(current.direction), free)
+        theta, _, n, cost0, cost1 = _solve(solver_, model, coarse, model.initial(param_dtype), max_steps)
+        steps += int(n)
+        if np.all(np.isfinite(np.asarray(theta))) and float(cost1) <= float(cost0):
+            current = model.cone(theta, param_dtype)
+            current = _make_cone(current.base, current.axis, current.height, current.radius)
     for k in range(max_rounds):
         model = _Model(current, _tangent_basis(current.direction), free)
         theta, result, n, cost0, cost1 = _solve(solver_, model, data, model.initial(param_dtype), max_steps)
