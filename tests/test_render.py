@@ -791,3 +791,22 @@ def test_no_nan_in_values_or_gradients(name, dtype):
         assert leaf.dtype == dtype and np.all(np.isfinite(np.asarray(leaf)))
     # Something is differentiated: the depth and the edge move with the cone's base.
     assert np.abs(np.asarray(g.base)).max() > 0
+
+
+def test_regression_support_sqrt_at_degenerate_ellipse():
+    """Regression: a rim seen edge-on has a singular (in float32 even slightly indefinite)
+    shape matrix S; sqrt(n^T S n) at n^T S n <= 0 had an infinite derivative that turned
+    forward-mode gradients into NaN. The support function now uses a double-where sqrt."""
+    from conefit._render import _support
+
+    n = jnp.array([[0.0, 1.0], [1.0, 0.0], [0.6, 0.8]])
+
+    def support(S):
+        sil = dict(S=S, c=jnp.array([1.0, 2.0]), a=jnp.array([-5.0, 0.0]))
+        return _support(sil, n)
+
+    for S in (jnp.diag(jnp.array([4.0, 0.0])), jnp.diag(jnp.array([4.0, -2e-5]))):
+        jac = jax.jacfwd(support)(S)
+        assert np.all(np.isfinite(np.asarray(jac)))
+        g = jax.grad(lambda S: support(S).sum())(S)
+        assert np.all(np.isfinite(np.asarray(g)))
