@@ -263,12 +263,11 @@ def intersect(
     # A tree map, not Cone(...): the fields may be tracers or cotangent-like values.
     cone = jax.tree.map(lambda x: jnp.asarray(x, dtype), cone)
     frame = _cone_frame(cone.base, cone.axis, cone.height, cone.radius)
-    out = _intersect_soa(frame, _split(origins), _split(directions), capped)
-    # XLA's CPU backend fuses the stack of the three normal components with the whole
-    # intersection and recomputes it per component in an unvectorised loop (measured: 460 ms
-    # instead of 2 ms for 640x480 rays, benchmarks/profile_render.py). A run-time cond makes
-    # it materialise the parts first (both branches are the identity).
-    t, normal, part = jax.lax.cond(
-        jnp.all(frame["h"] > 0), lambda x: x, lambda x: x, out
-    )
-    return Hit(t=t, normal=jnp.stack(normal, axis=-1), part=part)
+    t, normal, part = _intersect_soa(frame, _split(origins), _split(directions), capped)
+    # Assemble (..., 3) as a sum of the components times unit vectors, not jnp.stack: XLA's
+    # CPU backend fuses a stack (a concatenate) with the whole intersection and recomputes it
+    # per component in an unvectorised loop (measured at 640x480: 86 ms with stack, 11 ms
+    # this way, 2.5 ms for t alone).
+    unit = jnp.eye(3, dtype=dtype)
+    normal = sum(n[..., None] * e for n, e in zip(normal, unit))
+    return Hit(t=t, normal=normal, part=part)
