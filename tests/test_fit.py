@@ -1,0 +1,630 @@
+"""`conefit.fit_depth` against the targets of issue 4: noise-free accuracy, the Cramer-Rao
+bound under noise, fixed fields, open cones, unidentified scenes, dtypes, outliers, bad input
+and the three solvers.
+
+Compilation dominates this file's runtime (a fit compiles once per image size, padded pixel
+bucket, dtype, solver, `capped` and set of free fields). So every 320x240 scene here is built
+with `camera(...)` below at f = 250 and placed so that its pixel list and its silhouette band
+fall in the same padded buckets (2048 < n <= 3072 for both): the noise-free, cap-visible,
+robust and refinement fits then share one compilation. Only the Cramer-Rao test uses the
+640x480 camera the issue asks for.
+
+Scene geometry: the cone has its base centre at the origin, axis (0.1, 0, 1), height 0.4 m and
+radius 0.15 m; the camera looks at (0, 0, 0.15) from about 1.2 m, from above the base plane
+(cap hidden) or below it (cap visible).
+
+Tolerances, and where they come from:
+
+- Depth-determined quantities (apex, axis, opening angle atan(r / h)) on noise-free float64
+  data: 1e-6 relative (issue 4, target 3). The apex error is taken relative to the cone's
+  height (0.4 m), which is stricter than relative to the 1.2 m viewing distance; the axis is a
+  unit vector, so its relative error is the angle between the axes in radians.
+- Silhouette-determined quantities with the cap hidden (height, radius): 0.1 of a pixel's
+  footprint at the depth of the base centre (issue 4: "limited by where the pixel grid cuts
+  the rim"), footprint = z / f.
+- With the cap visible every field is depth-determined: 1e-6 relative (base relative to the
+  height, like the apex).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import conefit
+
+
+# ----------------------------------------------------------------------------- scenes
+
+W, H, F = 320, 240, 250.0
+TARGET = (0.0, 0.0, 0.15)
+TRUTH = conefit.Cone(np.zeros(3), np.array([0.1, 0.0, 1.0]), 0.4, 0.15)
+
+render = jax.jit(conefit.render_depth, static_argnames="capped")
+
+
+def unit(v):
+    v = np.asarray(v, np.float64)
+    return v / np.linalg.norm(v)
+
+
+def camera(view, distance, *, target=TARGET, up=(0.0, 0.0, 1.0), f=F, size=(W, H)):
+    """A float64 camera `distance` metres from `target` along the direction `view`."""
+    target = np.asarray(target, np.float64)
+    eye = target + distance * unit(view)
+    w, h = size
+    return conefit.Camera.look_at(eye, target, np.asarray(up, np.float64), f, f, (w - 1) / 2, (h - 1) / 2, w, h)
+
+
+# 2837 cone pixels, 2109 band pixels; the cap faces away from the camera.
+HIDDEN = camera((1.0, 0.3, 0.8), 1.25)
+# 2953 cone pixels (about a third of them on the cap), 2280 band pixels.
+VISIBLE = camera((1.0, 0.3, -0.5), 1.2)
+
+
+def depth_of(cone, cam, *, capped=True):
+    return np.asarray(render(cone, cam, capped=capped))
+
+
+def footprint(cone, cam):
+    """A pixel's footprint (metres) at the camera-frame depth of the base centre."""
+    z = float(np.asarray(cam.world_to_camera(cone.base))[2])
+    return z / float(cam.fx)
+
+
+def opening_angle(cone):
+    return math.atan(float(cone.radius) / float(cone.height))
+
+
+def errors(fit_cone, truth=TRUTH):
+    """Absolute errors: apex and base (metres, Euclidean), axis (radians between the unit
+    axes), opening angle (radians), height and radius (metres)."""
+    u_fit, u_true = np.asarray(fit_cone.direction), np.asarray(truth.direction)
+    cross = np.linalg.norm(np.cross(u_fit, u_true))
+    return dict(
+        apex=float(np.linalg.norm(np.asarray(fit_cone.apex) - np.asarray(truth.apex))),
+        base=float(np.linalg.norm(np.asarray(fit_cone.base) - np.asarray(truth.base))),
+        axis=float(math.atan2(cross, float(u_fit @ u_true))),
+        angle=abs(opening_angle(fit_cone) - opening_angle(truth)),
+        height=abs(float(fit_cone.height) - float(truth.height)),
+        radius=abs(float(fit_cone.radius) - float(truth.radius)),
+    )
+
+
+def check_depth_determined(err, truth=TRUTH, rel=1e-6):
+    h = float(truth.height)
+    assert err["apex"] <= rel * h, err
+    assert err["axis"] <= rel, err
+    assert err["angle"] <= rel * opening_angle(truth), err
+
+
+def perturbed(truth, offset=0.02, degrees=5.0):
+    """`truth` with its base moved by `offset` metres and its axis tilted by `degrees`."""
+    u = np.asarray(truth.direction)
+    e1 = unit(np.cross(u, [0.0, 1.0, 0.0]))
+    a = math.radians(degrees)
+    axis = math.cos(a) * u + math.sin(a) * e1
+    base = np.asarray(truth.base) + offset * unit([1.0, -1.0, 0.5])
+    return conefit.Cone(base, axis, float(truth.height), float(truth.radius))
+
+
+@pytest.fixture(scope="module")
+def hidden_fit():
+    """The noise-free cap-hidden scene fitted with the defaults and no init."""
+    return conefit.fit_depth(depth_of(TRUTH, HIDDEN), HIDDEN)
+
+
+# ----------------------------------------------------------------------------- 1. noise-free
+
+
+def test_noise_free_cap_hidden(hidden_fit):
+    fit = hidden_fit
+    assert fit.converged, fit.message
+    assert fit.unidentified == ()
+    err = errors(fit.cone)
+    check_depth_determined(err)
+    fp = footprint(TRUTH, HIDDEN)
+    assert err["height"] <= 0.1 * fp, (err, fp)
+    assert err["radius"] <= 0.1 * fp, (err, fp)
+    # Noise-free: the depth residuals vanish up to rounding (1e-6 of a millimetre is generous).
+    assert fit.rms <= 1e-9
+    assert np.allclose(np.linalg.norm(np.asarray(fit.cone.axis)), 1.0, rtol=0, atol=1e-12)
+
+
+def check_all_relative(fit, rel=1e-6):
+    assert fit.converged, fit.message
+    assert fit.unidentified == ()
+    err = errors(fit.cone)
+    check_depth_determined(err, rel=rel)
+    assert err["base"] <= rel * float(TRUTH.height), err
+    assert err["height"] <= rel * float(TRUTH.height), err
+    assert err["radius"] <= rel * float(TRUTH.radius), err
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "fitter defect: no init, cap visible: the best start candidate is close (apex "
+        "(0.038, 0, 0.405) vs (0.040, 0, 0.398), axis 0.4 deg off) but the refinement ends at "
+        "max_steps (600) with rms 19 mm on noise-free data, apex 8.4 mm and axis 21 mrad off; "
+        "the residual is discontinuous when the cap faces the camera (see the next test)"
+    ),
+)
+def test_noise_free_cap_visible_no_init():
+    fit = conefit.fit_depth(depth_of(TRUTH, VISIBLE), VISIBLE)
+    check_all_relative(fit)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "fitter defect in the residual: `_render._extended_depth` gives a ray that misses the "
+        "model's nappe the depth of the infinite base plane whenever the cap faces the camera "
+        "(`use_plane = capped & facing & (t_plane > 0) & ~(lat & (along >= -h))` is true for "
+        "lat=False), not the vertex depth plus gap; so pixels just outside the model's lateral "
+        "silhouette, far from the cap, jump from ~1.2 m to 0.5-0.9 m with gap 0. Moving the true "
+        "cone 0.5 mm / 0.1 deg raises the depth cost from 1e-28 to 1.1 m^2 (4 pixels off by up "
+        "to 0.75 m); from 2 cm / 5 deg (also 5 mm / 1 deg) LM hits max_steps (600) at rms 81 mm"
+    ),
+)
+def test_noise_free_cap_visible_from_nearby_init():
+    """The same scene from a start 2 cm and 5 degrees off: isolates the refinement (whose
+    target, 1e-6 relative on every field, it must meet) from the initialisation."""
+    fit = conefit.fit_depth(depth_of(TRUTH, VISIBLE), VISIBLE, init=perturbed(TRUTH))
+    check_all_relative(fit)
+
+
+# ----------------------------------------------------------------------------- 2. noise and the CRB
+
+CRB_CAMERA = camera((1.0, 0.3, 0.6), 1.0, f=500.0, size=(640, 480))  # 18533 cone pixels
+SIGMA = 1e-3
+N_DRAWS = 50
+
+
+def _tangent_basis(u):
+    e1 = unit(np.cross(u, [0.0, 1.0, 0.0]))
+    return np.stack([e1, np.cross(u, e1)], axis=1)  # (3, 2)
+
+
+def _crb_cone(theta, u0, basis):
+    """theta = (apex (3), axis tangent (2), opening angle, height) -> Cone."""
+    apex, delta, alpha, h = theta[:3], theta[3:5], theta[5], theta[6]
+    u = u0 + basis @ delta
+    u = u / jnp.linalg.norm(u)
+    return conefit.Cone(apex - h * u, u, h, h * jnp.tan(alpha))
+
+
+def _parts(cone, cam):
+    """`conefit.intersect`'s part for every pixel's world ray."""
+    x, y = cam.pixel_rays(jnp.float64)
+    d_cam = jnp.stack([x, y, jnp.ones_like(x)], axis=-1)
+    directions = cam.rotate_to_world(d_cam)
+    origin = cam.camera_to_world(jnp.zeros(3))
+    return conefit.intersect(cone, origin, directions).part
+
+
+@pytest.fixture(scope="module")
+def crb():
+    """The Cramer-Rao bound of (apex, axis tangent, opening angle) for CRB_CAMERA, computed
+    here from `render_depth` alone.
+
+    J is the float64 depth Jacobian w.r.t. theta = (apex, axis tangent, alpha, height) over
+    every pixel that keeps its surface part when each parameter moves by +-1e-6 (relative to
+    its scale): the pixels where depth is a smooth function of the parameters. With the cap
+    hidden the height column is zero (sliding the base along the infinite cone changes no
+    lateral depth), so the bound is the marginal one of the other six: sigma^2 (J6^T J6)^-1.
+    """
+    u0 = np.asarray(TRUTH.direction)
+    basis = _tangent_basis(u0)
+    theta0 = np.concatenate([np.asarray(TRUTH.apex), [0.0, 0.0], [opening_angle(TRUTH)], [float(TRUTH.height)]])
+    depth_fn = jax.jit(lambda th: conefit.render_depth(_crb_cone(th, u0, basis), CRB_CAMERA))
+    parts_fn = jax.jit(lambda th: _parts(_crb_cone(th, u0, basis), CRB_CAMERA))
+    part0 = np.asarray(parts_fn(theta0))
+    keep = part0 > 0
+    scales = np.array([float(TRUTH.height)] * 3 + [1.0, 1.0, opening_angle(TRUTH), float(TRUTH.height)])
+    for i in range(7):
+        for sign in (1, -1):
+            th = theta0.copy()
+            th[i] += sign * 1e-6 * scales[i]
+            keep &= np.asarray(parts_fn(th)) == part0
+    assert np.all(part0[keep] == 1)  # the cap is hidden: every kept pixel is lateral
+    J = np.asarray(jax.jit(jax.jacfwd(lambda th: conefit.render_depth(_crb_cone(th, u0, basis), CRB_CAMERA)))(theta0))
+    J = J[keep]
+    norms = np.linalg.norm(J, axis=0)
+    assert norms[6] <= 1e-9 * norms[:6].min(), norms  # height is not depth-determined
+    cov = SIGMA**2 * np.linalg.inv(J[:, :6].T @ J[:, :6])
+    depth0 = np.asarray(depth_fn(theta0))
+    return dict(
+        bound=np.sqrt(np.diag(cov)), basis=basis, depth=depth0,
+        n_kept=int(keep.sum()), n_hit=int((part0 > 0).sum()),
+    )
+
+
+@pytest.fixture(scope="module")
+def noise_draws(crb):
+    """50 seeded draws of 1 mm noise on CRB_CAMERA's image (cap hidden), each fitted with no
+    init. Per draw: apex (3), axis components along the truth's tangent basis (2), opening
+    angle, height, radius, base (3), unit axis (3); and the reported std of base (3), axis
+    (3), height and radius."""
+    depth0, basis = crb["depth"], crb["basis"]
+    hit = depth0 > 0
+    rng = np.random.default_rng(20240604)
+    rows, stds, failed = [], [], []
+    for k in range(N_DRAWS):
+        noisy = np.where(hit, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
+        fit = conefit.fit_depth(noisy, CRB_CAMERA)
+        if not fit.converged:
+            failed.append((k, fit.message))
+        c = fit.cone
+        u = np.asarray(c.direction)
+        rows.append(np.concatenate([
+            np.asarray(c.apex), u @ basis, [opening_angle(c)], [float(c.height), float(c.radius)],
+            np.asarray(c.base), u,
+        ]))
+        s = fit.std
+        stds.append(np.concatenate([np.asarray(s.base), np.asarray(s.axis), [float(s.height), float(s.radius)]]))
+    return dict(rows=np.array(rows), stds=np.array(stds), failed=failed)
+
+
+@pytest.mark.slow
+def test_noise_cramer_rao(crb, noise_draws):
+    """1 mm noise, 640x480, f = 500, cone about 1 m away, cap hidden, 50 seeded draws, no init
+    (about 2-5 s a fit on a loaded 2-core machine: this test takes minutes; `-m "not slow"`
+    skips it).
+
+    - Depth-determined (apex x/y/z, the axis's components along the truth's tangent basis,
+      opening angle): RMS error <= 1.5 x the CRB (issue 4). With 50 draws an efficient
+      estimator's sample RMS has a relative spread of about 1/sqrt(2 * 50) = 10%, so 1.5x is
+      five of those above the bound.
+    - Silhouette-determined (height, radius): RMS error <= a quarter of a pixel's footprint at
+      the base centre's depth (issue 4).
+    """
+    rows = noise_draws["rows"]
+    assert not noise_draws["failed"], noise_draws["failed"]
+    truth = np.concatenate([
+        np.asarray(TRUTH.apex), [0.0, 0.0], [opening_angle(TRUTH)],
+        [float(TRUTH.height), float(TRUTH.radius)],
+    ])
+    rms = np.sqrt(np.mean((rows[:, :8] - truth) ** 2, axis=0))
+    ratio = rms[:6] / crb["bound"]
+    names = ["apex x", "apex y", "apex z", "axis t1", "axis t2", "angle"]
+    fp = footprint(TRUTH, CRB_CAMERA)
+    print("RMS / CRB:", dict(zip(names, ratio.round(3))), "height, radius RMS / footprint:", (rms[6:8] / fp).round(4))
+    assert np.all(ratio <= 1.5), dict(zip(names, ratio.round(3)))
+    assert rms[6] <= 0.25 * fp, (rms[6], fp)
+    assert rms[7] <= 0.25 * fp, (rms[7], fp)
+
+
+def _std_vs_spread(noise_draws):
+    """Reported std (mean over the draws) / observed spread (sample std over the draws) - 1
+    for base x/y/z, axis x/y/z, height, radius: the fields `FitResult.std` reports (it has no
+    apex or opening angle)."""
+    rows, stds = noise_draws["rows"], noise_draws["stds"]
+    observed = np.std(np.concatenate([rows[:, 8:14], rows[:, 6:8]], axis=1), axis=0, ddof=1)
+    return stds.mean(axis=0) / observed - 1
+
+
+STD_NAMES = ["base x", "base y", "base z", "axis x", "axis y", "axis z", "height", "radius"]
+
+
+@pytest.mark.slow
+def test_noise_reported_std_depth_determined(noise_draws):
+    """Issue 4: the reported std within 30% of the observed spread. The sample std of 50 draws
+    itself scatters by about 10%, so 30% is three of those. Here the fields whose spread the
+    depth residuals set: base x and y (the axis is nearly along z, so the slide moves them by
+    only 0.1 of the height's) and the three axis components."""
+    rel = _std_vs_spread(noise_draws)
+    pick = [0, 1, 3, 4, 5]
+    assert np.all(np.abs(rel[pick]) <= 0.3), {STD_NAMES[i]: round(float(rel[i]), 3) for i in pick}
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "fitter defect: the reported std of the silhouette-determined fields overstates their "
+        "spread over 50 draws of 1 mm noise (640x480): height 2.6x, radius 6.6x, base z 11.6x "
+        "(base x/y and axis within 20%). The silhouette block of the covariance is scaled by the "
+        "mean squared soft-mask-vs-binary-mask mismatch, which is the sigmoid model's misfit at "
+        "the edge, not noise"
+    ),
+)
+def test_noise_reported_std_silhouette_determined(noise_draws):
+    """As above for base z, height and radius, which the silhouette sets (same 30%)."""
+    rel = _std_vs_spread(noise_draws)
+    pick = [2, 6, 7]
+    assert np.all(np.abs(rel[pick]) <= 0.3), {STD_NAMES[i]: round(float(rel[i]), 3) for i in pick}
+
+
+# ----------------------------------------------------------------------------- 3. fixed fields
+
+
+def test_fixed_height_recovers_the_rest():
+    """Height held at the truth's value (init: base 2 cm, axis 5 degrees off): every other
+    field is then depth-determined, so to 1e-6 relative; the fixed field is returned exactly,
+    with std 0."""
+    init = perturbed(TRUTH)
+    fit = conefit.fit_depth(depth_of(TRUTH, HIDDEN), HIDDEN, init=init, fixed=("height",))
+    assert fit.converged, fit.message
+    assert fit.unidentified == ()
+    assert float(fit.cone.height) == float(init.height)
+    assert float(fit.std.height) == 0.0
+    err = errors(fit.cone)
+    check_depth_determined(err)
+    assert err["base"] <= 1e-6 * float(TRUTH.height), err
+    assert err["radius"] <= 1e-6 * float(TRUTH.radius), err
+
+
+def test_fixed_needs_init():
+    with pytest.raises(ValueError, match="init"):
+        conefit.fit_depth(depth_of(TRUTH, HIDDEN), HIDDEN, fixed=("height",))
+
+
+def test_fixed_unknown_field():
+    with pytest.raises(ValueError, match="apex"):
+        conefit.fit_depth(depth_of(TRUTH, HIDDEN), HIDDEN, init=TRUTH, fixed=("apex",))
+
+
+# ----------------------------------------------------------------------------- 4. open cone
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "fitter defect in the residual: with capped=False the model depth is the first root "
+        "on the infinite lower nappe (`_render._extended_depth`), so the 818 of 2953 pixels "
+        "that see the inner wall through the open end are predicted on the near wall continued "
+        "past the rim: at the TRUE cone their residuals reach 0.33 m (depth cost 57 m^2). "
+        "No init: converged=True with the axis flipped (2.05 rad), apex 0.38 m off, rms 67 mm; "
+        "from a 5 mm / 1 deg start: apex 13.6 m off"
+    ),
+)
+def test_open_cone_open_end_visible():
+    """VISIBLE looks into the open end (the inner wall shows through it). Fitted with
+    `capped=False` and no init; the rim is seen only where the pixel grid cuts it, so height
+    and radius are held to 0.1 of a footprint, the rest to 1e-6 relative."""
+    depth = depth_of(TRUTH, VISIBLE, capped=False)
+    assert np.any(depth != depth_of(TRUTH, VISIBLE))  # the open end is in view
+    fit = conefit.fit_depth(depth, VISIBLE, capped=False)
+    assert fit.converged, fit.message
+    assert fit.unidentified == ()
+    err = errors(fit.cone)
+    check_depth_determined(err)
+    fp = footprint(TRUTH, VISIBLE)
+    assert err["height"] <= 0.1 * fp, (err, fp)
+    assert err["radius"] <= 0.1 * fp, (err, fp)
+
+
+# ----------------------------------------------------------------------------- 5. unidentified
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "fitter defect: with the whole rim outside the image the fit returns converged=True, "
+        "unidentified=() and height 0.198 m (truth 0.4) with a reported std of 6.5 mm (a 31-sigma "
+        "error; radius 0.074 vs 0.15, std 2.4 mm); `_Observation.touches_border` is computed but "
+        "never used, and the extended lateral surface predicts every pixel past the model's rim "
+        "exactly, so only sigmoid tails of band pixels near the border carry (spurious) "
+        "information on the slide"
+    ),
+)
+def test_rim_outside_the_image_is_unidentified():
+    """Camera 0.4 m from a point high on the cone: the whole rim projects outside the image
+    (cap hidden; 3336 cone pixels), so nothing fixes where the cone ends. Sliding the base
+    along the infinite cone moves base, height and radius together (apex and axis stay)."""
+    target = (0.03, 0.0, 0.45)
+    cam = camera((1.0, 0.3, 0.3), 0.4, target=target)
+    ud = np.asarray(TRUTH.direction)
+    e1 = unit(np.cross(ud, [0.0, 1.0, 0.0]))
+    e2 = np.cross(ud, e1)
+    phi = np.linspace(0, 2 * np.pi, 400)[:, None]
+    rim = np.asarray(TRUTH.base) + float(TRUTH.radius) * (np.cos(phi) * e1 + np.sin(phi) * e2)
+    px = np.asarray(cam.project(rim))
+    inside = (px[:, 0] > -0.5) & (px[:, 0] < W - 0.5) & (px[:, 1] > -0.5) & (px[:, 1] < H - 0.5)
+    assert not inside.any()
+    fit = conefit.fit_depth(depth_of(TRUTH, cam), cam)
+    assert {"base", "height", "radius"} <= set(fit.unidentified), fit.unidentified
+    assert not fit.converged
+    for name in ("base", "height", "radius"):
+        assert np.all(np.isinf(np.asarray(getattr(fit.std, name)))), (name, getattr(fit.std, name))
+
+
+def test_too_few_pixels():
+    """A cone 40 m away is a few pixels big: a clear ValueError naming `depth`, or a result
+    that admits it (not converged, something unidentified)."""
+    cam = camera((1.0, 0.3, 0.8), 40.0)
+    depth = depth_of(TRUTH, cam)
+    assert 0 < np.count_nonzero(depth) < 20
+    try:
+        fit = conefit.fit_depth(depth, cam)
+    except ValueError as e:
+        assert "`depth`" in str(e)
+    else:
+        assert not fit.converged and fit.unidentified
+
+
+@pytest.mark.parametrize("fill", [0.0, np.nan, np.inf])
+def test_no_valid_pixels(fill):
+    with pytest.raises(ValueError, match="`depth`"):
+        conefit.fit_depth(np.full((H, W), fill), HIDDEN)
+
+
+# ----------------------------------------------------------------------------- 6. dtypes
+
+
+def test_float32_depth_with_x64():
+    """float32 depth (the noise-free render rounded to float32, ~1e-7 m) with x64 on.
+
+    The result's fields are floating and share one dtype (the docstring says the solver's
+    parameters are JAX's default float and does not promise the output dtype, so either
+    float32 or float64 is accepted). Accuracy: float32 evaluation rounds each residual at
+    about eps32 x 1.25 m = 1.5e-7 m and the float32 solver tolerance is 1e-3 of the noise
+    level; we ask for 1e-4 relative on the depth-determined quantities (about 800 eps32) and
+    the float64 silhouette limit on height and radius, 0.1 footprint.
+    """
+    depth = depth_of(TRUTH, HIDDEN).astype(np.float32)
+    fit = conefit.fit_depth(depth, HIDDEN)
+    dtypes = {np.asarray(leaf).dtype for leaf in jax.tree.leaves(fit.cone)}
+    assert len(dtypes) == 1 and dtypes <= {np.dtype(np.float32), np.dtype(np.float64)}, dtypes
+    assert fit.converged, fit.message
+    err = errors(fit.cone)
+    check_depth_determined(err, rel=1e-4)
+    fp = footprint(TRUTH, HIDDEN)
+    assert err["height"] <= 0.1 * fp, (err, fp)
+    assert err["radius"] <= 0.1 * fp, (err, fp)
+
+
+_X64_OFF_SCRIPT = textwrap.dedent(
+    """
+    import json, math
+    import jax, jax.numpy as jnp, numpy as np
+    import conefit
+    assert not jax.config.jax_enable_x64
+    f = 250.0
+    target = np.array([0.0, 0.0, 0.15])
+    v = np.array([1.0, 0.3, 0.8]); v /= np.linalg.norm(v)
+    cam = conefit.Camera.look_at(target + 1.25 * v, target, np.array([0.0, 0.0, 1.0]),
+                                 f, f, 159.5, 119.5, 320, 240)
+    truth = conefit.Cone(np.zeros(3), np.array([0.1, 0.0, 1.0]), 0.4, 0.15)
+    depth = np.asarray(conefit.render_depth(truth, cam))
+    fit = conefit.fit_depth(depth, cam)
+    c = fit.cone
+    print(json.dumps(dict(
+        depth_dtype=str(depth.dtype), dtype=str(c.base.dtype), converged=bool(fit.converged),
+        apex=np.asarray(c.apex, np.float64).tolist(), axis=np.asarray(c.direction, np.float64).tolist(),
+        height=float(c.height), radius=float(c.radius))))
+    """
+)
+
+
+def test_x64_off_subprocess():
+    """A fresh process with `JAX_ENABLE_X64=0`: float32 throughout. Tolerances as for the
+    float32 test above."""
+    env = dict(os.environ, JAX_ENABLE_X64="0")
+    proc = subprocess.run(
+        [sys.executable, "-c", _X64_OFF_SCRIPT], env=env, capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["depth_dtype"] == "float32" and out["dtype"] == "float32", out
+    assert out["converged"], out
+    got = conefit.Cone(np.array(out["apex"]) - out["height"] * np.array(out["axis"]), np.array(out["axis"]),
+                       out["height"], out["radius"])
+    err = errors(got)
+    check_depth_determined(err, rel=1e-4)
+    fp = footprint(TRUTH, HIDDEN)
+    assert err["height"] <= 0.1 * fp, (err, fp)
+    assert err["radius"] <= 0.1 * fp, (err, fp)
+
+
+# ----------------------------------------------------------------------------- 7. outliers
+
+
+def _outlier_errors(robust, init, draws=4, plain=True):
+    """Errors (apex, axis, opening angle, height, radius) over seeded draws of 1 mm noise on
+    HIDDEN: the plain fit of the clean image, the `robust` fit of the same image with 5% of
+    the cone's pixels replaced by depths uniform in [0.5, 2] m, and the plain fit of that."""
+    depth0 = depth_of(TRUTH, HIDDEN)
+    hit = np.flatnonzero(depth0 > 0)
+    rng = np.random.default_rng(7)
+    keys = ("apex", "axis", "angle", "height", "radius")
+    rec = {"clean": [], "robust": [], "plain": []}
+    messages = []
+    for k in range(draws):
+        noisy = np.where(depth0 > 0, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
+        bad = noisy.copy().reshape(-1)
+        pick = rng.choice(hit, size=int(round(0.05 * len(hit))), replace=False)
+        bad[pick] = rng.uniform(0.5, 2.0, size=len(pick))
+        bad = bad.reshape(depth0.shape)
+        runs = (("clean", noisy, None), ("robust", bad, robust)) + ((("plain", bad, None),) if plain else ())
+        for name, d, kind in runs:
+            fit = conefit.fit_depth(d, HIDDEN, robust=kind, init=init)
+            e = errors(fit.cone)
+            rec[name].append([e[key] for key in keys])
+            if name != "plain" and not fit.converged:
+                messages.append((k, name, fit.message))
+    rms = {k: np.sqrt(np.mean(np.square(v), axis=0)) for k, v in rec.items() if v}
+    return keys, rms, messages
+
+
+def _check_outliers(keys, rms, messages):
+    # Issue 4: "errors within 2x the clean fit's". Clean and corrupted images share their
+    # inlier noise, so the ratio is much steadier than either RMS over four draws.
+    assert not messages, messages
+    ratio = rms["robust"] / rms["clean"]
+    assert np.all(ratio <= 2), dict(zip(keys, ratio.round(3)))
+    if "plain" in rms:  # the outliers matter: the plain fit of the corrupted image is far worse
+        assert rms["plain"][0] >= 5 * rms["clean"][0], (rms["plain"], rms["clean"])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "fitter defect: from no init, robust='huber' with 5% outliers fails on 2 of 4 draws "
+        "(draw 0: 'diverged to a degenerate cone', base 0.40 m off; draw 2: height 1.5e11 m, "
+        "base/height/radius unidentified); the start candidates are ranked by the unweighted "
+        "cost and the first rounds run unweighted, so the outliers pick and drag the start. "
+        "With a start near the truth the same fits meet the target (see the next test)"
+    ),
+)
+def test_huber_with_outliers_no_init():
+    """Issue 4's outlier target as users meet it: no init, `robust="huber"`."""
+    _check_outliers(*_outlier_errors("huber", None, plain=False))
+
+
+def test_huber_with_outliers_from_nearby_init():
+    """The same target for the robust refinement alone, every fit started 2 cm and 5
+    degrees off the truth."""
+    _check_outliers(*_outlier_errors("huber", perturbed(TRUTH)))
+
+
+# ----------------------------------------------------------------------------- 8. bad input
+
+
+def test_bad_depth_shape():
+    with pytest.raises(ValueError, match="`depth`"):
+        conefit.fit_depth(np.zeros((H + 1, W)), HIDDEN)
+    with pytest.raises(ValueError, match="`depth`"):
+        conefit.fit_depth(np.zeros((H, W, 1)), HIDDEN)
+
+
+def test_integer_depth():
+    depth = np.round(depth_of(TRUTH, HIDDEN) * 1000).astype(np.uint16)  # millimetres
+    with pytest.raises(ValueError, match="`depth`"):
+        conefit.fit_depth(depth, HIDDEN)
+
+
+def test_bad_robust_and_solver():
+    depth = depth_of(TRUTH, HIDDEN)
+    with pytest.raises(ValueError, match="`robust`"):
+        conefit.fit_depth(depth, HIDDEN, robust="tukey")
+    with pytest.raises(ValueError, match="`solver`"):
+        conefit.fit_depth(depth, HIDDEN, solver="bfgs")
+
+
+# ----------------------------------------------------------------------------- 9. solvers
+
+
+@pytest.mark.parametrize("solver", ["gauss-newton", "dogleg"])
+def test_other_solvers_agree_with_lm(solver, hidden_fit):
+    """Noise-free HIDDEN, no init: each solver must converge and meet the same targets as the
+    default Levenberg-Marquardt fit (1e-6 relative on the depth-determined quantities, 0.1
+    footprint on height and radius), and agree with it to those tolerances."""
+    fit = conefit.fit_depth(depth_of(TRUTH, HIDDEN), HIDDEN, solver=solver)
+    assert fit.converged, fit.message
+    fp = footprint(TRUTH, HIDDEN)
+    for reference in (TRUTH, hidden_fit.cone):
+        err = errors(fit.cone, reference)
+        check_depth_determined(err)
+        assert err["height"] <= 0.1 * fp, (err, fp)
+        assert err["radius"] <= 0.1 * fp, (err, fp)
