@@ -282,6 +282,12 @@ class _Observation:
     ray_y: np.ndarray
     band: np.ndarray  # (H, W) bool: pixels near the observed silhouette
     touches_border: bool
+    noise: float  # the image's own depth noise level, metres
+
+
+@jax.jit
+def _pixel_rays(camera):
+    return camera.pixel_rays()
 
 
 def _observe(depth, camera: Camera, sigma: float) -> _Observation:
@@ -298,14 +304,23 @@ def _observe(depth, camera: Camera, sigma: float) -> _Observation:
     depth = depth.astype(np.float64)
     valid = np.isfinite(depth) & (depth > 0)
     depth = np.where(valid, depth, 0.0)
-    x, y = jax.jit(lambda c: c.pixel_rays())(camera)
+    x, y = _pixel_rays(camera)
     m = valid.astype(np.uint8)
     dist_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
     dist_in = cv2.distanceTransform(m, cv2.DIST_L2, 5)
     width = 3 * sigma + 2
     band = np.where(valid, dist_in <= width, dist_out <= width)
-    touches = bool(valid[0].any() or valid[-1].any() or valid[:, 0].any() or valid[:, -1].any())
-    return _Observation(valid, depth, np.asarray(x, np.float64), np.asarray(y, np.float64), band, touches)
+    # Where the object reaches the image border its silhouette is not seen: the pixels there
+    # say nothing about where the cone ends, so they are left out of the band.
+    border = np.zeros_like(valid)
+    b = int(math.ceil(width))
+    border[:b] = border[-b:] = True
+    border[:, :b] = border[:, -b:] = True
+    near_cut = cv2.dilate((valid & border).astype(np.uint8), np.ones((2 * b + 1, 2 * b + 1), np.uint8)).astype(bool)
+    band &= ~near_cut
+    touches = bool((valid & border).any())
+    noise = _image_noise(depth, valid)
+    return _Observation(valid, depth, np.asarray(x, np.float64), np.asarray(y, np.float64), band, touches, noise)
 
 
 def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, stride=1) -> _Data:
@@ -348,6 +363,11 @@ def _irls_weights(res, scale_floor):
 
 
 _COARSE_PIXELS = 2000
+# Starts tried, best first, until one ends with noise-like residuals.
+_MAX_STARTS = 4
+# Depth rms over the image's own noise level above which a fit is not taken as explaining
+# the data (1 for a right fit to Gaussian noise, well below 1 for noise-free images).
+_MISFIT_LIMIT = 3.0
 _INIT_SMOOTH_PX = 2.0
 _INIT_BASELINE_PX = 4
 
@@ -618,55 +638,79 @@ def fit_depth(
     coarse = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma, stride)
     data = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma)
     if init is None:
-        # Rank the candidates by the fit's own cost at their start.
-        best, best_cost = None, np.inf
+        # Rank the candidates by the fit's own cost at their start (trimmed of the worst 10%
+        # of residuals for robust fits, so that outliers do not choose the start).
+        ranked = []
         for base_c, u_c, h, r in _initial_candidates(obs, rng):
             base_w, u_w = _to_world(camera, base_c, u_c)
             cand = _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w, h, r)))
             model = _Model(cand, _tangent_basis(cand.direction), free)
-            cost = float(_cost(model, coarse, model.initial(param_dtype)))
-            if cost < best_cost:
-                best, best_cost = cand, cost
-        if best is None:
+            res = np.asarray(_residuals(model.initial(param_dtype), (model, coarse)), np.float64)
+            if robust is not None:
+                res = np.sort(res**2)[: int(0.9 * len(res))]
+            cost = float(np.sum(res**2))
+            if math.isfinite(cost):
+                ranked.append((cost, len(ranked), cand))
+        if not ranked:
             raise ValueError("`depth`: no starting cone could be derived from the image; pass `init`.")
-        start = best
+        starts = [c for _, _, c in sorted(ranked, key=lambda x: x[:2])][:_MAX_STARTS]
     else:
-        start = init
-    start = jax.tree.map(lambda x: jnp.asarray(x, param_dtype), start)
+        starts = [jax.tree.map(lambda x: jnp.asarray(x, param_dtype), init)]
 
-    weights = None
+    def refine(start):
+        """Coarse round, then rounds on every pixel: re-linearise the axis and re-scale the
+        parameters at the last solution, and (robust fits) re-weight, until a round no
+        longer lowers the cost. A round can stop early when Levenberg-Marquardt's damping
+        makes its steps tiny without being at a minimum (the Cauchy test cannot tell the two
+        apart); the next round starts undamped."""
+        weights, steps, result = None, 0, optx.RESULTS.successful
+        progress = 1e-10 if dtype == jnp.float64 else 1e-5
+        current, full = start, data
+
+        def accept(model, theta, cost0, cost1):
+            if np.all(np.isfinite(np.asarray(theta))) and float(cost1) <= float(cost0):
+                c = model.cone(theta, param_dtype)
+                return _make_cone(c.base, c.axis, c.height, c.radius)
+            return None
+
+        if stride > 1:
+            model = _Model(current, _tangent_basis(current.direction), free)
+            theta, _, n, cost0, cost1 = _solve(solver_, model, coarse, model.initial(param_dtype), max_steps)
+            steps += int(n)
+            current = accept(model, theta, cost0, cost1) or current
+        for k in range(max_rounds):
+            model = _Model(current, _tangent_basis(current.direction), free)
+            theta, result, n, cost0, cost1 = _solve(solver_, model, full, model.initial(param_dtype), max_steps)
+            steps += int(n)
+            cost0, cost1 = float(cost0), float(cost1)
+            current = accept(model, theta, cost0, cost1) or current
+            if robust is not None:
+                at = _Model(current, _tangent_basis(current.direction), free)
+                res = np.asarray(_residuals(at.initial(param_dtype), (at, full)))
+                w = np.maximum(np.asarray(full.depth_w)[:n_valid], 1e-300)
+                weights = _robust_weights(robust, res[:n_valid] / w)
+                full = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
+                if k < 2:
+                    continue
+            if not (cost0 - cost1 > progress * cost0):
+                break
+        return current, weights, steps, result
+
+    # Multi-start only when needed: a fit whose depth residuals are not noise-like (see
+    # `_misfit`) was caught in a wrong minimum; the next-ranked start gets its chance.
     steps = 0
-    result = optx.RESULTS.successful
-    # Rounds: re-linearise the axis and re-scale the parameters at the last solution, and
-    # (robust fits) re-weight, until a round no longer lowers the cost. A round can stop early
-    # when Levenberg-Marquardt's damping makes its steps tiny without being at a minimum (the
-    # Cauchy test cannot tell the two apart); the next round starts undamped.
-    progress = 1e-10 if dtype == jnp.float64 else 1e-5
-    current = start
-    if stride > 1:
-        model = _Model(current, _tangent_basis(current.direction), free)
-        theta, _, n, cost0, cost1 = _solve(solver_, model, coarse, model.initial(param_dtype), max_steps)
-        steps += int(n)
-        if np.all(np.isfinite(np.asarray(theta))) and float(cost1) <= float(cost0):
-            current = model.cone(theta, param_dtype)
-            current = _make_cone(current.base, current.axis, current.height, current.radius)
-    for k in range(max_rounds):
-        model = _Model(current, _tangent_basis(current.direction), free)
-        theta, result, n, cost0, cost1 = _solve(solver_, model, data, model.initial(param_dtype), max_steps)
-        steps += int(n)
-        cost0, cost1 = float(cost0), float(cost1)
-        if np.all(np.isfinite(np.asarray(theta))) and cost1 <= cost0:
-            current = model.cone(theta, param_dtype)
-            current = _make_cone(current.base, current.axis, current.height, current.radius)
-        if robust is not None:
-            res = np.asarray(_residuals(model.initial(param_dtype), (_Model(current, _tangent_basis(current.direction), free), data)))
-            w = np.maximum(np.asarray(data.depth_w)[:n_valid], 1e-300)
-            weights = _robust_weights(robust, res[:n_valid] / w)
-            data = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
-            if k < 2:
-                continue
-        if not (cost0 - cost1 > progress * cost0):
+    tried = []
+    for start in starts:
+        current, weights, n, result = refine(start)
+        steps += n
+        full = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
+        at = _Model(current, _tangent_basis(current.direction), free)
+        res = np.asarray(_residuals(at.initial(param_dtype), (at, full)), np.float64)
+        misfit = _misfit(res[:n_valid], weights, obs.noise)
+        tried.append((misfit > _MISFIT_LIMIT, float(np.sum(res**2)), len(tried), current, weights, result, misfit))
+        if misfit <= _MISFIT_LIMIT:
             break
+    _, _, _, current, weights, result, misfit = min(tried, key=lambda x: x[:3])
 
     # Covariance at the solution, re-linearised there (delta = 0).
     model = _Model(current, _tangent_basis(current.direction), free)
@@ -693,6 +737,13 @@ def fit_depth(
     ) and math.isfinite(rms)
     if finite:
         cov_cone, std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
+        if free[3] and capped_hidden_slide(J, nd, silhouette_weight):
+            # Where the slide along the infinite cone is seen only through the rim, and (almost)
+            # no band pixel sees the rim - it lies outside the image, or behind the cone - the
+            # silhouette's "information" on height is an artefact of where the model's rim
+            # happens to graze a few pixels. Base, height and radius are then not determined.
+            unidentified = tuple(sorted(set(unidentified) | {f for f, is_free in zip(("base", "radius", "height"), (free[0], free[2], True)) if is_free}, key=FIELDS.index))
+            std_cone = _inf_fields(std_cone, unidentified)
     else:  # the iteration ran into a degenerate cone: nothing is determined
         unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
         std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
@@ -703,6 +754,12 @@ def fit_depth(
         message = "the fit diverged to a degenerate cone; try an `init`"
     elif not ok:
         message = "solver stopped: " + _result_message(result)
+    elif misfit > _MISFIT_LIMIT:
+        ok = False
+        message = (
+            f"the depth residuals are {misfit:.1f}x the image's own noise level: "
+            "a wrong local minimum, outliers (try robust='huber') or pixels that are not on the cone"
+        )
     elif unidentified:
         message = "the image does not determine " + ", ".join(unidentified)
     else:
@@ -717,6 +774,55 @@ def fit_depth(
         rms=rms,
         unidentified=unidentified,
     )
+
+
+# A band pixel "sees the rim" when its soft mask changes by more than this per unit of
+# log(height) (the rim then moves by a pixel or more per few percent of height); fewer than
+# _MIN_RIM_PIXELS such pixels and the height is not taken as determined.
+_RIM_SENSITIVITY = 1.0
+_MIN_RIM_PIXELS = 20
+
+
+def capped_hidden_slide(J, nd, silhouette_weight) -> bool:
+    """Whether the depth residuals leave log h (the last parameter) to the silhouette and
+    fewer than _MIN_RIM_PIXELS band pixels respond to it."""
+    depth_info = np.linalg.norm(J[: 2 * nd, -1]) / max(np.linalg.norm(J[: 2 * nd, :-1]), 1e-300)
+    sees_rim = np.abs(J[2 * nd :, -1]) / silhouette_weight > _RIM_SENSITIVITY
+    return depth_info < 1e-6 and int(sees_rim.sum()) < _MIN_RIM_PIXELS
+
+
+def _inf_fields(std: Cone, names) -> Cone:
+    fields = {k: jnp.asarray(getattr(std, k)) for k in FIELDS}
+    for k in names:
+        fields[k] = jnp.full_like(fields[k], jnp.inf)
+    return _make_cone(*(fields[k] for k in FIELDS))
+
+
+def _image_noise(depth, valid) -> float:
+    """The depth image's own noise level, from second differences along rows and columns
+    (var(z[i-1] - 2 z[i] + z[i+1]) = 6 sigma^2 for white noise on a surface whose curvature
+    is negligible at the pixel scale), with a median against edges and creases."""
+    d2 = []
+    for z, v in ((depth, valid), (depth.T, valid.T)):
+        ok = v[:, :-2] & v[:, 1:-1] & v[:, 2:]
+        d2.append((z[:, :-2] - 2 * z[:, 1:-1] + z[:, 2:])[ok])
+    d2 = np.concatenate(d2)
+    return 1.4826 * float(np.median(np.abs(d2))) / math.sqrt(6) if len(d2) else 0.0
+
+
+def _misfit(res, weights, noise) -> float:
+    """rms of the depth residuals over the image's own noise level (`_image_noise`): about 1
+    (or less, for noise-free images) when the model explains the data; a wrong minimum leaves
+    residuals far above the noise. Robust fits count only the pixels they kept."""
+    res = np.asarray(res, np.float64)
+    if weights is not None:
+        keep = np.asarray(weights) > 0.5
+        res = res[keep] / np.sqrt(np.asarray(weights)[keep])
+    if len(res) == 0:
+        return np.inf
+    rms = float(np.sqrt(np.mean(res**2)))
+    floor = 1e3 * np.finfo(np.float32).eps * float(np.median(np.abs(res)) + 1e-300)
+    return rms / max(noise, floor, 1e-300)
 
 
 def _result_message(result) -> str:

@@ -226,17 +226,25 @@ def _extended_depth(frame, x, y, capped: bool):
     """Depth of camera rays (x, y, 1) on the cone's surfaces continued past their edges.
 
     The fitter's depth residual needs a prediction for every observed pixel, also those the
-    current model just misses, and one that is continuous as the model moves. So the lateral
-    surface is the whole lower nappe, and, where the ray meets the nappe below the base plane
-    and the cap faces the camera, the cap is the whole base plane (the two agree on the rim).
-    A ray that misses the nappe is given the depth of its point nearest the nappe (the vertex
-    -B/A of the lateral quadratic, where the two roots meet as the ray becomes tangent) and a
-    `gap`: how far that point lies outside the nappe, measured in the meridian half-plane
-    (rho cos(alpha) + zeta sin(alpha), metres). Both are continuous through tangency, where
-    the gap is 0; for rays that hit, the gap is 0.
+    current model just misses, and one that is continuous as the model moves. Where the model
+    is hit, the prediction is the real depth (`render_depth`'s). Where it is missed:
+
+    - a ray that crosses the base plane outside the rim on the cap's side (it meets the lower
+      nappe below the base, the cap facing the camera) takes the base plane's depth, the
+      cap continued past the rim;
+    - a ray that meets the lower nappe otherwise takes that hit: the lateral surface continued
+      below the base;
+    - a ray that misses the nappe takes the depth of its point nearest it (the vertex -B/A of
+      the lateral quadratic, where the two roots meet as the ray becomes tangent) and a `gap`:
+      how far that point lies outside the nappe in the meridian half-plane
+      (rho cos(alpha) + zeta sin(alpha), metres).
+
+    All three agree with the real surface on the silhouette, and the gap is 0 at tangency and
+    for every other ray.
 
     Returns `(depth, gap)`, metres.
     """
+    t_real, _, part_real = _hits_along(frame, x, y, capped)
     t, _, part = _hits_along(frame, x, y, False, extended=True)
     u, h, base, apex = frame["u"], frame["h"], frame["base"], frame["apex"]
     cos, sin = frame["cos"], frame["sin"]
@@ -249,7 +257,7 @@ def _extended_depth(frame, x, y, capped: bool):
     d_u = dot(d, u)
     facing = d_u > 0  # the cap's outward normal -u faces the camera
     t_plane = dot(base, u) / jnp.where(facing, d_u, 1)
-    use_plane = capped & facing & (t_plane > 0) & ~(lat & (along >= -h))
+    use_plane = capped & facing & (t_plane > 0) & lat & (along < -h)
     # The vertex of the lateral quadratic, for rays that miss (origin 0, apex frame).
     v_par = dot(apex, u)
     d_perp = (x - d_u * u[0], y - d_u * u[1], 1 - d_u * u[2])
@@ -264,6 +272,7 @@ def _extended_depth(frame, x, y, capped: bool):
     rho2 = dot(perp, perp)
     rho = jnp.where(rho2 > 0, jnp.sqrt(jnp.where(rho2 > 0, rho2, 1)), 0)
     gap = jnp.maximum(rho * cos + zeta * sin, 0)
-    hit = use_plane | lat
+    real = part_real > 0
     depth = jnp.where(use_plane, t_plane, jnp.where(lat, t_lat, s_vertex))
-    return depth, jnp.where(hit, 0, gap)
+    depth = jnp.where(real, jnp.where(real, t_real, 0), depth)
+    return depth, jnp.where(real | lat, 0, gap)

@@ -150,32 +150,11 @@ def check_all_relative(fit, rel=1e-6):
     assert err["radius"] <= rel * float(TRUTH.radius), err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "fitter defect: no init, cap visible: the best start candidate is close (apex "
-        "(0.038, 0, 0.405) vs (0.040, 0, 0.398), axis 0.4 deg off) but the refinement ends at "
-        "max_steps (600) with rms 19 mm on noise-free data, apex 8.4 mm and axis 21 mrad off; "
-        "the residual is discontinuous when the cap faces the camera (see the next test)"
-    ),
-)
 def test_noise_free_cap_visible_no_init():
     fit = conefit.fit_depth(depth_of(TRUTH, VISIBLE), VISIBLE)
     check_all_relative(fit)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "fitter defect in the residual: `_render._extended_depth` gives a ray that misses the "
-        "model's nappe the depth of the infinite base plane whenever the cap faces the camera "
-        "(`use_plane = capped & facing & (t_plane > 0) & ~(lat & (along >= -h))` is true for "
-        "lat=False), not the vertex depth plus gap; so pixels just outside the model's lateral "
-        "silhouette, far from the cap, jump from ~1.2 m to 0.5-0.9 m with gap 0. Moving the true "
-        "cone 0.5 mm / 0.1 deg raises the depth cost from 1e-28 to 1.1 m^2 (4 pixels off by up "
-        "to 0.75 m); from 2 cm / 5 deg (also 5 mm / 1 deg) LM hits max_steps (600) at rms 81 mm"
-    ),
-)
 def test_noise_free_cap_visible_from_nearby_init():
     """The same scene from a start 2 cm and 5 degrees off: isolates the refinement (whose
     target, 1e-6 relative on every field, it must meet) from the initialisation."""
@@ -380,12 +359,12 @@ def test_fixed_unknown_field():
 @pytest.mark.xfail(
     strict=True,
     reason=(
-        "fitter defect in the residual: with capped=False the model depth is the first root "
-        "on the infinite lower nappe (`_render._extended_depth`), so the 818 of 2953 pixels "
-        "that see the inner wall through the open end are predicted on the near wall continued "
-        "past the rim: at the TRUE cone their residuals reach 0.33 m (depth cost 57 m^2). "
-        "No init: converged=True with the axis flipped (2.05 rad), apex 0.38 m off, rms 67 mm; "
-        "from a 5 mm / 1 deg start: apex 13.6 m off"
+        "fitter defect in the initialisation: looking into the open end, every start candidate "
+        "is far off (apex 0.37-0.95 m, axis 1-2 rad): the normals of the inner wall (seen "
+        "through the opening) and of the outer wall lie on two circles, n.u = +-sin(alpha), and "
+        "the candidates assume one. The residual itself is right (0 at the truth, which a fit "
+        "from the truth keeps), and the result is no longer reported as converged: "
+        "'the depth residuals are 531x the image's own noise level'"
     ),
 )
 def test_open_cone_open_end_visible():
@@ -407,17 +386,6 @@ def test_open_cone_open_end_visible():
 # ----------------------------------------------------------------------------- 5. unidentified
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "fitter defect: with the whole rim outside the image the fit returns converged=True, "
-        "unidentified=() and height 0.198 m (truth 0.4) with a reported std of 6.5 mm (a 31-sigma "
-        "error; radius 0.074 vs 0.15, std 2.4 mm); `_Observation.touches_border` is computed but "
-        "never used, and the extended lateral surface predicts every pixel past the model's rim "
-        "exactly, so only sigmoid tails of band pixels near the border carry (spurious) "
-        "information on the slide"
-    ),
-)
 def test_rim_outside_the_image_is_unidentified():
     """Camera 0.4 m from a point high on the cone: the whole rim projects outside the image
     (cap hidden; 3336 cone pixels), so nothing fixes where the cone ends. Sliding the base
