@@ -240,7 +240,9 @@ def noise_draws(crb):
     rows, stds, failed = [], [], []
     for k in range(N_DRAWS):
         noisy = np.where(hit, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
-        fit = conefit.fit_depth(noisy, CRB_CAMERA)
+        # float32, as a sensor delivers it (and twice as fast): its rounding, ~6e-8 m at 1 m,
+        # is 1e-4 of the noise, far below what the bound comparison can see.
+        fit = conefit.fit_depth(noisy.astype(np.float32), CRB_CAMERA)
         if not fit.converged:
             failed.append((k, fit.message))
         c = fit.cone
