@@ -95,7 +95,6 @@ class _Model(eqx.Module):
 
     def initial(self, dtype) -> Array:
         c = self.init
-        u = c.direction
         parts = []
         if self.free[0]:
             parts.append(c.apex)
@@ -105,7 +104,6 @@ class _Model(eqx.Module):
             parts.append(jnp.log(c.radius / c.height)[None])
         if self.free[3]:
             parts.append(jnp.log(c.height)[None])
-        del u
         return jnp.concatenate([jnp.asarray(p, dtype).reshape(-1) for p in parts])
 
     def cone(self, theta, dtype) -> Cone:
@@ -281,7 +279,6 @@ class _Observation:
     ray_x: np.ndarray  # (H, W) ideal normalised coordinates
     ray_y: np.ndarray
     band: np.ndarray  # (H, W) bool: pixels near the observed silhouette
-    touches_border: bool
     noise: float  # the image's own depth noise level, metres
 
 
@@ -318,9 +315,8 @@ def _observe(depth, camera: Camera, sigma: float) -> _Observation:
     border[:, :b] = border[:, -b:] = True
     near_cut = cv2.dilate((valid & border).astype(np.uint8), np.ones((2 * b + 1, 2 * b + 1), np.uint8)).astype(bool)
     band &= ~near_cut
-    touches = bool((valid & border).any())
     noise = _image_noise(depth, valid)
-    return _Observation(valid, depth, np.asarray(x, np.float64), np.asarray(y, np.float64), band, touches, noise)
+    return _Observation(valid, depth, np.asarray(x, np.float64), np.asarray(y, np.float64), band, noise)
 
 
 def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, stride=1) -> _Data:
@@ -519,12 +515,6 @@ def _to_world(camera: Camera, base_c, u_c):
     R = np.asarray(camera.R, np.float64)
     t = np.asarray(camera.t, np.float64)
     return R.T @ (base_c - t), R.T @ u_c
-
-
-def _from_world(camera: Camera, cone: Cone):
-    R = np.asarray(camera.R, np.float64)
-    t = np.asarray(camera.t, np.float64)
-    return R @ np.asarray(cone.base, np.float64) + t, R @ np.asarray(cone.direction, np.float64)
 
 
 # ----------------------------------------------------------------------------- the driver
@@ -736,7 +726,7 @@ def fit_depth(
         np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves((Jc, cone_out))
     ) and math.isfinite(rms)
     if finite:
-        cov_cone, std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
+        std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
         if free[3] and capped_hidden_slide(J, nd, silhouette_weight):
             # Where the slide along the infinite cone is seen only through the rim, and (almost)
             # no band pixel sees the rim - it lies outside the image, or behind the cone - the
@@ -878,4 +868,4 @@ def _field_covariance(fisher, Jc, cone, free):
         jnp.asarray(std_fields["base"]), jnp.asarray(std_fields["axis"]),
         jnp.asarray(std_fields["height"][0]), jnp.asarray(std_fields["radius"][0]),
     )
-    return cov_f, std_cone, tuple(unidentified)
+    return std_cone, tuple(unidentified)

@@ -19,7 +19,7 @@ from jaxtyping import Array, Bool, Float
 
 from ._camera import Camera
 from ._cone import Cone, _float_dtype
-from ._intersect import _cone_frame, _intersect_soa
+from ._intersect import _cone_frame, _dot, _intersect_soa
 
 
 # Sampled support directions; the two exact tangent lines from the apex are added to these.
@@ -248,28 +248,27 @@ def _extended_depth(frame, x, y, capped: bool):
     t, _, part = _hits_along(frame, x, y, False, extended=True)
     u, h, base, apex = frame["u"], frame["h"], frame["base"], frame["apex"]
     cos, sin = frame["cos"], frame["sin"]
-    dot = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
     d = (x, y, jnp.ones_like(x))
     lat = part > 0
     t_lat = jnp.where(lat, t, 0)
-    along = dot((t_lat * x - apex[0], t_lat * y - apex[1], t_lat - apex[2]), u)
+    along = _dot((t_lat * x - apex[0], t_lat * y - apex[1], t_lat - apex[2]), u)
     # The base plane: (t (x, y, 1) - base) . u = 0.
-    d_u = dot(d, u)
+    d_u = _dot(d, u)
     facing = d_u > 0  # the cap's outward normal -u faces the camera
-    t_plane = dot(base, u) / jnp.where(facing, d_u, 1)
+    t_plane = _dot(base, u) / jnp.where(facing, d_u, 1)
     use_plane = capped & facing & (t_plane > 0) & lat & (along < -h)
     # The vertex of the lateral quadratic, for rays that miss (origin 0, apex frame).
-    v_par = dot(apex, u)
+    v_par = _dot(apex, u)
     d_perp = (x - d_u * u[0], y - d_u * u[1], 1 - d_u * u[2])
     v_perp = (apex[0] - v_par * u[0], apex[1] - v_par * u[1], apex[2] - v_par * u[2])
-    qa = cos * cos * dot(d_perp, d_perp) - sin * sin * d_u * d_u
-    qb = -(cos * cos * dot(d_perp, v_perp) - sin * sin * d_u * v_par)
+    qa = cos * cos * _dot(d_perp, d_perp) - sin * sin * d_u * d_u
+    qb = -(cos * cos * _dot(d_perp, v_perp) - sin * sin * d_u * v_par)
     bowl = qa > 0  # otherwise the quadratic has no minimum: take the ray's point at the apex depth
     s_vertex = jnp.where(bowl, -qb / jnp.where(bowl, qa, 1), apex[2])
     s_vertex = jnp.maximum(s_vertex, 0)
     zeta = s_vertex * d_u - v_par
     perp = tuple(s_vertex * di - vi for di, vi in zip(d_perp, v_perp))
-    rho2 = dot(perp, perp)
+    rho2 = _dot(perp, perp)
     rho = jnp.where(rho2 > 0, jnp.sqrt(jnp.where(rho2 > 0, rho2, 1)), 0)
     gap = jnp.maximum(rho * cos + zeta * sin, 0)
     real = part_real > 0
