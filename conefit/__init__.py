@@ -5,6 +5,7 @@ import importlib.metadata
 from ._camera import Camera as Camera
 from ._cone import Cone as Cone
 from ._fit import FitResult as FitResult, fit_depth as fit_depth
+from ._fit_masks import fit_masks as fit_masks
 from ._intersect import Hit as Hit, intersect as intersect
 from ._render import (
     render_depth as render_depth,

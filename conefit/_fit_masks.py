@@ -1,0 +1,664 @@
+"""Fitting a cone to silhouettes: one or more calibrated views, masks, and depth where there is some.
+
+The residual for a mask is geometric: for every observed edge point (the midpoint between a
+pixel inside the mask and its 4-neighbour outside it) the signed distance, in ideal pixels, to
+the model's silhouette. The silhouette of a cone wholly in front of the camera is the convex
+hull of its rim's image and its apex's image (`_render._silhouette`), the same shape for open
+and capped cones, and its signed distance is exact and differentiable (`_render._signed_distance`).
+Unlike a soft-mask residual it is linear in how far the model's edge is from the observed one,
+so its basin is as wide as the image: a rough start from the visual hull converges.
+
+Edge points of a binary mask are quantised: the true edge crosses the segment between the two
+pixel centres somewhere within half a pixel of the midpoint, an error uniform on [-1/2, 1/2]
+along the segment, of standard deviation 1/sqrt(12) = 0.29 px (less along the edge normal).
+That is the residuals' nominal scale; the covariance rescales each block by its own residual
+variance, as for depth.
+
+What one view cannot give (measured in issue 5): scaling the cone about the camera centre
+changes no pixel of its mask, so one mask leaves the scale along the camera ray free. A single
+view needs a known height or radius (`fixed=`) or depth; otherwise the scale direction is
+reported in `.unidentified` (base, height, radius), or, without an `init`, refused.
+
+Depth images given for some views (`depths=`) add `fit_depth`'s residuals for those views (the
+surface continued past its edges, `_render._extended_depth`), in units of each image's own
+noise level, in the same least-squares problem.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import cv2
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array
+
+from ._camera import Camera
+from ._cone import Cone
+from ._fit import (
+    FIELDS,
+    FitResult,
+    _bucket,
+    _check_fixed,
+    _field_covariance,
+    _make_cone,
+    _make_solver,
+    _Model,
+    _observe,
+    _pad,
+    _result_message,
+    _tangent_basis,
+)
+from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette
+
+
+# Nominal standard deviation of a binary mask's edge point along the edge normal: the
+# uniform [-1/2, 1/2] pixel quantisation of the midpoint between two pixel centres.
+_EDGE_SIGMA = 1 / math.sqrt(12)
+# Residual, in nominal units, of an edge point of a view that the model reaches behind: a
+# constant (no gradient) that makes such a step costly, so the solver steps back.
+_BEHIND = 1e3
+# Starts tried, best first, until one explains the edges (robust edge rms below the limit).
+_MAX_STARTS = 4
+_MISFIT_LIMIT_PX = 1.0
+# Tukey biweight constant (95% efficiency), in units of the robust residual scale; the scale
+# is floored at the quantisation level, so clean masks keep every point at full weight.
+_TUKEY = 4.685
+# Visual-hull grid for the initialisation, points a side.
+_HULL_GRID = 40
+
+
+class _EdgeView(eqx.Module):
+    """The edge points of one or more views of one image size, stacked on a leading view
+    axis (one vmapped trace for all of them, whatever their number)."""
+
+    camera: Camera  # fields with a leading view axis
+    px: Array  # (V, n) ideal pixel coordinates of the observed edge points
+    py: Array
+    w: Array  # 1 / _EDGE_SIGMA times the robust weight; 0 for padding
+
+
+class _DepthView(eqx.Module):
+    camera: Camera
+    x: Array  # ideal normalised ray coordinates of the valid pixels
+    y: Array
+    obs: Array  # observed z, metres
+    w: Array  # 1 / the image's noise level; 0 for padding
+
+
+class _Views(eqx.Module):
+    edges: tuple[_EdgeView, ...]
+    depths: tuple[_DepthView, ...]
+    capped: bool = eqx.field(static=True)
+
+
+def _edge_residuals(cone, v: _EdgeView, dtype):
+    sil = _silhouette(cone, v.camera, dtype)
+    sd = _signed_distance(sil, v.px, v.py)
+    return jnp.where(sil["in_front"], sd, _BEHIND) * v.w
+
+
+def _residuals(theta, args):
+    model, views = args
+    dtype = views.edges[0].px.dtype
+    cone = model.cone(theta, dtype)
+    out = []
+    for v in views.edges:
+        out.append(jax.vmap(_edge_residuals, in_axes=(None, 0, None))(cone, v, dtype).reshape(-1))
+    for d in views.depths:
+        frame = _camera_frame(cone, d.camera, dtype)
+        depth, gap = _extended_depth(frame, d.x, d.y, views.capped)
+        out += [(depth - d.obs) * d.w, gap * d.w]
+    return jnp.concatenate(out).astype(theta.dtype)
+
+
+def _scaled_residuals(phi, args):
+    # As `_fit._scaled_residuals`: unit Jacobian columns at the start, residuals in units of
+    # their start rms, so one tolerance means "a small fraction of a standard deviation".
+    model, views, theta0, scale, rms0 = args
+    return _residuals(theta0 + scale * phi, (model, views)) / rms0
+
+
+@eqx.filter_jit
+def _solve(solver, model, views, theta0, max_steps):
+    J = jax.jacfwd(_residuals)(theta0, (model, views))
+    r0 = _residuals(theta0, (model, views))
+    n_real = sum(jnp.sum(v.w > 0) for v in views.edges) + sum(2 * jnp.sum(d.w > 0) for d in views.depths)
+    tiny = jnp.finfo(r0.dtype).tiny
+    rms0 = jnp.maximum(jnp.sqrt(jnp.sum(r0 * r0) / n_real), jnp.sqrt(tiny))
+    norms = jnp.linalg.norm(J, axis=0)
+    scale = rms0 / jnp.where(norms > 0, norms, 1)
+    sol = optx.least_squares(
+        _scaled_residuals, solver, jnp.zeros_like(theta0), args=(model, views, theta0, scale, rms0),
+        max_steps=max_steps, throw=False,
+    )
+    theta = theta0 + scale * sol.value
+    r1 = _residuals(theta, (model, views))
+    return theta, sol.result, sol.stats["num_steps"], jnp.sum(r0 * r0), jnp.sum(r1 * r1)
+
+
+@eqx.filter_jit
+def _cost(model, views, theta):
+    r = _residuals(theta, (model, views))
+    return jnp.sum(r * r)
+
+
+@eqx.filter_jit
+def _jacobian(model, views, theta):
+    return jax.jacfwd(_residuals)(theta, (model, views)), _residuals(theta, (model, views))
+
+
+@eqx.filter_jit
+def _cone_jacobian(model, theta):
+    f = lambda th: model.cone(th, theta.dtype)
+    return jax.jacfwd(f)(theta), f(theta)
+
+
+@eqx.filter_jit
+def _ideal_pixels(camera, u, v):
+    x, y = camera.undistort(u, v)
+    return camera.fx * x + camera.cx, camera.fy * y + camera.cy
+
+
+# ----------------------------------------------------------------------------- observations
+
+
+def _clean_mask(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """The largest 8-connected region of the mask with its holes filled (background regions
+    that do not reach the image border): isolated flipped pixels and specks of segmentation
+    noise go, thin parts of the silhouette (a needle's tip) stay. Returns the mask and the
+    number of pixels of other regions dropped."""
+    m = mask.astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n <= 1:
+        return mask.astype(bool), 0
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    keep = 1 + int(np.argmax(areas))
+    out = labels == keep
+    dropped = int(areas.sum() - areas[keep - 1])
+    nb, blabels, bstats, _ = cv2.connectedComponentsWithStats((~out).astype(np.uint8), connectivity=4)
+    h, w = out.shape
+    for k in range(1, nb):
+        x, y, bw, bh = bstats[k, :4]
+        if x > 0 and y > 0 and x + bw < w and y + bh < h:
+            out |= blabels == k
+    return out, dropped
+
+
+def _edge_points(mask: np.ndarray):
+    """Midpoints (u, v) between each pixel inside and its 4-neighbour outside."""
+    hv, hu = np.nonzero(mask[:, :-1] != mask[:, 1:])
+    vv, vu = np.nonzero(mask[:-1, :] != mask[1:, :])
+    u = np.concatenate([hu + 0.5, vu.astype(np.float64)])
+    v = np.concatenate([hv.astype(np.float64), vv + 0.5])
+    return u, v
+
+
+def _touches_borders(mask: np.ndarray) -> int:
+    return int(mask[0].any()) + int(mask[-1].any()) + int(mask[:, 0].any()) + int(mask[:, -1].any())
+
+
+@dataclasses.dataclass
+class _MaskObs:
+    mask: np.ndarray  # cleaned
+    u: np.ndarray  # observed edge points, image pixels
+    v: np.ndarray
+    px: np.ndarray  # the same, ideal (undistorted) pixels
+    py: np.ndarray
+    dropped: int
+
+
+def _observe_mask(mask, camera: Camera, name: str) -> _MaskObs:
+    mask = np.asarray(mask)
+    if mask.ndim != 2:
+        raise ValueError(f"`{name}` must be a 2-D (height, width) mask, got shape {mask.shape}.")
+    if mask.shape != (camera.height, camera.width):
+        raise ValueError(
+            f"`{name}` is {mask.shape[1]}x{mask.shape[0]} but its camera is "
+            f"{camera.width}x{camera.height} (width x height)."
+        )
+    if not (mask.dtype == np.bool_ or np.issubdtype(mask.dtype, np.integer)):
+        raise ValueError(f"`{name}` must be a bool (or integer, non-zero inside) mask, got dtype {mask.dtype}.")
+    mask = mask != 0
+    if not mask.any():
+        raise ValueError(f"`{name}` is empty: no pixel is inside the silhouette.")
+    clean, dropped = _clean_mask(mask)
+    if _touches_borders(clean) == 4:
+        raise ValueError(
+            f"`{name}` touches all four image borders: the cone's silhouette is not in view."
+        )
+    u, v = _edge_points(clean)
+    if len(u) < 12:
+        raise ValueError(f"`{name}` has {int(clean.sum())} pixels inside: too small a silhouette to fit.")
+    n = _bucket(len(u))
+    pu, pv = _ideal_pixels(camera, jnp.asarray(_pad(u, n)), jnp.asarray(_pad(v, n)))
+    return _MaskObs(clean, u, v, np.asarray(pu, np.float64)[: len(u)], np.asarray(pv, np.float64)[: len(u)], dropped)
+
+
+def _edge_views(obs: list[_MaskObs], cameras, dtype, weights=None) -> tuple[_EdgeView, ...]:
+    """Edge residual inputs, one `_EdgeView` for each image size, views padded to a common
+    bucket. Returns the views and, for each view in order, (group, slot, padded length)."""
+    groups: dict[tuple[int, int], list[int]] = {}
+    for k, cam in enumerate(cameras):
+        groups.setdefault((cam.width, cam.height), []).append(k)
+    arr = lambda a: jnp.asarray(a, dtype)
+    out = []
+    for members in groups.values():
+        n = _bucket(max(len(obs[k].px) for k in members))
+        w = [np.ones(len(obs[k].px)) if weights is None else weights[k] for k in members]
+        cams = [jax.tree.map(arr, cameras[k]) for k in members]
+        out.append(_EdgeView(
+            camera=jax.tree.map(lambda *xs: jnp.stack(xs), *cams),
+            px=arr(np.stack([_pad(obs[k].px, n) for k in members])),
+            py=arr(np.stack([_pad(obs[k].py, n) for k in members])),
+            w=arr(np.stack([_pad(wk / _EDGE_SIGMA, n) for wk in w])),
+        ))
+    return tuple(out), [m for members in groups.values() for m in members]
+
+
+def _depth_view(obs, camera, dtype) -> _DepthView:
+    vi, ui = np.nonzero(obs.valid)
+    n = _bucket(len(vi))
+    # Noise-free images have a noise level of 0: floor it at a relative 1e-6 of the depth.
+    noise = max(obs.noise, 1e-6 * float(np.median(obs.depth[vi, ui])))
+    arr = lambda a: jnp.asarray(a, dtype)
+    return _DepthView(
+        camera=jax.tree.map(arr, camera),
+        x=arr(_pad(obs.ray_x[vi, ui], n)), y=arr(_pad(obs.ray_y[vi, ui], n)),
+        obs=arr(_pad(obs.depth[vi, ui], n)), w=arr(_pad(np.full(len(vi), 1 / noise), n)),
+    )
+
+
+# ----------------------------------------------------------------------------- initialisation
+
+
+def _rays_world(camera: Camera, px, py):
+    """World directions of the rays through ideal pixels."""
+    fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
+    d = np.stack([(px - cx) / fx, (py - cy) / fy, np.ones_like(px)], -1)
+    R = np.asarray(camera.R, np.float64)
+    d = d @ R  # R^T d
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def _centre(camera: Camera):
+    R = np.asarray(camera.R, np.float64)
+    return -R.T @ np.asarray(camera.t, np.float64)
+
+
+def _triangulate(cameras, points):
+    """Least-squares point nearest the rays through each view's ideal pixel `points[i]`."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for cam, (px, py) in zip(cameras, points):
+        d = _rays_world(cam, np.array([px]), np.array([py]))[0]
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ _centre(cam)
+    if np.linalg.cond(A) > 1e8:
+        return None
+    return np.linalg.solve(A, b)
+
+
+def _project(camera: Camera, X):
+    """Pixel coordinates (with distortion, as OpenCV projects) and depth of world points."""
+    R = np.asarray(camera.R, np.float64)
+    t = np.asarray(camera.t, np.float64)
+    Xc = X @ R.T + t
+    K = np.asarray(camera.K, np.float64)
+    dist = np.asarray(camera.dist, np.float64)
+    z = Xc[:, 2]
+    front = z > 1e-9
+    uv = np.full((len(X), 2), -1.0)
+    if front.any():
+        img, _ = cv2.projectPoints(Xc[front].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)
+        uv[front] = img.reshape(-1, 2)
+    return uv, z
+
+
+def _carve(cameras, masks, lo, hi, n):
+    """Grid points of the box [lo, hi] that project inside every mask (points outside a
+    view's image are not carved by it)."""
+    axes = [np.linspace(lo[i], hi[i], n) for i in range(3)]
+    X = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    keep = np.ones(len(X), bool)
+    for cam, m in zip(cameras, masks):
+        uv, z = _project(cam, X)
+        iu = np.rint(uv[:, 0]).astype(np.int64)
+        iv = np.rint(uv[:, 1]).astype(np.int64)
+        inside_img = (iu >= 0) & (iu < cam.width) & (iv >= 0) & (iv < cam.height)
+        ok = np.where(inside_img, m[np.clip(iv, 0, cam.height - 1), np.clip(iu, 0, cam.width - 1)], True)
+        keep &= ok & (z > 0)
+    return X[keep], (hi - lo) / (n - 1)
+
+
+def _visual_hull(cameras, obs):
+    """Points of the visual hull of the (cleaned) masks: a grid box around the point nearest
+    the views' centroid rays, carved twice (the second time inside the first's bounds)."""
+    cents = []
+    for cam, o in zip(cameras, obs):
+        vi, ui = np.nonzero(o.mask)
+        pu, pv = _ideal_pixels(cam, jnp.asarray([ui.mean()]), jnp.asarray([vi.mean()]))
+        cents.append((float(pu[0]), float(pv[0])))
+    X0 = _triangulate(cameras, cents)
+    if X0 is None:
+        return None
+    half = 0.0
+    for cam, o in zip(cameras, obs):
+        z = float((np.asarray(cam.R) @ X0 + np.asarray(cam.t))[2])
+        extent = math.hypot(o.u.max() - o.u.min(), o.v.max() - o.v.min())
+        half = max(half, 0.75 * extent * abs(z) / float(min(cam.fx, cam.fy)))
+    lo, hi = X0 - half, X0 + half
+    masks = [o.mask for o in obs]
+    P, step = _carve(cameras, masks, lo, hi, _HULL_GRID)
+    if len(P) < 20:
+        return None
+    lo, hi = P.min(0) - 2 * step, P.max(0) + 2 * step
+    P, _ = _carve(cameras, masks, lo, hi, _HULL_GRID)
+    return P if len(P) >= 20 else None
+
+
+def _hull_candidates(P):
+    """Cones about the hull's principal directions, each with the apex at either end: the
+    radius of slabs across the axis falls linearly towards the apex (a robust line fit)."""
+    m = P.mean(0)
+    evecs = np.linalg.eigh(np.cov(P.T))[1]
+    out = []
+    for k in range(3):
+        for sign in (1.0, -1.0):
+            u = sign * evecs[:, k]
+            zeta = (P - m) @ u
+            rho = np.linalg.norm((P - m) - np.outer(zeta, u), axis=1)
+            z0, z1 = float(zeta.min()), float(zeta.max())
+            if not z1 > z0:
+                continue
+            edges = np.linspace(z0, z1, 9)
+            zc, rc = [], []
+            for a, b in zip(edges[:-1], edges[1:]):
+                sel = (zeta >= a) & (zeta <= b)
+                if sel.sum() >= 3:
+                    zc.append(0.5 * (a + b))
+                    rc.append(np.percentile(rho[sel], 95))
+            if len(zc) < 3:
+                continue
+            slope, icept = np.polyfit(zc, rc, 1)
+            h = z1 - z0
+            r_base = float(np.polyval([slope, icept], z0))
+            if not (slope < 0 and r_base > 0):
+                r_base = float(max(rc[0], 1e-3 * h))
+            out.append((m + z0 * u, u, h, r_base))
+    return out
+
+
+# ----------------------------------------------------------------------------- the driver
+
+
+def _tukey(res, floor):
+    scale = max(1.4826 * float(np.median(np.abs(res))), floor)
+    x = np.abs(res) / (_TUKEY * scale)
+    return np.where(x < 1, (1 - x**2) ** 2, 0.0)
+
+
+def fit_masks(
+    masks: Sequence,
+    cameras: Sequence[Camera],
+    *,
+    init: Cone | None = None,
+    fixed: Sequence[str] = (),
+    capped: bool = True,
+    depths: Sequence | None = None,
+    solver=None,
+    rtol: float | None = None,
+    atol: float | None = None,
+    max_steps: int = 100,
+    max_rounds: int = 6,
+    dtype=None,
+    verbose: bool = False,
+) -> FitResult:
+    """Fit a cone to silhouettes from one or more calibrated views, with depth for some.
+
+    **Arguments:**
+
+    - `masks`: a sequence of V `(camera.height, camera.width)` bool masks (integer: non-zero
+      inside), one a view; an entry may be `None` for a view that has a depth image, whose
+      valid pixels are then its mask. The largest connected region of each mask, holes filled,
+      is taken as the cone (specks of segmentation noise are dropped).
+    - `cameras`: a sequence of V `Camera`s, one a view (poses and intrinsics may differ).
+    - `init`: a starting `Cone`; `None` derives one from the visual hull of the masks (two or
+      more views), then tries up to four starts until one explains the edges.
+    - `fixed`: fields held at `init`'s values (`"base"`, `"axis"`, `"height"`, `"radius"`).
+      One view determines everything except the scale along the camera ray: fix `"height"`
+      or `"radius"` there, or give a depth image.
+    - `capped`: whether the base disc is part of the surface (matters for depth views only:
+      open and capped cones have the same silhouette).
+    - `depths`: `None`, or V entries each a depth image in metres for that view (0, NaN, inf
+      invalid) or `None`; every valid depth pixel is taken to be on the cone.
+    - `solver`, `rtol`, `atol`, `max_steps`, `max_rounds`, `dtype`, `verbose`: as for
+      `fit_depth` (the residuals are in units of their nominal noise, so the tolerances read
+      as fractions of a standard deviation).
+
+    **Returns:** a `FitResult`. `rms` is the root-mean-square distance from the observed edge
+    points to the fitted silhouette, in pixels (about 0.3 for a right fit to a clean binary
+    mask, the quantisation). `std` comes from the Gauss-Newton covariance with each view
+    block scaled by its own residual variance; edge points of neighbouring pixels are not
+    independent, so treat it as a guide rather than a calibrated error bar.
+
+    Raises `ValueError` naming the argument for masks and cameras in different numbers, a
+    mask of the wrong size, an empty mask or one that touches all four borders, and for one
+    view with nothing fixed and no `init` (say what to fix).
+    """
+    masks = list(masks) if not isinstance(masks, np.ndarray) or masks.ndim == 3 else [masks]
+    if isinstance(cameras, Camera):
+        cameras = [cameras]
+    cameras = list(cameras)
+    if len(masks) != len(cameras):
+        raise ValueError(f"`masks` has {len(masks)} views but `cameras` has {len(cameras)}; give one camera a view.")
+    if not masks:
+        raise ValueError("`masks` is empty: give at least one view.")
+    for i, cam in enumerate(cameras):
+        if not isinstance(cam, Camera):
+            raise ValueError(f"`cameras[{i}]` must be a conefit.Camera, got {type(cam).__name__}.")
+    if depths is None:
+        depths = [None] * len(masks)
+    depths = list(depths)
+    if len(depths) != len(masks):
+        raise ValueError(f"`depths` has {len(depths)} entries but there are {len(masks)} views; use None for a view without depth.")
+    fixed = _check_fixed(fixed, init)
+    if dtype is None:
+        dtype = jnp.result_type(float)
+    dtype = jnp.dtype(dtype)
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        dtype = jnp.dtype(jnp.float32)
+    param_dtype = jnp.result_type(float)
+    tol = 1e-6 if dtype == jnp.float64 else 1e-3
+    solver_ = _make_solver(solver, tol if rtol is None else rtol, tol if atol is None else atol, verbose)
+
+    depth_obs = []
+    mask_obs = []
+    for i, (m, d, cam) in enumerate(zip(masks, depths, cameras)):
+        if d is not None:
+            do = _observe(d, cam, 1.0)
+            if do.valid.sum() < 20:
+                raise ValueError(f"`depths[{i}]` has {int(do.valid.sum())} valid pixels; a depth view needs at least 20.")
+            depth_obs.append((cam, do))
+            if m is None:
+                m = do.valid
+                name = f"depths[{i}] (its valid pixels)"
+            else:
+                name = f"masks[{i}]"
+        elif m is None:
+            raise ValueError(f"`masks[{i}]` is None but the view has no depth image either.")
+        else:
+            name = f"masks[{i}]"
+        mask_obs.append(_observe_mask(m, cam, name))
+
+    free = (("base" not in fixed), ("axis" not in fixed), ("radius" not in fixed), ("height" not in fixed))
+    n_views = len(mask_obs)
+    single_scale_free = n_views == 1 and not depth_obs and not (set(fixed) & {"base", "height", "radius"})
+
+    def views_for(weights):
+        edges, _ = _edge_views(mask_obs, cameras, dtype, weights)
+        dv = tuple(_depth_view(do, cam, dtype) for cam, do in depth_obs)
+        return _Views(edges, dv, capped)
+
+    views = views_for(None)
+    _, view_order = _edge_views(mask_obs, cameras, dtype)
+    n_edges = [len(o.px) for o in mask_obs]
+
+    if init is None:
+        if n_views == 1 and not depth_obs:
+            raise ValueError(
+                "`masks`: one view does not determine the cone's scale along the camera ray; "
+                "pass `init` with `fixed=('height',)` (or 'radius'), a depth image, or a second view."
+            )
+        if depth_obs:
+            # A depth view gives a start as fit_depth makes one; the hull is the fallback.
+            from ._fit import _initial_candidates, _to_world
+
+            cam, do = depth_obs[0]
+            cands = []
+            for base_c, u_c, h, r in _initial_candidates(do, np.random.default_rng(0)):
+                base_w, u_w = _to_world(cam, base_c, u_c)
+                cands.append((base_w, u_w, h, r))
+        else:
+            cands = []
+        if n_views >= 2:
+            P = _visual_hull(cameras, mask_obs)
+            if P is not None:
+                cands += _hull_candidates(P)
+        ranked = []
+        for base_w, u_w, h, r in cands:
+            if not all(np.all(np.isfinite(x)) for x in (base_w, u_w, h, r)) or not (h > 0 and r > 0):
+                continue
+            cand = _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w / np.linalg.norm(u_w), h, r)))
+            model = _Model(cand, _tangent_basis(cand.direction), free)
+            cost = float(_cost(model, views, model.initial(param_dtype)))
+            if math.isfinite(cost):
+                ranked.append((cost, len(ranked), cand))
+        if not ranked:
+            raise ValueError("`masks`: no starting cone could be derived from the views; pass `init`.")
+        starts = [c for _, _, c in sorted(ranked, key=lambda x: x[:2])][:_MAX_STARTS]
+    else:
+        starts = [jax.tree.map(lambda x: jnp.asarray(x, param_dtype), init)]
+
+    unweighted = views
+
+    def edge_residuals(cone):
+        """Signed distances (pixels) of each view's edge points to the silhouette of `cone`."""
+        at = _Model(cone, _tangent_basis(cone.direction), free)
+        res = np.asarray(_residuals(at.initial(param_dtype), (at, unweighted)), np.float64)
+        out, i = {}, 0
+        for v in unweighted.edges:
+            for slot in range(v.px.shape[0]):
+                out[view_order[len(out)]] = res[i : i + v.px.shape[1]] * _EDGE_SIGMA
+                i += v.px.shape[1]
+        return [out[k][: n_edges[k]] for k in range(n_views)]
+
+    def refine(start):
+        weights, steps, result = None, 0, optx.RESULTS.successful
+        progress = 1e-10 if dtype == jnp.float64 else 1e-5
+        current, vws = start, views
+        for k in range(max_rounds):
+            model = _Model(current, _tangent_basis(current.direction), free)
+            theta, result, n, cost0, cost1 = _solve(solver_, model, vws, model.initial(param_dtype), max_steps)
+            steps += int(n)
+            cost0, cost1 = float(cost0), float(cost1)
+            if np.all(np.isfinite(np.asarray(theta))) and cost1 <= cost0:
+                c = model.cone(theta, param_dtype)
+                current = _make_cone(c.base, c.axis, c.height, c.radius)
+            # Re-weight the edge points (Tukey, scale floored at the quantisation level):
+            # segmentation errors and flipped pixels next to the edge lose their pull.
+            per_view = edge_residuals(current)
+            new_w = [_tukey(r, _EDGE_SIGMA) for r in per_view]
+            changed = weights is None or any(np.max(np.abs(a - b)) > 1e-3 for a, b in zip(new_w, weights))
+            weights = new_w
+            vws = views_for(weights)
+            if k >= 1 and not changed and not (cost0 - cost1 > progress * cost0):
+                break
+        return current, weights, steps, result
+
+    tried = []
+    for start in starts:
+        current, weights, n, result = refine(start)
+        all_res = np.concatenate(edge_residuals(current))
+        misfit = 1.4826 * float(np.median(np.abs(all_res)))
+        tried.append((misfit > _MISFIT_LIMIT_PX, misfit, len(tried), current, weights, result, n))
+        if misfit <= _MISFIT_LIMIT_PX:
+            break
+    _, misfit, _, current, weights, result, _ = min(tried, key=lambda x: x[:3])
+    steps = sum(t[6] for t in tried)
+
+    # Covariance at the solution, with each block (all edges; each depth view) scaled by its
+    # own residual variance.
+    model = _Model(current, _tangent_basis(current.direction), free)
+    vws = views_for(weights)
+    theta = model.initial(param_dtype)
+    J, res = _jacobian(model, vws, theta)
+    J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
+    p = model.size
+    blocks = []
+    i = 0
+    ne = sum(v.px.size for v in vws.edges)
+    edge_live = np.concatenate([np.asarray(v.w).reshape(-1) > 0 for v in vws.edges])
+    blocks.append((slice(0, ne), edge_live))
+    i = ne
+    for d in vws.depths:
+        nd = len(d.x)
+        live = np.asarray(d.w) > 0
+        blocks.append((slice(i, i + 2 * nd), np.concatenate([live, live])))
+        i += 2 * nd
+    scale = np.zeros(len(res))
+    for sl, live in blocks:
+        r = res[sl][live]
+        var = max(float(np.sum(r**2)) / max(len(r) - p, 1), 1e-30)
+        scale[sl] = np.where(live, 1 / math.sqrt(var), 0)
+    Jw = J * scale[:, None]
+    fisher = Jw.T @ Jw
+    Jc, cone_out = _cone_jacobian(model, theta)
+    edge_rms = float(np.sqrt(np.mean(np.concatenate(edge_residuals(current)) ** 2)))
+    finite = bool(np.all(np.isfinite(fisher))) and all(
+        np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves((Jc, cone_out))
+    )
+    if finite:
+        std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
+    else:
+        unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
+        std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
+    unidentified = tuple(sorted(unidentified, key=FIELDS.index))
+
+    ok = bool(result == optx.RESULTS.successful)
+    if not finite:
+        ok = False
+        message = "the fit diverged to a degenerate cone; try an `init`"
+    elif not ok:
+        message = "solver stopped: " + _result_message(result)
+    elif misfit > _MISFIT_LIMIT_PX:
+        ok = False
+        message = (
+            f"the observed edges lie {misfit:.2f} px (robust rms) from the fitted silhouette: "
+            "a wrong local minimum, or masks that are not of one cone"
+        )
+    elif unidentified:
+        message = "the views do not determine " + ", ".join(unidentified)
+        if single_scale_free:
+            message += " (one mask leaves the scale along the camera ray free: fix 'height' or 'radius', or add a view)"
+    else:
+        message = "converged"
+    dropped = sum(o.dropped for o in mask_obs)
+    if dropped and message == "converged":
+        message += f" ({dropped} mask pixels outside the largest region were ignored)"
+    converged = ok and not unidentified
+    return FitResult(
+        cone=_make_cone(*(jnp.asarray(x) for x in (cone_out.base, cone_out.axis, cone_out.height, cone_out.radius))),
+        std=std_cone,
+        converged=converged,
+        message=message,
+        steps=steps,
+        rms=edge_rms,
+        unidentified=unidentified,
+    )

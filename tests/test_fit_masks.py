@@ -1,0 +1,224 @@
+"""`conefit.fit_masks` against the targets of issue 5.
+
+Scene (the issue's): a cone 0.4 m high, radius 0.15 m, about 1.2 m from three 640x480 cameras
+(f = 500) spaced 120 degrees around it and looking down on it from 27 degrees above the base
+plane. Masks come from `render_mask` (ray intersection at pixel centres), which shares no algebra
+with the fitter's residual (signed distance to the convex hull of the rim's and apex's images).
+
+Tolerances are the issue's targets: apex and base within 1 mm, axis within 0.2 degrees, height and
+radius within 1 mm with clean masks; 3 mm with 2% of the pixels flipped; 3 mm from one view with
+the height known and a start 2 cm and 5 degrees off. For scale: a pixel's footprint at 1.2 m is
+2.4 mm, and an edge point of a binary mask is quantised to +-1/2 pixel, so 1 mm asks for the
+fit to average the quantisation over the edge (a few thousand points a view).
+
+The fits run in float32 (the fast setting); the float32 scene shares one compilation across
+the clean and flipped fits where their edge counts fall in the same padded bucket.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import conefit
+from conefit._fit_masks import _clean_mask, _edge_points
+
+
+TRUTH = conefit.Cone(np.array([0.02, -0.01, 0.0]), np.array([0.1, 0.05, 1.0]), 0.4, 0.15)
+TARGET = np.array([0.0, 0.0, 0.15])
+render_mask = jax.jit(conefit.render_mask, static_argnames="capped")
+render_depth = jax.jit(conefit.render_depth, static_argnames="capped")
+
+
+def make_camera(azimuth_deg, *, distance=1.2, elevation=0.45, size=(640, 480), f=500.0):
+    a = math.radians(azimuth_deg)
+    eye = TARGET + distance * np.array([0.9 * math.cos(a), 0.9 * math.sin(a), elevation])
+    w, h = size
+    return conefit.Camera.look_at(eye=eye, target=TARGET, up=[0, 0, 1], fx=f, fy=f,
+                                  cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    cams = [make_camera(az) for az in (0, 120, 240)]
+    masks = [np.asarray(render_mask(TRUTH, c)) for c in cams]
+    return cams, masks
+
+
+def errors(cone):
+    """Errors in metres (base, apex, height, radius) and degrees (axis)."""
+    c = cone
+    return dict(
+        base=float(np.linalg.norm(np.asarray(c.base) - np.asarray(TRUTH.base))),
+        apex=float(np.linalg.norm(np.asarray(c.apex) - np.asarray(TRUTH.apex))),
+        axis=math.degrees(math.acos(min(1.0, float(np.dot(np.asarray(c.direction), np.asarray(TRUTH.direction)))))),
+        height=abs(float(c.height) - float(TRUTH.height)),
+        radius=abs(float(c.radius) - float(TRUTH.radius)),
+    )
+
+
+def assert_within(cone, metres, degrees=0.2):
+    e = errors(cone)
+    for k in ("base", "apex", "height", "radius"):
+        assert e[k] < metres, (k, e)
+    assert e["axis"] < degrees, e
+
+
+# ----------------------------------------------------------------------------- the targets
+
+
+def test_three_views_no_guess(scene):
+    cams, masks = scene
+    r = conefit.fit_masks(masks, cams, dtype=jnp.float32)
+    assert r.converged, r.message
+    assert r.unidentified == ()
+    assert_within(r.cone, 1e-3)
+    # A right fit leaves the edge points at the quantisation level (0.29 px nominal).
+    assert r.rms < 0.5
+    assert all(np.all(np.isfinite(np.asarray(x))) and np.all(np.asarray(x) > 0)
+               for x in (r.std.base, r.std.height, r.std.radius))
+
+
+def test_three_views_flipped_pixels(scene):
+    cams, masks = scene
+    rng = np.random.default_rng(5)
+    flipped = [m ^ (rng.random(m.shape) < 0.02) for m in masks]
+    r = conefit.fit_masks(flipped, cams, dtype=jnp.float32)
+    assert r.converged, r.message
+    assert_within(r.cone, 3e-3)
+    assert "ignored" in r.message  # the specks outside the cone were dropped, and it says so
+
+
+def perturbed_init():
+    """A start 2 cm off in the base and 5 degrees off in the axis, height right."""
+    u = np.asarray(TRUTH.direction)
+    perp = np.cross(u, [1.0, 0, 0])
+    perp /= np.linalg.norm(perp)
+    tilted = math.cos(math.radians(5)) * u + math.sin(math.radians(5)) * perp
+    return conefit.Cone(np.asarray(TRUTH.base) + [0.02, 0.0, 0.0], tilted, 0.4, 0.17)
+
+
+def test_one_view_known_height(scene):
+    cams, masks = scene
+    r = conefit.fit_masks(masks[:1], cams[:1], init=perturbed_init(), fixed=("height",), dtype=jnp.float32)
+    assert r.converged, r.message
+    assert_within(r.cone, 3e-3, degrees=0.5)
+    assert float(r.std.height) == 0.0
+
+
+def test_one_view_scale_is_reported_unidentified(scene):
+    """One mask, nothing fixed: scaling about the camera centre changes no pixel, so base,
+    height and radius must be reported as not determined, and `converged` false."""
+    cams, masks = scene
+    r = conefit.fit_masks(masks[:1], cams[:1], init=perturbed_init(), dtype=jnp.float32)
+    assert not r.converged
+    assert {"base", "height", "radius"} <= set(r.unidentified), r.unidentified
+    assert "fix 'height'" in r.message
+    assert np.isinf(float(r.std.height))
+
+
+def test_one_view_no_init_refuses(scene):
+    cams, masks = scene
+    with pytest.raises(ValueError, match="one view does not determine.*fixed"):
+        conefit.fit_masks(masks[:1], cams[:1])
+
+
+def test_silhouette_does_not_move_under_scaling_about_the_camera(scene):
+    """The fact behind the two tests above, checked on the renderer (issue 5, measured)."""
+    cams, masks = scene
+    cam = cams[0]
+    C = np.asarray(cam.center)
+    for s in (0.5, 0.8, 1.25):
+        scaled = conefit.Cone(C + s * (np.asarray(TRUTH.base) - C), TRUTH.axis, s * 0.4, s * 0.15)
+        assert np.array_equal(np.asarray(render_mask(scaled, cam)), masks[0])
+
+
+def test_depth_and_masks_in_one_fit(scene):
+    """A depth image for view 0 (no mask: its valid pixels are the mask), masks for 1 and 2."""
+    cams, masks = scene
+    rng = np.random.default_rng(2)
+    depth = np.asarray(render_depth(TRUTH, cams[0]), np.float64)
+    depth = np.where(depth > 0, depth + 1e-3 * rng.standard_normal(depth.shape), 0.0)
+    r = conefit.fit_masks([None, masks[1], masks[2]], cams, depths=[depth.astype(np.float32), None, None],
+                          dtype=jnp.float32)
+    assert r.converged, r.message
+    assert_within(r.cone, 1e-3)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def test_counts_must_match(scene):
+    cams, masks = scene
+    with pytest.raises(ValueError, match="`masks` has 3 views but `cameras` has 2"):
+        conefit.fit_masks(masks, cams[:2])
+    with pytest.raises(ValueError, match="`depths` has 1 entries"):
+        conefit.fit_masks(masks, cams, depths=[None])
+    with pytest.raises(ValueError, match="`masks` is empty"):
+        conefit.fit_masks([], [])
+
+
+def test_bad_masks(scene):
+    cams, masks = scene
+    small = masks[0][::2, ::2]
+    with pytest.raises(ValueError, match=r"`masks\[1\]` is 320x240 but its camera is 640x480"):
+        conefit.fit_masks([masks[0], small, masks[2]], cams)
+    with pytest.raises(ValueError, match=r"`masks\[0\]` is empty"):
+        conefit.fit_masks([np.zeros_like(masks[0])] + masks[1:], cams)
+    with pytest.raises(ValueError, match=r"`masks\[2\]` touches all four image borders"):
+        conefit.fit_masks(masks[:2] + [np.ones_like(masks[0])], cams)
+    with pytest.raises(ValueError, match=r"`masks\[0\]` must be a bool"):
+        conefit.fit_masks([masks[0].astype(np.float32)] + masks[1:], cams)
+    with pytest.raises(ValueError, match=r"`masks\[1\]` is None but the view has no depth"):
+        conefit.fit_masks([masks[0], None, masks[2]], cams)
+    with pytest.raises(ValueError, match=r"`cameras\[0\]` must be a conefit.Camera"):
+        conefit.fit_masks(masks, ["calib.yaml"] + cams[1:])
+    with pytest.raises(ValueError, match="`fixed=.*needs an `init`"):
+        conefit.fit_masks(masks, cams, fixed=("height",))
+    tiny = np.zeros_like(masks[0])
+    tiny[100:102, 100:102] = True
+    with pytest.raises(ValueError, match=r"`masks\[0\]` has 4 pixels inside: too small"):
+        conefit.fit_masks([tiny] + masks[1:], cams)
+
+
+# ----------------------------------------------------------------------------- the pieces
+
+
+def test_clean_mask_drops_specks_fills_holes_keeps_thin_tip():
+    m = np.zeros((60, 80), bool)
+    m[20:40, 10:40] = True
+    m[30, 40:70] = True  # a one-pixel-wide spike, like a needle's tip
+    m[25, 20] = False  # a hole
+    m[5, 5] = m[50, 75] = True  # specks
+    m[0:3, 60:63] = True  # a blob at the border: dropped (not the largest region)
+    clean, dropped = _clean_mask(m)
+    assert clean[30, 40:70].all()
+    assert clean[25, 20]
+    assert not clean[5, 5] and not clean[50, 75] and not clean[0:3, 60:63].any()
+    assert dropped == 2 + 9
+    # A background region reaching the border is not a hole.
+    ring = np.zeros((40, 40), bool)
+    ring[5:35, 5:35] = True
+    ring[15:25, 0:25] = False
+    assert not _clean_mask(ring)[0][20, 10]
+
+
+def test_edge_points_are_within_half_a_pixel_of_the_true_edge():
+    """For a half-plane mask (pixel centres with a.p < b inside), each edge point lies on a
+    segment between two pixel centres that the line crosses: within 1/2 px along it."""
+    h, w = 50, 70
+    v, u = np.mgrid[0:h, 0:w]
+    a = np.array([math.cos(0.3), math.sin(0.3)])
+    b = 31.37
+    mask = (a[0] * u + a[1] * v) < b
+    eu, ev = _edge_points(mask)
+    dist = np.abs(a[0] * eu + a[1] * ev - b)
+    assert len(eu) > 50
+    assert np.all(dist <= 0.5 + 1e-12)
+    # Quantisation is zero-mean over an edge at a generic angle: the mean offset is small.
+    signed = a[0] * eu + a[1] * ev - b
+    assert abs(signed.mean()) < 0.05
