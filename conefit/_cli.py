@@ -8,7 +8,16 @@ command's outputs are first written to temporaries beside their targets and rena
 only once every one of them has been written. Unexpected exceptions, which are bugs, keep their
 traceback.
 
-Exit codes: 0 success; 1 a fit that did not converge (its outputs are still written);
+`conefit fit` has three modes, told by its arguments: one depth image (`--json`, `--overlay`);
+many depth images, each fitted on its own (several DEPTH arguments or a glob pattern expanded
+here, or any of `--json-dir`, `--overlay-dir`, `--csv`), which carries on past an image that
+cannot be read or fitted and records why in its CSV row; and views with `--mask`, one fit of
+one cone to every view with `fit_masks`. A view pairs with the --camera options by
+command-line order, which argparse does not keep between positionals and options:
+`_views_in_order` recovers it (and its answer is checked against argparse's).
+
+Exit codes: 0 success; 1 a fit that did not converge (its outputs are still written), or, with
+many images, some image that failed or did not converge (the others are fitted and written);
 2 a usage or input error (argparse's own usage errors included); 130 interrupted.
 
 The process keeps JAX's persistent compilation cache in `$XDG_CACHE_HOME/conefit` (default
@@ -20,9 +29,16 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import csv
+import glob
+import io
+import math
 import os
+import re
 import secrets
 import sys
+import time
+import types
 from collections.abc import Callable, Sequence
 
 import jax
@@ -35,10 +51,10 @@ from ._io import (
     InputError,
     atomic_write,
     cone_to_dict,
-    ensure_not_input,
     read_camera,
     read_cone,
     read_depth,
+    read_mask,
     write_depth,
     write_json,
     write_mask,
@@ -50,6 +66,13 @@ _FIELDS = ("base", "axis", "height", "radius")
 _EPILOG = """\
 exit codes: 0 success, 1 fit did not converge (outputs still written),
 2 usage or input error (one line on stderr, nothing written), 130 interrupted.
+JAX's compilation cache lives in $XDG_CACHE_HOME/conefit (default ~/.cache/conefit)."""
+
+_EPILOG_FIT = """\
+exit codes: 0 success, 1 fit did not converge (outputs still written), or with many
+images: some image failed or did not converge (its CSV row says why; the others are
+still fitted and written), 2 usage or input error (one line on stderr, nothing
+written), 130 interrupted.
 JAX's compilation cache lives in $XDG_CACHE_HOME/conefit (default ~/.cache/conefit)."""
 
 
@@ -96,6 +119,11 @@ def _enable_compilation_cache() -> str | None:
 # ---------------------------------------------------------------------- small helpers
 
 
+def _count(n: int, noun: str) -> str:
+    """"1 image", "3 images"."""
+    return f"{n} {noun}{'s' * (n != 1)}"
+
+
 def _one_line(err: BaseException) -> str:
     return " ".join(str(err).split())
 
@@ -112,21 +140,52 @@ def _non_negative(name: str, value: float) -> float:
     return value
 
 
-def _check_outputs(outputs: dict[str, str | None], inputs: Sequence[str | None]) -> None:
+def _check_outputs(
+    outputs: dict[str, str | None] | Sequence[tuple[str, str | None]],
+    inputs: Sequence[str | None],
+) -> None:
     """Refuse, before any work, outputs that overwrite an input or each other, that are
-    directories, or whose directory does not exist."""
-    given = [(option, path) for option, path in outputs.items() if path is not None]
-    for option, path in given:
-        ensure_not_input(path, inputs)
+    directories, or whose directory does not exist.
+
+    `outputs` maps (or pairs) an option's name to its path, None where not given. An output is
+    an input when both resolve to the same path (symlinks, `..`) or are the same existing file
+    (hard links), as in `_io.ensure_not_input`; here in time linear in the number of files,
+    since a run over many images has thousands of each.
+    """
+    pairs = outputs.items() if isinstance(outputs, dict) else outputs
+    known: dict[object, str] = {}
+    for path in inputs:
+        if path is None:
+            continue
+        path = os.fspath(path)
+        known.setdefault(os.path.realpath(path), path)
+        with contextlib.suppress(OSError):
+            status = os.stat(path)
+            known.setdefault((status.st_dev, status.st_ino), path)
+    seen: dict[str, tuple[str, str]] = {}
+    for option, path in pairs:
+        if path is None:
+            continue
+        path = os.fspath(path)
+        real = os.path.realpath(path)
+        same = known.get(real)
+        if same is None:
+            with contextlib.suppress(OSError):
+                status = os.stat(path)
+                same = known.get((status.st_dev, status.st_ino))
+        if same is not None:
+            raise InputError(
+                path, f"output is the input file {same}; refusing to overwrite an input"
+            )
         if os.path.isdir(path):
             raise InputError(path, f"cannot write {option}: is a directory")
         directory = os.path.dirname(os.path.abspath(path))
         if not os.path.isdir(directory):
             raise InputError(path, f"cannot write: directory {directory!r} does not exist")
-    for i, (option, path) in enumerate(given):
-        for other_option, other in given[i + 1:]:
-            if os.path.realpath(path) == os.path.realpath(other):
-                raise _UsageError(f"{option} and {other_option} are the same file {path}")
+        if real in seen:
+            other_option, other = seen[real]
+            raise _UsageError(f"{other_option} and {option} are the same file {other}")
+        seen[real] = (option, path)
 
 
 def _write_all(writers: Sequence[tuple[str, Callable[[str], None]]]) -> None:
@@ -300,7 +359,9 @@ def _format_value(v) -> str:
     return _format_vector(v) if v.ndim else f"{float(v):.5f}"
 
 
-def _fit_summary(record: dict) -> list[str]:
+def _fit_summary(record: dict, rms_unit: str = "m") -> list[str]:
+    """The fit as lines of text; `rms_unit` "m" (a depth residual, printed in mm) or "px"
+    (fit_masks' distance from the observed edges to the fitted silhouette)."""
     std = record["std"]
     units = {"base": " m", "axis": "", "height": " m", "radius": " m"}
     lines = [
@@ -309,7 +370,8 @@ def _fit_summary(record: dict) -> list[str]:
     ]
     lines.append(f"{'apex':<7}{_format_value(record['apex'])} m")
     lines.append(
-        f"rms {record['rms'] * 1e3:.3f} mm, {record['steps']} steps, "
+        (f"rms {record['rms'] * 1e3:.3f} mm" if rms_unit == "m" else
+         f"rms {record['rms']:.3f} px (edge distance)") + f", {record['steps']} steps, "
         f"converged: {'yes' if record['converged'] else 'no'} ({record['message']})"
     )
     if record["unidentified"]:
@@ -317,35 +379,169 @@ def _fit_summary(record: dict) -> list[str]:
     return lines
 
 
-def _cmd_fit(args) -> int:
-    scale = _positive("--depth-scale", args.depth_scale)
-    fixed = _parse_fix(args.fix)
-    if fixed and args.init is None:
-        raise _UsageError("--fix needs --init: fixed fields are held at the guess's values")
-    _check_outputs(
-        {"--json": args.json, "--overlay": args.overlay}, [args.depth, args.camera, args.init]
-    )
-    fit_depth = _load_fit_depth()
-    if fit_depth is None:
-        print("conefit fit: not available in this build", file=sys.stderr)
-        return 2
-    camera = read_camera(args.camera)
-    depth = read_depth(
-        args.depth, depth_scale=scale, expected_shape=(camera.height, camera.width)
-    )
-    init = None if args.init is None else read_cone(args.init)
+def _load_fit_depth_batch():
+    """`conefit._batch.fit_depth_batch`, or None where this build has no batch fitter."""
     try:
-        result = fit_depth(
-            depth, camera, init=init, fixed=fixed, capped=not args.open,
-            robust=args.robust, verbose=args.verbose,
-        )
+        from ._batch import fit_depth_batch
+    except ImportError as err:
+        if err.name != f"{__package__}._batch":
+            raise
+        return None
+    return fit_depth_batch
+
+
+def _load_fit_masks():
+    """`conefit._fit_masks.fit_masks`, or None where this build has no mask fitter."""
+    try:
+        from ._fit_masks import fit_masks
+    except ImportError as err:
+        if err.name != f"{__package__}._fit_masks":
+            raise
+        return None
+    return fit_masks
+
+
+def _call_fitter(fitter, *args, **kwargs):
+    """`fitter(*args, **kwargs)`, with the fitter's refusal of its inputs (too few valid pixels,
+    every field fixed, one view with nothing fixed) turned into an expected failure."""
+    try:
+        return fitter(*args, **kwargs)
     except (InputError, np.linalg.LinAlgError):
         # LinAlgError is a ValueError too, but a failure inside the fitter: a bug to show.
         raise
     except ValueError as err:
-        # The fitter's refusal of these inputs (too few valid pixels, every field fixed):
-        # an expected failure.
         raise _UsageError(_one_line(err)) from err
+
+
+# ---------------------------------------------------------------------- fit: the views
+
+# argparse's own test for a negative number: such a token is a value, not an option, in a
+# parser that has no option string that looks like one (conefit's have none).
+_NEGATIVE_NUMBER = re.compile(r"^-\d+$|^-\d*\.\d+$")
+_GLOB = re.compile(r"[*?[]")
+
+
+def _views_in_order(fit_parser: argparse.ArgumentParser, tokens: Sequence[str]):
+    """`("depth", path)` for each DEPTH argument and `("mask", path)` for each `--mask`, in
+    command-line order, from the argument strings of `conefit fit`.
+
+    argparse keeps the values of each option in order, but not the order between positionals
+    and options, and it takes only the first run of positionals (later ones come back as
+    extras). So this walks the tokens as argparse does: exact option strings, `--opt=value`,
+    unique abbreviations, `--` (everything after it is positional), and `-`, negative numbers
+    and strings with a space are values. It only sees tokens argparse has accepted, and its
+    answer is checked against argparse's.
+    """
+    takes_value: dict[str, bool] = {}
+    for action in fit_parser._actions:  # argparse has no public list of a parser's options
+        for option in action.option_strings:
+            takes_value[option] = action.nargs != 0
+    long_options = [option for option in takes_value if option.startswith("--")]
+
+    def resolve(token: str) -> tuple[str | None, str | None]:
+        if token in takes_value:
+            return token, None
+        name, equals, value = token.partition("=")
+        if equals and name in takes_value:
+            return name, value
+        if fit_parser.allow_abbrev and name.startswith("--"):
+            matches = [option for option in long_options if option.startswith(name)]
+            if len(matches) == 1:
+                return matches[0], value if equals else None
+        return None, None
+
+    views = []
+    remaining = iter(tokens)
+    positional_only = False
+    for token in remaining:
+        if positional_only or not token.startswith("-") or token == "-":
+            views.append(("depth", token))
+            continue
+        if token == "--":
+            positional_only = True
+            continue
+        option, value = resolve(token)
+        if option is None:
+            if _NEGATIVE_NUMBER.match(token) or " " in token:
+                views.append(("depth", token))
+            continue
+        if value is None and takes_value[option]:
+            value = next(remaining, None)
+        if option == "--mask":
+            views.append(("mask", value))
+    return views
+
+
+def _expand_patterns(views):
+    """Each DEPTH argument with `*`, `?` or `[` that names no existing file replaced by the
+    files its glob pattern matches, sorted (`**` spans directories); returns the views and
+    whether any pattern was expanded. A pattern that matches nothing is an error."""
+    expanded, any_pattern = [], False
+    for kind, path in views:
+        if kind == "depth" and _GLOB.search(path) and not os.path.exists(path):
+            matches = sorted(glob.glob(path, recursive=True))
+            if not matches:
+                raise InputError(path, "no file matches this pattern")
+            expanded += [(kind, match) for match in matches]
+            any_pattern = True
+        else:
+            expanded.append((kind, path))
+    return expanded, any_pattern
+
+
+def _read_cameras(paths: Sequence[str]) -> dict:
+    """Each distinct calibration file read once."""
+    return {path: read_camera(path) for path in dict.fromkeys(paths)}
+
+
+def _cmd_fit(args) -> int:
+    scale = _positive("--depth-scale", args.depth_scale)
+    if args.batch_size < 1:
+        raise _UsageError(f"--batch-size must be an integer >= 1, got {args.batch_size}")
+    fixed = _parse_fix(args.fix)
+    if fixed and args.init is None:
+        raise _UsageError("--fix needs --init: fixed fields are held at the guess's values")
+    views, any_pattern = _expand_patterns(args.views)
+    if not views:
+        raise _UsageError("nothing to fit: give depth images (DEPTH ...) or --mask MASK views, "
+                          "each with its --camera")
+    cameras = list(args.camera)
+    if any(kind == "mask" for kind, _ in views):
+        return _fit_views(args, views, cameras, scale, fixed)
+
+    paths = [path for _, path in views]
+    if len(cameras) == 1:
+        cameras = cameras * len(paths)
+    elif len(cameras) != len(paths):
+        raise _UsageError(
+            f"{_count(len(paths), 'depth image')} but {len(cameras)} --camera: give one "
+            "--camera for all of them, or one per image in command-line order"
+        )
+    many = len(paths) > 1 or any_pattern or any(
+        value is not None for value in (args.json_dir, args.overlay_dir, args.csv)
+    )
+    if many:
+        return _fit_many(args, paths, cameras, scale, fixed)
+    return _fit_one(args, paths[0], cameras[0], scale, fixed)
+
+
+# ---------------------------------------------------------------------- fit: one depth image
+
+
+def _fit_one(args, path: str, camera_path: str, scale: float, fixed) -> int:
+    _check_outputs({"--json": args.json, "--overlay": args.overlay},
+                   [path, camera_path, args.init])
+    fit_depth = _load_fit_depth()
+    if fit_depth is None:
+        print("conefit fit: not available in this build", file=sys.stderr)
+        return 2
+    camera = read_camera(camera_path)
+    depth = read_depth(path, depth_scale=scale, expected_shape=(camera.height, camera.width))
+    init = None if args.init is None else read_cone(args.init)
+    result = _call_fitter(
+        fit_depth, depth, camera, init=init, fixed=fixed, capped=not args.open,
+        robust=args.robust, verbose=args.verbose,
+    )
 
     record = _fit_record(result)
     writers = []
@@ -362,28 +558,438 @@ def _cmd_fit(args) -> int:
     return 0
 
 
-def _write_overlay(path, depth, camera, cone) -> None:
-    """Write a PNG picture of a fit, atomically: the depth colour-mapped (near blue, far red,
-    invalid black), the fitted cone's silhouette outlined in white, and its axis drawn from the
-    projected base centre to the projected apex (a circle marks the apex).
+# ---------------------------------------------------------------------- fit: many depth images
 
-    `depth` is `(height, width)` metres with 0 invalid; `camera` and `cone` as for rendering.
+_CSV_COLUMNS = (
+    "file",
+    "base_x", "base_y", "base_z", "axis_x", "axis_y", "axis_z", "height", "radius",
+    "std_base_x", "std_base_y", "std_base_z", "std_axis_x", "std_axis_y", "std_axis_z",
+    "std_height", "std_radius",
+    "rms", "steps", "converged", "message",
+)
+
+
+def _csv_row(path: str, record: dict | None, message: str) -> dict:
+    """One CSV row: the fitted fields and their std (metres; empty where the image failed),
+    the depth rms (metres), steps, converged (true/false) and the message."""
+    row = dict.fromkeys(_CSV_COLUMNS, "")
+    row["file"], row["message"] = path, message
+    row["converged"] = "true" if record is not None and record["converged"] else "false"
+    if record is not None:
+        for prefix, values in (("", record), ("std_", record["std"])):
+            for name in _FIELDS:
+                value = np.asarray(values[name], dtype=np.float64)
+                if value.ndim:
+                    for axis, component in zip("xyz", value):
+                        row[f"{prefix}{name}_{axis}"] = repr(float(component))
+                else:
+                    row[f"{prefix}{name}"] = repr(float(value))
+        row["rms"], row["steps"] = repr(float(record["rms"])), str(record["steps"])
+    return row
+
+
+def _write_csv(path, rows: Sequence[dict]) -> None:
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=_CSV_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    with atomic_write(path) as file:
+        file.write(text.getvalue().encode("utf-8"))
+
+
+def _per_image_outputs(option: str, directory: str | None, paths: Sequence[str], suffix: str):
+    """`{image: directory/<image's name without extension><suffix>}`, or {} without a
+    directory. Two images of the same name would write the same file: an error."""
+    if directory is None:
+        return {}
+    if os.path.exists(directory) and not os.path.isdir(directory):
+        raise InputError(directory, f"{option} must be a directory, and this is a file")
+    outputs, writer_of = {}, {}
+    for path in paths:
+        name = os.path.splitext(os.path.basename(path))[0] + suffix
+        target = os.path.join(directory, name)
+        if name in writer_of and writer_of[name] != path:
+            raise _UsageError(f"{option}: {writer_of[name]} and {path} would both write "
+                              f"{target}; rename one or fit them in separate runs")
+        if name in writer_of:
+            raise _UsageError(f"{path} is given twice")
+        writer_of[name] = path
+        outputs[path] = target
+    return outputs
+
+
+def _make_directory(option: str, directory: str | None) -> None:
+    if directory is None or os.path.isdir(directory):
+        return
+    try:
+        os.mkdir(directory)
+    except OSError as err:
+        raise InputError(directory, f"cannot create {option}: {err.strerror}") from err
+
+
+def _isatty(stream) -> bool:
+    isatty = getattr(stream, "isatty", None)
+    try:
+        return bool(isatty and isatty())
+    except ValueError:  # a closed stream
+        return False
+
+
+def _duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    minutes, seconds = divmod(int(round(seconds)), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}:{minutes:02d}:{seconds:02d}" if hours else f"{minutes}:{seconds:02d}"
+
+
+class _Progress:
+    """A one-line progress bar on a terminal: images done of the total, images per second
+    and an estimate of the time left, redrawn after each image.
+
+    The rate is measured from the end of the first image (or batch) on: the first fit (of
+    each image size) includes compiling the fitter, tens of seconds that say nothing about
+    the rest.
+    With `enabled` false (stderr not a terminal, or --quiet) nothing is drawn and `write`
+    just prints. `clock` is injectable for tests.
+    """
+
+    width = 24
+
+    def __init__(self, total: int, stream, *, enabled: bool, clock=time.monotonic):
+        self.total, self.stream, self.enabled, self.clock = total, stream, enabled, clock
+        self.done, self.start, self.first, self.first_done = 0, clock(), None, 0
+        self.drawn = 0
+        self._draw()
+
+    def text(self) -> str:
+        now = self.clock()
+        filled = self.width * self.done // max(self.total, 1)
+        bar = "#" * filled + "." * (self.width - filled)
+        line = f"{self.done}/{self.total} [{bar}]"
+        if self.first is not None and self.done > self.first_done and now > self.first:
+            rate = (self.done - self.first_done) / (now - self.first)
+            line += f" {rate:.2f} images/s, {_duration((self.total - self.done) / rate)} left"
+        else:
+            line += f" {_duration(now - self.start)} elapsed"
+        return line
+
+    def advance(self, count: int = 1) -> None:
+        """`count` more images are done (a batch ends all of its images at once)."""
+        self.done += count
+        if self.first is None:
+            self.first, self.first_done = self.clock(), self.done
+        self._draw()
+
+    def write(self, line: str, stream) -> None:
+        """Print `line` to `stream` above the bar."""
+        self._clear()
+        print(line, file=stream)
+        stream.flush()
+        self._draw()
+
+    def close(self) -> None:
+        self._clear()
+
+    def _draw(self) -> None:
+        if self.enabled and self.done < self.total:
+            text = self.text()
+            self.stream.write("\r" + text.ljust(self.drawn))
+            self.stream.flush()
+            self.drawn = len(text)
+
+    def _clear(self) -> None:
+        if self.enabled and self.drawn:
+            self.stream.write("\r" + " " * self.drawn + "\r")
+            self.stream.flush()
+            self.drawn = 0
+
+
+def _same_size_runs(images):
+    """`images` ((index, camera, depth) in order) cut into runs of consecutive images of one
+    size: each run stacks into batches."""
+    runs = []
+    for image in images:
+        if runs and runs[-1][-1][2].shape == image[2].shape:
+            runs[-1].append(image)
+        else:
+            runs.append([image])
+    return runs
+
+
+def _fit_or_error(fit_one, depth, camera):
+    """One image's FitResult, or the _UsageError with which the fitter refused it."""
+    try:
+        return fit_one(depth, camera)
+    except _UsageError as err:
+        return err
+
+
+def _fit_batch(fit_depth_batch, fit_one, group, size: int, fit_options, progress) -> list:
+    """A FitResult or _UsageError for each image of a run of one size, fitted in one call of
+    `fit_depth_batch`, padded to `size` images with copies of the last one so that every batch
+    has the same shape (one compilation). Where the batch fitter refuses the batch (an image
+    with too few valid pixels, say), the images are fitted one by one, each with its own
+    verdict, and a warning says so."""
+    depths = [depth for _, _, depth in group]
+    cameras = [camera for _, camera, _ in group]
+    pad = size - len(group)
+    try:
+        result = _call_fitter(
+            fit_depth_batch, np.stack(depths + depths[-1:] * pad),
+            cameras + cameras[-1:] * pad, **fit_options,
+        )
+    except _UsageError as err:
+        progress.write(f"conefit fit: warning: fitting {_count(len(group), 'image')} together "
+                       f"failed ({err}); fitting them one by one", sys.stderr)
+        return [_fit_or_error(fit_one, depth, camera) for _, camera, depth in group]
+    return [_batch_member(result, i) for i in range(len(group))]
+
+
+def _batch_member(result, i: int):
+    """Image `i`'s fit from a batch FitResult (array fields with a leading batch axis, static
+    fields as tuples), in the shape of one image's FitResult."""
+    member = lambda tree: jax.tree.map(lambda x: x[i], tree)
+    return types.SimpleNamespace(
+        cone=member(result.cone), std=member(result.std), converged=result.converged[i],
+        message=result.message[i], steps=result.steps[i], rms=result.rms[i],
+        unidentified=result.unidentified[i],
+    )
+
+
+def _record_outcome(path, outcome, camera, depth, jsons, overlays, counts, progress, quiet):
+    """Write an image's JSON and overlay, report it, count it, and return its CSV row.
+    `outcome` is its FitResult or the error (InputError, _UsageError) that stopped it."""
+    record = None
+    try:
+        if isinstance(outcome, Exception):
+            raise outcome
+        record = _fit_record(outcome)
+        writers = []
+        if path in jsons:
+            writers.append((jsons[path], lambda p: write_json(p, record)))
+        if path in overlays:
+            writers.append((overlays[path],
+                            lambda p: _write_overlay(p, depth, camera, outcome.cone)))
+        _write_all(writers)
+    except (InputError, _UsageError) as err:
+        own = isinstance(err, InputError) and err.path == path
+        reason = err.reason if own else _one_line(err)
+        counts["failed"] += 1
+        progress.write(f"conefit fit: {path}: {reason}", sys.stderr)
+        row = _csv_row(path, record, reason)
+        row["converged"] = "false"
+        return row
+    converged = record["converged"]
+    counts["converged" if converged else "not converged"] += 1
+    if not converged:
+        progress.write(f"conefit fit: {path}: did not converge: {record['message']}", sys.stderr)
+    if not quiet:
+        progress.write(
+            f"{path}: height {record['height']:.5f} m, radius {record['radius']:.5f} m, "
+            f"rms {record['rms'] * 1e3:.3f} mm, {record['steps']} steps, "
+            f"converged: {'yes' if converged else 'no'}",
+            sys.stdout,
+        )
+    return _csv_row(path, record, record["message"])
+
+
+def _fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fixed) -> int:
+    """Fit each depth image on its own (in batches of --batch-size images of one size with
+    `fit_depth_batch` where this build has it, else one by one with `fit_depth`); one JSON
+    (and overlay) each, one CSV row each; an image that cannot be read or fitted is recorded
+    in its row and the run goes on."""
+    for option, value, instead in (("--json", args.json, "--json-dir DIR"),
+                                   ("--overlay", args.overlay, "--overlay-dir DIR")):
+        if value is not None:
+            raise _UsageError(
+                f"{option} writes one image's fit; for several images or a pattern use "
+                f"{instead} (one file per image) and --csv OUT.csv"
+            )
+    jsons = _per_image_outputs("--json-dir", args.json_dir, paths, ".json")
+    overlays = _per_image_outputs("--overlay-dir", args.overlay_dir, paths, "-overlay.png")
+    inputs = [*paths, *camera_paths, args.init]
+    for option, directory in (("--json-dir", args.json_dir), ("--overlay-dir", args.overlay_dir)):
+        if directory is not None and not os.path.isdir(os.path.dirname(os.path.abspath(directory))):
+            raise InputError(directory, f"cannot create {option}: its parent directory does "
+                             "not exist")
+    outputs = [("--csv", args.csv)]
+    for option, directory, targets in (("--json-dir", args.json_dir, jsons),
+                                       ("--overlay-dir", args.overlay_dir, overlays)):
+        # A directory still to be made holds no file yet, so nothing in it can clash.
+        if directory is not None and os.path.isdir(directory):
+            outputs += [(f"{option} ({path})", target) for path, target in targets.items()]
+    _check_outputs(outputs, inputs)
+    fit_depth = _load_fit_depth()
+    if fit_depth is None:
+        print("conefit fit: not available in this build", file=sys.stderr)
+        return 2
+    cameras = _read_cameras(camera_paths)
+    init = None if args.init is None else read_cone(args.init)
+    _make_directory("--json-dir", args.json_dir)
+    _make_directory("--overlay-dir", args.overlay_dir)
+
+    fit_depth_batch = _load_fit_depth_batch()
+    batched = (fit_depth_batch is not None and args.batch_size > 1 and args.robust is None
+               and not args.verbose)
+    size = min(args.batch_size, len(paths)) if batched else 1
+    fit_options = dict(init=init, fixed=fixed, capped=not args.open)
+
+    def fit_one(depth, camera):
+        return _call_fitter(fit_depth, depth, camera, **fit_options, robust=args.robust,
+                            verbose=args.verbose)
+
+    rows, counts = [], {"converged": 0, "not converged": 0, "failed": 0}
+    progress = _Progress(len(paths), sys.stderr, enabled=not args.quiet and _isatty(sys.stderr))
+    try:
+        for first in range(0, len(paths), size):
+            chunk = list(zip(paths[first:first + size], camera_paths[first:first + size]))
+            # Read the chunk; fit each run of images of one size together.
+            outcomes: list[object] = [None] * len(chunk)
+            images = []
+            for k, (path, camera_path) in enumerate(chunk):
+                camera = cameras[camera_path]
+                try:
+                    depth = read_depth(path, depth_scale=scale,
+                                       expected_shape=(camera.height, camera.width))
+                except InputError as err:
+                    outcomes[k] = err
+                else:
+                    images.append((k, camera, depth))
+            for group in _same_size_runs(images):
+                if batched:
+                    fitted = _fit_batch(fit_depth_batch, fit_one, group, size, fit_options,
+                                        progress)
+                else:
+                    fitted = [_fit_or_error(fit_one, depth, camera) for _, camera, depth in group]
+                for (k, _, _), outcome in zip(group, fitted):
+                    outcomes[k] = outcome
+            read = {k: (camera, depth) for k, camera, depth in images}
+            for k, (path, _) in enumerate(chunk):
+                camera, depth = read.get(k, (None, None))
+                rows.append(_record_outcome(path, outcomes[k], camera, depth, jsons,
+                                            overlays, counts, progress, args.quiet))
+            progress.advance(len(chunk))
+    finally:
+        progress.close()
+    if args.csv is not None:
+        _write_all([(args.csv, lambda p: _write_csv(p, rows))])
+    if not args.quiet:
+        note = f"; summary -> {args.csv}" if args.csv is not None else ""
+        print(f"{_count(len(paths), 'image')}: {counts['converged']} converged, "
+              f"{counts['not converged']} did not converge, {counts['failed']} failed{note}")
+    return 0 if counts["converged"] == len(paths) else 1
+
+
+# ---------------------------------------------------------------------- fit: mask views
+
+
+def _view_overlays(overlay: str | None, count: int) -> list[str | None]:
+    """--overlay OUT.png for one view; OUT-view0.png, OUT-view1.png, ... for several."""
+    if overlay is None:
+        return [None] * count
+    if count == 1:
+        return [overlay]
+    stem, ext = os.path.splitext(overlay)
+    return [f"{stem}-view{i}{ext}" for i in range(count)]
+
+
+def _fit_views(args, views, camera_paths: Sequence[str], scale, fixed) -> int:
+    """One fit of one cone to every view (masks, and depth images beside them) with
+    `conefit.fit_masks`; one JSON, and one overlay per view."""
+    for option, value in (("--json-dir", args.json_dir), ("--overlay-dir", args.overlay_dir),
+                          ("--csv", args.csv)):
+        if value is not None:
+            raise _UsageError(f"{option} is for depth images fitted one by one; views with "
+                              "--mask make one fit: use --json and --overlay")
+    if args.robust is not None:
+        raise _UsageError("--robust applies to fits of depth images alone, not with --mask")
+    masks = sum(kind == "mask" for kind, _ in views)
+    if len(camera_paths) != len(views):
+        depths = len(views) - masks
+        kinds = f"{masks} --mask" + (f" and {_count(depths, 'depth image')}" if depths else "")
+        raise _UsageError(
+            f"{_count(len(views), 'view')} ({kinds}) but {len(camera_paths)} "
+            "--camera: with --mask, give each view its own --camera, in command-line order"
+        )
+    overlays = _view_overlays(args.overlay, len(views))
+    _check_outputs(
+        [("--json", args.json)]
+        + [(f"--overlay (view {i})", path) for i, path in enumerate(overlays)],
+        [*(path for _, path in views), *camera_paths, args.init],
+    )
+    fit_masks = _load_fit_masks()
+    if fit_masks is None:
+        print("conefit fit: fitting masks is not available in this build", file=sys.stderr)
+        return 2
+    read = _read_cameras(camera_paths)
+    cameras = [read[path] for path in camera_paths]
+    mask_images, depth_images = [], []
+    for (kind, path), camera in zip(views, cameras):
+        shape = (camera.height, camera.width)
+        if kind == "mask":
+            mask_images.append(read_mask(path, expected_shape=shape))
+            depth_images.append(None)
+        else:
+            mask_images.append(None)
+            depth_images.append(read_depth(path, depth_scale=scale, expected_shape=shape))
+    init = None if args.init is None else read_cone(args.init)
+    result = _call_fitter(
+        fit_masks, mask_images, cameras, init=init, fixed=fixed, capped=not args.open,
+        depths=depth_images if masks < len(views) else None, verbose=args.verbose,
+    )
+
+    record = _fit_record(result)
+    writers = []
+    if args.json is not None:
+        writers.append((args.json, lambda p: write_json(p, record)))
+    for path, mask, depth, camera in zip(overlays, mask_images, depth_images, cameras):
+        if path is not None:
+            writers.append((path, lambda p, m=mask, d=depth, c=camera:
+                            _write_overlay(p, d, c, result.cone, mask=m)))
+    _write_all(writers)
+    if not args.quiet:
+        depths = len(views) - masks
+        print(f"{_count(len(views), 'view')}: {_count(masks, 'mask')}, "
+              f"{_count(depths, 'depth image')}")
+        print("\n".join(_fit_summary(record, rms_unit="px")))
+    if not record["converged"]:
+        print(f"conefit fit: did not converge: {record['message']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _write_overlay(path, depth, camera, cone, *, mask=None) -> None:
+    """Write a PNG picture of a fit, atomically: the depth colour-mapped (near blue, far red,
+    invalid black), or, for a mask view (`depth` None), the mask in grey on black; the fitted
+    cone's silhouette outlined in white, and its axis drawn from the projected base centre to
+    the projected apex (a circle marks the apex).
+
+    `depth` is `(height, width)` metres with 0 invalid, `mask` `(height, width)` bool; `camera`
+    and `cone` as for rendering.
     """
     import cv2
 
-    depth = np.asarray(depth, dtype=np.float64)
-    valid = np.isfinite(depth) & (depth > 0)
-    grey = np.zeros(depth.shape, np.uint8)
-    if np.any(valid):
-        lo, hi = depth[valid].min(), depth[valid].max()
-        spread = hi - lo if hi > lo else 1.0
-        grey[valid] = np.clip(np.rint((depth[valid] - lo) / spread * 255), 0, 255).astype(np.uint8)
-    image = cv2.applyColorMap(grey, cv2.COLORMAP_TURBO)
-    image[~valid] = 0
+    if depth is None:
+        image = np.zeros((camera.height, camera.width, 3), np.uint8)
+        image[np.asarray(mask, dtype=bool)] = 128
+    else:
+        depth = np.asarray(depth, dtype=np.float64)
+        valid = np.isfinite(depth) & (depth > 0)
+        grey = np.zeros(depth.shape, np.uint8)
+        if np.any(valid):
+            lo, hi = depth[valid].min(), depth[valid].max()
+            spread = hi - lo if hi > lo else 1.0
+            grey[valid] = np.clip(
+                np.rint((depth[valid] - lo) / spread * 255), 0, 255
+            ).astype(np.uint8)
+        image = cv2.applyColorMap(grey, cv2.COLORMAP_TURBO)
+        image[~valid] = 0
 
-    _, mask = _render(cone, camera, capped=True)
-    mask = mask.astype(np.uint8)
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    _, silhouette = _render(cone, camera, capped=True)
+    contours, _ = cv2.findContours(
+        silhouette.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+    )
     cv2.drawContours(image, contours, -1, (255, 255, 255), 1)
 
     ends_z, pixels = (np.asarray(a, dtype=np.float64) for a in _axis_jit(cone, camera))
@@ -450,7 +1056,8 @@ def _cmd_demo(args) -> int:
 # ---------------------------------------------------------------------- parser
 
 
-def _parser() -> argparse.ArgumentParser:
+def _parser() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser]:
+    """The `conefit` parser and its `fit` subparser."""
     formatter = argparse.RawDescriptionHelpFormatter
     parser = argparse.ArgumentParser(
         prog="conefit",
@@ -497,16 +1104,32 @@ def _parser() -> argparse.ArgumentParser:
 
     fit = commands.add_parser(
         "fit",
-        help="fit a cone to a depth image",
-        description="Fit a cone to a depth image; print the fit with standard deviations.",
-        epilog=_EPILOG,
+        help="fit a cone to depth images or masks",
+        description="""\
+Fit a cone; print the fit with standard deviations.
+
+  conefit fit DEPTH --camera CAM [--json OUT.json] [--overlay OUT.png]
+      one depth image
+  conefit fit 'scans/*.png' --camera CAM --json-dir DIR --csv OUT.csv
+      many depth images, each fitted on its own: one --camera for all, or one per
+      image in command-line order; a quoted pattern is expanded here (sorted)
+  conefit fit --mask M1.png --camera C1 --mask M2.png --camera C2 --json OUT.json
+  conefit fit D1.png --camera C1 --mask M2.png --camera C2
+      one cone seen in several views (masks, and depth images beside them),
+      fitted together; each view takes its own --camera, in command-line order""",
+        epilog=_EPILOG_FIT,
         formatter_class=formatter,
     )
-    fit.add_argument("depth", metavar="DEPTH",
+    fit.add_argument("depth", nargs="*", metavar="DEPTH",
                      help="depth image: 16-bit PNG (see --depth-scale), float32 TIFF/EXR in "
-                     "metres, or .npy; 0, NaN and inf are invalid pixels")
-    fit.add_argument("--camera", required=True, metavar="CAM",
-                     help="calibration of the depth image's camera (pixels), as for render")
+                     "metres, or .npy; 0, NaN and inf are invalid pixels. Several, or a glob "
+                     "pattern (*, ?, [...], ** across directories)")
+    fit.add_argument("--mask", action="append", metavar="MASK",
+                     help="a silhouette view: 8-bit PNG (or .npy), non-zero inside; repeat for "
+                     "more views, each followed by its --camera")
+    fit.add_argument("--camera", action="append", required=True, metavar="CAM",
+                     help="calibration (pixels), as for render: one for all depth images, or "
+                     "one per view (DEPTH or --mask) in command-line order")
     fit.add_argument("--depth-scale", type=float, default=1000.0, metavar="S",
                      help="PNG and integer depth units per metre (default 1000: millimetres)")
     fit.add_argument("--fix", metavar="FIELDS",
@@ -514,19 +1137,35 @@ def _parser() -> argparse.ArgumentParser:
                      "base, axis, height, radius (needs --init)")
     fit.add_argument("--init", metavar="CONE.json",
                      help="initial guess, cone JSON in metres (a previous fit's --json works); "
-                     "default: found from the depth image")
+                     "default: found from the images")
     fit.add_argument("--robust", choices=("huber", "cauchy"),
-                     help="robust loss against outlying depths (default: least squares)")
+                     help="robust loss against outlying depths, for depth images alone "
+                     "(default: least squares)")
     fit.add_argument("--open", action="store_true",
                      help="the cone has no base disc (default: capped)")
     fit.add_argument("--json", metavar="OUT.json",
                      help="write the fit as JSON: base, axis, height, radius, apex (metres), std "
-                     "per field, converged, message, steps, rms (metres), unidentified")
+                     "per field, converged, message, steps, rms (metres: depth residual; with "
+                     "--mask: pixels, edge distance), unidentified")
     fit.add_argument("--overlay", metavar="OUT.png",
-                     help="write a PNG of the colour-mapped depth with the fitted silhouette "
-                     "and axis drawn on it")
+                     help="write a PNG of the colour-mapped depth (grey mask for a mask view) "
+                     "with the fitted silhouette and axis drawn on it; with several views, one "
+                     "per view: OUT-view0.png, OUT-view1.png, ... in command-line order")
+    fit.add_argument("--json-dir", metavar="DIR",
+                     help="many images: write each image's fit JSON to DIR/<name>.json "
+                     "(DIR is created if missing)")
+    fit.add_argument("--overlay-dir", metavar="DIR",
+                     help="many images: write each image's overlay to DIR/<name>-overlay.png")
+    fit.add_argument("--csv", metavar="OUT.csv",
+                     help="many images: a summary, one row per image: file, base_x..radius, "
+                     "std_base_x..std_radius, rms, steps, converged, message (why it failed)")
+    fit.add_argument("--batch-size", type=int, default=8, metavar="N",
+                     help="many images: fit up to N consecutive images of one size together "
+                     "in one compiled call (default 8; 1: one by one). --robust and --verbose "
+                     "fit one by one")
     fit.add_argument("--verbose", action="store_true", help="print the solver's progress")
-    fit.add_argument("--quiet", action="store_true", help="print no summary")
+    fit.add_argument("--quiet", action="store_true",
+                     help="print no summary and no progress bar")
     fit.set_defaults(handler=_cmd_fit)
 
     demo = commands.add_parser(
@@ -545,14 +1184,44 @@ def _parser() -> argparse.ArgumentParser:
                       help="overlay PNG to write (default conefit-demo.png)")
     demo.add_argument("--quiet", action="store_true", help="print no comparison")
     demo.set_defaults(handler=_cmd_demo)
-    return parser
+    return parser, fit
+
+
+def _parse_args(parser, fit_parser, argv: list[str]) -> argparse.Namespace:
+    """`parser.parse_args(argv)`, except that `conefit fit` takes DEPTH arguments anywhere
+    (argparse itself takes only the first run of positionals) and gets `args.views`: its depth
+    images and masks in command-line order, which is how they pair with the --camera options.
+
+    Raises SystemExit as argparse does.
+    """
+    args, extras = parser.parse_known_args(argv)
+    if args.command != "fit":
+        if extras:
+            parser.error(f"unrecognized arguments: {' '.join(extras)}")
+        return args
+    # Extras are positionals after the first run, unknown options, and a `--` with what
+    # follows it (all positionals).
+    cut = extras.index("--") if "--" in extras else len(extras)
+    unknown = [e for e in extras[:cut] if e.startswith("-") and e != "-"
+               and not _NEGATIVE_NUMBER.match(e) and " " not in e]
+    if unknown:
+        fit_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    positionals = list(args.depth) + extras[:cut] + extras[cut + 1:]
+    args.views = _views_in_order(fit_parser, argv[argv.index("fit") + 1:])
+    in_order = ([path for kind, path in args.views if kind == "depth"],
+                [path for kind, path in args.views if kind == "mask"])
+    if in_order != (positionals, list(args.mask or [])):
+        raise RuntimeError(f"conefit fit: the views in order {args.views} disagree with "
+                           f"argparse's {positionals}, {args.mask}")
+    return args
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with `argv` (default `sys.argv[1:]`); returns the exit code."""
-    parser = _parser()
+    parser, fit_parser = _parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        args = parser.parse_args(argv)
+        args = _parse_args(parser, fit_parser, argv)
     except SystemExit as exit_:
         # --help, --version and argparse's usage errors (already printed).
         return exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 2)

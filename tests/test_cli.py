@@ -273,7 +273,8 @@ def test_help_and_version(capsys):
     code, out, _ = _run(capsys, "fit", "--help")
     assert code == 0
     for option in ("--camera", "--depth-scale", "--fix", "--init", "--robust", "--open",
-                   "--json", "--overlay", "--verbose", "--quiet"):
+                   "--json", "--overlay", "--verbose", "--quiet", "--mask", "--json-dir",
+                   "--overlay-dir", "--csv", "--batch-size"):
         assert option in out
 
 
