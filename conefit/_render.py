@@ -180,7 +180,9 @@ def _signed_distance(sil, px, py):
             return jnp.where(better, f, best), jnp.where(better, k, arg)
 
         init = (jnp.full(px.shape, -jnp.inf, dtype), jnp.zeros(px.shape, jnp.int32))
-        _, arg = jax.lax.fori_loop(0, normals.shape[0], body, init)
+        # Unrolled by 8: the loop body is a few flops a pixel, and XLA CPU runs a rolled loop of
+        # them 2-5x slower (measured in benchmarks/profile_render.py, section 3).
+        _, arg = jax.lax.fori_loop(0, normals.shape[0], body, init, unroll=8)
     # Differentiable evaluation at the selected normal (tangent normals are recomputed with
     # their dependence on the cone, though by the envelope theorem it does not matter).
     n_sel = jnp.concatenate([sampled, tangents])[arg]
