@@ -71,6 +71,8 @@ _MISFIT_LIMIT_PX = 1.0
 _TUKEY = 4.685
 # Visual-hull grid for the initialisation, points a side.
 _HULL_GRID = 40
+# Axis directions tried from the visual hull, spread over the sphere.
+_N_AXES = 96
 
 
 class _EdgeView(eqx.Module):
@@ -322,8 +324,9 @@ def _project(camera: Camera, X):
 
 
 def _carve(cameras, masks, lo, hi, n):
-    """Grid points of the box [lo, hi] that project inside every mask (points outside a
-    view's image are not carved by it)."""
+    """Grid points of the box [lo, hi] that project inside every mask. A point outside a
+    view's image is carved by it only if that mask touches no image border (otherwise the
+    cone may continue out of the image there)."""
     axes = [np.linspace(lo[i], hi[i], n) for i in range(3)]
     X = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     keep = np.ones(len(X), bool)
@@ -332,7 +335,8 @@ def _carve(cameras, masks, lo, hi, n):
         iu = np.rint(uv[:, 0]).astype(np.int64)
         iv = np.rint(uv[:, 1]).astype(np.int64)
         inside_img = (iu >= 0) & (iu < cam.width) & (iv >= 0) & (iv < cam.height)
-        ok = np.where(inside_img, m[np.clip(iv, 0, cam.height - 1), np.clip(iu, 0, cam.width - 1)], True)
+        outside = _touches_borders(m) > 0
+        ok = np.where(inside_img, m[np.clip(iv, 0, cam.height - 1), np.clip(iu, 0, cam.width - 1)], outside)
         keep &= ok & (z > 0)
     return X[keep], (hi - lo) / (n - 1)
 
@@ -363,36 +367,99 @@ def _visual_hull(cameras, obs):
     return P if len(P) >= 20 else None
 
 
+def _fibonacci_sphere(n):
+    k = np.arange(n) + 0.5
+    z = 1 - 2 * k / n
+    phi = math.pi * (1 + math.sqrt(5)) * k
+    rho = np.sqrt(1 - z * z)
+    return np.stack([rho * np.cos(phi), rho * np.sin(phi), z], 1)
+
+
 def _hull_candidates(P):
-    """Cones about the hull's principal directions, each with the apex at either end: the
-    radius of slabs across the axis falls linearly towards the apex (a robust line fit)."""
+    """Cones about many axis directions through the hull's centroid: the hull's principal
+    directions and _N_AXES directions spread over the sphere (nearest one within about 10
+    degrees of any axis), each with the apex at the hull's far end along it, the base at the
+    near end, and the radius of the hull's slab next to the base. The visual hull of a few
+    views is a loose fit around the cone, and its principal directions need not be the
+    cone's axis; the fitter's cost picks among these."""
     m = P.mean(0)
     evecs = np.linalg.eigh(np.cov(P.T))[1]
+    axes = np.concatenate([evecs.T, -evecs.T, _fibonacci_sphere(_N_AXES)])
+    Q = P - m
+    zeta = Q @ axes.T  # (points, axes)
+    z0, z1 = zeta.min(0), zeta.max(0)
+    h = z1 - z0
+    rho2 = np.maximum(np.sum(Q * Q, 1)[:, None] - zeta**2, 0)
+    near_base = zeta <= (z0 + 0.2 * h)[None, :]
     out = []
-    for k in range(3):
-        for sign in (1.0, -1.0):
-            u = sign * evecs[:, k]
-            zeta = (P - m) @ u
-            rho = np.linalg.norm((P - m) - np.outer(zeta, u), axis=1)
-            z0, z1 = float(zeta.min()), float(zeta.max())
-            if not z1 > z0:
-                continue
-            edges = np.linspace(z0, z1, 9)
-            zc, rc = [], []
-            for a, b in zip(edges[:-1], edges[1:]):
-                sel = (zeta >= a) & (zeta <= b)
-                if sel.sum() >= 3:
-                    zc.append(0.5 * (a + b))
-                    rc.append(np.percentile(rho[sel], 95))
-            if len(zc) < 3:
-                continue
-            slope, icept = np.polyfit(zc, rc, 1)
-            h = z1 - z0
-            r_base = float(np.polyval([slope, icept], z0))
-            if not (slope < 0 and r_base > 0):
-                r_base = float(max(rc[0], 1e-3 * h))
-            out.append((m + z0 * u, u, h, r_base))
+    for k, u in enumerate(axes):
+        if not h[k] > 0:
+            continue
+        rho = np.sqrt(rho2[near_base[:, k], k])
+        r = float(np.percentile(rho, 90)) if len(rho) else 0.0
+        if r > 0:
+            out.append((m + z0[k] * u, u, float(h[k]), r))
     return out
+
+
+def _view_features(obs: _MaskObs):
+    """The apex's image (or None) and the rim ellipse's centre and semi-major axis (ideal
+    pixels) from one silhouette: the hull of an ellipse and a point. The apex is the hull
+    vertex where the boundary turns most (accepted above 20 degrees; a silhouette seen along
+    the axis has none); the ellipse is fitted (`cv2.fitEllipse`) to the hull points seen from
+    the apex strictly between its two tangent lines, i.e. off the straight sides."""
+    pts = np.stack([obs.px, obs.py], 1).astype(np.float32)
+    hull = cv2.convexHull(pts).reshape(-1, 2).astype(np.float64)
+    if len(hull) < 5:
+        return None, None, None
+    prev, nxt = np.roll(hull, 1, 0), np.roll(hull, -1, 0)
+    a, b = hull - prev, nxt - hull
+    turn = np.abs(np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], np.sum(a * b, 1)))
+    k = int(np.argmax(turn))
+    apex = hull[k] if turn[k] > math.radians(20) else None
+    arc = pts.astype(np.float64)
+    if apex is not None:
+        d = arc - apex
+        ang = np.arctan2(d[:, 1], d[:, 0])
+        t1 = math.atan2(*(prev[k] - apex)[::-1])
+        t2 = math.atan2(*(nxt[k] - apex)[::-1])
+        # Angles measured from the bisector of the two sides, wrapped to (-pi, pi].
+        mid = math.atan2(math.sin(t1) + math.sin(t2), math.cos(t1) + math.cos(t2))
+        half = abs(math.atan2(math.sin(t1 - mid), math.cos(t1 - mid)))
+        rel = np.abs(np.arctan2(np.sin(ang - mid), np.cos(ang - mid)))
+        inner = (rel < half - math.radians(2)) & (np.linalg.norm(d, axis=1) > 1)
+        arc = arc[inner]
+    if len(arc) < 5:
+        return apex, None, None
+    (cx, cy), (w, h), _ = cv2.fitEllipse(arc.astype(np.float32))
+    if not (w > 0 and h > 0 and np.isfinite(cx) and np.isfinite(cy)):
+        return apex, None, None
+    return apex, np.array([cx, cy]), 0.5 * max(w, h)
+
+
+def _feature_candidate(cameras, obs):
+    """A cone from triangulating the apex's and the rim centre's images over the views that
+    show them (two at least each); None where they do not."""
+    feats = [_view_features(o) for o in obs]
+    apex_views = [(c, f[0]) for c, f in zip(cameras, feats) if f[0] is not None]
+    centre_views = [(c, f[1], f[2]) for c, f in zip(cameras, feats) if f[1] is not None]
+    if len(apex_views) < 2 or len(centre_views) < 2:
+        return None
+    V = _triangulate([c for c, _ in apex_views], [tuple(a) for _, a in apex_views])
+    B = _triangulate([c for c, _, _ in centre_views], [tuple(m) for _, m, _ in centre_views])
+    if V is None or B is None:
+        return None
+    h = float(np.linalg.norm(V - B))
+    if not h > 0:
+        return None
+    radii = []
+    for c, _, semi in centre_views:
+        z = float((np.asarray(c.R, np.float64) @ B + np.asarray(c.t, np.float64))[2])
+        if z > 0:
+            radii.append(semi * z / float(c.fx))
+    if not radii:
+        return None
+    return B, (V - B) / h, h, float(np.median(radii))
 
 
 # ----------------------------------------------------------------------------- the driver
@@ -528,6 +595,9 @@ def fit_masks(
         else:
             cands = []
         if n_views >= 2:
+            feature = _feature_candidate(cameras, mask_obs)
+            if feature is not None:
+                cands.append(feature)
             P = _visual_hull(cameras, mask_obs)
             if P is not None:
                 cands += _hull_candidates(P)
