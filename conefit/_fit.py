@@ -299,6 +299,15 @@ def _observe(depth, camera: Camera, sigma: float) -> _Observation:
     if not np.issubdtype(depth.dtype, np.floating):
         raise ValueError(f"`depth` must hold floats in metres, got dtype {depth.dtype}.")
     depth = depth.astype(np.float64)
+    # 0, NaN and inf (either sign) mark invalid pixels; a negative finite depth marks nothing
+    # and means the image is something else (disparity, a signed offset, one coordinate of a
+    # point cloud): dropping those pixels would fit a cone to whatever is left.
+    negative = np.isfinite(depth) & (depth < 0)
+    if np.any(negative):
+        raise ValueError(
+            f"`depth` has {int(negative.sum())} negative values (min {depth[negative].min():.6g} m);"
+            " depths are camera-frame z > 0, with 0, NaN or inf marking invalid pixels."
+        )
     valid = np.isfinite(depth) & (depth > 0)
     depth = np.where(valid, depth, 0.0)
     x, y = _pixel_rays(camera)
@@ -364,8 +373,15 @@ _MAX_STARTS = 4
 # Depth rms over the image's own noise level above which a fit is not taken as explaining
 # the data (1 for a right fit to Gaussian noise, well below 1 for noise-free images).
 _MISFIT_LIMIT = 3.0
+# Below this many valid pixels the noise estimate is not trusted (see the check in fit_depth):
+# such a fit must explain the depth to a thousandth of the estimated noise level, as the right
+# cone does on a noise-free image, to count as converged.
+_MIN_CONVERGED_PIXELS = 100
+_SMALL_MISFIT_LIMIT = 1e-3
 _INIT_SMOOTH_PX = 2.0
 _INIT_BASELINE_PX = 4
+# Surface normals needed to derive starting cones (the candidates fit planes and lines to them).
+_MIN_NORMALS = 10
 
 
 def _surface_samples(obs: _Observation, rng):
@@ -490,6 +506,14 @@ def _initial_candidates(obs: _Observation, rng):
     tangent-plane apex with its axis is a candidate of its own.
     """
     p, n, points_all, size = _surface_samples(obs, rng)
+    if len(p) < _MIN_NORMALS:
+        # A needle or a speck a pixel or two wide: no surface normals to start from (every
+        # candidate below needs them), rather than a LinAlgError from an empty covariance.
+        raise ValueError(
+            f"`depth`: only {len(p)} of its {int(obs.valid.sum())} valid pixels have a "
+            "measurable surface normal (the object is too thin or too small in the image) "
+            "to derive a starting cone from; pass `init`."
+        )
     candidates = []
     V = _apex_from_tangent_planes(p, n, size)
     u_g = _axis_from_generatrices(points_all, V)
@@ -520,10 +544,47 @@ def _to_world(camera: Camera, base_c, u_c):
 # ----------------------------------------------------------------------------- the driver
 
 
+def _positive_number(name, value, what) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise ValueError(f"`{name}` must be {what}, got {value!r}.")
+    if not (value > 0 and math.isfinite(value)):
+        raise ValueError(f"`{name}` must be {what}, got {value}.")
+    return float(value)
+
+
+def _check_arguments(camera, init, capped, max_steps, max_rounds) -> None:
+    """Type and value checks of `fit_depth`'s arguments other than `depth`, before any work."""
+    if not isinstance(camera, Camera):
+        raise ValueError(f"`camera` must be a conefit.Camera, got {type(camera).__name__}.")
+    if init is not None:
+        if not isinstance(init, Cone):
+            raise ValueError(f"`init` must be a conefit.Cone or None, got {type(init).__name__}.")
+        if init.batch_shape != ():
+            raise ValueError(
+                f"`init` must be a single cone, got one with batch shape {init.batch_shape}."
+            )
+        leaves = [np.asarray(x, np.float64) for x in jax.tree.leaves(init)]
+        # A Cone built by tree operations skips Cone's own checks; these are the ones a fit needs.
+        if not all(np.all(np.isfinite(x)) for x in leaves) or not (
+            float(init.height) > 0 and float(init.radius) > 0 and np.any(leaves[1] != 0)
+        ):
+            raise ValueError(
+                "`init` must have finite fields, a non-zero axis and height, radius > 0."
+            )
+    if not isinstance(capped, (bool, np.bool_)):
+        raise ValueError(f"`capped` must be True or False, got {capped!r}.")
+    for name, value in (("max_steps", max_steps), ("max_rounds", max_rounds)):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")
+
+
 def _check_fixed(fixed, init):
     if isinstance(fixed, str):
         fixed = (fixed,)
-    fixed = tuple(fixed)
+    try:
+        fixed = tuple(fixed)
+    except TypeError:
+        raise ValueError(f"`fixed` must be a sequence of field names, got {fixed!r}.") from None
     unknown = [f for f in fixed if f not in FIELDS]
     if unknown:
         raise ValueError(f"`fixed` names unknown fields {unknown}; the fields are {list(FIELDS)}.")
@@ -598,13 +659,12 @@ def fit_depth(
 
     **Returns:** a `FitResult`.
     """
+    _check_arguments(camera, init, capped, max_steps, max_rounds)
     fixed = _check_fixed(fixed, init)
     if robust not in (None, "huber", "cauchy"):
         raise ValueError(f"`robust` must be None, 'huber' or 'cauchy', got {robust!r}.")
-    if not (sigma > 0 and math.isfinite(sigma)):
-        raise ValueError(f"`sigma` must be a positive number of pixels, got {sigma}.")
-    if not (silhouette_weight > 0 and math.isfinite(silhouette_weight)):
-        raise ValueError(f"`silhouette_weight` must be positive, got {silhouette_weight}.")
+    sigma = _positive_number("sigma", sigma, "a positive number of pixels")
+    silhouette_weight = _positive_number("silhouette_weight", silhouette_weight, "positive (metres)")
     if dtype is None:
         dt = getattr(depth, "dtype", None)
         dtype = dt if dt in (np.float32, np.float64) else jnp.result_type(float)
@@ -749,6 +809,17 @@ def fit_depth(
         message = (
             f"the depth residuals are {misfit:.1f}x the image's own noise level: "
             "a wrong local minimum, outliers (try robust='huber') or pixels that are not on the cone"
+        )
+    elif n_valid < _MIN_CONVERGED_PIXELS and misfit > _SMALL_MISFIT_LIMIT:
+        # The misfit test needs the image's noise level, estimated from second differences;
+        # on an object this few pixels across those are dominated by the surface's own
+        # curvature at the pixel scale, so a wrong minimum passes it (measured: a 31-pixel
+        # cone fitted with a 7-sigma wrong axis, misfit 0.37). Only a fit that explains the
+        # depth far better than that estimate is trusted.
+        ok = False
+        message = (
+            f"only {n_valid} valid pixels, too few to tell a wrong local minimum from noise "
+            f"(depth residuals {misfit:.2g}x the image's estimated noise level); pass `init`"
         )
     elif unidentified:
         message = "the image does not determine " + ", ".join(unidentified)
