@@ -1056,10 +1056,19 @@ def _cmd_demo(args) -> int:
 # ---------------------------------------------------------------------- parser
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a usage error reported as the one line every expected failure is,
+    `conefit fit: error: <what> (see conefit fit --help)`, instead of the usage text and then
+    the error. Subparsers are of the same class."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")
+
+
 def _parser() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser]:
     """The `conefit` parser and its `fit` subparser."""
     formatter = argparse.RawDescriptionHelpFormatter
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="conefit",
         description="Differentiable ray-cone intersection, rendering and cone fitting in JAX. "
         "Units: metres for lengths and depths, pixels for images.",

@@ -245,15 +245,24 @@ def test_render_errors(capsys, scene, tmp_path, extra, setup, expected):
     assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == []
 
 
-def test_usage_errors_are_argparse(capsys, scene, tmp_path):
+def test_usage_errors_are_one_line(capsys, scene, tmp_path):
+    """argparse's usage errors (a missing option or value, an unknown option, no command) are
+    one line on stderr like every expected failure, pointing at --help, exit code 2."""
     camera, cone = scene
-    code, out, err = _run(capsys, "render", "--camera", camera, "--cone", cone)
-    assert code == 2 and "usage:" in err and "--depth" in err
-    code, _, err = _run(capsys, "render", "--camera", camera, "--cone", cone,
-                        "--depth", tmp_path / "x.png", "--bogus")
-    assert code == 2 and "unrecognized arguments: --bogus" in err
-    code, _, err = _run(capsys)
-    assert code == 2 and "usage:" in err
+    cases = [
+        (["render", "--camera", camera, "--cone", cone],
+         "conefit render: error: the following arguments are required: --depth"),
+        (["render", "--camera", camera, "--cone", cone, "--depth", tmp_path / "x.png", "--bogus"],
+         "conefit: error: unrecognized arguments: --bogus"),
+        (["render", "--camera", camera, "--cone", cone, "--depth", tmp_path / "x.png",
+          "--noise"], "conefit render: error: argument --noise: expected one argument"),
+        ([], "conefit: error: the following arguments are required: COMMAND"),
+    ]
+    for argv, expected in cases:
+        code, out, err = _run(capsys, *argv)
+        prog = expected.split(": error")[0]
+        assert (code, out) == (2, "")
+        assert err == f"{expected} (see {prog} --help)\n", err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cam.yaml", "cone.json"]
 
 

@@ -160,12 +160,13 @@ def test_views_in_order(argv, views, cameras):
 
 @pytest.mark.parametrize("argv, expected", [
     ("D1 --camera C --bogus", "unrecognized arguments: --bogus"),
-    ("D1 --camera C --js x", "ambiguous option: --js"),
+    ("D1 --camera C --js x", "ambiguous option: --js could match --json, --json-dir"),
     ("D1", "the following arguments are required: --camera"),
 ])
 def test_fit_usage_errors(capsys, argv, expected):
     code, out, err = _run(capsys, "fit", *argv.split())
-    assert code == 2 and out == "" and "usage: conefit fit" in err and expected in err
+    assert (code, out) == (2, "")
+    assert err == f"conefit fit: error: {expected} (see conefit fit --help)\n", err
 
 
 def test_fit_nothing_to_fit(capsys, tmp_path):
