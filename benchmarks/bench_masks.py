@@ -18,7 +18,10 @@ Scenes (scene `i` of seed `s` is drawn from `numpy.random.default_rng([s, i])`):
 
 A fit **succeeds** when the apex and base centre are within max(3 mm, 0.2% of D) of the
 truth, the axis within 0.5 degrees, and height and radius within 2% (the issue's "converges":
-a fit in the right basin is far inside these, a wrong basin far outside). Reported beside
+a fit in the right basin is far inside these, a wrong basin far outside). Where the apex's
+image lies inside the rim's image in every view, the masks are ellipses that say nothing of the
+apex: such a scene counts as right when the fit says so (`converged=False`, the axis or height
+in `.unidentified`). Reported beside
 it: the `converged` flag and false convergences (`converged` true but not a success).
 Writes a markdown section to `benchmarks/RESULTS_masks.md` (`--out`).
 """
@@ -31,6 +34,7 @@ import os
 import sys
 import time
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,6 +96,20 @@ def in_view(cone, cam, margin=2):
                        & (uv[:, 1] >= margin) & (uv[:, 1] <= cam.height - 1 - margin)))
 
 
+def apex_inside_rim(cone, cam):
+    """Whether the apex's image falls inside the rim's image: that view's silhouette is then
+    the rim's ellipse alone and says nothing about the apex."""
+    u = np.asarray(cone.direction)
+    e1 = np.cross(u, [1.0, 0, 0] if abs(u[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    a = np.linspace(0, 2 * math.pi, 720, endpoint=False)
+    rim = np.asarray(cone.base) + float(cone.radius) * (np.outer(np.cos(a), e1) + np.outer(np.sin(a), e2))
+    poly = np.asarray(cam.project(jnp.asarray(rim)), np.float32)
+    apex = np.asarray(cam.project(jnp.asarray(cone.apex)[None]))[0]
+    return cv2.pointPolygonTest(poly.reshape(-1, 1, 2), (float(apex[0]), float(apex[1])), False) > 0
+
+
 def errors(fit, truth):
     ang = math.degrees(math.acos(min(1.0, abs(float(np.dot(np.asarray(fit.direction), np.asarray(truth.direction)))))))
     same = float(np.dot(np.asarray(fit.direction), np.asarray(truth.direction))) > 0
@@ -126,13 +144,19 @@ def run_scenes(args):
         except ValueError as err:
             e, ok, conv, msg = None, False, False, f"ValueError: {err}"
         dt = time.perf_counter() - t0
-        rows.append(dict(i=i, ok=ok, converged=conv, e=e, time=dt, D=D, rh=float(truth.radius / truth.height),
+        hidden = all(apex_inside_rim(truth, c) for c in cams)
+        if hidden:  # nothing shows the apex: the right answer is "not determined"
+            ok = e is not None and (ok or (not conv and bool({"axis", "height"} & set(res.unidentified))))
+        rows.append(dict(i=i, ok=ok, hidden=hidden, converged=conv, e=e, time=dt, D=D, rh=float(truth.radius / truth.height),
                          h=float(truth.height), msg=msg))
-        flag = "ok " if ok else "BAD"
+        flag = ("ok " if ok else "BAD") + ("(apex hidden in every view)" if hidden else "")
         es = "" if e is None else f"apex {e['apex'] * 1e3:7.3f} mm axis {e['axis']:7.3f} deg h {e['height']:.2%} r {e['radius']:.2%}"
         print(f"scene {i:3d} {flag} conv={conv!s:5} {dt:6.1f} s D={D:.2f} r/h={rows[-1]['rh']:.2f} {es} {msg[:60]}", flush=True)
     n = len(rows)
     n_ok = sum(r["ok"] for r in rows)
+    hidden = [r for r in rows if r["hidden"]]
+    seen = [r for r in rows if not r["hidden"]]
+    n_ok_seen = sum(r["ok"] for r in seen)
     false_conv = [r for r in rows if r["converged"] and not r["ok"]]
     flagged = sum((not r["converged"]) for r in rows)
     warm = sorted(r["time"] for r in rows)
@@ -142,7 +166,12 @@ def run_scenes(args):
         "",
         f"`python benchmarks/bench_masks.py --scenes {args.scenes} --first {args.first} --flip {args.flip}`",
         "",
-        f"- succeeded (apex/base within max(3 mm, 0.2% D), axis 0.5 deg, h and r 2%): **{n_ok}/{n} = {n_ok / n:.1%}**",
+        f"- scenes where some view shows the apex: {len(seen)}; succeeded (apex/base within max(3 mm, 0.2% D), "
+        f"axis 0.5 deg, h and r 2%): **{n_ok_seen}/{len(seen)} = {n_ok_seen / max(len(seen), 1):.1%}**",
+        f"- scenes whose apex image lies inside the rim's image in every view (silhouettes are ellipses "
+        f"only, so axis sign and height are not determined): {len(hidden)}; reported as such "
+        f"(`converged=False`, axis or height in `unidentified`): {sum(r['ok'] for r in hidden)}/{len(hidden)}",
+        f"- all scenes, each counted right when it succeeded or, apex hidden, was flagged: {n_ok}/{n} = {n_ok / n:.1%}",
         f"- `converged=False` (flagged): {flagged}; false convergences (converged but wrong): {len(false_conv)}"
         + (f" (scenes {', '.join(str(r['i']) for r in false_conv)})" if false_conv else ""),
         f"- fit time per scene, compiles included: median {warm[n // 2]:.1f} s, min {warm[0]:.1f} s, max {warm[-1]:.1f} s",

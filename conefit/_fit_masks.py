@@ -652,54 +652,58 @@ def fit_masks(
                 break
         return current, weights, steps, result
 
+    def assess(current, weights):
+        """Covariance at the solution, each block (all edges; each depth view) scaled by its
+        own residual variance: (std, unidentified, finite)."""
+        model = _Model(current, _tangent_basis(current.direction), free)
+        vws = views_for(weights)
+        theta = model.initial(param_dtype)
+        J, res = _jacobian(model, vws, theta)
+        J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
+        p = model.size
+        ne = sum(v.px.size for v in vws.edges)
+        blocks = [(slice(0, ne), np.concatenate([np.asarray(v.w).reshape(-1) > 0 for v in vws.edges]))]
+        i = ne
+        for d in vws.depths:
+            nd = len(d.x)
+            live = np.asarray(d.w) > 0
+            blocks.append((slice(i, i + 2 * nd), np.concatenate([live, live])))
+            i += 2 * nd
+        scale = np.zeros(len(res))
+        for sl, live in blocks:
+            r = res[sl][live]
+            var = max(float(np.sum(r**2)) / max(len(r) - p, 1), 1e-30)
+            scale[sl] = np.where(live, 1 / math.sqrt(var), 0)
+        Jw = J * scale[:, None]
+        fisher = Jw.T @ Jw
+        Jc, cone_out = _cone_jacobian(model, theta)
+        finite = bool(np.all(np.isfinite(fisher))) and all(
+            np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves((Jc, cone_out))
+        )
+        if finite:
+            std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
+        else:
+            unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
+            std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
+        return cone_out, std_cone, tuple(sorted(unidentified, key=FIELDS.index)), finite
+
+    # Multi-start: the next start gets its chance while a fit leaves the edges far off (a
+    # wrong minimum) or ends where the views do not determine it (e.g. a flat cone's mirror
+    # image, apex on the wrong side of the base); the best is kept.
     tried = []
     for start in starts:
         current, weights, n, result = refine(start)
-        all_res = np.concatenate(edge_residuals(current))
-        misfit = 1.4826 * float(np.median(np.abs(all_res)))
-        tried.append((misfit > _MISFIT_LIMIT_PX, misfit, len(tried), current, weights, result, n))
-        if misfit <= _MISFIT_LIMIT_PX:
+        misfit = 1.4826 * float(np.median(np.abs(np.concatenate(edge_residuals(current)))))
+        cone_out, std_cone, unidentified, finite = assess(current, weights)
+        bad = misfit > _MISFIT_LIMIT_PX or not finite
+        cost = float(np.sum(np.concatenate(edge_residuals(current)) ** 2))
+        tried.append(((bad, bool(unidentified) and not single_scale_free, cost), current, weights, result, n,
+                      misfit, cone_out, std_cone, unidentified, finite))
+        if not bad and (not unidentified or single_scale_free):
             break
-    _, misfit, _, current, weights, result, _ = min(tried, key=lambda x: x[:3])
-    steps = sum(t[6] for t in tried)
-
-    # Covariance at the solution, with each block (all edges; each depth view) scaled by its
-    # own residual variance.
-    model = _Model(current, _tangent_basis(current.direction), free)
-    vws = views_for(weights)
-    theta = model.initial(param_dtype)
-    J, res = _jacobian(model, vws, theta)
-    J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
-    p = model.size
-    blocks = []
-    i = 0
-    ne = sum(v.px.size for v in vws.edges)
-    edge_live = np.concatenate([np.asarray(v.w).reshape(-1) > 0 for v in vws.edges])
-    blocks.append((slice(0, ne), edge_live))
-    i = ne
-    for d in vws.depths:
-        nd = len(d.x)
-        live = np.asarray(d.w) > 0
-        blocks.append((slice(i, i + 2 * nd), np.concatenate([live, live])))
-        i += 2 * nd
-    scale = np.zeros(len(res))
-    for sl, live in blocks:
-        r = res[sl][live]
-        var = max(float(np.sum(r**2)) / max(len(r) - p, 1), 1e-30)
-        scale[sl] = np.where(live, 1 / math.sqrt(var), 0)
-    Jw = J * scale[:, None]
-    fisher = Jw.T @ Jw
-    Jc, cone_out = _cone_jacobian(model, theta)
+    _, current, weights, result, _, misfit, cone_out, std_cone, unidentified, finite = min(tried, key=lambda x: x[0])
+    steps = sum(t[4] for t in tried)
     edge_rms = float(np.sqrt(np.mean(np.concatenate(edge_residuals(current)) ** 2)))
-    finite = bool(np.all(np.isfinite(fisher))) and all(
-        np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves((Jc, cone_out))
-    )
-    if finite:
-        std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
-    else:
-        unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
-        std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
-    unidentified = tuple(sorted(unidentified, key=FIELDS.index))
 
     ok = bool(result == optx.RESULTS.successful)
     if not finite:
