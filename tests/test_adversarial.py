@@ -1,0 +1,187 @@
+"""Failure detection: `fit_depth` on adversarial scenes never answers `converged=True` with a
+wrong cone. For each scene it must return the right cone within the tolerances below, or say
+that it did not converge (`converged=False`, with what is unidentified where it knows), or
+refuse with a ValueError naming `depth`. Where the honest outcome is known, the test asks for
+it.
+
+One camera model for every scene, the 320x240, f = 250 one of tests/test_fit.py, and scenes
+placed so that most of them (plane, outliers, two cones) fall in the same
+padded pixel buckets (2048 < n <= 3072 valid pixels and band pixels) as test_fit.py's scenes:
+they share its solver compilation. The along-the-axis scene (2048, 2048), the cut one (3072,
+1536) and the few-pixel cone (256, 256) compile once each; the needle is refused before the
+solver.
+
+Tolerances for a converged fit of a noise-free float64 image, issue 4's targets: apex, axis
+and opening angle to 1e-6 relative (apex relative to the height; the axis error is an angle,
+radians), height and radius to 0.25 of a pixel's footprint at the base centre's depth (where
+the pixel grid cuts the rim; RESULTS.md's fitting target). tests/test_fit.py holds its own
+scenes to 0.1 footprint; the view along the axis here lands at 0.18.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+import conefit
+from conefit._fit import _observe
+
+
+W, H, F = 320, 240, 250.0
+TARGET = (0.0, 0.0, 0.15)
+TRUTH = conefit.Cone(np.zeros(3), np.array([0.1, 0.0, 1.0]), 0.4, 0.15)
+render = jax.jit(conefit.render_depth, static_argnames="capped")
+
+
+def unit(v):
+    v = np.asarray(v, np.float64)
+    return v / np.linalg.norm(v)
+
+
+def camera(view, distance, *, target=TARGET, up=(0.0, 0.0, 1.0)):
+    target = np.asarray(target, np.float64)
+    eye = target + distance * unit(view)
+    return conefit.Camera.look_at(eye, target, np.asarray(up, np.float64), F, F, (W - 1) / 2,
+                                  (H - 1) / 2, W, H)
+
+
+HIDDEN = camera((1.0, 0.3, 0.8), 1.25)  # test_fit.py's cap-hidden view: 2837 / 2109 pixels
+
+
+def depth_of(cone, cam):
+    return np.asarray(render(cone, cam))
+
+
+def buckets(depth, cam):
+    obs = _observe(depth, cam, 1.0)
+    return int(obs.valid.sum()), int(obs.band.sum())
+
+
+def fit_or_refusal(depth, cam, **kwargs):
+    """The FitResult, or the ValueError's message (which must name `depth`)."""
+    try:
+        return conefit.fit_depth(depth, cam, **kwargs)
+    except ValueError as err:
+        assert "`depth`" in str(err), err
+        return str(err)
+
+
+def errors(fit_cone, truth):
+    u_fit, u_true = np.asarray(fit_cone.direction), np.asarray(truth.direction)
+    angle = lambda c: math.atan(float(c.radius) / float(c.height))
+    return dict(
+        apex=float(np.linalg.norm(np.asarray(fit_cone.apex) - np.asarray(truth.apex))),
+        axis=float(math.atan2(np.linalg.norm(np.cross(u_fit, u_true)), float(u_fit @ u_true))),
+        angle=abs(angle(fit_cone) - angle(truth)),
+        height=abs(float(fit_cone.height) - float(truth.height)),
+        radius=abs(float(fit_cone.radius) - float(truth.radius)),
+    )
+
+
+def assert_right(fit, truth, cam):
+    h = float(truth.height)
+    z = float(np.asarray(cam.world_to_camera(truth.base))[2])
+    fp = z / float(cam.fx)
+    err = errors(fit.cone, truth)
+    assert err["apex"] <= 1e-6 * h, err
+    assert err["axis"] <= 1e-6, err
+    assert err["angle"] <= 1e-6 * math.atan(float(truth.radius) / h), err
+    assert err["height"] <= 0.25 * fp and err["radius"] <= 0.25 * fp, (err, fp)
+
+
+def assert_honest(outcome, truth=None, cam=None):
+    """Never converged=True with a wrong cone (a scene with no right cone has truth None)."""
+    if isinstance(outcome, str) or not outcome.converged:
+        return
+    assert truth is not None, f"converged on a scene no cone explains: {outcome.cone}"
+    assert_right(outcome, truth, cam)
+
+
+def test_plane():
+    """A plane patch (the world plane z = 0 inside the cone's silhouette): no cone explains it
+    (its outline is not a cap's ellipse)."""
+    x, y = (np.asarray(a) for a in HIDDEN.pixel_rays())
+    R, t = np.asarray(HIDDEN.R), np.asarray(HIDDEN.t)
+    n = R @ np.array([0.0, 0.0, 1.0])  # camera-frame normal; the plane is n . (X - t) = 0
+    z = (n @ t) / (n[0] * x + n[1] * y + n[2])
+    depth = np.where(depth_of(TRUTH, HIDDEN) > 0, z, 0.0)
+    assert buckets(depth, HIDDEN) == (2837, 2109)
+    outcome = fit_or_refusal(depth, HIDDEN)
+    assert_honest(outcome)
+    assert isinstance(outcome, str) or not outcome.converged
+
+
+def test_cut_by_the_border():
+    """The cone cut in half by the image's right border (2895 of its 5505 pixels seen; the
+    principal point moved 160 px so that the axis projects onto the border): right, or an
+    admission of what the visible part leaves open."""
+    c0 = camera((1.0, 0.3, 0.8), 0.9)
+    cam = conefit.Camera(c0.fx, c0.fy, c0.cx + 160, c0.cy, W, H, R=c0.R, t=c0.t)
+    depth = depth_of(TRUTH, cam)
+    assert buckets(depth, cam) == (2895, 1221)
+    assert np.count_nonzero(depth[:, -1]) == 116  # cut by the border
+    outcome = fit_or_refusal(depth, cam)
+    assert_honest(outcome, TRUTH, cam)
+
+
+def test_few_dozen_pixels():
+    """The cone 12 m away: 31 pixels. The fit's noise estimate is then curvature, and the
+    start found is off by 7 of its own standard deviations in the axis: must not claim
+    convergence (or must refuse)."""
+    cam = camera((1.0, 0.3, 0.8), 12.0)
+    depth = depth_of(TRUTH, cam)
+    assert buckets(depth, cam)[0] == 31
+    outcome = fit_or_refusal(depth, cam)
+    assert_honest(outcome, TRUTH, cam)
+    assert isinstance(outcome, str) or not outcome.converged
+
+
+@pytest.mark.parametrize("robust", [None, "huber"])
+def test_thirty_percent_outliers(robust):
+    """30% of the cone's pixels replaced by depths uniform in [0.5, 2] m (seeded)."""
+    depth = depth_of(TRUTH, HIDDEN)
+    hit = np.flatnonzero(depth > 0)
+    rng = np.random.default_rng(3)
+    pick = rng.choice(hit, size=int(0.3 * len(hit)), replace=False)
+    bad = depth.reshape(-1).copy()
+    bad[pick] = rng.uniform(0.5, 2.0, size=len(pick))
+    outcome = fit_or_refusal(bad.reshape(depth.shape), HIDDEN, robust=robust)
+    assert_honest(outcome, TRUTH, HIDDEN)
+
+
+def test_two_cones():
+    """Two cones in one image (2678 pixels between them): no single cone explains it."""
+    cam = camera((1.0, 0.3, 0.8), 1.6)
+    other = conefit.Cone(np.array([0.0, 0.45, 0.0]), np.array([0.0, 0.0, 1.0]), 0.3, 0.1)
+    d1, d2 = depth_of(TRUTH, cam), depth_of(other, cam)
+    depth = np.where((d1 > 0) & ((d2 == 0) | (d1 < d2)), d1, d2)
+    assert buckets(depth, cam) == (2678, 2875)
+    outcome = fit_or_refusal(depth, cam)
+    assert_honest(outcome)
+    assert isinstance(outcome, str) or not outcome.converged
+
+
+def test_needle():
+    """r / h = 1e-3 (0.4 m by 0.4 mm) from 0.3 m: 80 pixels one or two wide, with no
+    measurable surface normal: refused with a ValueError naming `depth` (it used to escape as
+    numpy's LinAlgError from an empty covariance)."""
+    needle = conefit.Cone(np.zeros(3), np.array([0.1, 0.0, 1.0]), 0.4, 4e-4)
+    cam = camera((1.0, 0.3, 0.8), 0.3)
+    depth = depth_of(needle, cam)
+    assert np.count_nonzero(depth) == 80
+    with pytest.raises(ValueError, match="`depth`: only 0 of its 80 valid pixels have a measurable surface normal"):
+        conefit.fit_depth(depth, cam)
+
+
+def test_along_the_axis():
+    """The camera on the axis, 1.1 m above the apex, looking down it: concentric depth rings
+    and a circular rim. Everything is determined; the fit must be right."""
+    cam = camera(np.asarray(TRUTH.direction), 1.1, target=np.asarray(TRUTH.apex), up=(0.0, 1.0, 0.0))
+    depth = depth_of(TRUTH, cam)
+    assert buckets(depth, cam) == (1976, 1556)
+    outcome = fit_or_refusal(depth, cam)
+    assert_honest(outcome, TRUTH, cam)
+    assert not isinstance(outcome, str) and outcome.converged, outcome
