@@ -24,7 +24,7 @@ Catalogue (new tests in this file unless a test is named with its file):
 | 12 | fit_depth: bad robust / solver                        | test_fit.py::test_bad_robust_and_solver |
 | 13 | fit_depth: sigma, silhouette_weight, max_steps, max_rounds, capped out of range or of the wrong type | `test_fit_depth_bad_options` |
 | 14 | depth scale 0, negative, NaN, inf, a string, a bool   | test_io.py::test_invalid_depth_scale (API); `test_cli_errors[depth-scale-negative]`, test_cli.py::test_render_errors (CLI) |
-| 15 | depth scale missing (the option without its value)    | `test_cli_usage_errors`, `test_cli_usage_error_is_one_line` (strict xfail) |
+| 15 | depth scale missing (the option without its value)    | `test_cli_usage_errors`, `test_cli_usage_error_is_one_line` |
 | 16 | write_depth/read_depth: depth array of the wrong shape; bad expected_shape | `test_io_bad_arrays` |
 | 17 | depth file missing, a directory, empty, text named .png, 8-bit, colour | test_io.py::test_depth_missing_file, ::test_depth_directory, ::test_depth_empty_file, ::test_depth_text_named_png, ::test_depth_8bit_png, ::test_depth_colour_png; `test_cli_errors[depth-missing]` |
 | 18 | depth file unreadable (no read permission)            | `test_cli_errors[depth-unreadable]` |
@@ -43,7 +43,7 @@ Catalogue (new tests in this file unless a test is named with its file):
 | 31 | JSON integer of 5000 digits (beyond Python's int-conversion limit) | `test_cli_errors[init-huge-integer]` |
 | 32 | cone file with NaN, zero axis, unknown key            | test_io.py::test_cone_bad_file, test_cli.py::test_render_errors[cone-bad-key]; `test_cli_errors[init-nan]`, `[cone-zero-axis]` |
 | 33 | `--fix` naming an unknown field, `--fix` without `--init` | test_cli.py::test_fit_option_errors |
-| 34 | unknown option; an option without its value; no command | test_cli.py::test_usage_errors_are_argparse; `test_cli_usage_errors`; `test_cli_usage_error_is_one_line` (strict xfail: argparse prints its usage too) |
+| 34 | unknown option; an option without its value; no command | test_cli.py::test_usage_errors_are_argparse; `test_cli_usage_errors`; `test_cli_usage_error_is_one_line` (was a strict xfail until the CLI's fix in 18f15fd) |
 | 35 | output in a missing folder (render, fit --json)       | test_cli.py::test_render_errors[depth-dir-missing]; `test_cli_errors[json-dir-missing]` |
 | 36 | output that is a directory / that is an input         | test_cli.py::test_render_errors, ::test_fit_option_errors; `test_cli_errors[overlay-is-directory]` |
 | 37 | no traceback end to end, in a fresh process           | `test_subprocess_no_traceback` |
@@ -553,12 +553,6 @@ def test_cli_usage_errors(capfd, files):
     assert _snapshot(files) == before
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="CLI defect (conefit/_cli.py): argparse's usage errors print the usage text (several "
-    "lines) before the error line, so an unknown option or a missing value is not reported "
-    "as the one line on stderr that README/API promise for expected failures",
-)
 def test_cli_usage_error_is_one_line(capfd, files):
     fit = [a.replace("{tmp}", str(files)) for a in FIT]
     for extra in (["--bogus"], ["--depth-scale"]):
