@@ -918,6 +918,11 @@ def _fit_views(args, views, camera_paths: Sequence[str], scale, fixed) -> int:
         + [(f"--overlay (view {i})", path) for i, path in enumerate(overlays)],
         [*(path for _, path in views), *camera_paths, args.init],
     )
+    if len(views) == 1 and args.init is None:
+        raise _UsageError(
+            "one mask view does not fix the cone's scale along the camera ray: give --init "
+            "CONE.json with --fix height (or radius), a depth image beside it, or a second view"
+        )
     fit_masks = _load_fit_masks()
     if fit_masks is None:
         print("conefit fit: fitting masks is not available in this build", file=sys.stderr)
@@ -934,10 +939,15 @@ def _fit_views(args, views, camera_paths: Sequence[str], scale, fixed) -> int:
             mask_images.append(None)
             depth_images.append(read_depth(path, depth_scale=scale, expected_shape=shape))
     init = None if args.init is None else read_cone(args.init)
-    result = _call_fitter(
-        fit_masks, mask_images, cameras, init=init, fixed=fixed, capped=not args.open,
-        depths=depth_images if masks < len(views) else None, verbose=args.verbose,
-    )
+    try:
+        result = _call_fitter(
+            fit_masks, mask_images, cameras, init=init, fixed=fixed, capped=not args.open,
+            depths=depth_images if masks < len(views) else None, verbose=args.verbose,
+        )
+    except _UsageError as err:
+        # fit_masks names a view by its index (`masks[1]`); name its file too.
+        name = lambda match: f"view {match[2]} ({views[int(match[2])][1]})"
+        raise _UsageError(re.sub(r"`(masks|depths)\[(\d+)\]`", name, str(err))) from err
 
     record = _fit_record(result)
     writers = []

@@ -555,10 +555,11 @@ def _cone_file(tmp_path):
 def test_one_mask_view(capsys, fake_masks, views, tmp_path):
     (m1, _, _), (c1, _, _), _ = views
     overlay = tmp_path / "ov.png"
-    code, _, _ = _run(capsys, "fit", "--mask", m1, "--camera", c1, "--overlay", overlay)
+    code, _, _ = _run(capsys, "fit", "--mask", m1, "--camera", c1, "--overlay", overlay,
+                      "--init", _cone_file(tmp_path), "--fix", "radius")
     assert code == 0
     (masks, cameras, kwargs), = fake_masks.calls
-    assert len(masks) == 1 and kwargs["depths"] is None and kwargs["init"] is None
+    assert len(masks) == 1 and kwargs["depths"] is None and kwargs["fixed"] == ("radius",)
     assert _read_png(overlay).shape == (36, 48, 3)
 
 
@@ -566,9 +567,11 @@ def test_one_mask_view(capsys, fake_masks, views, tmp_path):
     ("--mask {m1} --camera {c1} --mask {m3}", "2 views (2 --mask) but 1 --camera"),
     ("--mask {m1} --camera {c1} {d2} --mask {m3} --camera {c3}",
      "3 views (2 --mask and 1 depth image) but 2 --camera"),
-    ("--mask {m3} --camera {c1}", "m3.png: image is 40x30 but the camera is 48x36"),
+    ("--mask {m1} --camera {c1} --mask {m3} --camera {c1}",
+     "m3.png: image is 40x30 but the camera is 48x36"),
     ("{d2} --camera {c1} --mask {m1} --camera {c1}", "d2.npy: image is 40x30 but the camera"),
-    ("--mask {d2} --camera {c3}", "d2.npy: float32 array; a mask .npy must be bool or integer"),
+    ("--mask {d2} --camera {c3} --mask {m1} --camera {c1}",
+     "d2.npy: float32 array; a mask .npy must be bool or integer"),
     ("--mask {m1} --camera {c1} --robust huber", "--robust applies to fits of depth images"),
     ("--mask {m1} --camera {c1} --csv {tmp}/s.csv", "--csv is for depth images fitted one by"),
     ("--mask {m1} --camera {c1} --json-dir {tmp}", "--json-dir is for depth images"),
@@ -576,7 +579,9 @@ def test_one_mask_view(capsys, fake_masks, views, tmp_path):
     # Two views write o-view0.png and o-view1.png, and the second view's mask is o-view1.png.
     ("--mask {m1} --camera {c1} --mask {tmp}/o-view1.png --camera {c1} --overlay {tmp}/o.png",
      "o-view1.png: output is the input file"),
-    ("--mask {tmp}/none.png --camera {c1}", "none.png: no such file"),
+    ("--mask {tmp}/none.png --camera {c1} {d2} --camera {c3}", "none.png: no such file"),
+    ("--mask {m1} --camera {c1}", "one mask view does not fix the cone's scale along the camera "
+     "ray: give --init CONE.json with --fix height (or radius)"),
 ])
 def test_mask_view_errors(capsys, fake_masks, views, tmp_path, argv, expected):
     (m1, d2, m3), (c1, _, c3), _ = views
@@ -591,22 +596,24 @@ def test_mask_view_errors(capsys, fake_masks, views, tmp_path, argv, expected):
 
 
 def test_mask_fitter_refuses(capsys, monkeypatch, views, tmp_path):
-    (m1, _, _), (c1, _, _), _ = views
-    fake = _FakeFitMasks(error="one view fixes no scale: fix `height` or `radius`, or add views")
+    """fit_masks' refusal is one line, with the view it names by index named by file too."""
+    (m1, d2, m3), (c1, c2, c3), _ = views
+    fake = _FakeFitMasks(error="`masks[2]` is empty: no pixel is inside the silhouette.")
     monkeypatch.setitem(sys.modules, "conefit._fit_masks", types.SimpleNamespace(fit_masks=fake))
     before = _tree(tmp_path)
-    code, out, err = _run(capsys, "fit", "--mask", m1, "--camera", c1,
-                          "--json", tmp_path / "f.json")
+    code, out, err = _run(capsys, "fit", "--mask", m1, "--camera", c1, d2, "--camera", c2,
+                          "--mask", m3, "--camera", c3, "--json", tmp_path / "f.json")
     assert code == 2 and out == ""
-    assert err == ("conefit fit: error: one view fixes no scale: fix `height` or `radius`, "
-                   "or add views\n")
+    assert err == (f"conefit fit: error: view 2 ({m3}) is empty: no pixel is inside the "
+                   "silhouette.\n")
     assert _tree(tmp_path) == before
 
 
 def test_mask_fitter_not_available(capsys, monkeypatch, views):
     (m1, _, _), (c1, _, _), _ = views
     monkeypatch.setitem(sys.modules, "conefit._fit_masks", None)
-    code, out, err = _run(capsys, "fit", "--mask", m1, "--camera", c1)
+    code, out, err = _run(capsys, "fit", "--mask", m1, "--camera", c1, "--mask", m1,
+                          "--camera", c1)
     assert (code, out) == (2, "")
     assert err == "conefit fit: fitting masks is not available in this build\n"
 
