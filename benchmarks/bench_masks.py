@@ -23,7 +23,7 @@ image lies inside the rim's image in every view, the masks are ellipses that say
 apex: such a scene counts as right when the fit says so (`converged=False`, the axis or height
 in `.unidentified`). Reported beside
 it: the `converged` flag and false convergences (`converged` true but not a success).
-Writes a markdown section to `benchmarks/RESULTS_masks.md` (`--out`).
+Writes its sections into `benchmarks/RESULTS.md` (`--out`), between `<!-- bench_masks_... -->` markers.
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import machine_lines  # noqa: E402
+from bench_init import replace_section  # noqa: E402
 
 import conefit  # noqa: E402
 
@@ -255,24 +256,22 @@ def main():
     p.add_argument("--scene", type=int, default=None, help="fit one scene and print it")
     p.add_argument("--table", action="store_true")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "RESULTS_masks.md"))
+    p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "RESULTS.md"),
+                   help="markdown file whose bench_masks sections are replaced (default benchmarks/RESULTS.md)")
     args = p.parse_args()
     if args.scene is not None:
         args.first, args.scenes = args.scene, 1
         run_scenes(args)
         return
-    lines = []
+    header = [f"- written by `python benchmarks/bench_masks.py {' '.join(sys.argv[1:])}` on "
+              f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"] + machine_lines() + [""]
     if args.table:
-        lines += run_table(args)
+        lines = run_table(args)
+        replace_section(args.out, "bench_masks_table", "\n".join(lines[:1] + [""] + header + lines[1:]))
     if args.scenes:
-        lines += run_scenes(args)
-    if lines:
-        header = [f"<!-- written by benchmarks/bench_masks.py on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} -->",
-                  ""] + machine_lines() + [""]
-        mode = "a" if os.path.exists(args.out) else "w"
-        with open(args.out, mode) as fh:
-            fh.write("\n".join(header + lines) + "\n")
-        print(f"appended to {args.out}")
+        lines = run_scenes(args)
+        replace_section(args.out, "bench_masks_scenes", "\n".join(lines[:1] + [""] + header + lines[1:]))
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

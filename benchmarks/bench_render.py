@@ -129,7 +129,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
 
     rows, ref, numpy_rate = [], {}, {}
-    for W, H in ((640, 480), (1280, 960)):
+    for W, H in ((320, 240), (640, 480), (1280, 960)):
         n = W * H
         depth = {}
         for dtype in (np.float32, np.float64):
