@@ -11,8 +11,9 @@ traceback.
 `conefit fit` has three modes, told by its arguments: one depth image (`--json`, `--overlay`);
 many depth images, each fitted on its own (several DEPTH arguments or a glob pattern expanded
 here, or any of `--json-dir`, `--overlay-dir`, `--csv`), which carries on past an image that
-cannot be read or fitted and records why in its CSV row; and views with `--mask`, one fit of
-one cone to every view with `fit_masks`. A view pairs with the --camera options by
+cannot be read or fitted and records why in its CSV row (each image's outputs are written all
+or nothing as it is done, the CSV at the end, also on Ctrl-C); and views with `--mask`, one
+fit of one cone to every view with `fit_masks`. A view pairs with the --camera options by
 command-line order, which argparse does not keep between positionals and options:
 `_views_in_order` recovers it (and its answer is checked against argparse's).
 
@@ -870,6 +871,14 @@ def _fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fi
                 rows.append(_record_outcome(path, outcomes[k], camera, depth, jsons,
                                             overlays, counts, progress, args.quiet))
             progress.advance(len(chunk))
+    except KeyboardInterrupt:
+        # The summary still tells what was done; the images not fitted say so in their rows.
+        progress.close()
+        if args.csv is not None:
+            rows += [_csv_row(path, None, "interrupted before this image was fitted")
+                     for path in paths[len(rows):]]
+            _write_all([(args.csv, lambda p: _write_csv(p, rows))])
+        raise
     finally:
         progress.close()
     if args.csv is not None:

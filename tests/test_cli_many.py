@@ -322,6 +322,29 @@ def test_many_errors(capsys, fake_depth, tmp_path, extra, expected):
     assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == ["sub"]
 
 
+def test_many_interrupted(capsys, monkeypatch, fake_depth, tmp_path):
+    """Ctrl-C during the third image: exit 130, and the CSV still holds every image, those
+    not fitted marked as such; the JSONs already written stay."""
+    camera, _ = _cameras(tmp_path)
+    paths = [_depth_file(tmp_path / f"{i}.npy", CAMERA, 0.5) for i in range(4)]
+
+    def fit(depth, camera, **kwargs):
+        if len(fake_depth.calls) == 2:
+            raise KeyboardInterrupt
+        return fake_depth(depth, camera, **kwargs)
+
+    monkeypatch.setitem(sys.modules, "conefit._fit", types.SimpleNamespace(fit_depth=fit))
+    out_csv, json_dir = tmp_path / "s.csv", tmp_path / "j"
+    code, _, err = _run(capsys, "fit", *paths, "--camera", camera, "--csv", out_csv,
+                        "--json-dir", json_dir, "--quiet")
+    assert code == 130 and err == "conefit fit: interrupted\n"
+    rows = list(csv.DictReader(out_csv.open()))
+    assert [row["file"] for row in rows] == paths
+    assert [row["converged"] for row in rows] == ["true", "true", "false", "false"]
+    assert rows[2]["message"] == rows[3]["message"] == "interrupted before this image was fitted"
+    assert sorted(p.name for p in json_dir.iterdir()) == ["0.json", "1.json"]
+
+
 # ---------------------------------------------------------------------- in batches
 
 
