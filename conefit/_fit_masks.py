@@ -41,6 +41,7 @@ from jaxtyping import Array
 from ._camera import Camera
 from ._cone import Cone
 from ._fit import (
+    _inf_fields,
     FIELDS,
     FitResult,
     _bucket,
@@ -54,7 +55,7 @@ from ._fit import (
     _result_message,
     _tangent_basis,
 )
-from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette
+from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette, render_mask
 
 
 # Nominal standard deviation of a binary mask's edge point along the edge normal: the
@@ -66,6 +67,10 @@ _BEHIND = 1e3
 # Starts tried, best first, until one explains the edges (robust edge rms below the limit).
 _MAX_STARTS = 4
 _MISFIT_LIMIT_PX = 1.0
+# A fit whose rendered silhouette disagrees with the masks, more than 1.5 px from their edges,
+# on more than this many pixels (or this fraction of the masks' area) is not taken.
+_MAX_WRONG_PIXELS = 10
+_MAX_WRONG_FRACTION = 0.002
 # Tukey biweight constant (95% efficiency), in units of the robust residual scale; the scale
 # is floored at the quantisation level, so clean masks keep every point at full weight.
 _TUKEY = 4.685
@@ -159,6 +164,43 @@ def _jacobian(model, views, theta):
 def _cone_jacobian(model, theta):
     f = lambda th: model.cone(th, theta.dtype)
     return jax.jacfwd(f)(theta), f(theta)
+
+
+_render_mask = jax.jit(render_mask)
+
+
+def _disagreement(cone, cameras, obs) -> int:
+    """Pixels, over all views, where the fitted cone's rendered mask and the observed one
+    disagree more than 1.5 px away from the observed edge. The edge residuals are one-sided
+    (observed edge points to the model's silhouette) and re-weighted, so a model whose
+    silhouette sprouts a narrow spike (a flat cone's apex flipped to the wrong side, poking out
+    of the rim's ellipse) can fit them all but a few; the rendered mask shows the spike."""
+    total = 0
+    for cam, o in zip(cameras, obs):
+        fit = np.asarray(_render_mask(cone, cam))
+        m = o.mask.astype(np.uint8)
+        d_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
+        d_in = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+        total += int(np.sum(fit & (d_out > 1.5)) + np.sum(~fit & (d_in > 1.5)))
+    return total
+
+
+@eqx.filter_jit
+def _apex_outside_rim(cone, camera):
+    """How far (ideal pixels) the apex's image lies outside the rim's ellipse, max over
+    720 directions of n.a - h_E(n) (negative inside)."""
+    dtype = camera.fx.dtype
+    sil = _silhouette(cone, camera, dtype)
+    th = jnp.arange(720, dtype=dtype) * (2 * jnp.pi / 720)
+    n = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)
+    nSn = jnp.einsum("ki,ij,kj->k", n, sil["S"], n)
+    h_e = n @ sil["c"] + jnp.sqrt(jnp.maximum(nSn, 0))
+    return jnp.where(sil["in_front"], jnp.max(n @ sil["a"] - h_e), jnp.inf)
+
+
+# An apex whose image lies within this many pixels of the inside of the rim's ellipse in every
+# view is not seen: each silhouette is (up to the pixels) the ellipse alone.
+_APEX_SEEN_PX = 2.0
 
 
 @eqx.filter_jit
@@ -692,16 +734,32 @@ def fit_masks(
     # image, apex on the wrong side of the base); the best is kept.
     tried = []
     for start in starts:
+        apex_hidden = False
         current, weights, n, result = refine(start)
         misfit = 1.4826 * float(np.median(np.abs(np.concatenate(edge_residuals(current)))))
         cone_out, std_cone, unidentified, finite = assess(current, weights)
+        if finite and not depth_obs and free[3] and max(
+            float(_apex_outside_rim(current, cam)) for cam in cameras
+        ) <= _APEX_SEEN_PX:
+            # The apex hides in the rim's image in every view: the masks are ellipses, which
+            # fix the rim (base, radius, the axis up to its sign) and say nothing of the apex.
+            # The local covariance cannot see this (a region of apexes fits, not a line).
+            apex_hidden = True
+            hidden = {"height"} | ({"axis"} if free[1] else set())
+            unidentified = tuple(sorted(set(unidentified) | hidden, key=FIELDS.index))
+            std_cone = _inf_fields(std_cone, unidentified)
+        wrong_px = _disagreement(current, cameras, mask_obs) if finite else 0
+        area = sum(int(o.mask.sum()) for o in mask_obs)
+        if wrong_px > max(_MAX_WRONG_PIXELS, _MAX_WRONG_FRACTION * area):
+            misfit = max(misfit, math.inf)
         bad = misfit > _MISFIT_LIMIT_PX or not finite
         cost = float(np.sum(np.concatenate(edge_residuals(current)) ** 2))
         tried.append(((bad, bool(unidentified) and not single_scale_free, cost), current, weights, result, n,
-                      misfit, cone_out, std_cone, unidentified, finite))
+                      misfit, cone_out, std_cone, unidentified, finite, apex_hidden))
         if not bad and (not unidentified or single_scale_free):
             break
-    _, current, weights, result, _, misfit, cone_out, std_cone, unidentified, finite = min(tried, key=lambda x: x[0])
+    best = min(tried, key=lambda x: x[0])
+    _, current, weights, result, _, misfit, cone_out, std_cone, unidentified, finite, apex_hidden = best
     steps = sum(t[4] for t in tried)
     edge_rms = float(np.sqrt(np.mean(np.concatenate(edge_residuals(current)) ** 2)))
 
@@ -711,6 +769,12 @@ def fit_masks(
         message = "the fit diverged to a degenerate cone; try an `init`"
     elif not ok:
         message = "solver stopped: " + _result_message(result)
+    elif misfit == math.inf:
+        ok = False
+        message = (
+            "the fitted silhouette disagrees with the masks away from their edges: a wrong "
+            "local minimum, or masks that are not of one cone"
+        )
     elif misfit > _MISFIT_LIMIT_PX:
         ok = False
         message = (
@@ -719,6 +783,8 @@ def fit_masks(
         )
     elif unidentified:
         message = "the views do not determine " + ", ".join(unidentified)
+        if apex_hidden:
+            message += " (the apex's image lies inside the rim's in every view: the silhouettes are ellipses)"
         if single_scale_free:
             message += " (one mask leaves the scale along the camera ray free: fix 'height' or 'radius', or add a view)"
     else:
