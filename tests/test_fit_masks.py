@@ -222,3 +222,26 @@ def test_edge_points_are_within_half_a_pixel_of_the_true_edge():
     # Quantisation is zero-mean over an edge at a generic angle: the mean offset is small.
     signed = a[0] * eu + a[1] * ev - b
     assert abs(signed.mean()) < 0.05
+
+
+def test_regression_apex_hidden_in_every_view_is_not_a_confident_mirror_image():
+    """A flat cone seen from below its base by every camera: its apex's image lies inside the
+    rim's, so each mask is an ellipse, and the apex could be on either side of the base at any
+    height that keeps it hidden. Before the fix, fit_masks returned converged=True with the
+    apex mirrored through the base (bench_masks scene 68: height 100% off)."""
+    flat = conefit.Cone(np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.1, 0.17)
+    cams = []
+    for az in (0, 120, 240):
+        a = math.radians(az)
+        el = math.radians(-55)
+        eye = 1.2 * np.array([math.cos(el) * math.cos(a), math.cos(el) * math.sin(a), math.sin(el)])
+        cams.append(conefit.Camera.look_at(eye=eye, target=np.zeros(3), up=[0, 0, 1], fx=500, fy=500,
+                                           cx=319.5, cy=239.5, width=640, height=480))
+    masks = [np.asarray(render_mask(flat, c)) for c in cams]
+    r = conefit.fit_masks(masks, cams, dtype=jnp.float32)
+    assert not r.converged
+    assert {"axis", "height"} <= set(r.unidentified), r.message
+    assert "ellipses" in r.message
+    # What the ellipses do fix: the rim (base centre and radius), to the edge quantisation.
+    assert np.linalg.norm(np.asarray(r.cone.base)) < 1e-3
+    assert abs(float(r.cone.radius) - 0.17) < 1e-3
