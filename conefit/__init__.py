@@ -2,6 +2,7 @@
 
 import importlib.metadata
 
+from ._batch import fit_depth_batch as fit_depth_batch
 from ._camera import Camera as Camera
 from ._cone import Cone as Cone
 from ._fit import FitResult as FitResult, fit_depth as fit_depth

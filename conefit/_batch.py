@@ -1,0 +1,525 @@
+"""Fitting a batch of depth images at once, spread over the visible devices.
+
+`fit_depth_batch` runs `fit_depth`'s algorithm (`conefit/_fit.py`) on B images in lock step:
+
+- per image, on the host and in numpy: the observation (valid pixels, silhouette band, noise
+  level) and the candidate starting cones, exactly as `fit_depth` derives them;
+- for the whole batch, in one compiled call each: the ranking of every image's candidates by
+  the fit's own cost, every Levenberg-Marquardt round (the coarse round, then the rounds on
+  every pixel), the residuals behind the misfit test, and the linearisation behind the
+  covariance. Each maps the single-image computation over the batch (`jax.vmap`; for the
+  solver rounds on CPU devices `lax.map`, see `_over_batch`), jitted with its inputs and
+  outputs sharded along the batch axis over a 1-D `Mesh` of the devices
+  (`NamedSharding(mesh, PartitionSpec("batch"))`), so that XLA's partitioner gives each device
+  its slice of the batch;
+- between those calls, on the host, the per-image decisions of `fit_depth`: accept a round's
+  result, stop the rounds when one no longer lowers the cost, try the next start when the
+  residuals are not noise-like, and the covariance and `unidentified` logic.
+
+So that the batch stacks, every image's pixel arrays are padded (with zero weight, the way
+`fit_depth` pads to its own bucket) to the largest bucket in the batch, and B is padded to a
+multiple of the device count with copies of the last image (their results are dropped). An
+image that is done while others still need another round or start rides along in that call,
+restarted from its own solution (a few steps; its result is not used).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ._camera import Camera
+from ._cone import Cone
+from ._fit import (
+    _COARSE_PIXELS,
+    _MAX_STARTS,
+    _MIN_CONVERGED_PIXELS,
+    _MISFIT_LIMIT,
+    _SMALL_MISFIT_LIMIT,
+    FIELDS,
+    FitResult,
+    _bucket,
+    _check_arguments,
+    _check_fixed,
+    _field_covariance,
+    _inf_fields,
+    _initial_candidates,
+    _make_cone,
+    _make_data,
+    _make_solver,
+    _misfit,
+    _Model,
+    _observe,
+    _positive_number,
+    _residuals,
+    _result_message,
+    _solve,
+    _tangent_basis,
+    _to_world,
+    capped_hidden_slide,
+)
+
+
+_AXIS = "batch"
+_SPEC = PartitionSpec(_AXIS)
+
+
+# ----------------------------------------------------------------------------- compiled calls
+#
+# Every function below takes cones (a Cone with a leading batch axis, in the parameters' dtype)
+# and builds the solver's `_Model` inside the trace, so that the tangent basis of each axis is
+# computed there too. `_over_batch` maps a one-image function over the leading axis: vmap on
+# each device's slice, shard_map over the mesh.
+
+
+def _over_batch(fn, mesh, sequential):
+    """`fn` (one image) mapped over the leading axis of its arguments, that axis sharded over
+    `mesh`. XLA's partitioner gives each device its slice.
+
+    `sequential` (CPU devices): each device runs its images one after another (`lax.map`), each
+    image's solver loop for its own number of steps. Otherwise `vmap`: the whole slice in lock
+    step, which is what an accelerator wants, but on a CPU it costs 3.5x the CPU time of the
+    sequential map (measured, 8 images at 640x480 float32): a vmapped solver loop runs the
+    slowest image's steps for every image, and optimistix's accept/reject `cond` becomes a
+    `select` that evaluates both branches (the Jacobian at every step). With several CPU
+    devices the batch is a `(devices, B / devices)` grid: vmap over the sharded first axis (one
+    row per device), `lax.map` along the second.
+
+    (Not `jax.shard_map`: inside it, lineax's operator-structure checks in optimistix 0.1.0
+    fail, "Incompatible linear operator structures".)
+    """
+    sharding = NamedSharding(mesh, _SPEC)
+    constrain = lambda tree: jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding), tree)
+    one = lambda args: fn(*args)
+
+    def run(*args):
+        args = constrain(args)
+        if not sequential:
+            return constrain(jax.vmap(fn)(*args))
+        if mesh.size == 1:
+            return constrain(jax.lax.map(one, args))
+        grid = jax.tree.map(lambda x: x.reshape((mesh.size, -1) + x.shape[1:]), args)
+        out = jax.vmap(lambda a: jax.lax.map(one, a))(constrain(grid))
+        return constrain(jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out))
+
+    return run
+
+
+def _model(cone, free):
+    return _Model(cone, _tangent_basis(cone.direction), free)
+
+
+def _next_cone(model, theta):
+    c = model.cone(theta, theta.dtype)
+    return _make_cone(c.base, c.axis, c.height, c.radius)
+
+
+@eqx.filter_jit
+def _solve_all(solver, mesh, sequential, free, max_steps, cones, data):
+    """One round for every image: (next cone, whether it is finite, result, steps, cost at
+    the start, cost at the end)."""
+
+    def one(cone, d):
+        model = _model(cone, free)
+        theta, result, steps, cost0, cost1 = _solve(solver, model, d, model.initial(cone.height.dtype), max_steps)
+        return _next_cone(model, theta), jnp.all(jnp.isfinite(theta)), result, steps, cost0, cost1
+
+    return _over_batch(one, mesh, sequential)(cones, data)
+
+
+@eqx.filter_jit
+def _rank_all(mesh, free, cones, data):
+    """The fit's cost at each of every image's candidates: cones `(B, K)`, data `(B,)`."""
+
+    def one(cands, d):
+        def cost(cone):
+            model = _model(cone, free)
+            r = _residuals(model.initial(cone.height.dtype), (model, d))
+            return jnp.sum(r * r)
+
+        return jax.vmap(cost)(cands)
+
+    return _over_batch(one, mesh, False)(cones, data)
+
+
+@eqx.filter_jit
+def _linearise_all(mesh, free, cones, data):
+    """Every image's residual Jacobian and residuals at its cone (re-linearised there), the
+    Jacobian of the Cone's fields with respect to the parameters, and the Cone itself."""
+
+    def one(cone, d):
+        model = _model(cone, free)
+        theta = model.initial(cone.height.dtype)
+        J = jax.jacfwd(_residuals)(theta, (model, d))
+        Jc = jax.jacfwd(lambda th: model.cone(th, th.dtype))(theta)
+        return J, _residuals(theta, (model, d)), Jc, _next_cone(model, theta)
+
+    return _over_batch(one, mesh, False)(cones, data)
+
+
+# ----------------------------------------------------------------------------- host side
+
+
+def _cone_arrays(cone, dtype):
+    return tuple(np.asarray(getattr(cone, f), dtype) for f in FIELDS)
+
+
+def _stack_cones(cones, dtype) -> Cone:
+    """A Cone of numpy arrays with a leading axis from a list of per-image field tuples."""
+    return _make_cone(*(np.stack([np.asarray(c[k], dtype) for c in cones]) for k in range(4)))
+
+
+def _pad_data(data, n, nb):
+    """`_make_data`'s output padded (zero weight, as `_make_data` pads) to n depth and nb band
+    entries, as numpy arrays."""
+    grow = lambda a, m: np.concatenate([np.asarray(a), np.zeros(m - a.shape[0], np.asarray(a).dtype)])
+    where = lambda d: (d.depth_x, d.depth_y, d.depth_obs, d.depth_w, d.band_px, d.band_py, d.band_obs, d.band_w)
+    sizes = (n,) * 4 + (nb,) * 4
+    data = eqx.tree_at(where, data, tuple(grow(a, m) for a, m in zip(where(data), sizes)))
+    return jax.tree.map(np.asarray, data)
+
+
+def _stack(trees, sharding):
+    stacked = jax.tree.map(lambda *xs: np.stack(xs), *trees)
+    return jax.device_put(stacked, sharding)
+
+
+@contextlib.contextmanager
+def _naming(i):
+    """`fit_depth`'s ValueErrors about `depth`, re-raised naming `depths[i]`."""
+    try:
+        yield
+    except ValueError as e:
+        raise ValueError(str(e).replace("`depth`", f"`depths[{i}]`", 1)) from None
+
+
+def _check_cameras(camera_or_cameras, batch, height, width) -> list[Camera]:
+    if isinstance(camera_or_cameras, Camera):
+        cameras = [camera_or_cameras] * batch
+    elif isinstance(camera_or_cameras, Sequence) and all(isinstance(c, Camera) for c in camera_or_cameras):
+        cameras = list(camera_or_cameras)
+        if len(cameras) != batch:
+            raise ValueError(
+                f"`camera_or_cameras` holds {len(cameras)} cameras but `depths` holds {batch} images; "
+                "pass one camera for all or one per image."
+            )
+    else:
+        raise ValueError(
+            f"`camera_or_cameras` must be a Camera or a sequence of Cameras, got {type(camera_or_cameras).__name__}."
+        )
+    for i, cam in enumerate(cameras):
+        if (cam.height, cam.width) != (height, width):
+            raise ValueError(
+                f"`camera_or_cameras[{i}]` is {cam.width}x{cam.height} but the images in `depths` are "
+                f"{width}x{height} (width x height)."
+            )
+    return cameras
+
+
+def _check_init(init, batch, dtype):
+    """None, or one field tuple per image, from one Cone for all or a Cone with a leading
+    batch axis of length B."""
+    if init is None:
+        return None
+    if not isinstance(init, Cone):
+        raise ValueError(f"`init` must be None or a Cone, got {type(init).__name__}.")
+    fields = _cone_arrays(init, dtype)
+    # A Cone built by tree operations skips Cone's own checks; these are the ones a fit needs.
+    if not all(np.all(np.isfinite(f)) for f in fields) or not (
+        np.all(fields[2] > 0) and np.all(fields[3] > 0) and np.all(np.any(fields[1] != 0, axis=-1))
+    ):
+        raise ValueError("`init` must have finite fields, a non-zero axis and height, radius > 0.")
+    if fields[0].shape == (3,) and all(f.shape == () for f in fields[2:]) and fields[1].shape == (3,):
+        return [fields] * batch
+    if fields[0].shape == (batch, 3) and fields[1].shape == (batch, 3) and all(f.shape == (batch,) for f in fields[2:]):
+        return [tuple(f[i] for f in fields) for i in range(batch)]
+    raise ValueError(
+        f"`init` must be one Cone (base (3,)) or one per image (base ({batch}, 3)), got base of shape "
+        f"{fields[0].shape} and height of shape {fields[2].shape}."
+    )
+
+
+def fit_depth_batch(
+    depths,
+    camera_or_cameras: Camera | Sequence[Camera],
+    *,
+    init: Cone | None = None,
+    fixed: Sequence[str] = (),
+    capped: bool = True,
+    solver=None,
+    rtol: float | None = None,
+    atol: float | None = None,
+    max_steps: int = 100,
+    max_rounds: int = 6,
+    sigma: float = 1.0,
+    silhouette_weight: float = 5e-5,
+    dtype=None,
+    devices: Sequence[jax.Device] | None = None,
+) -> FitResult:
+    """Fit a cone to each of a batch of depth images, in one compiled call per stage, with the
+    batch spread over the devices.
+
+    The answer for each image is `fit_depth`'s on that image (the same starts, rounds,
+    multi-start rule, misfit test and covariance; results agree within rounding and the
+    solver's tolerance), computed for all images together: see this module's docstring.
+
+    **Arguments:**
+
+    - `depths`: `(B, height, width)` camera-frame z in metres, B >= 1; 0, NaN and inf mark
+      invalid pixels. Every valid pixel is taken to be on the cone.
+    - `camera_or_cameras`: one `Camera` for every image, or a sequence of B cameras, all of
+      the images' size.
+    - `init`: `None` (derive a start from each image), one `Cone` for every image, or a Cone
+      whose fields carry a leading batch axis of length B (base `(B, 3)`, height `(B,)`).
+    - `fixed`, `capped`, `solver`, `rtol`, `atol`, `max_steps`, `max_rounds`, `sigma`,
+      `silhouette_weight`, `dtype`: as for `fit_depth`, the same for every image. (`robust`
+      is not offered: its re-weighting rounds are not batched; fit such images with
+      `fit_depth`.)
+    - `devices`: the devices to spread the batch over (default `jax.devices()`). The batch is
+      padded to a multiple of their number with copies of its last image.
+
+    **Returns:** one `FitResult` for the whole batch. `cone` and `std` are Cones whose fields
+    have a leading batch axis of length B (`cone.base` `(B, 3)`, `cone.height` `(B,)`, ...);
+    `cone`'s fields are JAX arrays sharded along that axis over `devices` when B is a
+    multiple of their number. The static fields `converged`, `message`, `steps`, `rms` and
+    `unidentified` are tuples of length B, one entry per image (tuples, not arrays, because
+    they are static fields of an `eqx.Module` and have to be hashable).
+
+    **Raises:** `ValueError` naming the argument: `depths` not 3-D or not floats, an image
+    with fewer than 20 valid pixels (named by its index), a camera count other than 1 or B,
+    a camera of another size than the images, a malformed `init`, or any of `fit_depth`'s
+    option errors.
+    """
+    depths = np.asarray(depths)
+    if depths.ndim != 3 or depths.shape[0] == 0:
+        raise ValueError(f"`depths` must be a 3-D (batch, height, width) stack of images, got shape {depths.shape}.")
+    if not np.issubdtype(depths.dtype, np.floating):
+        raise ValueError(f"`depths` must hold floats in metres, got dtype {depths.dtype}.")
+    batch, height, width = depths.shape
+    cameras = _check_cameras(camera_or_cameras, batch, height, width)
+    _check_arguments(cameras[0], None, capped, max_steps, max_rounds)  # `init` is checked below
+    fixed = _check_fixed(fixed, init)
+    sigma = _positive_number("sigma", sigma, "a positive number of pixels")
+    silhouette_weight = _positive_number("silhouette_weight", silhouette_weight, "positive (metres)")
+    max_steps = int(max_steps)
+    if dtype is None:
+        dtype = depths.dtype if depths.dtype in (np.float32, np.float64) else jnp.result_type(float)
+    dtype = jnp.dtype(dtype)
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        dtype = jnp.dtype(jnp.float32)
+    param_dtype = np.dtype(jnp.result_type(float))
+    tol = 1e-6 if dtype == jnp.float64 else 1e-3
+    solver_ = _make_solver(solver, tol if rtol is None else rtol, tol if atol is None else atol, False)
+    inits = _check_init(init, batch, param_dtype)
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("`devices` is empty.")
+    mesh = Mesh(np.array(devices), (_AXIS,))
+    sequential = all(d.platform == "cpu" for d in devices)
+    sharding = NamedSharding(mesh, _SPEC)
+    free = ("base" not in fixed, "axis" not in fixed, "radius" not in fixed, "height" not in fixed)
+
+    # ------------------------------------------------------------------ per image, numpy
+    obs, n_valid, strides, coarse, full = [], [], [], [], []
+    for i in range(batch):
+        with _naming(i):
+            o = _observe(depths[i], cameras[i], sigma)
+        n = int(o.valid.sum())
+        if n < 20:
+            raise ValueError(f"`depths[{i}]` has {n} valid pixels; a cone fit needs at least 20.")
+        stride = max(1, n // _COARSE_PIXELS)
+        obs.append(o)
+        n_valid.append(n)
+        strides.append(stride)
+        coarse.append(_make_data(o, cameras[i], dtype, None, capped, silhouette_weight, sigma, stride))
+        full.append(_make_data(o, cameras[i], dtype, None, capped, silhouette_weight, sigma))
+    padded = -(-batch // len(devices)) * len(devices)
+    rows = list(range(batch)) + [batch - 1] * (padded - batch)  # image behind each batch row
+
+    def stacked(datas):
+        n = max(_bucket(d.depth_obs.shape[0]) for d in datas)
+        nb = max(_bucket(d.band_obs.shape[0]) for d in datas)
+        return _stack([_pad_data(datas[i], n, nb) for i in rows], sharding)
+
+    coarse_b, full_b = stacked(coarse), stacked(full)
+
+    # ------------------------------------------------------------------ starts
+    if inits is None:
+        cands = []
+        for i in range(batch):
+            cs = []
+            with _naming(i):
+                candidates = _initial_candidates(obs[i], np.random.default_rng(0))
+            for base_c, u_c, h, r in candidates:
+                base_w, u_w = _to_world(cameras[i], base_c, u_c)
+                cs.append(tuple(np.asarray(x, param_dtype) for x in (base_w, u_w, h, r)))
+            if not cs:
+                raise ValueError(f"`depths[{i}]`: no starting cone could be derived from the image; pass `init`.")
+            cands.append(cs)
+        k_max = 1 + 2 * 5  # `_initial_candidates`: the tangent-plane cone and 5 axes, both signs
+        k_max = max(k_max, max(len(c) for c in cands))
+        grid = [[cands[i][min(k, len(cands[i]) - 1)] for k in range(k_max)] for i in rows]
+        grid_cones = _make_cone(*(np.stack([np.stack([c[f] for c in row]) for row in grid]) for f in range(4)))
+        costs = np.asarray(_rank_all(mesh, free, jax.device_put(grid_cones, sharding), coarse_b), np.float64)
+        starts = []
+        for i in range(batch):
+            ranked = [(float(costs[i, k]), k) for k in range(len(cands[i])) if math.isfinite(float(costs[i, k]))]
+            if not ranked:
+                raise ValueError(f"`depths[{i}]`: no starting cone could be derived from the image; pass `init`.")
+            starts.append([cands[i][k] for _, k in sorted(ranked)][:_MAX_STARTS])
+    else:
+        starts = [[c] for c in inits]
+
+    # ------------------------------------------------------------------ rounds, all images at once
+    def solve(cones, data):
+        out = _solve_all(solver_, mesh, sequential, free, max_steps, jax.device_put(_stack_cones([cones[i] for i in rows], param_dtype), sharding), data)
+        nxt, finite, result, steps, cost0, cost1 = out
+        nxt = _cone_arrays(nxt, param_dtype)
+        return (
+            [tuple(f[i] for f in nxt) for i in range(batch)],
+            np.asarray(finite), result, np.asarray(steps), np.asarray(cost0, np.float64), np.asarray(cost1, np.float64),
+        )
+
+    progress = 1e-10 if dtype == jnp.float64 else 1e-5
+    successful = optx.RESULTS.successful
+    tried = [[] for _ in range(batch)]
+    done = [False] * batch
+    total_steps = [0] * batch
+    current = [s[0] for s in starts]
+    for p in range(max(len(s) for s in starts)):
+        active = [i for i in range(batch) if not done[i] and p < len(starts[i])]
+        if not active:
+            break
+        for i in active:
+            current[i] = starts[i][p]
+        results = {i: successful for i in active}
+        # The coarse round, for the images whose coarse data are a proper subsample.
+        if any(strides[i] > 1 for i in active):
+            nxt, finite, _, steps, cost0, cost1 = solve(current, coarse_b)
+            for i in active:
+                if strides[i] > 1:
+                    total_steps[i] += int(steps[i])
+                    if finite[i] and cost1[i] <= cost0[i]:
+                        current[i] = nxt[i]
+        running = list(active)
+        for _ in range(max_rounds):
+            if not running:
+                break
+            nxt, finite, result, steps, cost0, cost1 = solve(current, full_b)
+            still = []
+            for i in running:
+                total_steps[i] += int(steps[i])
+                results[i] = jax.tree.map(lambda x: x[i], result)
+                if finite[i] and cost1[i] <= cost0[i]:
+                    current[i] = nxt[i]
+                if cost0[i] - cost1[i] > progress * cost0[i]:
+                    still.append(i)
+            running = still
+        # The misfit test of `fit_depth`: residuals far above the image's own noise level
+        # mean a wrong minimum, and the next-ranked start gets its chance.
+        # (`_linearise_all` rather than a residual-only function: one compilation less, for
+        # the price of a Jacobian, about one solver step.)
+        last = list(current), _linearise_all(mesh, free, jax.device_put(_stack_cones([current[i] for i in rows], param_dtype), sharding), full_b)
+        res = np.asarray(last[1][1], np.float64)
+        for i in active:
+            misfit = _misfit(res[i, : n_valid[i]], None, obs[i].noise)
+            tried[i].append((misfit > _MISFIT_LIMIT, float(np.sum(res[i] ** 2)), len(tried[i]), current[i], results[i], misfit))
+            if misfit <= _MISFIT_LIMIT:
+                done[i] = True
+    best = [min(t, key=lambda x: x[:3]) for t in tried]
+
+    # ------------------------------------------------------------------ covariance
+    if all(best[i][3] is last[0][i] for i in range(batch)):  # the usual case: the last start won
+        J_all, res_all, Jc_all, cone_all = last[1]
+    else:
+        cones = jax.device_put(_stack_cones([best[i][3] for i in rows], param_dtype), sharding)
+        J_all, res_all, Jc_all, cone_all = _linearise_all(mesh, free, cones, full_b)
+    J_all, res_all = np.asarray(J_all, np.float64), np.asarray(res_all, np.float64)
+    Jc_np = jax.tree.map(np.asarray, Jc_all)
+    cone_np = jax.tree.map(np.asarray, cone_all)
+    nd = full_b.depth_obs.shape[1]
+    depth_w_all = np.asarray(full_b.depth_w, np.float64)
+    band_w_all = np.asarray(full_b.band_w) > 0
+    outcomes = []
+    for i in range(batch):
+        pick = lambda tree: jax.tree.map(lambda x: x[i], tree)
+        outcomes.append(
+            _outcome(J_all[i], res_all[i], pick(Jc_np), pick(cone_np), depth_w_all[i], band_w_all[i], nd,
+                     free, silhouette_weight, best[i][4], best[i][5], n_valid[i])
+        )
+    std = _make_cone(*(np.stack([np.asarray(getattr(o[0], f)) for o in outcomes]) for f in FIELDS))
+    if padded == batch:
+        cone = cone_all
+    else:
+        cone = jax.tree.map(lambda x: x[:batch], cone_all)
+    return FitResult(
+        cone=_make_cone(cone.base, cone.axis, cone.height, cone.radius),
+        std=jax.tree.map(jnp.asarray, std),
+        converged=tuple(o[1] for o in outcomes),
+        message=tuple(o[2] for o in outcomes),
+        steps=tuple(total_steps),
+        rms=tuple(o[3] for o in outcomes),
+        unidentified=tuple(o[4] for o in outcomes),
+    )
+
+
+def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, n_valid):
+    """One image's (std, converged, message, rms, unidentified) from its linearisation at the
+    solution: `fit_depth`'s covariance and verdict, step for step."""
+    real_d = depth_w > 0
+    r_depth = res[:nd][real_d] / depth_w[real_d]
+    rms = float(np.sqrt(np.mean(r_depth**2)))
+    p = 3 * free[0] + 2 * free[1] + free[2] + free[3]  # `_Model.size`
+    var_d = max(float(np.sum(res[: 2 * nd] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
+    var_s = max(float(np.mean(res[2 * nd :][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
+    scale = np.concatenate([np.full(2 * nd, 1 / math.sqrt(var_d)), np.full(len(res) - 2 * nd, 1 / math.sqrt(var_s))])
+    Jw = J * scale[:, None]
+    fisher = Jw.T @ Jw
+    finite = (
+        np.all(np.isfinite(fisher))
+        and all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves((Jc, cone_out)))
+        and math.isfinite(rms)
+    )
+    if finite:
+        std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
+        if free[3] and capped_hidden_slide(J, nd, silhouette_weight):
+            # As in `fit_depth`: the height slide seen by (almost) no band pixel.
+            slid = {f for f, is_free in zip(("base", "radius", "height"), (free[0], free[2], True)) if is_free}
+            unidentified = tuple(sorted(set(unidentified) | slid, key=FIELDS.index))
+            std_cone = _inf_fields(std_cone, unidentified)
+    else:
+        unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
+        std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
+    ok = bool(result == optx.RESULTS.successful)
+    if not finite:
+        ok = False
+        message = "the fit diverged to a degenerate cone; try an `init`"
+    elif not ok:
+        message = "solver stopped: " + _result_message(result)
+    elif misfit > _MISFIT_LIMIT:
+        ok = False
+        message = (
+            f"the depth residuals are {misfit:.1f}x the image's own noise level: "
+            "a wrong local minimum, outliers (try robust='huber') or pixels that are not on the cone"
+        )
+    elif n_valid < _MIN_CONVERGED_PIXELS and misfit > _SMALL_MISFIT_LIMIT:
+        # As in `fit_depth`: too few pixels to trust the image's noise estimate.
+        ok = False
+        message = (
+            f"only {n_valid} valid pixels, too few to tell a wrong local minimum from noise "
+            f"(depth residuals {misfit:.2g}x the image's estimated noise level); pass `init`"
+        )
+    elif unidentified:
+        message = "the image does not determine " + ", ".join(unidentified)
+    else:
+        message = "converged"
+    converged = ok and not unidentified and math.isfinite(rms)
+    return std_cone, converged, message, rms, unidentified
