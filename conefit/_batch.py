@@ -86,8 +86,9 @@ def _over_batch(fn, mesh, sequential):
 
     `sequential` (CPU devices): each device runs its images one after another (`lax.map`), each
     image's solver loop for its own number of steps. Otherwise `vmap`: the whole slice in lock
-    step, which is what an accelerator wants, but on a CPU it costs 3.5x the CPU time of the
-    sequential map (measured, 8 images at 640x480 float32): a vmapped solver loop runs the
+    step, which is what an accelerator wants, but on a CPU a whole fit took 3.2x the CPU time
+    of the sequential map (54.8 s against 17.1 s for 8 images at 640x480 float32, both after
+    compilation, `benchmarks/bench_batch.py`'s images): a vmapped solver loop runs the
     slowest image's steps for every image, and optimistix's accept/reject `cond` becomes a
     `select` that evaluates both branches (the Jacobian at every step). With several CPU
     devices the batch is a `(devices, B / devices)` grid: vmap over the sharded first axis (one
