@@ -208,8 +208,10 @@ def main():
         table(("run", "images", "wall s", "images/s", "vs loop (wall)", "cpu s", "images/cpu-s", "vs loop (cpu)",
                "first call s", "converged", "max apex error mm", "steps"), body),
         "",
-        (f"Peak memory of a process fitting one batch of {args.memory_batch} {RES} float32 images (compile "
-         f"included): {memory[0]:.0f} MiB (VmHWM; ru_maxrss {memory[1]:.0f} MiB)." if memory else ""),
+        (f"Peak memory of a process fitting one batch of {args.memory_batch} {RES} float32 images (its "
+         f"programs loaded from the compilation cache the run above filled, so the compiler's own peak "
+         f"is not in it): {memory[0]:.0f} MiB (VmHWM; ru_maxrss {memory[1]:.0f} MiB, which Linux "
+         "carries over from the parent)." if memory else ""),
     ])
     if not os.path.exists(args.results):
         with open(args.results, "w") as f:
