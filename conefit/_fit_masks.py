@@ -65,7 +65,7 @@ _EDGE_SIGMA = 1 / math.sqrt(12)
 # constant (no gradient) that makes such a step costly, so the solver steps back.
 _BEHIND = 1e3
 # Starts tried, best first, until one explains the edges (robust edge rms below the limit).
-_MAX_STARTS = 4
+_MAX_STARTS = 8
 _MISFIT_LIMIT_PX = 1.0
 # A fit whose rendered silhouette disagrees with the masks, more than 1.5 px from their edges,
 # on more than this many pixels (or this fraction of the masks' area) is not taken.
