@@ -302,13 +302,20 @@ def test_cache_dir(monkeypatch, tmp_path):
 
 
 def test_cache_dir_that_cannot_be_created_is_skipped(monkeypatch, tmp_path):
-    if jax.config.jax_compilation_cache_dir:
-        pytest.skip("this session already has a JAX compilation cache directory")
-    blocker = tmp_path / "a-file"
-    blocker.write_text("not a directory")
-    monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))
-    assert _enable_compilation_cache() is None
-    assert not jax.config.jax_compilation_cache_dir
+    # An earlier in-process CLI test may have set this process's cache directory already (and
+    # _enable_compilation_cache keeps a directory that is set): clear it for the test and put
+    # it back after, so the test runs whatever ran before it.
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    try:
+        blocker = tmp_path / "a-file"
+        blocker.write_text("not a directory")
+        monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))
+        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+        assert _enable_compilation_cache() is None
+        assert not jax.config.jax_compilation_cache_dir
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
 
 
 def test_installed_script(tmp_path, truth):
