@@ -114,8 +114,12 @@ def apex_inside_rim(cone, cam):
 
 
 def errors(fit, truth):
-    ang = math.degrees(math.acos(min(1.0, abs(float(np.dot(np.asarray(fit.direction), np.asarray(truth.direction)))))))
-    same = float(np.dot(np.asarray(fit.direction), np.asarray(truth.direction))) > 0
+    # In float64: the float32 cosine of an angle under 0.03 degrees rounds to 1.
+    uf = np.asarray(fit.direction, np.float64)
+    ut = np.asarray(truth.direction, np.float64)
+    cos = float(np.dot(uf / np.linalg.norm(uf), ut / np.linalg.norm(ut)))
+    ang = math.degrees(math.acos(min(1.0, abs(cos))))
+    same = cos > 0
     return dict(
         apex=float(np.linalg.norm(np.asarray(fit.apex) - np.asarray(truth.apex))),
         base=float(np.linalg.norm(np.asarray(fit.base) - np.asarray(truth.base))),

@@ -69,6 +69,7 @@ class FitResult(eqx.Module):
 # ----------------------------------------------------------------------------- parameters
 
 
+@jax.jit
 def _tangent_basis(u):
     """Two unit vectors orthogonal to the unit vector `u` and to each other."""
     helper = jnp.where(jnp.abs(u[0]) < 0.9, jnp.array([1.0, 0, 0], u.dtype), jnp.array([0, 1.0, 0], u.dtype))
@@ -239,6 +240,18 @@ def _solve(solver, model, data, theta0, max_steps):
 def _cost(model, data, theta):
     r = _residuals(theta, (model, data))
     return jnp.sum(r * r)
+
+
+@eqx.filter_jit
+def _cone_of(model, theta):
+    return model.cone(theta, theta.dtype)
+
+
+@eqx.filter_jit
+def _residuals_at(model, data, theta):
+    """The residuals, compiled: evaluated eagerly they dispatch some hundreds of small
+    operations one by one (each compiled on first use), slower than the fit's own steps."""
+    return _residuals(theta, (model, data))
 
 
 @eqx.filter_jit
@@ -695,7 +708,7 @@ def fit_depth(
             base_w, u_w = _to_world(camera, base_c, u_c)
             cand = _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w, h, r)))
             model = _Model(cand, _tangent_basis(cand.direction), free)
-            res = np.asarray(_residuals(model.initial(param_dtype), (model, coarse)), np.float64)
+            res = np.asarray(_residuals_at(model, coarse, model.initial(param_dtype)), np.float64)
             if robust is not None:
                 res = np.sort(res**2)[: int(0.9 * len(res))]
             cost = float(np.sum(res**2))
@@ -719,7 +732,7 @@ def fit_depth(
 
         def accept(model, theta, cost0, cost1):
             if np.all(np.isfinite(np.asarray(theta))) and float(cost1) <= float(cost0):
-                c = model.cone(theta, param_dtype)
+                c = _cone_of(model, theta)
                 return _make_cone(c.base, c.axis, c.height, c.radius)
             return None
 
@@ -736,7 +749,7 @@ def fit_depth(
             current = accept(model, theta, cost0, cost1) or current
             if robust is not None:
                 at = _Model(current, _tangent_basis(current.direction), free)
-                res = np.asarray(_residuals(at.initial(param_dtype), (at, full)))
+                res = np.asarray(_residuals_at(at, full, at.initial(param_dtype)))
                 w = np.maximum(np.asarray(full.depth_w)[:n_valid], 1e-300)
                 weights = _robust_weights(robust, res[:n_valid] / w)
                 full = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
@@ -755,7 +768,7 @@ def fit_depth(
         steps += n
         full = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
         at = _Model(current, _tangent_basis(current.direction), free)
-        res = np.asarray(_residuals(at.initial(param_dtype), (at, full)), np.float64)
+        res = np.asarray(_residuals_at(at, full, at.initial(param_dtype)), np.float64)
         misfit = _misfit(res[:n_valid], weights, obs.noise)
         tried.append((misfit > _MISFIT_LIMIT, float(np.sum(res**2)), len(tried), current, weights, result, misfit))
         if misfit <= _MISFIT_LIMIT:
