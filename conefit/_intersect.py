@@ -180,9 +180,18 @@ def _intersect_soa(frame, origin, direction, capped: bool, extended: bool = Fals
     s1 = _safe_div(qc, q, q_ok)
     s2 = _safe_div(q, qa, a_ok)
 
+    # On the nappe, -h <= p_par <= 0 is the same as rho <= r; a root whose point passes the
+    # first test but lies well outside the rim radially is rounding, not a hit (a flat disc's
+    # grazing rays in float32, where the quadratic's roots carry errors far above h: found by
+    # tests/test_fuzz.py). The slack covers the rounding of a true hit's point.
+    rim_slack = r + 64 * eps * (jnp.abs(shift) + size)
+
     def lateral_ok(s, ok):
         along = p_par + s * d_par
         inside = (along <= 0) if extended else ((along <= 0) & (along >= -h))
+        if not extended:
+            radial = _add(p_perp, _scale(s, d_perp))
+            inside = inside & (_dot(radial, radial) <= rim_slack * rim_slack)
         return ok & real & inside & (shift + s > t_min)
 
     ok1 = lateral_ok(s1, q_ok)

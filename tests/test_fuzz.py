@@ -259,7 +259,8 @@ SETTINGS = settings(max_examples=EXAMPLES, derandomize=True, deadline=None, data
 # tiny and huge, near the origin and 100 m from it.
 CORNERS = [(11, -4, -4, -3), (12, -4, 4, -3), (13, 3, -4, 2), (14, 3, 4, 2), (15, -4, -4, 2),
            (16, 3, -4, -3), (17, -4, 0, 2), (18, 0, 4, 0)]
-# float32 fails corner 12 (a defect, pinned by the strict xfails below): it runs there.
+# Corner 12, a flat disc, found the float32 false-hit defect fixed in `_intersect` (the rim
+# check on lateral roots); its regression tests are below.
 FLAT_DISC = (12, -4, 4, -3)
 
 
@@ -272,7 +273,7 @@ def _corners(test, skip=()):
 
 
 @SETTINGS
-@(lambda test: _corners(test, skip=(FLAT_DISC,)))
+@_corners
 @given(**SCENES)
 def test_intersect_properties_float32(seed, log_h, log_ratio, log_base):
     _check(seed, log_h, log_ratio, log_base, np.float32)
@@ -285,14 +286,12 @@ def test_intersect_properties_float64(seed, log_h, log_ratio, log_base):
     _check(seed, log_h, log_ratio, log_base, np.float64)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="intersect defect (float32): a disc (h = 1e-4, r = 1) 100 m from the origin, met by "
-    "rays at a grazing angle, gets lateral hits 1e3 eps L off its surface where the exact "
-    "answer (50-digit mpmath, and float64) is a miss; found by the fuzzing's corner scenes "
-    "(seed 2, log_h -4, log_ratio 4, log_base 2)",
-)
 def test_regression_flat_disc_far_from_origin_float32():
+    """A disc (h = 1e-4, r = 1) 100 m from the origin, met by rays at a grazing angle, got
+    lateral hits 1e3 eps L off its surface in float32 where the exact answer (50-digit mpmath,
+    and float64) is a miss: roots of the ill-conditioned quadratic whose points passed the
+    axial test -h <= p_par <= 0 but lay outside the rim. Found by the fuzzing's corner scenes
+    (seed 2, log_h -4, log_ratio 4, log_base 2); fixed by the rim check on lateral roots."""
     f = lambda v: np.asarray(v, np.float32)
     cone = conefit.Cone(f([27.29806900024414, -75.4814453125, -59.6436653137207]),
                         f([-0.04250872880220413, 0.03133495897054672, 0.019921232014894485]),
@@ -312,13 +311,9 @@ def test_regression_flat_disc_far_from_origin_float32():
             assert exact <= BOUND * eps * L[i], (i, exact / (eps * L[i]))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="intersect defect (float32): the disc h = 1e-4, r = 1 near the origin (corner "
-    "scene 12) gets hits up to 1.7e3 eps L off its surface on grazing rays; float64 meets the "
-    "bound on the same scene",
-)
-def test_flat_disc_corner_float32():
+def test_regression_flat_disc_corner_float32():
+    """The disc h = 1e-4, r = 1 near the origin (corner scene 12) got hits up to 1.7e3 eps L
+    off its surface on grazing rays in float32 (the same defect as above)."""
     _check(*FLAT_DISC, np.float32)
 
 
