@@ -206,34 +206,43 @@ def _make_solver(solver, rtol, atol, verbose):
     return cls(**kwargs)
 
 
-def _scaled_residuals(phi, args):
-    # theta = theta0 + scale * phi and residuals divided by their rms at theta0: each column
-    # of the Jacobian in phi then has unit norm at the start, and both phi and the residuals
-    # are in units of the noise level, so one tolerance reads "a small fraction of a standard
-    # deviation" for both. Without the column scaling Levenberg-Marquardt's damping swamps
-    # the silhouette-only direction (whose column is ~1e-4 of the depth-determined ones) and
-    # stops "converged" far along the slide.
-    model, data, theta0, scale, rms0 = args
-    return _residuals(theta0 + scale * phi, (model, data)) / rms0
+def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real):
+    """Least squares on `residuals(theta, (model, data))` from theta0, in scaled coordinates
+    (to be called inside a jit; the fitters share it with their own residual functions).
 
+    theta = theta0 + scale * phi and residuals divided by their rms at theta0: each column
+    of the Jacobian in phi then has unit norm at the start, and both phi and the residuals
+    are in units of the noise level, so one tolerance reads "a small fraction of a standard
+    deviation" for both. Without the column scaling Levenberg-Marquardt's damping swamps
+    the silhouette-only direction (whose column is ~1e-4 of the depth-determined ones) and
+    stops "converged" far along the slide. `n_real`: the number of non-padding residuals.
 
-@eqx.filter_jit
-def _solve(solver, model, data, theta0, max_steps):
-    J = jax.jacfwd(_residuals)(theta0, (model, data))
-    r0 = _residuals(theta0, (model, data))
-    n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
+    Returns (theta, result, steps, cost at theta0, cost at theta).
+    """
+    J = jax.jacfwd(residuals)(theta0, (model, data))
+    r0 = residuals(theta0, (model, data))
     tiny = jnp.finfo(r0.dtype).tiny
     rms0 = jnp.maximum(jnp.sqrt(jnp.sum(r0 * r0) / n_real), jnp.sqrt(tiny))
     norms = jnp.linalg.norm(J, axis=0)
     scale = rms0 / jnp.where(norms > 0, norms, 1)
-    phi0 = jnp.zeros_like(theta0)
+
+    def scaled(phi, args):
+        model, data, theta0, scale, rms0 = args
+        return residuals(theta0 + scale * phi, (model, data)) / rms0
+
     sol = optx.least_squares(
-        _scaled_residuals, solver, phi0, args=(model, data, theta0, scale, rms0),
+        scaled, solver, jnp.zeros_like(theta0), args=(model, data, theta0, scale, rms0),
         max_steps=max_steps, throw=False,
     )
-    cost0 = jnp.sum(r0 * r0)
-    r1 = _residuals(theta0 + scale * sol.value, (model, data))
-    return theta0 + scale * sol.value, sol.result, sol.stats["num_steps"], cost0, jnp.sum(r1 * r1)
+    theta = theta0 + scale * sol.value
+    r1 = residuals(theta, (model, data))
+    return theta, sol.result, sol.stats["num_steps"], jnp.sum(r0 * r0), jnp.sum(r1 * r1)
+
+
+@eqx.filter_jit
+def _solve(solver, model, data, theta0, max_steps):
+    n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
+    return _solve_scaled(_residuals, solver, model, data, theta0, max_steps, n_real)
 
 
 @eqx.filter_jit

@@ -41,6 +41,8 @@ from jaxtyping import Array
 from ._camera import Camera
 from ._cone import Cone
 from ._fit import (
+    _cone_jacobian,
+    _solve_scaled,
     _inf_fields,
     FIELDS,
     FitResult,
@@ -124,29 +126,10 @@ def _residuals(theta, args):
     return jnp.concatenate(out).astype(theta.dtype)
 
 
-def _scaled_residuals(phi, args):
-    # As `_fit._scaled_residuals`: unit Jacobian columns at the start, residuals in units of
-    # their start rms, so one tolerance means "a small fraction of a standard deviation".
-    model, views, theta0, scale, rms0 = args
-    return _residuals(theta0 + scale * phi, (model, views)) / rms0
-
-
 @eqx.filter_jit
 def _solve(solver, model, views, theta0, max_steps):
-    J = jax.jacfwd(_residuals)(theta0, (model, views))
-    r0 = _residuals(theta0, (model, views))
     n_real = sum(jnp.sum(v.w > 0) for v in views.edges) + sum(2 * jnp.sum(d.w > 0) for d in views.depths)
-    tiny = jnp.finfo(r0.dtype).tiny
-    rms0 = jnp.maximum(jnp.sqrt(jnp.sum(r0 * r0) / n_real), jnp.sqrt(tiny))
-    norms = jnp.linalg.norm(J, axis=0)
-    scale = rms0 / jnp.where(norms > 0, norms, 1)
-    sol = optx.least_squares(
-        _scaled_residuals, solver, jnp.zeros_like(theta0), args=(model, views, theta0, scale, rms0),
-        max_steps=max_steps, throw=False,
-    )
-    theta = theta0 + scale * sol.value
-    r1 = _residuals(theta, (model, views))
-    return theta, sol.result, sol.stats["num_steps"], jnp.sum(r0 * r0), jnp.sum(r1 * r1)
+    return _solve_scaled(_residuals, solver, model, views, theta0, max_steps, n_real)
 
 
 @eqx.filter_jit
@@ -158,12 +141,6 @@ def _cost(model, views, theta):
 @eqx.filter_jit
 def _jacobian(model, views, theta):
     return jax.jacfwd(_residuals)(theta, (model, views)), _residuals(theta, (model, views))
-
-
-@eqx.filter_jit
-def _cone_jacobian(model, theta):
-    f = lambda th: model.cone(th, theta.dtype)
-    return jax.jacfwd(f)(theta), f(theta)
 
 
 _render_mask = jax.jit(render_mask)
