@@ -83,13 +83,18 @@ def draw_scene(seed, i, *, views=3, size=(640, 480), f=500.0):
         redraws += 1
 
 
-def in_view(cone, cam, margin=2):
+def rim_points(cone, n=720):
+    """n points of the cone's rim (world frame)."""
     u = np.asarray(cone.direction)
     e1 = np.cross(u, [1.0, 0, 0] if abs(u[0]) < 0.9 else [0, 1.0, 0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(u, e1)
-    a = np.linspace(0, 2 * math.pi, 720, endpoint=False)
-    rim = np.asarray(cone.base) + float(cone.radius) * (np.outer(np.cos(a), e1) + np.outer(np.sin(a), e2))
+    a = np.linspace(0, 2 * math.pi, n, endpoint=False)
+    return np.asarray(cone.base) + float(cone.radius) * (np.outer(np.cos(a), e1) + np.outer(np.sin(a), e2))
+
+
+def in_view(cone, cam, margin=2):
+    rim = rim_points(cone)
     pts = np.vstack([rim, np.asarray(cone.apex)[None]])
     Xc = pts @ np.asarray(cam.R).T + np.asarray(cam.t)
     if np.any(Xc[:, 2] <= 0.05):
@@ -102,12 +107,7 @@ def in_view(cone, cam, margin=2):
 def apex_inside_rim(cone, cam):
     """Whether the apex's image falls inside the rim's image: that view's silhouette is then
     the rim's ellipse alone and says nothing about the apex."""
-    u = np.asarray(cone.direction)
-    e1 = np.cross(u, [1.0, 0, 0] if abs(u[0]) < 0.9 else [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(u, e1)
-    a = np.linspace(0, 2 * math.pi, 720, endpoint=False)
-    rim = np.asarray(cone.base) + float(cone.radius) * (np.outer(np.cos(a), e1) + np.outer(np.sin(a), e2))
+    rim = rim_points(cone)
     poly = np.asarray(cam.project(jnp.asarray(rim)), np.float32)
     apex = np.asarray(cam.project(jnp.asarray(cone.apex)[None]))[0]
     return cv2.pointPolygonTest(poly.reshape(-1, 1, 2), (float(apex[0]), float(apex[1])), False) > 0
