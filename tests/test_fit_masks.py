@@ -245,3 +245,22 @@ def test_regression_apex_hidden_in_every_view_is_not_a_confident_mirror_image():
     # What the ellipses do fix: the rim (base centre and radius), to the edge quantisation.
     assert np.linalg.norm(np.asarray(r.cone.base)) < 1e-3
     assert abs(float(r.cone.radius) - 0.17) < 1e-3
+
+
+def test_views_of_different_sizes_intrinsics_and_distortion():
+    """Views need not share a camera model: 640x480, a distorted 320x240 and 800x600, each
+    with its own focal lengths (fx != fy) and principal point. Exercises the per-image-size
+    grouping of the edge residuals and the undistortion of edge points (masks are rendered
+    through the distortion model by ray casting). Tolerances: the issue's 1 mm / 0.2 degrees."""
+    specs = [(0, (640, 480), 500.0, None), (120, (320, 240), 260.0, [-0.2, 0.05, 0.001, -0.001, 0.0]),
+             (240, (800, 600), 620.0, None)]
+    cams = []
+    for az, (w, h), f, dist in specs:
+        a = math.radians(az)
+        eye = TARGET + 1.2 * np.array([0.9 * math.cos(a), 0.9 * math.sin(a), 0.45])
+        cams.append(conefit.Camera.look_at(eye=eye, target=TARGET, up=[0, 0, 1], fx=f, fy=1.01 * f,
+                                           cx=(w - 1) / 2 + 3, cy=(h - 1) / 2 - 2, width=w, height=h, dist=dist))
+    masks = [np.asarray(conefit.render_mask(TRUTH, c)) for c in cams]
+    r = conefit.fit_masks(masks, cams, dtype=jnp.float32)
+    assert r.converged, r.message
+    assert_within(r.cone, 1e-3)
