@@ -34,6 +34,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 import conefit  # noqa: E402
@@ -154,6 +155,18 @@ def main(argv=None):
         numpy_rate[W] = rate
         rows.append(dict(label=f"numpy textbook {W}x{H}", dtype="float32", setup=None, med=med,
                          rate=rate, best=best, n=n, depth=np_fn()))
+        if W == 640:
+            # The soft mask as numpy + OpenCV code would make it: the textbook hard mask, its
+            # signed distance from two distance transforms, a sigmoid (sigma = 1 px).
+            def np_soft():
+                hit = np.isfinite(textbook_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d)).reshape(H, W).astype(np.uint8)
+                sd = cv2.distanceTransform(1 - hit, cv2.DIST_L2, 5) - cv2.distanceTransform(hit, cv2.DIST_L2, 5)
+                return 1 / (1 + np.exp(np.clip(sd, -80, 80).astype(np.float32)))
+
+            med, rate, best = summary(run_times(np_soft, repeats=max(3, args.repeats // 4), warmup=1), n)
+            soft_rate = rate
+            rows.append(dict(label="numpy+OpenCV soft mask 640x480", dtype="float32", setup=None, med=med,
+                             rate=rate, best=best, n=n))
         ref[W] = depth["float64"]
         for row in rows:
             if "depth" in row and row.get("n") == n:
@@ -169,7 +182,7 @@ def main(argv=None):
         mx = "-" if "max" not in row else f"{row['max']:.2e}"
         flips = "-" if "flips" not in row else str(row["flips"])
         n = row.get("n", 640 * 480)
-        ratio = row["rate"] / numpy_rate[640 if n == 640 * 480 else 1280]
+        ratio = row["rate"] / numpy_rate[{320 * 240: 320, 640 * 480: 640, 1280 * 960: 1280}[n]]
         return [row["label"], row["dtype"], "-" if row["setup"] is None else f"{row['setup']:.2f}",
                 f"{row['med'] * 1e3:.2f}", fmt_rate(row["rate"]), fmt_rate(row["best"]), f"{ratio:.1f}x",
                 err, mx, flips]
@@ -187,6 +200,10 @@ def main(argv=None):
     ratio = r32["rate"] / numpy_rate[640]
     out.append("Targets:")
     out.append(f"- render_depth float32 640x480 >= 8x numpy float32: {ratio:.1f}x -> {'met' if ratio >= 8 else 'NOT met'}")
+    s32 = next(r for r in rows if r["label"] == "conefit.render_soft_mask 640x480" and r["dtype"] == "float32")
+    sratio = s32["rate"] / soft_rate
+    out.append(f"- render_soft_mask float32 640x480 >= 8x the numpy+OpenCV soft mask (hard mask, distance "
+               f"transforms, sigmoid): {sratio:.1f}x -> {'met' if sratio >= 8 else 'NOT met'}")
     if o3d_rows:
         best1024 = max((r for r in o3d_rows if "resolution 1024" in r["label"]), key=lambda r: r["rate"])
         r4096 = next(r for r in o3d_rows if "resolution 4096" in r["label"])
