@@ -139,6 +139,12 @@ def _cost(model, views, theta):
 
 
 @eqx.filter_jit
+def _residuals_at(model, views, theta):
+    # Compiled: evaluated eagerly, the residuals dispatch hundreds of small operations.
+    return _residuals(theta, (model, views))
+
+
+@eqx.filter_jit
 def _jacobian(model, views, theta):
     return jax.jacfwd(_residuals)(theta, (model, views)), _residuals(theta, (model, views))
 
@@ -640,7 +646,7 @@ def fit_masks(
     def edge_residuals(cone):
         """Signed distances (pixels) of each view's edge points to the silhouette of `cone`."""
         at = _Model(cone, _tangent_basis(cone.direction), free)
-        res = np.asarray(_residuals(at.initial(param_dtype), (at, unweighted)), np.float64)
+        res = np.asarray(_residuals_at(at, unweighted, at.initial(param_dtype)), np.float64)
         out, i = {}, 0
         for v in unweighted.edges:
             for slot in range(v.px.shape[0]):
@@ -713,7 +719,8 @@ def fit_masks(
     for start in starts:
         apex_hidden = False
         current, weights, n, result = refine(start)
-        misfit = 1.4826 * float(np.median(np.abs(np.concatenate(edge_residuals(current)))))
+        res = np.concatenate(edge_residuals(current))
+        misfit = 1.4826 * float(np.median(np.abs(res)))
         cone_out, std_cone, unidentified, finite = assess(current, weights)
         if finite and not depth_obs and free[3] and max(
             float(_apex_outside_rim(current, cam)) for cam in cameras
@@ -730,15 +737,15 @@ def fit_masks(
         if wrong_px > max(_MAX_WRONG_PIXELS, _MAX_WRONG_FRACTION * area):
             misfit = max(misfit, math.inf)
         bad = misfit > _MISFIT_LIMIT_PX or not finite
-        cost = float(np.sum(np.concatenate(edge_residuals(current)) ** 2))
+        cost = float(np.sum(res**2))
         tried.append(((bad, bool(unidentified) and not single_scale_free, cost), current, weights, result, n,
-                      misfit, cone_out, std_cone, unidentified, finite, apex_hidden))
+                      misfit, cone_out, std_cone, unidentified, finite, apex_hidden, res))
         if not bad and (not unidentified or single_scale_free):
             break
     best = min(tried, key=lambda x: x[0])
-    _, current, weights, result, _, misfit, cone_out, std_cone, unidentified, finite, apex_hidden = best
+    _, current, weights, result, _, misfit, cone_out, std_cone, unidentified, finite, apex_hidden, res = best
     steps = sum(t[4] for t in tried)
-    edge_rms = float(np.sqrt(np.mean(np.concatenate(edge_residuals(current)) ** 2)))
+    edge_rms = float(np.sqrt(np.mean(res**2)))
 
     ok = bool(result == optx.RESULTS.successful)
     if not finite:
