@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import math
 
-import jax
 import numpy as np
 import pytest
 
@@ -30,29 +29,9 @@ import conefit
 from conefit._fit import _observe
 
 
-W, H, F = 320, 240, 250.0
-TARGET = (0.0, 0.0, 0.15)
-TRUTH = conefit.Cone(np.zeros(3), np.array([0.1, 0.0, 1.0]), 0.4, 0.15)
-render = jax.jit(conefit.render_depth, static_argnames="capped")
-
-
-def unit(v):
-    v = np.asarray(v, np.float64)
-    return v / np.linalg.norm(v)
-
-
-def camera(view, distance, *, target=TARGET, up=(0.0, 0.0, 1.0)):
-    target = np.asarray(target, np.float64)
-    eye = target + distance * unit(view)
-    return conefit.Camera.look_at(eye, target, np.asarray(up, np.float64), F, F, (W - 1) / 2,
-                                  (H - 1) / 2, W, H)
-
-
-HIDDEN = camera((1.0, 0.3, 0.8), 1.25)  # test_fit.py's cap-hidden view: 2837 / 2109 pixels
-
-
-def depth_of(cone, cam):
-    return np.asarray(render(cone, cam))
+# The scenes of tests/test_fit.py: its 320x240 camera, its cone, its cap-hidden view (2837 cone
+# pixels, 2109 band pixels).
+from .test_fit import HIDDEN, TRUTH, H, W, camera, depth_of  # noqa: E402
 
 
 def buckets(depth, cam):
