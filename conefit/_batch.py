@@ -480,7 +480,7 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
     rms = float(np.sqrt(np.mean(r_depth**2)))
     p = 3 * free[0] + 2 * free[1] + free[2] + free[3]  # `_Model.size`
     var_d = max(float(np.sum(res[: 2 * nd] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
-    var_s = max(float(np.mean(res[2 * nd :][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
+    var_s = max(float(np.mean(res[2 * nd : 2 * nd + len(band_w)][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
     scale = np.concatenate([np.full(2 * nd, 1 / math.sqrt(var_d)), np.full(len(res) - 2 * nd, 1 / math.sqrt(var_s))])
     Jw = J * scale[:, None]
     fisher = Jw.T @ Jw

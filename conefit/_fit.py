@@ -31,9 +31,10 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
+from . import _solvers
 from ._camera import Camera
 from ._cone import Cone
-from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette
+from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette, render_mask
 
 
 FIELDS = ("base", "axis", "height", "radius")
@@ -159,7 +160,63 @@ class _Data(eqx.Module):
     band_w: Array
     silhouette_weight: Array  # metres of depth that a fully wrong pixel counts as
     sigma: Array  # soft-mask edge width, pixels
+    hull_n: Array  # (_HULL_EDGES, 2) outward unit normals of the observed silhouette's hull
+    hull_d: Array  # (_HULL_EDGES,) their offsets, ideal pixels (padding: -inf half-planes)
+    z_floor: Array  # camera-frame z below which no point of the cone lies (`_front_hinge`)
     capped: bool = eqx.field(static=True)
+
+
+# The containment hinge (`_hull_hinge`): the apex's image and _HINGE_RIM_POINTS points of the
+# rim's lie in the cone's silhouette, so in the observed one up to its pixel quantisation
+# (< ~1 px: the hull of pixel centres, chords of a curved edge). Beyond _HINGE_MARGIN_PX
+# each pixel counts as _HINGE_WEIGHT metres of depth.
+_HULL_EDGES = 128
+_HINGE_RIM_POINTS = 8
+_HINGE_MARGIN_PX = 3.0
+_HINGE_WEIGHT = 1e-3
+
+
+# `_front_hinge`: the floor is this fraction of the least observed depth.
+_FRONT_FLOOR = 0.5
+
+
+def _front_hinge(frame, data):
+    """How far (metres) the apex and the rim's nearest point lie in front of `data.z_floor`.
+
+    The point of a convex object with the least z is seen (anything hiding it would be nearer
+    still), so when the object lies wholly inside the image no point of the cone is nearer
+    than the least observed depth, up to where the pixels sample it: _FRONT_FLOOR of it
+    leaves room for a needle pointing at the camera, whose tip no pixel ray meets. A model
+    reaching behind the camera has no silhouette (`_render._silhouette`), so neither the band
+    nor `_hull_hinge` could pull it back (benchmarks/bench_init.py, scenes 11 and 37)."""
+    u, base, r = frame["u"], frame["base"], frame["r"]
+    across = 1 - u[2] * u[2]
+    pos = across > 0
+    rim_z = base[2] - r * jnp.where(pos, jnp.sqrt(jnp.where(pos, across, 1)), 0)
+    z = jnp.stack([frame["apex"][2], rim_z])
+    return jnp.maximum(data.z_floor - z, 0)
+
+
+def _hull_hinge(sil, data, dtype):
+    """How far (pixels, beyond the margin) the apex's image and points of the rim's lie
+    outside the observed silhouette's convex hull: 0 for the right cone.
+
+    The band residuals see only pixels near the observed silhouette, so a model reaching far
+    past it (a thin needle fitted several times too long: its depth is almost the same along
+    that slide) met no residual at all (benchmarks/bench_init.py, scenes 11, 13 and 37:
+    converged=True, apex a metre off). A hinge is 0 near the truth, so it biases nothing."""
+    S = sil["S"]
+    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+    pos = det > 0
+    root = jnp.where(pos, jnp.sqrt(jnp.where(pos, det, 1)), 0)
+    tr = S[0, 0] + S[1, 1] + 2 * root
+    ok = tr > 0
+    sqrt_s = (S + root * jnp.eye(2, dtype=dtype)) / jnp.where(ok, jnp.sqrt(jnp.where(ok, tr, 1)), 1)
+    phi = jnp.arange(_HINGE_RIM_POINTS, dtype=dtype) * (2 * jnp.pi / _HINGE_RIM_POINTS)
+    v = jnp.stack([jnp.cos(phi), jnp.sin(phi)], axis=-1)
+    points = jnp.concatenate([sil["a"][None], sil["c"] + v @ sqrt_s.T])
+    outside = jnp.max(points @ data.hull_n.T - data.hull_d[None], axis=1)
+    return jnp.where(sil["in_front"], jnp.maximum(outside - _HINGE_MARGIN_PX, 0), 0)
 
 
 def _residuals(theta, args):
@@ -176,20 +233,23 @@ def _residuals(theta, args):
     # A cone reaching behind the camera has no closed-form silhouette: no silhouette residual
     # (and no gradient) until the depth residuals bring it back in front.
     r_sil = jnp.where(sil["in_front"], soft - data.band_obs, 0) * data.band_w * data.silhouette_weight
-    # The solver works in the parameters' dtype (see `_solve`).
-    return jnp.concatenate([r_depth, r_gap, r_sil]).astype(theta.dtype)
+    r_hinge = _hull_hinge(sil, data, dtype) * _HINGE_WEIGHT
+    r_front = _front_hinge(frame, data)
+    # The solver works in the parameters' dtype (see `_solve`). Layout: depth (nd), gap (nd),
+    # band (nb), hinges (1 + _HINGE_RIM_POINTS + 2).
+    return jnp.concatenate([r_depth, r_gap, r_sil, r_hinge, r_front]).astype(theta.dtype)
 
 
 # ----------------------------------------------------------------------------- the solve
 
 
-def _make_solver(solver, rtol, atol, verbose):
+def _make_solver(solver, rtol, atol, verbose, residual_dtype=jnp.float64):
     if solver is None or solver in ("lm", "levenberg-marquardt"):
-        cls = optx.LevenbergMarquardt
+        cls = _solvers.LevenbergMarquardt
     elif solver in ("gn", "gauss-newton"):
         cls = optx.GaussNewton
     elif solver == "dogleg":
-        cls = optx.Dogleg
+        cls = _solvers.Dogleg
     elif isinstance(solver, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
         return solver
     else:
@@ -201,9 +261,20 @@ def _make_solver(solver, rtol, atol, verbose):
     # unit column norms (see `_scaled_residuals`), so squaring its condition number costs
     # little, and it runs at twice the speed of QR on the tall matrix.
     kwargs = dict(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+    if cls is not optx.GaussNewton:
+        kwargs["min_reduction"] = _MIN_REDUCTION[jnp.dtype(residual_dtype) == jnp.float32]
     if verbose:
         kwargs["verbose"] = True
     return cls(**kwargs)
+
+
+# A rejected step whose predicted reduction of the loss is below this ends a solve
+# (`_solvers`). The fitters' losses are in units of the residuals' rms at the start of a round
+# (the noise level, in a refinement round), where a step that would move the fit by s
+# standard deviations predicts a reduction of s^2 / 2: 0.1 sigma for float32 residuals, whose
+# rounding leaves the loss uncertain by about that much (1e-2 of 1.4e4 for 2.5e4 residuals,
+# measured), 1e-4 sigma for float64.
+_MIN_REDUCTION = {True: 0.5 * 0.1**2, False: 0.5 * 1e-4**2}
 
 
 def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real):
@@ -302,6 +373,9 @@ class _Observation:
     ray_y: np.ndarray
     band: np.ndarray  # (H, W) bool: pixels near the observed silhouette
     noise: float  # the image's own depth noise level, metres
+    hull_n: np.ndarray  # (_HULL_EDGES, 2), see `_observed_hull`
+    hull_d: np.ndarray
+    z_floor: float  # see `_front_hinge`; -inf where the object touches the image border
 
 
 @jax.jit
@@ -347,7 +421,50 @@ def _observe(depth, camera: Camera, sigma: float) -> _Observation:
     near_cut = cv2.dilate((valid & border).astype(np.uint8), np.ones((2 * b + 1, 2 * b + 1), np.uint8)).astype(bool)
     band &= ~near_cut
     noise = _image_noise(depth, valid)
-    return _Observation(valid, depth, np.asarray(x, np.float64), np.asarray(y, np.float64), band, noise)
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    hull_n, hull_d = _observed_hull(valid, x, y, camera)
+    touches = valid[0].any() or valid[-1].any() or valid[:, 0].any() or valid[:, -1].any()
+    z_floor = -1e30 if touches or not valid.any() else _FRONT_FLOOR * float(depth[valid].min())
+    return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor)
+
+
+def _observed_hull(valid, ray_x, ray_y, camera):
+    """Half-planes (n, d: n.p <= d inside) of the convex hull of the valid pixels, in ideal
+    pixel coordinates, `_HULL_EDGES` of them (a hull with more vertices keeps every k-th:
+    an inscribed polygon, inside by a fraction of a pixel). Edges along the image border are
+    left out (padding: n = 0, d = huge): past a border the cone may go on."""
+    H, W = valid.shape
+    edge = valid & ~cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0).astype(bool)
+    vi, ui = np.nonzero(edge)
+    fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
+    pts = np.stack([fx * ray_x[vi, ui] + cx, fy * ray_y[vi, ui] + cy], axis=1)
+    hull_n = np.zeros((_HULL_EDGES, 2))
+    hull_d = np.full(_HULL_EDGES, 1e30)
+    if len(pts) < 3:
+        return hull_n, hull_d
+    idx = cv2.convexHull(pts.astype(np.float32), returnPoints=False).reshape(-1)
+    if len(idx) > _HULL_EDGES:
+        idx = idx[np.linspace(0, len(idx), _HULL_EDGES, endpoint=False).astype(int)]
+    if len(idx) < 3:
+        return hull_n, hull_d
+    p, q = pts[idx], pts[np.roll(idx, -1)]
+    pix_p = np.stack([ui[idx], vi[idx]], 1)
+    pix_q = np.roll(pix_p, -1, axis=0)
+    n = np.stack([q[:, 1] - p[:, 1], p[:, 0] - q[:, 0]], 1)
+    length = np.linalg.norm(n, axis=1)
+    keep = length > 0
+    n = n / np.where(keep, length, 1)[:, None]
+    centroid = pts[idx].mean(0)
+    n = np.where((np.sum(n * (centroid - p), 1) > 0)[:, None], -n, n)
+    on_border = np.zeros(len(idx), bool)
+    for axis, last in ((0, W - 1), (1, H - 1)):
+        for value in (0, last):
+            on_border |= (pix_p[:, axis] == value) & (pix_q[:, axis] == value)
+    keep &= ~on_border
+    k = int(keep.sum())
+    hull_n[:k] = n[keep]
+    hull_d[:k] = np.sum(n[keep] * p[keep], 1)
+    return hull_n, hull_d
 
 
 def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, stride=1) -> _Data:
@@ -376,6 +493,9 @@ def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, st
         band_w=arr(_pad(np.ones(len(bi)), nb)),
         silhouette_weight=arr(silhouette_weight),
         sigma=arr(sigma),
+        hull_n=arr(obs.hull_n),
+        hull_d=arr(obs.hull_d),
+        z_floor=arr(obs.z_floor),
         capped=capped,
     )
 
@@ -390,6 +510,9 @@ def _irls_weights(res, scale_floor):
 
 
 _COARSE_PIXELS = 2000
+# Initial trust-region size of a refinement round (`_solvers.with_initial_step`): Levenberg-
+# Marquardt damping 1e-6 on the unit-norm scaled Jacobian, i.e. Gauss-Newton's step first.
+_WARM_STEP_SIZE = 1e6
 # Starts tried, best first, until one ends with noise-like residuals.
 _MAX_STARTS = 4
 # Depth rms over the image's own noise level above which a fit is not taken as explaining
@@ -401,6 +524,7 @@ _MISFIT_LIMIT = 3.0
 _MIN_CONVERGED_PIXELS = 100
 _SMALL_MISFIT_LIMIT = 1e-3
 _INIT_SMOOTH_PX = 2.0
+_INIT_SAMPLES = 6000
 _INIT_BASELINE_PX = 4
 # Surface normals needed to derive starting cones (the candidates fit planes and lines to them).
 _MIN_NORMALS = 10
@@ -429,11 +553,15 @@ def _surface_samples(obs: _Observation, rng):
     inner[:k] = inner[-k:] = False
     inner[:, :k] = inner[:, -k:] = False
     points_all = np.stack([obs.depth * obs.ray_x, obs.depth * obs.ray_y, obs.depth], -1)[obs.valid]
+    # The starts need only be rough (they are ranked, then refined on every pixel): a
+    # uniform subsample keeps the robust line and plane fits below at a few ms each.
+    if len(points_all) > _INIT_SAMPLES:
+        points_all = points_all[rng.choice(len(points_all), _INIT_SAMPLES, replace=False)]
     vi, ui = np.nonzero(inner)
     if len(vi) < 30:
         vi, ui = np.nonzero(obs.valid)
-    if len(vi) > 20000:
-        pick = rng.choice(len(vi), 20000, replace=False)
+    if len(vi) > _INIT_SAMPLES:
+        pick = rng.choice(len(vi), _INIT_SAMPLES, replace=False)
         vi, ui = vi[pick], ui[pick]
     p = P[vi, ui]
     n = np.cross(Pu[vi, ui], Pv[vi, ui])
@@ -695,7 +823,7 @@ def fit_depth(
         dtype = jnp.dtype(jnp.float32)
     param_dtype = jnp.result_type(float)
     tol = 1e-6 if dtype == jnp.float64 else 1e-3
-    solver_ = _make_solver(solver, tol if rtol is None else rtol, tol if atol is None else atol, verbose)
+    solver_ = _make_solver(solver, tol if rtol is None else rtol, tol if atol is None else atol, verbose, dtype)
 
     obs = _observe(depth, camera, sigma)
     n_valid = int(obs.valid.sum())
@@ -752,7 +880,10 @@ def fit_depth(
             current = accept(model, theta, cost0, cost1) or current
         for k in range(max_rounds):
             model = _Model(current, _tangent_basis(current.direction), free)
-            theta, result, n, cost0, cost1 = _solve(solver_, model, full, model.initial(param_dtype), max_steps)
+            # A round after the first starts next to the minimum: undamped (see `_solvers`).
+            warm = k > 0 or stride > 1
+            solver_k = _solvers.with_initial_step(solver_, _WARM_STEP_SIZE) if warm else solver_
+            theta, result, n, cost0, cost1 = _solve(solver_k, model, full, model.initial(param_dtype), max_steps)
             steps += int(n)
             cost0, cost1 = float(cost0), float(cost1)
             current = accept(model, theta, cost0, cost1) or current
@@ -772,17 +903,20 @@ def fit_depth(
     # `_misfit`) was caught in a wrong minimum; the next-ranked start gets its chance.
     steps = 0
     tried = []
+    allowed_wrong = max(_MAX_WRONG_PIXELS, _MAX_WRONG_FRACTION * n_valid)
     for start in starts:
         current, weights, n, result = refine(start)
         steps += n
-        full = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
+        full = data if weights is None else _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
         at = _Model(current, _tangent_basis(current.direction), free)
         res = np.asarray(_residuals_at(at, full, at.initial(param_dtype)), np.float64)
         misfit = _misfit(res[:n_valid], weights, obs.noise)
-        tried.append((misfit > _MISFIT_LIMIT, float(np.sum(res**2)), len(tried), current, weights, result, misfit))
-        if misfit <= _MISFIT_LIMIT:
+        wrong = _disagreement(current, camera, obs, capped) if np.all(np.isfinite(res)) else 0
+        bad = misfit > _MISFIT_LIMIT or wrong > allowed_wrong
+        tried.append((bad, float(np.sum(res**2)), len(tried), current, weights, result, misfit, wrong))
+        if not bad:
             break
-    _, _, _, current, weights, result, misfit = min(tried, key=lambda x: x[:3])
+    _, _, _, current, weights, result, misfit, wrong = min(tried, key=lambda x: x[:3])
 
     # Covariance at the solution, re-linearised there (delta = 0).
     model = _Model(current, _tangent_basis(current.direction), free)
@@ -797,9 +931,10 @@ def fit_depth(
     r_depth = res[:nd][real_d] / depth_w[real_d]
     rms = float(np.sqrt(np.mean(r_depth**2)))
     band_w = np.asarray(data.band_w) > 0
+    nb = len(band_w)
     p = model.size
     var_d = max(float(np.sum(res[: 2 * nd] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
-    var_s = max(float(np.mean(res[2 * nd :][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
+    var_s = max(float(np.mean(res[2 * nd : 2 * nd + nb][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
     scale = np.concatenate([np.full(2 * nd, 1 / math.sqrt(var_d)), np.full(len(res) - 2 * nd, 1 / math.sqrt(var_s))])
     Jw = J * scale[:, None]
     fisher = Jw.T @ Jw
@@ -831,6 +966,13 @@ def fit_depth(
         message = (
             f"the depth residuals are {misfit:.1f}x the image's own noise level: "
             "a wrong local minimum, outliers (try robust='huber') or pixels that are not on the cone"
+        )
+    elif wrong > allowed_wrong:
+        ok = False
+        message = (
+            f"the fitted cone's silhouette and the valid pixels disagree on {wrong} pixels more "
+            "than 1.5 px from the image's edge of the object: a wrong local minimum (try an "
+            "`init`), or valid pixels that are not one whole cone"
         )
     elif n_valid < _MIN_CONVERGED_PIXELS and misfit > _SMALL_MISFIT_LIMIT:
         # The misfit test needs the image's noise level, estimated from second differences;
@@ -879,6 +1021,28 @@ def _inf_fields(std: Cone, names) -> Cone:
     for k in names:
         fields[k] = jnp.full_like(fields[k], jnp.inf)
     return _make_cone(*(fields[k] for k in FIELDS))
+
+
+# A fit whose rendered mask disagrees with the valid pixels on more than this many pixels (or
+# this fraction of them), counting only pixels over 1.5 px from the observed edge (the
+# pixel grid's and the depth sensor's own edge uncertainty), is a wrong minimum.
+_MAX_WRONG_PIXELS = 10
+_MAX_WRONG_FRACTION = 0.01
+
+_render_mask_jit = jax.jit(render_mask, static_argnames="capped")
+
+
+def _disagreement(cone, camera, obs, capped) -> int:
+    """Pixels where the cone's rendered mask and the valid pixels disagree more than 1.5 px
+    from the observed edge. The misfit test sees only the valid pixels' depths and the band
+    only pixels near the observed edge: a needle fitted with its axis flipped (apex where
+    the base is) explained both to 3x the noise on small images (benchmarks/bench_init.py,
+    scenes 11, 24 and 64) while its rendered silhouette covered other pixels."""
+    fit = np.asarray(_render_mask_jit(cone, camera, capped=capped))
+    m = obs.valid.astype(np.uint8)
+    d_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
+    d_in = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+    return int(np.sum(fit & (d_out > 1.5)) + np.sum(~fit & (d_in > 1.5)))
 
 
 def _image_noise(depth, valid) -> float:

@@ -22,8 +22,11 @@ from ._cone import Cone, _float_dtype
 from ._intersect import _cone_frame, _dot, _intersect_soa
 
 
-# Sampled support directions; the two exact tangent lines from the apex are added to these.
-_N_DIRECTIONS = 256
+# Sampled support directions (the two exact tangent lines from the apex are added to these),
+# then Newton steps from the best of them (`_signed_distance`).
+_N_DIRECTIONS = 32
+_N_ELLIPSE_NORMALS = 32
+_NEWTON_STEPS = 3
 # Above this many (pixel, direction) pairs the support search loops over directions.
 _VECTORISED_SEARCH_LIMIT = 1 << 22
 
@@ -153,17 +156,39 @@ def _signed_distance(sil, px, py):
     """Signed distance (pixels, negative inside) from ideal pixel coordinates to the
     silhouette, for pixel arrays of any shape.
 
-    The maximising normal is searched without derivatives (256 sampled directions plus the
-    two exact tangent normals, so the straight sides are exact); by the envelope theorem the
-    derivative of the max is that of the selected term, which is then evaluated exactly.
+    The maximising normal n* of max_n (n.x - h_K(n)) is found without derivatives with
+    respect to the cone: a sampled search (`_N_DIRECTIONS` directions plus the two exact
+    tangent normals, so the straight sides are exact) picks the basin, `_NEWTON_STEPS` Newton
+    steps on the ellipse's part n.(x - c) - sqrt(n^T S n) refine it (rotating n, no
+    trigonometry), and the apex direction (x - a) / |x - a| is a candidate of its own (exact
+    where the apex is the nearest point). Every candidate is scored with the true h_K and the
+    best kept: any unit n gives a lower bound of the distance, so a step that lands badly
+    costs nothing but its own candidate. By the envelope theorem the derivative of the max is
+    that of the selected term, which is then evaluated exactly.
     """
     dtype = px.dtype
+    fixed = jax.lax.stop_gradient(sil)
     theta = jnp.arange(_N_DIRECTIONS, dtype=dtype) * (2 * jnp.pi / _N_DIRECTIONS)
-    sampled = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=-1)
+    circle = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=-1)
+    # The ellipse's own normals at evenly spaced parametric angles: n ~ S^(-1/2) v for the
+    # boundary point c + S^(1/2) v, v on the unit circle. Where the ellipse is nearly flat
+    # its normals crowd into a narrow fan about the minor axis that evenly spaced angles miss
+    # (an ellipse of semi-axes 10 px and 0.09 px: 0.2 px errors from 64 of them); these
+    # follow it, down to a segment (adj(S^(1/2)) v then spans +-its normal).
+    phi = (jnp.arange(_N_ELLIPSE_NORMALS, dtype=dtype) + 0.5) * (2 * jnp.pi / _N_ELLIPSE_NORMALS)
+    S = fixed["S"]
+    root_det = jnp.sqrt(jnp.maximum(S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0], 0))
+    sqrt_s = S + root_det * jnp.eye(2, dtype=dtype)  # S^(1/2) up to a positive factor
+    adj = jnp.stack([jnp.stack([sqrt_s[1, 1], -sqrt_s[0, 1]]), jnp.stack([-sqrt_s[1, 0], sqrt_s[0, 0]])])
+    v = jnp.stack([jnp.cos(phi), jnp.sin(phi)], axis=-1)
+    en = v @ adj.T
+    en_len = jnp.linalg.norm(en, axis=-1, keepdims=True)
+    ellipse_normals = jnp.where(en_len > 0, en / jnp.where(en_len > 0, en_len, 1), v)
+    sampled = jnp.concatenate([circle, ellipse_normals])
     # Without tangents (apex image inside E), repeat a sample rather than add a wrong line.
-    tangents = jnp.where(sil["has_tangents"], sil["tangents"], sampled[:2])
-    normals = jax.lax.stop_gradient(jnp.concatenate([sampled, tangents]))
-    support = jax.lax.stop_gradient(_support(sil, normals))
+    tangents = jnp.where(fixed["has_tangents"], fixed["tangents"], circle[:2])
+    normals = jnp.concatenate([sampled, tangents])
+    support = _support(fixed, normals)
     nx, ny = normals[:, 0], normals[:, 1]
 
     qx, qy = jax.lax.stop_gradient(px), jax.lax.stop_gradient(py)
@@ -180,12 +205,60 @@ def _signed_distance(sil, px, py):
             return jnp.where(better, f, best), jnp.where(better, k, arg)
 
         init = (jnp.full(px.shape, -jnp.inf, dtype), jnp.zeros(px.shape, jnp.int32))
-        # Unrolled by 8: the loop body is a few flops a pixel, and XLA CPU runs a rolled loop of
+        # Unrolled: the loop body is a few flops a pixel, and XLA CPU runs a rolled loop of
         # them 2-5x slower (measured in benchmarks/profile_render.py, section 3).
         _, arg = jax.lax.fori_loop(0, normals.shape[0], body, init, unroll=8)
-    # Differentiable evaluation at the selected normal (tangent normals are recomputed with
-    # their dependence on the cone, though by the envelope theorem it does not matter).
-    n_sel = jnp.concatenate([sampled, tangents])[arg]
+    n_x, n_y = nx[arg], ny[arg]
+
+    score = lambda ax, ay: ax * qx + ay * qy - _support(fixed, jnp.stack([ax, ay], axis=-1))
+    best = score(n_x, n_y)
+    # Newton on g(n) = n.m - sqrt(n^T S n), n rotated by g' / -g'' along its tangent t.
+    c = fixed["c"]
+    mx, my = qx - c[0], qy - c[1]
+    ex, ey = n_x, n_y
+    for _ in range(_NEWTON_STEPS):
+        tx, ty = -ey, ex
+        snx, sny = S[0, 0] * ex + S[0, 1] * ey, S[1, 0] * ex + S[1, 1] * ey
+        q = ex * snx + ey * sny
+        ok = q > jnp.finfo(dtype).tiny
+        s = jnp.sqrt(jnp.where(ok, q, 1))
+        tsn = tx * snx + ty * sny
+        tst = tx * (S[0, 0] * tx + S[0, 1] * ty) + ty * (S[1, 0] * tx + S[1, 1] * ty)
+        ds = tsn / s
+        g1 = tx * mx + ty * my - ds
+        g2 = -(ex * mx + ey * my) - (tst - q - ds * ds) / s
+        ok &= g2 < 0
+        # At most half a sample spacing a step: stay in the basin the search picked.
+        step = jnp.clip(-g1 / jnp.where(ok, g2, -1), -jnp.pi / _N_DIRECTIONS, jnp.pi / _N_DIRECTIONS)
+        step = jnp.where(ok, step, 0)
+        ex, ey = ex + step * tx, ey + step * ty
+        norm = jnp.sqrt(ex * ex + ey * ey)
+        ex, ey = ex / norm, ey / norm
+    refined = score(ex, ey)
+    # Only a gain above rounding: next to an exact tangent normal (a kink of h_K, where the
+    # max is) a rotated normal can tie with it to rounding, and its derivative, that of one
+    # side of the kink, is wrong (it misses the apex's).
+    tie = 32 * jnp.finfo(dtype).eps * (jnp.abs(qx) + jnp.abs(qy) + jnp.abs(c[0]) + jnp.abs(c[1]) + 1)
+    take = refined > best + tie
+    from_search = ~take
+    n_x, n_y, best = jnp.where(take, ex, n_x), jnp.where(take, ey, n_y), jnp.where(take, refined, best)
+    # The apex direction (where the apex image is the nearest point of the silhouette).
+    ax, ay = qx - fixed["a"][0], qy - fixed["a"][1]
+    alen = jnp.sqrt(ax * ax + ay * ay)
+    has = alen > 0
+    ax, ay = jnp.where(has, ax / jnp.where(has, alen, 1), 1), jnp.where(has, ay / jnp.where(has, alen, 1), 0)
+    take = score(ax, ay) > best + tie
+    from_search &= ~take
+    n_x, n_y = jnp.where(take, ax, n_x), jnp.where(take, ay, n_y)
+    n_sel = jnp.stack([n_x, n_y], axis=-1)
+    # Differentiable evaluation at the selected normal. By the envelope theorem its own
+    # dependence on the cone does not matter where the max is smooth; at a tangent normal it is
+    # a kink of h_K (h_E(n) = n.a there), where the distance to the tangent line moves with the
+    # apex through the normal itself: that one is taken with its dependence on the cone.
+    live = jnp.where(sil["has_tangents"], sil["tangents"], circle[:2])
+    n_tan = live[jnp.clip(arg - sampled.shape[0], 0, 1)]
+    is_tangent = (from_search & (arg >= sampled.shape[0]))[..., None]
+    n_sel = jnp.where(is_tangent, n_tan, n_sel)
     return n_sel[..., 0] * px + n_sel[..., 1] * py - _support(sil, n_sel)
 
 

@@ -372,18 +372,10 @@ def _check_outliers(keys, rms, messages):
         assert rms["plain"][0] >= 5 * rms["clean"][0], (rms["plain"], rms["clean"])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "fitter defect: from no init, robust='huber' with 5% outliers fails on 2 of 4 draws "
-        "(draw 0: 'diverged to a degenerate cone', base 0.40 m off; draw 2: height 1.5e11 m, "
-        "base/height/radius unidentified); the start candidates are ranked by the unweighted "
-        "cost and the first rounds run unweighted, so the outliers pick and drag the start. "
-        "With a start near the truth the same fits meet the target (see the next test)"
-    ),
-)
 def test_huber_with_outliers_no_init():
-    """Issue 4's outlier target as users meet it: no init, `robust="huber"`."""
+    """Issue 4's outlier target as users meet it: no init, `robust="huber"`. A strict xfail
+    until the fit gained its containment hinges and rendered-mask check (2 of these 4 draws
+    failed: one diverged to a degenerate cone, one ended 1.5e11 m tall)."""
     _check_outliers(*_outlier_errors("huber", None, plain=False))
 
 

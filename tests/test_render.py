@@ -41,8 +41,10 @@ DIST = np.array([-0.2, 0.05, 1e-3, -1e-3])
 # cv2.undistortPoints (undistortPointsIter) run to float64 rounding (tests/test_camera.py says
 # why 1e-15 px).
 TIGHT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-15)
-# Sampled support directions of the soft silhouette (conefit._render._N_DIRECTIONS, restated:
-# the bounds below are derived from it).
+# The bounds below were derived for a support search over 256 evenly spaced directions. The
+# search now adds the ellipse's own normals and refines its best direction by Newton steps
+# (conefit._render._signed_distance), so its error lies well inside them; the direct check of
+# that error is test_regression_signed_distance_of_a_nearly_flat_rim (1e-3 px against OpenCV).
 N_DIRECTIONS = 256
 # A hit/miss disagreement with the reference is accepted only for a pixel whose reference
 # changes within DELTA px of its centre: 100x the ~1e-5 px by which float32 rounding of the
@@ -810,3 +812,34 @@ def test_regression_support_sqrt_at_degenerate_ellipse():
         assert np.all(np.isfinite(np.asarray(jac)))
         g = jax.grad(lambda S: support(S).sum())(S)
         assert np.all(np.isfinite(np.asarray(g)))
+
+
+@pytest.mark.parametrize("elevation_deg", [0.5, 3.0, 30.0])
+def test_regression_signed_distance_of_a_nearly_flat_rim(elevation_deg):
+    """Regression: the sampled support search missed the narrow fan of normals along a nearly
+    flat rim ellipse (camera near the base plane): 256 evenly spaced directions left up to
+    0.06 px, 64 of them 0.2 px, beside the long sides of an ellipse of semi-axes 10 px and
+    0.09 px. The search now adds the ellipse's own normals at evenly spaced parametric angles,
+    then Newton steps. Reference: OpenCV's distance to the convex hull of 4096 projected rim
+    points and the apex (chords of < 1e-4 px), sharing nothing with the support function.
+    Tolerance 1e-3 px, pixels within 3 px of the edge (the fitter's band)."""
+    h, r = 0.3, 0.1
+    cone = conefit.Cone(jnp.asarray([0.0, 0.0, 0.0]), jnp.asarray([0.0, 0.0, 1.0]), jnp.asarray(h), jnp.asarray(r))
+    el = np.radians(elevation_deg)
+    eye = 1.2 * np.array([np.cos(el), 0.3, np.sin(el)])
+    camera = conefit.Camera.look_at(eye, np.array([0.0, 0.0, 0.12]), np.array([0.0, 0.0, 1.0]),
+                                    fx=FX, fy=FX, cx=(W - 1) / 2, cy=(H - 1) / 2, width=W, height=H)
+    phi = np.linspace(0, 2 * np.pi, 4096, endpoint=False)
+    pts = np.concatenate([np.stack([r * np.cos(phi), r * np.sin(phi), np.zeros_like(phi)], 1), [[0.0, 0.0, h]]])
+    R, t = np.asarray(camera.R), np.asarray(camera.t)
+    pc = pts @ R.T + t
+    img = np.asarray(camera.K)[:2, :2] @ (pc[:, :2] / pc[:, 2:]).T + np.array([[camera.cx], [camera.cy]])
+    hull_pts = cv2.convexHull(img.T.astype(np.float32))
+    ys, xs = np.mgrid[0:H, 0:W]
+    px, py = xs.ravel().astype(np.float64), ys.ravel().astype(np.float64)
+    ref = np.array([-cv2.pointPolygonTest(hull_pts, (float(x), float(y)), True) for x, y in zip(px, py)])
+    got = np.asarray(signed_distance(cone, camera, jnp.asarray(px), jnp.asarray(py)), np.float64)
+    near = np.abs(ref) <= 3
+    assert near.sum() > 50
+    # float32 pixel coordinates of the hull points used by OpenCV: 100 px * eps32 = 1e-5 px.
+    assert np.max(np.abs(got - ref)[near]) < 1e-3, np.max(np.abs(got - ref)[near])

@@ -1,0 +1,84 @@
+"""conefit._solvers: optimistix's Levenberg-Marquardt and Dogleg with the stall stop and the
+step-size ceiling (see that module's docstring), on small problems with known answers."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+import pytest
+
+from conefit import _solvers
+
+
+N = 20000
+_t = np.linspace(-1, 1, N)
+_rng = np.random.default_rng(0)
+# Depth-like data: values ~1 (metres) with noise 1e-3, the fitters' ratio of value to noise.
+_OBS = jnp.asarray(1.0 + np.polyval([0.3, -0.2, 0.5], _t) + _rng.normal(0, 1e-3, N), jnp.float32)
+_T = jnp.asarray(_t, jnp.float32)
+
+
+def noisy_float32_residuals(y, args):
+    """A quadratic fitted to N points, residuals in noise units evaluated in float32: their
+    rounding (eps32 * 1 / 1e-3 ~ 1e-4 each) leaves the loss (~N / 2) uncertain by ~1e-2 near
+    the minimum, far below one standard deviation of any parameter (a loss change of 0.5)."""
+    a, b, c = y.astype(jnp.float32) * jnp.float32(1e-3)
+    model = 1 + (a * 300 + 0.3) * _T * _T + (b * 200 - 0.2) * _T + (c * 100 + 0.5)
+    return ((model - _OBS) / jnp.float32(1e-3)).astype(y.dtype)
+
+
+def _solve(solver, fn, y0, max_steps=200):
+    return optx.least_squares(fn, solver, jnp.asarray(y0), max_steps=max_steps, throw=False)
+
+
+def test_regression_float32_noise_floor_stops_without_rejection_loop():
+    """optimistix applies its Cauchy test to accepted steps only; at a float32 noise floor a
+    step that should lower the loss is as likely to raise it, and the trust region shrinks 4x
+    per rejection until a step leaves the loss bitwise unchanged (measured here: 26 of 29
+    steps rejected; in fit_depth 22 of a round's 36). The stall stop ends the solve at the
+    first such rejection, at the same point: the parameters agree to 1e-3 of their standard
+    deviation."""
+    lsolver = lx.Normal(lx.Cholesky())
+    plain = _solve(optx.LevenbergMarquardt(1e-3, 1e-3, linear_solver=lsolver), noisy_float32_residuals, [3.0, -2.0, 1.0])
+    ours = _solve(_solvers.LevenbergMarquardt(1e-3, 1e-3, linear_solver=lsolver, min_reduction=0.005),
+                  noisy_float32_residuals, [3.0, -2.0, 1.0])
+    assert ours.result == optx.RESULTS.successful
+    rejected = lambda sol: int(sol.stats["num_steps"]) - int(sol.state.num_accepted_steps)
+    assert rejected(plain) >= 10  # the defect, still in optimistix: else this test is moot
+    assert rejected(ours) <= 2
+    # The same minimum: the exact least-squares solution (float64 normal equations).
+    A = np.stack([300e-3 * _t**2, 200e-3 * _t, 100e-3 * np.ones(N)], 1) / 1e-3
+    rhs = (np.asarray(_OBS, np.float64) - (1 + 0.3 * _t**2 - 0.2 * _t + 0.5)) / 1e-3
+    exact = np.linalg.lstsq(A, rhs, rcond=None)[0]
+    cov = np.linalg.inv(A.T @ A)
+    err = (np.asarray(ours.value) - exact) / np.sqrt(np.diag(cov))
+    assert np.all(np.abs(err) < 0.1), err  # within the float32 floor (0.1 sigma, `_fit._MIN_REDUCTION`)
+
+
+def rosenbrock(y, args):
+    return jnp.stack([10 * (y[1] - y[0] ** 2), 1 - y[0]])
+
+
+@pytest.mark.parametrize("cls", [_solvers.LevenbergMarquardt, _solvers.Dogleg])
+def test_stall_stop_does_not_stop_far_from_the_minimum(cls):
+    """A curved valley in float64 (Rosenbrock from (-1.2, 1)), where steps are rejected for
+    nonlinearity, not rounding: the solvers reach the minimum (1, 1), as optimistix's own do."""
+    solver = cls(1e-10, 1e-10, linear_solver=lx.Normal(lx.Cholesky()), min_reduction=0.5 * 1e-4**2)
+    sol = _solve(solver, rosenbrock, jnp.asarray([-1.2, 1.0], jnp.float64), max_steps=500)  # x64: conftest
+    assert sol.result == optx.RESULTS.successful
+    # 1e-6: the tolerance 1e-10 on steps of a problem with condition number ~1e3.
+    np.testing.assert_allclose(np.asarray(sol.value), [1.0, 1.0], rtol=0, atol=1e-6)
+
+
+def test_initial_step_size_is_a_dynamic_leaf():
+    """`with_initial_step` changes an array leaf, not the solver's static structure: one
+    compilation serves every initial size (the fitters pass 1 and 1e6 to the same solve)."""
+    solver = _solvers.LevenbergMarquardt(1e-3, 1e-3)
+    warm = _solvers.with_initial_step(solver, 1e6)
+    assert float(warm.search.initial_step_size) == 1e6
+    assert jax.tree.structure(warm) == jax.tree.structure(solver)
+    plain = optx.LevenbergMarquardt(1e-3, 1e-3)
+    assert _solvers.with_initial_step(plain, 1e6) is plain
