@@ -164,3 +164,73 @@ def test_along_the_axis():
     outcome = fit_or_refusal(depth, cam)
     assert_honest(outcome, TRUTH, cam)
     assert not isinstance(outcome, str) and outcome.converged, outcome
+
+
+# ----------------------------------------------------------------------------- needles far off
+
+
+def _needle_scene():
+    """benchmarks/bench_init.py scene 37 (seed 0), its numbers rounded to 6 digits: a needle
+    (r/h 0.098, 685 pixels) 2 m from a 640x480 f = 500 camera, the cap hidden."""
+    axis = np.array([-0.310433, -0.353135, -0.882569])
+    cone = conefit.Cone(np.array([0.050279, 0.057195, 0.142944]), axis / np.linalg.norm(axis), 0.323926, 0.031779)
+    cam = conefit.Camera.look_at(
+        np.array([0.912782, -1.711033, 0.247388], np.float32), np.zeros(3, np.float32),
+        np.array([-0.260532, 0.218369, -0.940446], np.float32),
+        np.float32(500), np.float32(500), np.float32(319.5), np.float32(239.5), 640, 480,
+    )
+    clean = np.asarray(conefit.render_depth(cone, cam))
+    rng = np.random.default_rng(37)
+    depth = np.where(clean > 0, clean + rng.normal(0, 1e-3, clean.shape), 0).astype(np.float32)
+    return cone, cam, depth
+
+
+def test_regression_hinges_zero_at_truth_and_positive_past_the_silhouette():
+    """The containment hinges of fit_depth's residual (`_fit._hull_hinge`, `_fit._front_hinge`)
+    are exactly 0 for the true cone, so they bias nothing, and positive for the two wrong
+    models bench_init found converged: the needle four times too long (apex beyond the
+    observed tip) and one reaching behind the camera."""
+    import jax.numpy as jnp
+
+    from conefit import _fit
+
+    cone, cam, depth = _needle_scene()
+    obs = _fit._observe(depth, cam, 1.0)
+    data = _fit._make_data(obs, cam, jnp.float64, None, True, 5e-5, 1.0)
+
+    def hinges(c):
+        c = _fit._make_cone(*(jnp.asarray(x, jnp.float64) for x in (c.base, c.axis, c.height, c.radius)))
+        sil = _fit._silhouette(c, data.camera, jnp.float64)
+        frame = _fit._camera_frame(c, data.camera, jnp.float64)
+        return np.asarray(_fit._hull_hinge(sil, data, jnp.float64)), np.asarray(_fit._front_hinge(frame, data))
+
+    hull, front = hinges(cone)
+    assert np.all(hull == 0) and np.all(front == 0), (hull, front)
+    u = np.asarray(cone.direction)
+    long = conefit.Cone(np.asarray(cone.base), u, 4 * float(cone.height), 4 * float(cone.radius))
+    hull, front = hinges(long)
+    assert hull[0] > 10, hull  # the apex's image, pixels past the observed silhouette (27 here)
+    eye = -np.asarray(cam.R).T @ np.asarray(cam.t)
+    to_eye = eye - np.asarray(cone.base)
+    behind = conefit.Cone(np.asarray(cone.base), to_eye / np.linalg.norm(to_eye), 1.5 * float(np.linalg.norm(to_eye)),
+                          float(cone.radius))
+    assert np.any(_fit._camera_frame(behind, cam, jnp.float64)["apex"][2] < 0)
+    _, front = hinges(behind)
+    assert front[0] > 0.5, front  # metres
+
+
+def test_regression_far_needle_right_or_not_converged():
+    """Regression: this needle (bench_init scene 37) came out converged=True with the apex
+    1.2 m off and the height 377% too long (the model reached behind the camera, where it has
+    no silhouette residual). Now right within bench_init's success test (apex 5 mm, axis
+    1 degree, height and radius 5%), or not converged. (bench_init's own draw of it now fits
+    right; this one, its numbers rounded and another noise draw, ends in the same wrong
+    minimum, and the rendered-mask check refuses it.)"""
+    cone, cam, depth = _needle_scene()
+    fit = conefit.fit_depth(depth, cam)
+    apex_err = float(np.linalg.norm(np.asarray(fit.cone.apex) - np.asarray(cone.apex)))
+    axis_err = math.degrees(math.acos(min(1.0, float(np.asarray(fit.cone.direction) @ np.asarray(cone.direction)))))
+    h_err = abs(float(fit.cone.height) / float(cone.height) - 1)
+    r_err = abs(float(fit.cone.radius) / float(cone.radius) - 1)
+    right = apex_err < 5e-3 and axis_err < 1 and h_err < 0.05 and r_err < 0.05
+    assert right or not fit.converged, (apex_err, axis_err, h_err, r_err, fit.message)
