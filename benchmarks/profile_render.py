@@ -12,7 +12,7 @@ Sections (640x480, the scene of `bench_intersect.py`, float32 unless said):
 2. intersect: the full `Hit`, `.t` only, `(t, part)`, the three normal components unstacked,
    the parts materialised by a run-time `lax.cond` before stacking, and the same work split into two executables (t and part packed into one signed array by
    the first, normals from the hit point by the second).
-3. render_soft_mask with its 258-direction search loop unrolled.
+3. render_soft_mask with its direction-search loop unrolled (written for the 256+2-direction search of 5520740 and before; it now follows `_N_DIRECTIONS`, 32 since a77e6e0, and leaves out the ellipse normals and Newton steps of `_render._signed_distance`).
 4. Threads and XLA flags: section 1's two main rows re-run in subprocesses pinned to one core
    (`taskset -c 0`) and with `XLA_FLAGS` variants.
 

@@ -144,12 +144,19 @@ def _silhouette(cone: Cone, camera: Camera, dtype):
 
 def _support(sil, n):
     """h_K(n) for unit normals `n` (..., 2)."""
-    Sn = jnp.einsum("ij,...j->...i", sil["S"], n)
-    nSn = jnp.sum(n * Sn, axis=-1)
+    # Written out per component: an einsum with a 2x2 matrix over an image's worth of normals
+    # lowers to a batched dot that XLA CPU runs several times slower than these fused products.
+    return _support_xy(sil, n[..., 0], n[..., 1])
+
+
+def _support_xy(sil, nx, ny):
+    """`_support` for normals given as separate x and y arrays."""
+    S, c, a = sil["S"], sil["c"], sil["a"]
+    nSn = S[0, 0] * nx * nx + (S[0, 1] + S[1, 0]) * nx * ny + S[1, 1] * ny * ny
     # Double where: sqrt'(0) = inf would turn a degenerate (flat) ellipse's gradient into NaN.
     pos = nSn > 0
-    h_e = n @ sil["c"] + jnp.where(pos, jnp.sqrt(jnp.where(pos, nSn, 1)), 0)
-    return jnp.maximum(h_e, n @ sil["a"])
+    h_e = nx * c[0] + ny * c[1] + jnp.where(pos, jnp.sqrt(jnp.where(pos, nSn, 1)), 0)
+    return jnp.maximum(h_e, nx * a[0] + ny * a[1])
 
 
 def _signed_distance(sil, px, py):
@@ -196,6 +203,7 @@ def _signed_distance(sil, px, py):
         # Few pixels (the fitter's silhouette band): one fused (directions, pixels) argmax.
         f = nx[:, None] * qx.reshape(1, -1) + ny[:, None] * qy.reshape(1, -1) - support[:, None]
         arg = jnp.argmax(f, axis=0).reshape(px.shape)
+        best = jnp.max(f, axis=0).reshape(px.shape)
     else:
         # A whole image: a loop over directions keeps memory at a few images.
         def body(k, carry):
@@ -207,11 +215,10 @@ def _signed_distance(sil, px, py):
         init = (jnp.full(px.shape, -jnp.inf, dtype), jnp.zeros(px.shape, jnp.int32))
         # Unrolled: the loop body is a few flops a pixel, and XLA CPU runs a rolled loop of
         # them 2-5x slower (measured in benchmarks/profile_render.py, section 3).
-        _, arg = jax.lax.fori_loop(0, normals.shape[0], body, init, unroll=8)
+        best, arg = jax.lax.fori_loop(0, normals.shape[0], body, init, unroll=8)
     n_x, n_y = nx[arg], ny[arg]
 
-    score = lambda ax, ay: ax * qx + ay * qy - _support(fixed, jnp.stack([ax, ay], axis=-1))
-    best = score(n_x, n_y)
+    score = lambda ax, ay: ax * qx + ay * qy - _support_xy(fixed, ax, ay)
     # Newton on g(n) = n.m - sqrt(n^T S n), n rotated by g' / -g'' along its tangent t.
     c = fixed["c"]
     mx, my = qx - c[0], qy - c[1]
@@ -250,16 +257,16 @@ def _signed_distance(sil, px, py):
     take = score(ax, ay) > best + tie
     from_search &= ~take
     n_x, n_y = jnp.where(take, ax, n_x), jnp.where(take, ay, n_y)
-    n_sel = jnp.stack([n_x, n_y], axis=-1)
     # Differentiable evaluation at the selected normal. By the envelope theorem its own
     # dependence on the cone does not matter where the max is smooth; at a tangent normal it is
     # a kink of h_K (h_E(n) = n.a there), where the distance to the tangent line moves with the
     # apex through the normal itself: that one is taken with its dependence on the cone.
     live = jnp.where(sil["has_tangents"], sil["tangents"], circle[:2])
-    n_tan = live[jnp.clip(arg - sampled.shape[0], 0, 1)]
-    is_tangent = (from_search & (arg >= sampled.shape[0]))[..., None]
-    n_sel = jnp.where(is_tangent, n_tan, n_sel)
-    return n_sel[..., 0] * px + n_sel[..., 1] * py - _support(sil, n_sel)
+    second = arg > sampled.shape[0]
+    is_tangent = from_search & (arg >= sampled.shape[0])
+    n_x = jnp.where(is_tangent, jnp.where(second, live[1, 0], live[0, 0]), n_x)
+    n_y = jnp.where(is_tangent, jnp.where(second, live[1, 1], live[0, 1]), n_y)
+    return n_x * px + n_y * py - _support_xy(sil, n_x, n_y)
 
 
 def render_soft_mask(
