@@ -163,18 +163,12 @@ def test_noise_reported_std_depth_determined(noise_draws):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "fitter defect: the reported std of the silhouette-determined fields overstates their "
-        "spread over 50 draws of 1 mm noise (640x480): height 2.6x, radius 6.6x, base z 11.6x "
-        "(base x/y and axis within 20%). The silhouette block of the covariance is scaled by the "
-        "mean squared soft-mask-vs-binary-mask mismatch, which is the sigmoid model's misfit at "
-        "the edge, not noise"
-    ),
-)
 def test_noise_reported_std_silhouette_determined(noise_draws):
-    """As above for base z, height and radius, which the silhouette sets (same 30%)."""
+    """As above for base z, height and radius, which the silhouette sets (same 30%). A strict
+    xfail (height 2.6x, radius 6.6x, base z 11.6x the observed spread) until the silhouette
+    distance became exact to ~1e-4 px (Newton-refined support search, in place of 256 sampled
+    directions) and the solver stopped at the float32 noise floor; which of the two changes
+    fixed it was not isolated."""
     rel = _std_vs_spread(noise_draws)
     pick = [2, 6, 7]
     assert np.all(np.abs(rel[pick]) <= 0.3), {STD_NAMES[i]: round(float(rel[i]), 3) for i in pick}
