@@ -318,7 +318,7 @@ def fit_depth_batch(
         dtype = jnp.dtype(jnp.float32)
     param_dtype = np.dtype(jnp.result_type(float))
     tol = 1e-6 if dtype == jnp.float64 else 1e-3
-    solver_ = _make_solver(solver, tol if rtol is None else rtol, tol if atol is None else atol, False)
+    solver_ = _make_solver(solver, tol if rtol is None else rtol, tol if atol is None else atol, False, dtype)
     inits = _check_init(init, batch, param_dtype)
     devices = list(jax.devices() if devices is None else devices)
     if not devices:
