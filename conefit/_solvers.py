@@ -1,6 +1,8 @@
-"""optimistix's trust-region least-squares solvers with two changes the fits need.
+"""optimistix's trust-region least-squares solvers with the changes the fits need (a stall
+stop, a chosen first trust region, and, see `_TrustRegion`, a ceiling on its size and a
+faster shrink on consecutive rejections).
 
-Both come from traces of `fit_depth` on float32 depth (`verbose=True`, 640x480, 1 mm noise):
+The first two come from traces of `fit_depth` on float32 depth (`verbose=True`, 640x480, 1 mm noise):
 
 - **Stop when the proposed step is below the tolerance, accepted or not.** optimistix applies
   its Cauchy test only to accepted steps. Near the minimum of a float32 residual the loss is
@@ -23,6 +25,7 @@ Both come from traces of `fit_depth` on float32 depth (`verbose=True`, 640x480, 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -78,7 +81,26 @@ class _TrustRegion(optx.ClassicalTrustRegion):
 
 
 class _StallStop(optx.AbstractGaussNewton):
-    """Adds the rejected-step termination (module docstring) to a Gauss-Newton-type solver."""
+    """A Gauss-Newton-type solver with this module's trust region and the rejected-step
+    termination (module docstring); subclasses name their descent in `_descent`."""
+
+    rtol: float
+    atol: float
+    norm: Callable
+    descent: optx.AbstractDescent
+    search: _TrustRegion
+    verbose: Callable
+    min_reduction: float
+    _descent: ClassVar[type]
+
+    def __init__(self, rtol, atol, linear_solver=lx.QR(), verbose=False, norm=optx.max_norm, min_reduction=0.0):
+        self.rtol = rtol
+        self.atol = atol
+        self.min_reduction = min_reduction
+        self.norm = norm
+        self.descent = self._descent(linear_solver=linear_solver)
+        self.search = _TrustRegion()
+        self.verbose = default_verbose(verbose)
 
     def step(self, fn, y, args, options, state, tags):
         y_new, new_state, aux = super().step(fn, y, args, options, state, tags)
@@ -90,45 +112,15 @@ class _StallStop(optx.AbstractGaussNewton):
 
 
 class LevenbergMarquardt(_StallStop):
-    """`optx.LevenbergMarquardt` with the two changes of this module."""
+    """`optx.LevenbergMarquardt` with the changes of this module."""
 
-    rtol: float
-    atol: float
-    norm: Callable
-    descent: DampedNewtonDescent
-    search: _TrustRegion
-    verbose: Callable
-    min_reduction: float
-
-    def __init__(self, rtol, atol, linear_solver=lx.QR(), verbose=False, norm=optx.max_norm, min_reduction=0.0):
-        self.rtol = rtol
-        self.atol = atol
-        self.min_reduction = min_reduction
-        self.norm = norm
-        self.descent = DampedNewtonDescent(linear_solver=linear_solver)
-        self.search = _TrustRegion()
-        self.verbose = default_verbose(verbose)
+    _descent: ClassVar[type] = DampedNewtonDescent
 
 
 class Dogleg(_StallStop):
-    """`optx.Dogleg` with the two changes of this module."""
+    """`optx.Dogleg` with the changes of this module."""
 
-    rtol: float
-    atol: float
-    norm: Callable
-    descent: DoglegDescent
-    search: _TrustRegion
-    verbose: Callable
-    min_reduction: float
-
-    def __init__(self, rtol, atol, linear_solver=lx.QR(), verbose=False, norm=optx.max_norm, min_reduction=0.0):
-        self.rtol = rtol
-        self.atol = atol
-        self.min_reduction = min_reduction
-        self.norm = norm
-        self.descent = DoglegDescent(linear_solver=linear_solver)
-        self.search = _TrustRegion()
-        self.verbose = default_verbose(verbose)
+    _descent: ClassVar[type] = DoglegDescent
 
 
 def with_initial_step(solver, step_size):
