@@ -14,7 +14,8 @@
   its slice of the batch;
 - between those calls, on the host, the per-image decisions of `fit_depth`: accept a round's
   result, stop the rounds when one no longer lowers the cost, try the next start when the
-  residuals are not noise-like, and the covariance and `unidentified` logic.
+  residuals are not noise-like or the rendered mask is unlike the valid pixels, and the
+  covariance and `unidentified` logic.
 
 So that the batch stacks, every image's pixel arrays are padded (with zero weight, the way
 `fit_depth` pads to its own bucket) to the largest bucket in the batch, and B is padded to a
@@ -41,14 +42,14 @@ from ._cone import Cone
 from ._fit import (
     _COARSE_PIXELS,
     _MAX_STARTS,
-    _MIN_CONVERGED_PIXELS,
     _MISFIT_LIMIT,
-    _SMALL_MISFIT_LIMIT,
     FIELDS,
     FitResult,
+    _allowed_wrong,
     _bucket,
     _check_arguments,
     _check_fixed,
+    _disagreement,
     _field_covariance,
     _inf_fields,
     _initial_candidates,
@@ -60,10 +61,10 @@ from ._fit import (
     _observe,
     _positive_number,
     _residuals,
-    _result_message,
     _solve,
     _tangent_basis,
     _to_world,
+    _verdict,
     capped_hidden_slide,
 )
 
@@ -269,8 +270,8 @@ def fit_depth_batch(
     batch spread over the devices.
 
     The answer for each image is `fit_depth`'s on that image (the same starts, rounds,
-    multi-start rule, misfit test and covariance; results agree within rounding and the
-    solver's tolerance), computed for all images together: see this module's docstring.
+    multi-start rule, misfit and mask tests and covariance; results agree within rounding and
+    the solver's tolerance), computed for all images together: see this module's docstring.
 
     **Arguments:**
 
@@ -424,16 +425,20 @@ def fit_depth_batch(
                 if cost0[i] - cost1[i] > progress * cost0[i]:
                     still.append(i)
             running = still
-        # The misfit test of `fit_depth`: residuals far above the image's own noise level
-        # mean a wrong minimum, and the next-ranked start gets its chance.
+        # The misfit and mask tests of `fit_depth`: residuals far above the image's own noise
+        # level, or a rendered mask unlike the valid pixels, mean a wrong minimum, and the
+        # next-ranked start gets its chance.
         # (`_linearise_all` rather than a residual-only function: one compilation less, for
         # the price of a Jacobian, about one solver step.)
         last = list(current), _linearise_all(mesh, free, jax.device_put(_stack_cones([current[i] for i in rows], param_dtype), sharding), full_b)
         res = np.asarray(last[1][1], np.float64)
         for i in active:
             misfit = _misfit(res[i, : n_valid[i]], None, obs[i].noise)
-            tried[i].append((misfit > _MISFIT_LIMIT, float(np.sum(res[i] ** 2)), len(tried[i]), current[i], results[i], misfit))
-            if misfit <= _MISFIT_LIMIT:
+            cone_i = _make_cone(*(np.asarray(x) for x in current[i]))
+            wrong = _disagreement(cone_i, cameras[i], obs[i], capped) if np.all(np.isfinite(res[i])) else 0
+            bad = misfit > _MISFIT_LIMIT or wrong > _allowed_wrong(n_valid[i])
+            tried[i].append((bad, float(np.sum(res[i] ** 2)), len(tried[i]), current[i], results[i], misfit, wrong))
+            if not bad:
                 done[i] = True
     best = [min(t, key=lambda x: x[:3]) for t in tried]
 
@@ -454,7 +459,7 @@ def fit_depth_batch(
         pick = lambda tree: jax.tree.map(lambda x: x[i], tree)
         outcomes.append(
             _outcome(J_all[i], res_all[i], pick(Jc_np), pick(cone_np), depth_w_all[i], band_w_all[i], nd,
-                     free, silhouette_weight, best[i][4], best[i][5], n_valid[i])
+                     free, silhouette_weight, best[i][4], best[i][5], best[i][6], n_valid[i])
         )
     std = _make_cone(*(np.stack([np.asarray(getattr(o[0], f)) for o in outcomes]) for f in FIELDS))
     if padded == batch:
@@ -472,7 +477,7 @@ def fit_depth_batch(
     )
 
 
-def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, n_valid):
+def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid):
     """One image's (std, converged, message, rms, unidentified) from its linearisation at the
     solution: `fit_depth`'s covariance and verdict, step for step."""
     real_d = depth_w > 0
@@ -499,28 +504,6 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
     else:
         unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
         std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
-    ok = bool(result == optx.RESULTS.successful)
-    if not finite:
-        ok = False
-        message = "the fit diverged to a degenerate cone; try an `init`"
-    elif not ok:
-        message = "solver stopped: " + _result_message(result)
-    elif misfit > _MISFIT_LIMIT:
-        ok = False
-        message = (
-            f"the depth residuals are {misfit:.1f}x the image's own noise level: "
-            "a wrong local minimum, outliers (try robust='huber') or pixels that are not on the cone"
-        )
-    elif n_valid < _MIN_CONVERGED_PIXELS and misfit > _SMALL_MISFIT_LIMIT:
-        # As in `fit_depth`: too few pixels to trust the image's noise estimate.
-        ok = False
-        message = (
-            f"only {n_valid} valid pixels, too few to tell a wrong local minimum from noise "
-            f"(depth residuals {misfit:.2g}x the image's estimated noise level); pass `init`"
-        )
-    elif unidentified:
-        message = "the image does not determine " + ", ".join(unidentified)
-    else:
-        message = "converged"
+    ok, message = _verdict(finite, result, misfit, wrong, _allowed_wrong(n_valid), n_valid, unidentified)
     converged = ok and not unidentified and math.isfinite(rms)
     return std_cone, converged, message, rms, unidentified

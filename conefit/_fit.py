@@ -903,7 +903,7 @@ def fit_depth(
     # `_misfit`) was caught in a wrong minimum; the next-ranked start gets its chance.
     steps = 0
     tried = []
-    allowed_wrong = max(_MAX_WRONG_PIXELS, _MAX_WRONG_FRACTION * n_valid)
+    allowed_wrong = _allowed_wrong(n_valid)
     for start in starts:
         current, weights, n, result = refine(start)
         steps += n
@@ -955,6 +955,23 @@ def fit_depth(
         unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
         std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
 
+    ok, message = _verdict(finite, result, misfit, wrong, allowed_wrong, n_valid, unidentified)
+    converged = ok and not unidentified and math.isfinite(rms)
+    return FitResult(
+        cone=_make_cone(*(jnp.asarray(x) for x in (cone_out.base, cone_out.axis, cone_out.height, cone_out.radius))),
+        std=std_cone,
+        converged=converged,
+        message=message,
+        steps=steps,
+        rms=rms,
+        unidentified=unidentified,
+    )
+
+
+def _verdict(finite, result, misfit, wrong, allowed_wrong, n_valid, unidentified):
+    """(ok, message) of a fit from its checks, in order of precedence; shared by `fit_depth`
+    and `fit_depth_batch`. `ok` is the solver's success less the checks that failed; the fit
+    is converged when it is ok and nothing is unidentified."""
     ok = bool(result == optx.RESULTS.successful)
     if not finite:
         ok = False
@@ -989,16 +1006,7 @@ def fit_depth(
         message = "the image does not determine " + ", ".join(unidentified)
     else:
         message = "converged"
-    converged = ok and not unidentified and math.isfinite(rms)
-    return FitResult(
-        cone=_make_cone(*(jnp.asarray(x) for x in (cone_out.base, cone_out.axis, cone_out.height, cone_out.radius))),
-        std=std_cone,
-        converged=converged,
-        message=message,
-        steps=steps,
-        rms=rms,
-        unidentified=unidentified,
-    )
+    return ok, message
 
 
 # A band pixel "sees the rim" when its soft mask changes by more than this per unit of
@@ -1030,6 +1038,10 @@ _MAX_WRONG_PIXELS = 10
 _MAX_WRONG_FRACTION = 0.01
 
 _render_mask_jit = jax.jit(render_mask, static_argnames="capped")
+
+
+def _allowed_wrong(n_valid) -> float:
+    return max(_MAX_WRONG_PIXELS, _MAX_WRONG_FRACTION * n_valid)
 
 
 def _disagreement(cone, camera, obs, capped) -> int:
