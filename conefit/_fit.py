@@ -911,7 +911,7 @@ def fit_depth(
         at = _Model(current, _tangent_basis(current.direction), free)
         res = np.asarray(_residuals_at(at, full, at.initial(param_dtype)), np.float64)
         misfit = _misfit(res[:n_valid], weights, obs.noise)
-        wrong = _disagreement(current, camera, obs, capped) if np.all(np.isfinite(res)) else 0
+        wrong = _disagreement(current, camera, obs.valid, capped) if np.all(np.isfinite(res)) else 0
         bad = misfit > _MISFIT_LIMIT or wrong > allowed_wrong
         tried.append((bad, float(np.sum(res**2)), len(tried), current, weights, result, misfit, wrong))
         if not bad:
@@ -1044,14 +1044,14 @@ def _allowed_wrong(n_valid) -> float:
     return max(_MAX_WRONG_PIXELS, _MAX_WRONG_FRACTION * n_valid)
 
 
-def _disagreement(cone, camera, obs, capped) -> int:
-    """Pixels where the cone's rendered mask and the valid pixels disagree more than 1.5 px
-    from the observed edge. The misfit test sees only the valid pixels' depths and the band
+def _disagreement(cone, camera, mask, capped) -> int:
+    """Pixels where the cone's rendered mask and the observed `mask` (here: the valid pixels)
+    disagree more than 1.5 px from the observed edge. The misfit test sees only the valid pixels' depths and the band
     only pixels near the observed edge: a needle fitted with its axis flipped (apex where
     the base is) explained both to 3x the noise on small images (benchmarks/bench_init.py,
     scenes 11, 24 and 64) while its rendered silhouette covered other pixels."""
     fit = np.asarray(_render_mask_jit(cone, camera, capped=capped))
-    m = obs.valid.astype(np.uint8)
+    m = mask.astype(np.uint8)
     d_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
     d_in = cv2.distanceTransform(m, cv2.DIST_L2, 5)
     return int(np.sum(fit & (d_out > 1.5)) + np.sum(~fit & (d_in > 1.5)))

@@ -40,6 +40,7 @@ from jaxtyping import Array
 
 from ._camera import Camera
 from ._cone import Cone
+from ._fit import _disagreement as _fit_disagreement
 from ._fit import (
     _cone_jacobian,
     _solve_scaled,
@@ -57,7 +58,7 @@ from ._fit import (
     _result_message,
     _tangent_basis,
 )
-from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette, render_mask
+from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette
 
 
 # Nominal standard deviation of a binary mask's edge point along the edge normal: the
@@ -149,23 +150,14 @@ def _jacobian(model, views, theta):
     return jax.jacfwd(_residuals)(theta, (model, views)), _residuals(theta, (model, views))
 
 
-_render_mask = jax.jit(render_mask)
-
-
 def _disagreement(cone, cameras, obs) -> int:
     """Pixels, over all views, where the fitted cone's rendered mask and the observed one
-    disagree more than 1.5 px away from the observed edge. The edge residuals are one-sided
-    (observed edge points to the model's silhouette) and re-weighted, so a model whose
-    silhouette sprouts a narrow spike (a flat cone's apex flipped to the wrong side, poking out
-    of the rim's ellipse) can fit them all but a few; the rendered mask shows the spike."""
-    total = 0
-    for cam, o in zip(cameras, obs):
-        fit = np.asarray(_render_mask(cone, cam))
-        m = o.mask.astype(np.uint8)
-        d_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
-        d_in = cv2.distanceTransform(m, cv2.DIST_L2, 5)
-        total += int(np.sum(fit & (d_out > 1.5)) + np.sum(~fit & (d_in > 1.5)))
-    return total
+    disagree more than 1.5 px away from the observed edge (`_fit._disagreement`, summed). The
+    edge residuals are one-sided (observed edge points to the model's silhouette) and
+    re-weighted, so a model whose silhouette sprouts a narrow spike (a flat cone's apex flipped
+    to the wrong side, poking out of the rim's ellipse) can fit them all but a few; the
+    rendered mask shows the spike."""
+    return sum(_fit_disagreement(cone, cam, o.mask, True) for cam, o in zip(cameras, obs))
 
 
 @eqx.filter_jit
