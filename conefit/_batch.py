@@ -37,12 +37,14 @@ import numpy as np
 import optimistix as optx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from . import _solvers
 from ._camera import Camera
 from ._cone import Cone
 from ._fit import (
     _COARSE_PIXELS,
     _MAX_STARTS,
     _MISFIT_LIMIT,
+    _WARM_STEP_SIZE,
     FIELDS,
     FitResult,
     _allowed_wrong,
@@ -50,13 +52,12 @@ from ._fit import (
     _check_arguments,
     _check_fixed,
     _disagreement,
-    _field_covariance,
-    _inf_fields,
     _initial_candidates,
     _make_cone,
     _make_data,
     _make_solver,
     _misfit,
+    _outcome,
     _Model,
     _observe,
     _positive_number,
@@ -64,8 +65,6 @@ from ._fit import (
     _solve,
     _tangent_basis,
     _to_world,
-    _verdict,
-    capped_hidden_slide,
 )
 
 
@@ -381,8 +380,9 @@ def fit_depth_batch(
         starts = [[c] for c in inits]
 
     # ------------------------------------------------------------------ rounds, all images at once
-    def solve(cones, data):
-        out = _solve_all(solver_, mesh, sequential, free, max_steps, jax.device_put(_stack_cones([cones[i] for i in rows], param_dtype), sharding), data)
+    def solve(cones, data, warm=False):
+        solver_k = _solvers.with_initial_step(solver_, _WARM_STEP_SIZE) if warm else solver_
+        out = _solve_all(solver_k, mesh, sequential, free, max_steps, jax.device_put(_stack_cones([cones[i] for i in rows], param_dtype), sharding), data)
         nxt, finite, result, steps, cost0, cost1 = out
         nxt = _cone_arrays(nxt, param_dtype)
         return (
@@ -412,10 +412,14 @@ def fit_depth_batch(
                     if finite[i] and cost1[i] <= cost0[i]:
                         current[i] = nxt[i]
         running = list(active)
-        for _ in range(max_rounds):
+        for k in range(max_rounds):
             if not running:
                 break
-            nxt, finite, result, steps, cost0, cost1 = solve(current, full_b)
+            # As in `fit_depth`: a round that starts next to a minimum (after the coarse round,
+            # or after a first round) starts undamped. One trust-region size for the call:
+            # undamped only when that holds for every image in it.
+            warm = k > 0 or all(strides[i] > 1 for i in running)
+            nxt, finite, result, steps, cost0, cost1 = solve(current, full_b, warm)
             still = []
             for i in running:
                 total_steps[i] += int(steps[i])
@@ -462,10 +466,7 @@ def fit_depth_batch(
                      free, silhouette_weight, best[i][4], best[i][5], best[i][6], n_valid[i])
         )
     std = _make_cone(*(np.stack([np.asarray(getattr(o[0], f)) for o in outcomes]) for f in FIELDS))
-    if padded == batch:
-        cone = cone_all
-    else:
-        cone = jax.tree.map(lambda x: x[:batch], cone_all)
+    cone = cone_all if padded == batch else jax.tree.map(lambda x: x[:batch], cone_all)
     return FitResult(
         cone=_make_cone(cone.base, cone.axis, cone.height, cone.radius),
         std=jax.tree.map(jnp.asarray, std),
@@ -475,35 +476,3 @@ def fit_depth_batch(
         rms=tuple(o[3] for o in outcomes),
         unidentified=tuple(o[4] for o in outcomes),
     )
-
-
-def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid):
-    """One image's (std, converged, message, rms, unidentified) from its linearisation at the
-    solution: `fit_depth`'s covariance and verdict, step for step."""
-    real_d = depth_w > 0
-    r_depth = res[:nd][real_d] / depth_w[real_d]
-    rms = float(np.sqrt(np.mean(r_depth**2)))
-    p = 3 * free[0] + 2 * free[1] + free[2] + free[3]  # `_Model.size`
-    var_d = max(float(np.sum(res[: 2 * nd] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
-    var_s = max(float(np.mean(res[2 * nd : 2 * nd + len(band_w)][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
-    scale = np.concatenate([np.full(2 * nd, 1 / math.sqrt(var_d)), np.full(len(res) - 2 * nd, 1 / math.sqrt(var_s))])
-    Jw = J * scale[:, None]
-    fisher = Jw.T @ Jw
-    finite = (
-        np.all(np.isfinite(fisher))
-        and all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves((Jc, cone_out)))
-        and math.isfinite(rms)
-    )
-    if finite:
-        std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
-        if free[3] and capped_hidden_slide(J, nd, silhouette_weight):
-            # As in `fit_depth`: the height slide seen by (almost) no band pixel.
-            slid = {f for f, is_free in zip(("base", "radius", "height"), (free[0], free[2], True)) if is_free}
-            unidentified = tuple(sorted(set(unidentified) | slid, key=FIELDS.index))
-            std_cone = _inf_fields(std_cone, unidentified)
-    else:
-        unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
-        std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
-    ok, message = _verdict(finite, result, misfit, wrong, _allowed_wrong(n_valid), n_valid, unidentified)
-    converged = ok and not unidentified and math.isfinite(rms)
-    return std_cone, converged, message, rms, unidentified

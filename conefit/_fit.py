@@ -290,8 +290,7 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real):
 
     Returns (theta, result, steps, cost at theta0, cost at theta).
     """
-    J = jax.jacfwd(residuals)(theta0, (model, data))
-    r0 = residuals(theta0, (model, data))
+    J, r0 = jax.jacfwd(lambda t: (lambda r: (r, r))(residuals(t, (model, data))), has_aux=True)(theta0)
     tiny = jnp.finfo(r0.dtype).tiny
     rms0 = jnp.maximum(jnp.sqrt(jnp.sum(r0 * r0) / n_real), jnp.sqrt(tiny))
     norms = jnp.linalg.norm(J, axis=0)
@@ -306,8 +305,15 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real):
         max_steps=max_steps, throw=False,
     )
     theta = theta0 + scale * sol.value
-    r1 = residuals(theta, (model, data))
-    return theta, sol.result, sol.stats["num_steps"], jnp.sum(r0 * r0), jnp.sum(r1 * r1)
+    # A Gauss-Newton-type solver's state holds the (scaled) residuals at its last accepted
+    # point, `sol.value`: no evaluation needed. Other solvers (a minimiser) recompute them.
+    f_info = getattr(sol.state, "f_info", None)
+    if isinstance(f_info, optx.FunctionInfo.ResidualJac):
+        cost1 = rms0 * rms0 * jnp.sum(f_info.residual * f_info.residual)
+    else:
+        r1 = residuals(theta, (model, data))
+        cost1 = jnp.sum(r1 * r1)
+    return theta, sol.result, sol.stats["num_steps"], jnp.sum(r0 * r0), cost1
 
 
 @eqx.filter_jit
@@ -504,7 +510,11 @@ def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, st
 
 
 def _irls_weights(res, scale_floor):
-    scale = max(1.4826 * float(np.median(np.abs(res))), scale_floor)
+    # The scale from every k-th residual, about a thousand of them (the median is the
+    # initialisation's main cost otherwise): within a few per cent of the full median, which
+    # is all a Tukey weight's cut-off at 3 scales needs.
+    step = max(1, len(res) // 1000)
+    scale = max(1.4826 * float(np.median(np.abs(res[::step]))), scale_floor)
     x = np.abs(res) / (3 * scale)
     return np.where(x < 1, (1 - x**2) ** 2, 0.0)  # Tukey's biweight
 
@@ -526,6 +536,9 @@ _SMALL_MISFIT_LIMIT = 1e-3
 _INIT_SMOOTH_PX = 2.0
 _INIT_SAMPLES = 6000
 _INIT_BASELINE_PX = 4
+# Reach of `_surface_samples` past a valid pixel: GaussianBlur's kernel radius 4 sigma = 8 px at
+# _INIT_SMOOTH_PX, the erosion's 8 px, the medianBlur's 2 px; with room to spare.
+_INIT_CROP_MARGIN = 24
 # Surface normals needed to derive starting cones (the candidates fit planes and lines to them).
 _MIN_NORMALS = 10
 
@@ -536,30 +549,38 @@ def _surface_samples(obs: _Observation, rng):
     # A median against outliers, then a mask-normalised Gaussian against noise (noisy normals
     # bias every fit below). Smoothing and baseline scale with the object's size in pixels: a
     # 100-pixel-wide cone takes the full 2 px / 4 px, a small one keeps its few pixels.
-    z = obs.depth.astype(np.float32)
+    # Everything below looks at most _INIT_CROP_MARGIN pixels past a valid pixel (the blurs'
+    # kernels, the erosion, the finite differences), so it runs on the valid pixels' bounding
+    # box grown by that margin: the same numbers as on the whole image, at a fraction of it.
+    rows, cols = np.nonzero(obs.valid.any(1))[0], np.nonzero(obs.valid.any(0))[0]
+    H, W = obs.valid.shape
+    m = _INIT_CROP_MARGIN
+    crop = np.s_[max(rows[0] - m, 0) : min(rows[-1] + m + 1, H), max(cols[0] - m, 0) : min(cols[-1] + m + 1, W)]
+    valid, depth, ray_x, ray_y = obs.valid[crop], obs.depth[crop], obs.ray_x[crop], obs.ray_y[crop]
+    z = depth.astype(np.float32)
     zm = cv2.medianBlur(z, 5).astype(np.float64)
-    valid_f = obs.valid.astype(np.float64)
-    smooth = float(np.clip(0.02 * math.sqrt(obs.valid.sum()), 0.7, _INIT_SMOOTH_PX))
+    valid_f = valid.astype(np.float64)
+    smooth = float(np.clip(0.02 * math.sqrt(valid.sum()), 0.7, _INIT_SMOOTH_PX))
     blur = lambda a: cv2.GaussianBlur(a, (0, 0), smooth)
     zm = blur(zm * valid_f) / np.maximum(blur(valid_f), 1e-12)
     k = max(1, round(_INIT_BASELINE_PX * smooth / _INIT_SMOOTH_PX))
     erode = 2 * (k + int(2 * smooth)) + 1
-    inner = cv2.erode(obs.valid.astype(np.uint8), np.ones((erode, erode), np.uint8)).astype(bool)
-    P = np.stack([zm * obs.ray_x, zm * obs.ray_y, zm], axis=-1)
+    inner = cv2.erode(valid.astype(np.uint8), np.ones((erode, erode), np.uint8)).astype(bool)
+    P = np.stack([zm * ray_x, zm * ray_y, zm], axis=-1)
     Pu = np.zeros_like(P)
     Pv = np.zeros_like(P)
     Pu[:, k:-k] = P[:, 2 * k :] - P[:, : -2 * k]
     Pv[k:-k, :] = P[2 * k :, :] - P[: -2 * k, :]
     inner[:k] = inner[-k:] = False
     inner[:, :k] = inner[:, -k:] = False
-    points_all = np.stack([obs.depth * obs.ray_x, obs.depth * obs.ray_y, obs.depth], -1)[obs.valid]
+    points_all = np.stack([depth * ray_x, depth * ray_y, depth], -1)[valid]
     # The starts need only be rough (they are ranked, then refined on every pixel): a
     # uniform subsample keeps the robust line and plane fits below at a few ms each.
     if len(points_all) > _INIT_SAMPLES:
         points_all = points_all[rng.choice(len(points_all), _INIT_SAMPLES, replace=False)]
     vi, ui = np.nonzero(inner)
     if len(vi) < 30:
-        vi, ui = np.nonzero(obs.valid)
+        vi, ui = np.nonzero(valid)
     if len(vi) > _INIT_SAMPLES:
         pick = rng.choice(len(vi), _INIT_SAMPLES, replace=False)
         vi, ui = vi[pick], ui[pick]
@@ -607,6 +628,20 @@ def _axis_from_generatrices(points, V):
     return u
 
 
+def _weighted_lstsq(A, b, w):
+    """argmin_x sum (w (A x - b))^2 for a tall A of two columns, from the 2x2 normal equations
+    (LAPACK's SVD-based lstsq on a 6000 x 2 matrix costs 30x more and adds nothing at this
+    conditioning: the columns are a constant and an axial coordinate, or two unit-vector
+    components); a singular system gives NaN, which the callers' finiteness checks drop."""
+    Aw = A * (w * w)[:, None]
+    M = Aw.T @ A
+    v = Aw.T @ b
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    if not det > 1e-12 * abs(M[0, 0] * M[1, 1]) or not det > 0:
+        return np.full(2, np.nan)
+    return np.array([M[1, 1] * v[0] - M[0, 1] * v[1], M[0, 0] * v[1] - M[1, 0] * v[0]]) / det
+
+
 def _cone_given_axis(p, n, points_all, u, size):
     """The cone with axis direction u that best explains the points and normals, or None.
 
@@ -627,15 +662,15 @@ def _cone_given_axis(p, n, points_all, u, size):
     rhs = np.sum(perp * P2[keep], 1)
     w = np.ones(keep.sum())
     for _ in range(6):
-        c, *_ = np.linalg.lstsq(perp * w[:, None], rhs * w, rcond=None)
+        c = _weighted_lstsq(perp, rhs, w)
         w = _irls_weights(perp @ c - rhs, 1e-4 * size)
     q = points_all @ e - c
     rho = np.linalg.norm(q, axis=1)
     zeta = points_all @ u
     w = np.ones(len(rho))
+    A = np.stack([np.ones_like(zeta), -zeta], 1)
     for _ in range(6):
-        A = np.stack([np.ones_like(zeta), -zeta], 1) * w[:, None]
-        (a0, slope), *_ = np.linalg.lstsq(A, rho * w, rcond=None)
+        a0, slope = _weighted_lstsq(A, rho, w)
         w = _irls_weights(a0 - slope * zeta - rho, 1e-4 * size)
     if not (slope > 1e-3 and np.isfinite(slope)):
         return None
@@ -908,55 +943,25 @@ def fit_depth(
         current, weights, n, result = refine(start)
         steps += n
         full = data if weights is None else _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
-        at = _Model(current, _tangent_basis(current.direction), free)
-        res = np.asarray(_residuals_at(at, full, at.initial(param_dtype)), np.float64)
+        # Linearised at the solution (delta = 0): the misfit test now, the covariance below.
+        model = _Model(current, _tangent_basis(current.direction), free)
+        theta = model.initial(param_dtype)
+        J, res = (np.asarray(x, np.float64) for x in _jacobian(model, full, theta))
         misfit = _misfit(res[:n_valid], weights, obs.noise)
         wrong = _disagreement(current, camera, obs.valid, capped) if np.all(np.isfinite(res)) else 0
         bad = misfit > _MISFIT_LIMIT or wrong > allowed_wrong
-        tried.append((bad, float(np.sum(res**2)), len(tried), current, weights, result, misfit, wrong))
+        tried.append((bad, float(np.sum(res**2)), len(tried), (model, full, theta, J, res), result, misfit, wrong))
         if not bad:
             break
-    _, _, _, current, weights, result, misfit, wrong = min(tried, key=lambda x: x[:3])
+    _, _, _, (model, data, theta, J, res), result, misfit, wrong = min(tried, key=lambda x: x[:3])
 
-    # Covariance at the solution, re-linearised there (delta = 0).
-    model = _Model(current, _tangent_basis(current.direction), free)
-    data = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
-    theta = model.initial(param_dtype)
-    J, res = _jacobian(model, data, theta)
-    J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
-    # Residual layout: depth (nd), gap (nd), silhouette band (the rest).
+    # Covariance and verdict at the solution.
     nd = len(data.depth_obs)
-    depth_w = np.asarray(data.depth_w, np.float64)
-    real_d = depth_w > 0
-    r_depth = res[:nd][real_d] / depth_w[real_d]
-    rms = float(np.sqrt(np.mean(r_depth**2)))
-    band_w = np.asarray(data.band_w) > 0
-    nb = len(band_w)
-    p = model.size
-    var_d = max(float(np.sum(res[: 2 * nd] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
-    var_s = max(float(np.mean(res[2 * nd : 2 * nd + nb][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
-    scale = np.concatenate([np.full(2 * nd, 1 / math.sqrt(var_d)), np.full(len(res) - 2 * nd, 1 / math.sqrt(var_s))])
-    Jw = J * scale[:, None]
-    fisher = Jw.T @ Jw
     Jc, cone_out = _cone_jacobian(model, theta)
-    finite = np.all(np.isfinite(fisher)) and all(
-        np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves((Jc, cone_out))
-    ) and math.isfinite(rms)
-    if finite:
-        std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
-        if free[3] and capped_hidden_slide(J, nd, silhouette_weight):
-            # Where the slide along the infinite cone is seen only through the rim, and (almost)
-            # no band pixel sees the rim - it lies outside the image, or behind the cone - the
-            # silhouette's "information" on height is an artefact of where the model's rim
-            # happens to graze a few pixels. Base, height and radius are then not determined.
-            unidentified = tuple(sorted(set(unidentified) | {f for f, is_free in zip(("base", "radius", "height"), (free[0], free[2], True)) if is_free}, key=FIELDS.index))
-            std_cone = _inf_fields(std_cone, unidentified)
-    else:  # the iteration ran into a degenerate cone: nothing is determined
-        unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
-        std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
-
-    ok, message = _verdict(finite, result, misfit, wrong, allowed_wrong, n_valid, unidentified)
-    converged = ok and not unidentified and math.isfinite(rms)
+    std_cone, converged, message, rms, unidentified = _outcome(
+        J, res, Jc, cone_out, np.asarray(data.depth_w, np.float64), np.asarray(data.band_w) > 0, nd, free,
+        silhouette_weight, result, misfit, wrong, n_valid,
+    )
     return FitResult(
         cone=_make_cone(*(jnp.asarray(x) for x in (cone_out.base, cone_out.axis, cone_out.height, cone_out.radius))),
         std=std_cone,
@@ -1138,3 +1143,36 @@ def _field_covariance(fisher, Jc, cone, free):
         jnp.asarray(std_fields["height"][0]), jnp.asarray(std_fields["radius"][0]),
     )
     return std_cone, tuple(unidentified)
+
+
+def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid):
+    """One image's (std, converged, message, rms, unidentified) from its linearisation at the solution (`fit_depth` and `fit_depth_batch`): the Gauss-Newton
+    covariance, scaled by the residual variances of the depth and of the silhouette band,
+    and the verdict."""
+    real_d = depth_w > 0
+    r_depth = res[:nd][real_d] / depth_w[real_d]
+    rms = float(np.sqrt(np.mean(r_depth**2)))
+    p = 3 * free[0] + 2 * free[1] + free[2] + free[3]  # `_Model.size`
+    var_d = max(float(np.sum(res[: 2 * nd] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
+    var_s = max(float(np.mean(res[2 * nd : 2 * nd + len(band_w)][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
+    scale = np.concatenate([np.full(2 * nd, 1 / math.sqrt(var_d)), np.full(len(res) - 2 * nd, 1 / math.sqrt(var_s))])
+    Jw = J * scale[:, None]
+    fisher = Jw.T @ Jw
+    finite = (
+        np.all(np.isfinite(fisher))
+        and all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves((Jc, cone_out)))
+        and math.isfinite(rms)
+    )
+    if finite:
+        std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
+        if free[3] and capped_hidden_slide(J, nd, silhouette_weight):
+            # As in `fit_depth`: the height slide seen by (almost) no band pixel.
+            slid = {f for f, is_free in zip(("base", "radius", "height"), (free[0], free[2], True)) if is_free}
+            unidentified = tuple(sorted(set(unidentified) | slid, key=FIELDS.index))
+            std_cone = _inf_fields(std_cone, unidentified)
+    else:
+        unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
+        std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
+    ok, message = _verdict(finite, result, misfit, wrong, _allowed_wrong(n_valid), n_valid, unidentified)
+    converged = ok and not unidentified and math.isfinite(rms)
+    return std_cone, converged, message, rms, unidentified
