@@ -14,6 +14,8 @@ average and versions. Steps:
   float32 accuracy, far cameras);
 - `render`: `bench_render.py` (render_depth / render_mask / render_soft_mask rays per second
   at 320x240 to 1280x960, float32 and float64, beside numpy and Open3D when it imports);
+- `residual`: `bench_residual.py` (the fit's residual evaluation and Jacobian against the same
+  residuals in numpy + OpenCV);
 - `fit`: `bench_fit.py` (fit time, compile time and error against the Cramer-Rao bound for
   float32 vs float64, 320x240 / 640x480 / 1280x960, LM / Gauss-Newton / Dogleg, tolerances,
   a scipy point-fit baseline, peak memory) and the Pareto plot `benchmarks/pareto.png`;
@@ -47,6 +49,7 @@ def steps(quick: bool):
     return [
         ("intersect", ["bench_intersect.py", "--repeats", "5" if quick else "30"], "stdout"),
         ("render", ["bench_render.py", "--repeats", "5" if quick else "20"], "stdout"),
+        ("residual", ["bench_residual.py", "--repeats", "10" if quick else "30", "--results", r], "file"),
         ("fit", ["bench_fit.py", "--draws", "5" if quick else "20", "--draws-large", "2" if quick else "6",
                  "--results", r], "file"),
         ("batch", ["bench_batch.py", "--results", r] + (["--repeats", "1", "--sizes", "1", "8", "64"] if quick else []), "file"),
