@@ -960,7 +960,7 @@ def fit_depth(
     Jc, cone_out = _cone_jacobian(model, theta)
     std_cone, converged, message, rms, unidentified = _outcome(
         J, res, Jc, cone_out, np.asarray(data.depth_w, np.float64), np.asarray(data.band_w) > 0, nd, free,
-        silhouette_weight, result, misfit, wrong, n_valid,
+        silhouette_weight, result, misfit, wrong, n_valid, _planar(obs),
     )
     return FitResult(
         cone=_make_cone(*(jnp.asarray(x) for x in (cone_out.base, cone_out.axis, cone_out.height, cone_out.radius))),
@@ -1089,6 +1089,34 @@ def _misfit(res, weights, noise) -> float:
     return rms / max(noise, floor, 1e-300)
 
 
+# Depth explained by a plane to within this many times the image's noise (`_misfit`) is a disc
+# seen alone (or any flat patch): a flat cone of any small height fits it as well as the cap
+# of any cone, so neither the height nor which way the axis points is determined.
+_PLANE_MISFIT = 1.5
+_PLANE_SAMPLES = 6000
+
+
+def _planar(obs: _Observation) -> bool:
+    """Whether a plane explains the valid depths as well as noise allows (see _PLANE_MISFIT):
+    the plane of least perpendicular distance through a subsample of the points, its depth
+    along each pixel's ray, and the rms of the 90% smallest depth residuals."""
+    vi, ui = np.nonzero(obs.valid)
+    step = max(1, len(vi) // _PLANE_SAMPLES)
+    vi, ui = vi[::step], ui[::step]
+    z = obs.depth[vi, ui]
+    rays = np.stack([obs.ray_x[vi, ui], obs.ray_y[vi, ui], np.ones_like(z)], 1)
+    p = rays * z[:, None]
+    centre = p.mean(0)
+    n = np.linalg.svd(p - centre, full_matrices=False)[2][2]
+    along = rays @ n
+    ok = np.abs(along) > 1e-12
+    if len(z) < 3 or not ok.all():
+        return False
+    res = z - (centre @ n) / along
+    res = np.sort(np.abs(res))[: max(1, int(0.9 * len(res)))]
+    return _misfit(res, None, obs.noise) <= _PLANE_MISFIT
+
+
 def _result_message(result) -> str:
     for name in ("max_steps_reached", "nonlinear_max_steps_reached"):
         if result == optx.RESULTS._name_to_item[name]:
@@ -1145,7 +1173,8 @@ def _field_covariance(fisher, Jc, cone, free):
     return std_cone, tuple(unidentified)
 
 
-def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid):
+def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid,
+             planar=False):
     """One image's (std, converged, message, rms, unidentified) from its linearisation at the solution (`fit_depth` and `fit_depth_batch`): the Gauss-Newton
     covariance, scaled by the residual variances of the depth and of the silhouette band,
     and the verdict."""
@@ -1173,6 +1202,16 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
     else:
         unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
         std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
+    flat = tuple(f for f, is_free in zip(("axis", "height"), (free[1], free[3])) if is_free)
+    if planar and finite and flat and n_valid >= _MIN_CONVERGED_PIXELS:
+        # The depth is a plane (`_planar`): whatever the Jacobian at this cone says, the data
+        # do not tell a flat cone of small height from the cap of a tall one (bench_init
+        # scene 17: a disc-only view fitted, converged, with the axis reversed and h ~ 0).
+        unidentified = tuple(sorted(set(unidentified) | set(flat), key=FIELDS.index))
+        std_cone = _inf_fields(std_cone, unidentified)
     ok, message = _verdict(finite, result, misfit, wrong, _allowed_wrong(n_valid), n_valid, unidentified)
+    if planar and ok and flat and set(flat) <= set(unidentified) and n_valid >= _MIN_CONVERGED_PIXELS:
+        message = ("the depth is a plane to within its noise (a disc seen alone): the image does not determine "
+                   + ", ".join(unidentified))
     converged = ok and not unidentified and math.isfinite(rms)
     return std_cone, converged, message, rms, unidentified

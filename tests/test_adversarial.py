@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 import conefit
-from conefit._fit import _observe
+from conefit._fit import _observe, _planar
 
 
 # The scenes of tests/test_fit.py: its 320x240 camera, its cone, its cap-hidden view (2837 cone
@@ -234,3 +234,34 @@ def test_regression_far_needle_right_or_not_converged():
     r_err = abs(float(fit.cone.radius) / float(cone.radius) - 1)
     right = apex_err < 5e-3 and axis_err < 1 and h_err < 0.05 and r_err < 0.05
     assert right or not fit.converged, (apex_err, axis_err, h_err, r_err, fit.message)
+
+
+def test_disc_seen_alone_is_not_determined():
+    """Regression (bench_init scene 17): a flat cone (r/h = 1.81) seen from 66 degrees below its
+    base plane shows only its cap, a plane to within the 1 mm noise. A flat cone of almost no
+    height pointing the other way explains that disc as well as the truth does; a fit reported
+    it converged, axis reversed, h ~ 3e-6 m. The depth's planarity (`_planar`) now marks the
+    axis and height unidentified, whatever the Jacobian at the fitted cone says."""
+    flat = conefit.Cone(np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.28, 0.507)
+    e = math.radians(-66.0)
+    cam = camera((math.cos(e), 0.3 * math.cos(e), math.sin(e)), 3.0, target=(0.0, 0.0, 0.14))
+    clean = depth_of(flat, cam)
+    assert buckets(clean, cam) == (5536, 2600)
+    rng = np.random.default_rng(17)
+    depth = np.where(clean > 0, clean + 1e-3 * rng.standard_normal(clean.shape), 0.0)
+    assert _planar(_observe(depth, cam, 1.0))
+    outcome = fit_or_refusal(depth, cam)
+    assert_honest(outcome, flat, cam)
+    assert isinstance(outcome, str) or not outcome.converged
+    if not isinstance(outcome, str):
+        assert {"axis", "height"} <= set(outcome.unidentified), outcome.unidentified
+
+
+def test_planar_check_passes_a_cone():
+    """`_planar` is false for the cone of these tests with its lateral surface in view (noisy
+    and noise-free), and for the cut cone: their depth is curved far above the noise."""
+    depth = depth_of(TRUTH, HIDDEN)
+    rng = np.random.default_rng(0)
+    noisy = np.where(depth > 0, depth + 1e-3 * rng.standard_normal(depth.shape), 0.0)
+    for d in (depth, noisy):
+        assert not _planar(_observe(d, HIDDEN, 1.0))
