@@ -962,14 +962,14 @@ def fit_depth(
         J, res, Jc, cone_out, np.asarray(data.depth_w, np.float64), np.asarray(data.band_w) > 0, nd, free,
         silhouette_weight, result, misfit, wrong, n_valid, _planar(obs),
     )
+    return _fit_result(cone_out, std_cone, converged, message, steps, rms, unidentified)
+
+
+def _fit_result(cone, std, converged, message, steps, rms, unidentified) -> FitResult:
+    """A single-image FitResult (`fit_depth`, `fit_masks`), its cone rebuilt from its fields."""
     return FitResult(
-        cone=_make_cone(*(jnp.asarray(x) for x in (cone_out.base, cone_out.axis, cone_out.height, cone_out.radius))),
-        std=std_cone,
-        converged=converged,
-        message=message,
-        steps=steps,
-        rms=rms,
-        unidentified=unidentified,
+        cone=_make_cone(*(jnp.asarray(x) for x in (cone.base, cone.axis, cone.height, cone.radius))),
+        std=std, converged=converged, message=message, steps=steps, rms=rms, unidentified=unidentified,
     )
 
 

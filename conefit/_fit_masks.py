@@ -47,6 +47,7 @@ from ._fit import (
     _inf_fields,
     FIELDS,
     FitResult,
+    _fit_result,
     _bucket,
     _check_fixed,
     _field_covariance,
@@ -769,12 +770,4 @@ def fit_masks(
     if dropped and message == "converged":
         message += f" ({dropped} mask pixels outside the largest region were ignored)"
     converged = ok and not unidentified
-    return FitResult(
-        cone=_make_cone(*(jnp.asarray(x) for x in (cone_out.base, cone_out.axis, cone_out.height, cone_out.radius))),
-        std=std_cone,
-        converged=converged,
-        message=message,
-        steps=steps,
-        rms=edge_rms,
-        unidentified=unidentified,
-    )
+    return _fit_result(cone_out, std_cone, converged, message, steps, edge_rms, unidentified)
