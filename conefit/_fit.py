@@ -290,7 +290,11 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real):
 
     Returns (theta, result, steps, cost at theta0, cost at theta).
     """
-    J, r0 = jax.jacfwd(lambda t: (lambda r: (r, r))(residuals(t, (model, data))), has_aux=True)(theta0)
+    def with_value(t):
+        r = residuals(t, (model, data))
+        return r, r
+
+    J, r0 = jax.jacfwd(with_value, has_aux=True)(theta0)
     tiny = jnp.finfo(r0.dtype).tiny
     rms0 = jnp.maximum(jnp.sqrt(jnp.sum(r0 * r0) / n_real), jnp.sqrt(tiny))
     norms = jnp.linalg.norm(J, axis=0)
@@ -932,7 +936,7 @@ def fit_depth(
                     continue
             if not (cost0 - cost1 > progress * cost0):
                 break
-        return current, weights, steps, result
+        return current, weights, full, steps, result
 
     # Multi-start only when needed: a fit whose depth residuals are not noise-like (see
     # `_misfit`) was caught in a wrong minimum; the next-ranked start gets its chance.
@@ -940,9 +944,8 @@ def fit_depth(
     tried = []
     allowed_wrong = _allowed_wrong(n_valid)
     for start in starts:
-        current, weights, n, result = refine(start)
+        current, weights, full, n, result = refine(start)
         steps += n
-        full = data if weights is None else _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
         # Linearised at the solution (delta = 0): the misfit test now, the covariance below.
         model = _Model(current, _tangent_basis(current.direction), free)
         theta = model.initial(param_dtype)
@@ -1101,6 +1104,8 @@ def _planar(obs: _Observation) -> bool:
     the plane of least perpendicular distance through a subsample of the points, its depth
     along each pixel's ray, and the rms of the 90% smallest depth residuals."""
     vi, ui = np.nonzero(obs.valid)
+    if len(vi) < 3:
+        return False
     step = max(1, len(vi) // _PLANE_SAMPLES)
     vi, ui = vi[::step], ui[::step]
     z = obs.depth[vi, ui]
@@ -1109,8 +1114,7 @@ def _planar(obs: _Observation) -> bool:
     centre = p.mean(0)
     n = np.linalg.svd(p - centre, full_matrices=False)[2][2]
     along = rays @ n
-    ok = np.abs(along) > 1e-12
-    if len(z) < 3 or not ok.all():
+    if not np.all(np.abs(along) > 1e-12):
         return False
     res = z - (centre @ n) / along
     res = np.sort(np.abs(res))[: max(1, int(0.9 * len(res)))]
@@ -1175,9 +1179,10 @@ def _field_covariance(fisher, Jc, cone, free):
 
 def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid,
              planar=False):
-    """One image's (std, converged, message, rms, unidentified) from its linearisation at the solution (`fit_depth` and `fit_depth_batch`): the Gauss-Newton
-    covariance, scaled by the residual variances of the depth and of the silhouette band,
-    and the verdict."""
+    """One image's (std, converged, message, rms, unidentified) from its linearisation at the
+    solution, for `fit_depth` and `fit_depth_batch`: the Gauss-Newton covariance, scaled by the
+    residual variances of the depth and of the silhouette band, and the verdict. `planar`:
+    `_planar` of the image's observation."""
     real_d = depth_w > 0
     r_depth = res[:nd][real_d] / depth_w[real_d]
     rms = float(np.sqrt(np.mean(r_depth**2)))
@@ -1195,7 +1200,10 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
     if finite:
         std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
         if free[3] and capped_hidden_slide(J, nd, silhouette_weight):
-            # As in `fit_depth`: the height slide seen by (almost) no band pixel.
+            # Where the slide along the infinite cone is seen only through the rim, and (almost)
+            # no band pixel sees the rim - it lies outside the image, or behind the cone - the
+            # silhouette's "information" on height is an artefact of where the model's rim
+            # happens to graze a few pixels. Base, height and radius are then not determined.
             slid = {f for f, is_free in zip(("base", "radius", "height"), (free[0], free[2], True)) if is_free}
             unidentified = tuple(sorted(set(unidentified) | slid, key=FIELDS.index))
             std_cone = _inf_fields(std_cone, unidentified)
@@ -1203,14 +1211,15 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
         unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
         std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
     flat = tuple(f for f, is_free in zip(("axis", "height"), (free[1], free[3])) if is_free)
-    if planar and finite and flat and n_valid >= _MIN_CONVERGED_PIXELS:
+    disc = planar and finite and bool(flat) and n_valid >= _MIN_CONVERGED_PIXELS
+    if disc:
         # The depth is a plane (`_planar`): whatever the Jacobian at this cone says, the data
         # do not tell a flat cone of small height from the cap of a tall one (bench_init
         # scene 17: a disc-only view fitted, converged, with the axis reversed and h ~ 0).
         unidentified = tuple(sorted(set(unidentified) | set(flat), key=FIELDS.index))
         std_cone = _inf_fields(std_cone, unidentified)
     ok, message = _verdict(finite, result, misfit, wrong, _allowed_wrong(n_valid), n_valid, unidentified)
-    if planar and ok and flat and set(flat) <= set(unidentified) and n_valid >= _MIN_CONVERGED_PIXELS:
+    if disc and ok:
         message = ("the depth is a plane to within its noise (a disc seen alone): the image does not determine "
                    + ", ".join(unidentified))
     converged = ok and not unidentified and math.isfinite(rms)
