@@ -47,9 +47,13 @@ class FitResult(eqx.Module):
 
     - `cone`: the fitted `Cone` (world frame, metres; `axis` of unit length).
     - `std`: a Cone-shaped pytree of standard deviations of each field (metres; for `axis`,
-      of each component of the unit axis), from the Gauss-Newton covariance at the solution
-      with each residual block (depth, silhouette) scaled by its own residual variance. 0 for
-      fixed fields, `inf` for fields the data do not determine.
+      of each component of the unit axis), from the linearisation at the solution, 0 for
+      fixed fields, `inf` for fields the data do not determine. `fit_depth`: the spread that
+      the depth noise (estimated from the depth residuals) leaves each field, a sandwich
+      covariance in which the silhouette steers but adds no noise; it does not cover where
+      the pixel grid cuts the rim (a bias of up to ~0.1 of a pixel's footprint in height and
+      radius when only the silhouette sets them). `fit_masks`: each view's edge residuals
+      scaled by their own variance.
     - `converged`: the solver met its tolerances and every free field is determined by the
       data. Never true for an answer the data do not support.
     - `message`: why it stopped, in words.
@@ -1130,9 +1134,11 @@ def _result_message(result) -> str:
     return "non-finite values or a singular linear system"
 
 
-def _field_covariance(fisher, Jc, cone, free):
+def _field_covariance(fisher, Jc, cone, free, sandwich=None):
     """Covariance of the Cone's fields from the parameters' Fisher information, and the
-    fields the data do not determine.
+    fields the data do not determine. `sandwich`: None, or (A, B) for the covariance
+    A^-1 B A^-1 on the determined subspace (see `_outcome`); `fisher` then decides only which
+    directions are determined.
 
     A parameter direction is undetermined when it carries no information (a zero diagonal
     entry) or is a linear combination of others (an eigenvalue of the correlation matrix,
@@ -1150,6 +1156,16 @@ def _field_covariance(fisher, Jc, cone, free):
     null = evals <= max(evals[-1], 1.0) * np.finfo(np.float64).eps ** 0.75
     inv = np.where(null, 0.0, 1 / np.where(null, 1, evals))
     cov = (evecs * inv) @ evecs.T * d[:, None] * d[None, :]
+    if sandwich is not None:
+        # theta = Q t over the determined directions (columns scaled to unit information).
+        A, B = sandwich
+        Q = evecs[:, ~null] * d[:, None]
+        At = Q.T @ A @ Q
+        try:
+            inv_At = np.linalg.inv(At)
+        except np.linalg.LinAlgError:
+            inv_At = np.full_like(At, np.inf)
+        cov = Q @ (inv_At @ (Q.T @ B @ Q) @ inv_At) @ Q.T
     null_dirs = [evecs[:, null] * d[:, None]] + [np.eye(len(diag))[:, ~info]]
     null_dirs = np.concatenate(null_dirs, axis=1)
     # Param -> field Jacobians (fields flattened: base 3, axis 3, height 1, radius 1).
@@ -1180,9 +1196,17 @@ def _field_covariance(fisher, Jc, cone, free):
 def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid,
              planar=False):
     """One image's (std, converged, message, rms, unidentified) from its linearisation at the
-    solution, for `fit_depth` and `fit_depth_batch`: the Gauss-Newton covariance, scaled by the
-    residual variances of the depth and of the silhouette band, and the verdict. `planar`:
-    `_planar` of the image's observation."""
+    solution, for `fit_depth` and `fit_depth_batch`: the covariance, and the verdict.
+    `planar`: `_planar` of the image's observation.
+
+    The covariance is the sandwich A^-1 B A^-1 of the solution's linearisation, A = J^T J in
+    the weights the solver minimised, B = var_d J_d^T J_d with J_d the depth rows: noise
+    enters through the observed depths only. The band residuals are the pixel grid's
+    deterministic cut of the rim (the mask of valid pixels is exact), not noise: scaling them
+    by their own variance, as a plain Gauss-Newton covariance would, made the reported std of
+    height, radius and base z 1.7x, 5.6x and 11.5x their spread over noise draws (float64,
+    tests/test_fit_noise.py). Which directions are determined is still read from the
+    Gauss-Newton Fisher matrix with the band scaled to unit variance (`_field_covariance`)."""
     real_d = depth_w > 0
     r_depth = res[:nd][real_d] / depth_w[real_d]
     rms = float(np.sqrt(np.mean(r_depth**2)))
@@ -1192,13 +1216,15 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
     scale = np.concatenate([np.full(2 * nd, 1 / math.sqrt(var_d)), np.full(len(res) - 2 * nd, 1 / math.sqrt(var_s))])
     Jw = J * scale[:, None]
     fisher = Jw.T @ Jw
+    A = J.T @ J
+    B = var_d * (J[:nd].T @ J[:nd])
     finite = (
         np.all(np.isfinite(fisher))
         and all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves((Jc, cone_out)))
         and math.isfinite(rms)
     )
     if finite:
-        std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
+        std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free, (A, B))
         if free[3] and capped_hidden_slide(J, nd, silhouette_weight):
             # Where the slide along the infinite cone is seen only through the rim, and (almost)
             # no band pixel sees the rim - it lies outside the image, or behind the cone - the
