@@ -59,6 +59,7 @@ from ._fit import (
     _misfit,
     _outcome,
     _planar,
+    _polish_height,
     _Model,
     _observe,
     _positive_number,
@@ -160,6 +161,9 @@ def _linearise_all(mesh, free, cones, data):
     def one(cone, d):
         model = _model(cone, free)
         theta = model.initial(cone.height.dtype)
+        if d.depth_obs.dtype == jnp.float32 and free[3]:  # as `fit_depth` does (`_polished_jacobian`)
+            model = _model(_next_cone(model, _polish_height(model, d, theta)), free)
+            theta = model.initial(cone.height.dtype)
         J = jax.jacfwd(_residuals)(theta, (model, d))
         Jc = jax.jacfwd(lambda th: model.cone(th, th.dtype))(theta)
         return J, _residuals(theta, (model, d)), Jc, _next_cone(model, theta)

@@ -348,9 +348,68 @@ def _residuals_at(model, data, theta):
     return _residuals(theta, (model, data))
 
 
-@eqx.filter_jit
-def _jacobian(model, data, theta):
+def _linearise(model, data, theta):
     return jax.jacfwd(_residuals)(theta, (model, data)), _residuals(theta, (model, data))
+
+
+_jacobian = eqx.filter_jit(_linearise)
+
+
+# Newton steps along log h after a solve on float32 residuals (`_polish_height`), and the
+# largest predicted reduction of the loss (in units of the residuals' mean square) that the
+# first may have: ten times the solver's own float32 stopping threshold (`_MIN_REDUCTION`),
+# beyond which the solve did not end next to its minimum along h and is left as it is.
+_POLISH_STEPS = 3
+_POLISH_MAX_REDUCTION = 10 * 0.5 * 0.1**2
+
+
+def _polish_height(model, data, theta):
+    """theta after `_POLISH_STEPS` Newton steps along log h alone (the last parameter), for
+    float32 residuals (to be called inside a jit).
+
+    With the cap hidden only the silhouette band sees h, on a weight far below the depth's, so
+    a move of h by its own standard deviation changes the loss by much less than its float32
+    rounding (~1e-2 noise variances; see `_MIN_REDUCTION`): Levenberg-Marquardt cannot tell
+    such a step from no progress and stops anywhere in a slab along h (0.1 of the solver's
+    own std of h, which is set by that small weight). A Newton step needs no loss: it reads
+    the gradient j.r and the curvature j.j + r.k (k: the residuals' second derivative along
+    h), whose rows are the band's and are computed to float32 precision relative to
+    themselves. Newton, not Gauss-Newton: the band's residuals are not small (a soft mask
+    against a binary one), r.k is about half of j.j, and Gauss-Newton steps along h
+    overshoot by that much and oscillate (measured: each step -0.5 times the previous).
+    Over the 50 noise draws of tests/test_fit_noise.py's scene this brought float32 fits'
+    height from 1.2e-4 to 1.4e-5 m rms of the float64 fit's (the float64 spread over draws:
+    3.5e-5).
+    """
+    e = jnp.zeros_like(theta).at[-1].set(1)
+    f = lambda t: _residuals(t, (model, data))
+    along = lambda t: jax.jvp(f, (t,), (e,))
+    n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
+    start = theta
+    first = None
+    for _ in range(_POLISH_STEPS):
+        (r, j), (_, k) = jax.jvp(along, (theta,), (e,))
+        gauss_newton = j @ j
+        curvature = gauss_newton + r @ k
+        curvature = jnp.where(curvature > 0, curvature, gauss_newton)
+        ok = curvature > 0
+        safe = jnp.where(ok, curvature, 1)
+        grad = j @ r
+        theta = theta - jnp.where(ok, grad / safe, 0) * e
+        if first is None:
+            mean_square = jnp.maximum(jnp.sum(r * r) / n_real, jnp.finfo(r.dtype).tiny)
+            first = jnp.where(ok, grad * grad / safe, 0) / mean_square
+    keep = jnp.all(jnp.isfinite(theta)) & (first <= _POLISH_MAX_REDUCTION)
+    return jnp.where(keep, theta, start)
+
+
+@eqx.filter_jit
+def _polished_jacobian(model, data, theta):
+    """(theta, J, residuals) at the end of a solve: theta polished along h first where the
+    residuals are float32 with h free (`_polish_height`)."""
+    if data.depth_obs.dtype == jnp.float32 and model.free[3]:
+        theta = _polish_height(model, data, theta)
+    return (theta,) + _linearise(model, data, theta)
 
 
 @eqx.filter_jit
@@ -952,8 +1011,9 @@ def fit_depth(
         steps += n
         # Linearised at the solution (delta = 0): the misfit test now, the covariance below.
         model = _Model(current, _tangent_basis(current.direction), free)
-        theta = model.initial(param_dtype)
-        J, res = (np.asarray(x, np.float64) for x in _jacobian(model, full, theta))
+        theta, J, res = _polished_jacobian(model, full, model.initial(param_dtype))
+        J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
+        current = _cone_of(model, theta)
         misfit = _misfit(res[:n_valid], weights, obs.noise)
         wrong = _disagreement(current, camera, obs.valid, capped) if np.all(np.isfinite(res)) else 0
         bad = misfit > _MISFIT_LIMIT or wrong > allowed_wrong

@@ -163,23 +163,14 @@ def test_noise_reported_std_depth_determined(noise_draws):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="fitter defect, diagnosed (fourth session), not fixed: the reported std of the "
-    "silhouette-determined fields is not the spread over noise draws. In float64 (the same 50 "
-    "draws fitted as float64) the reported std is 1.7x (height), 5.6x (radius) and 11.5x "
-    "(base z) the spread: the covariance scales the band residuals by their own variance, but "
-    "those residuals are the pixel grid's deterministic cut of the rim, not noise (the mask is "
-    "exact; depth noise reaches height only through the depth-determined fields), so a "
-    "sandwich covariance with noise on the depth rows only is what would match. In float32 the "
-    "spread is instead set by solver noise: the float32 loss is known to ~1e-2 noise variances, "
-    "while the silhouette term's curvature along the height slide is far below that, so where "
-    "along the slide a float32 fit stops depends on rounding-level details of its path (rel "
-    "-0.31 here; +0.10 to +0.62 on code differing from this only in such details).",
-)
 def test_noise_reported_std_silhouette_determined(noise_draws):
-    """As above for base z, height and radius, which the silhouette sets (same 30%). It passed
-    for one session (third), by the accident described in the xfail reason."""
+    """As above for base z, height and radius, which the silhouette sets (same 30%).
+
+    Regression test for two defects (fifth session): the covariance scaled the band residuals
+    by their own variance, as if they were noise (they are the pixel grid's cut of the rim),
+    and reported 1.7x / 5.6x / 11.5x the float64 spread of height / radius / base z; and
+    float32 fits stopped anywhere in a slab along h that the float32 loss cannot resolve,
+    which made their spread 3.6x / 9.4x / 17x the float64 fits' (`_fit._polish_height`)."""
     rel = _std_vs_spread(noise_draws)
     pick = [2, 6, 7]
     assert np.all(np.abs(rel[pick]) <= 0.3), {STD_NAMES[i]: round(float(rel[i]), 3) for i in pick}
