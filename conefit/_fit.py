@@ -355,12 +355,12 @@ def _linearise(model, data, theta):
 _jacobian = eqx.filter_jit(_linearise)
 
 
-# Newton steps along log h after a solve on float32 residuals (`_polish_height`), and the
-# largest predicted reduction of the loss (in units of the residuals' mean square) that the
-# first may have: ten times the solver's own float32 stopping threshold (`_MIN_REDUCTION`),
-# beyond which the solve did not end next to its minimum along h and is left as it is.
+# Newton steps along log h after a solve on float32 residuals (`_polish_height`), and how far
+# they may move log h in all: half the Gauss-Newton standard deviation of log h at the start,
+# in the loss's own units (the float32 solve stops within about 0.1 of it). A polish that
+# would go further is not next to the solve's minimum, and the solve is left as it is.
 _POLISH_STEPS = 3
-_POLISH_MAX_REDUCTION = 10 * 0.5 * 0.1**2
+_POLISH_MAX_SIGMA = 0.5
 
 
 def _polish_height(model, data, theta):
@@ -386,20 +386,19 @@ def _polish_height(model, data, theta):
     along = lambda t: jax.jvp(f, (t,), (e,))
     n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
     start = theta
-    first = None
+    reach = None
     for _ in range(_POLISH_STEPS):
         (r, j), (_, k) = jax.jvp(along, (theta,), (e,))
         gauss_newton = j @ j
-        curvature = gauss_newton + r @ k
-        curvature = jnp.where(curvature > 0, curvature, gauss_newton)
-        ok = curvature > 0
-        safe = jnp.where(ok, curvature, 1)
-        grad = j @ r
-        theta = theta - jnp.where(ok, grad / safe, 0) * e
-        if first is None:
-            mean_square = jnp.maximum(jnp.sum(r * r) / n_real, jnp.finfo(r.dtype).tiny)
-            first = jnp.where(ok, grad * grad / safe, 0) / mean_square
-    keep = jnp.all(jnp.isfinite(theta)) & (first <= _POLISH_MAX_REDUCTION)
+        # The Newton curvature, kept within [1/4, oo) of Gauss-Newton's (which is positive
+        # wherever h is seen at all): no step beyond 4 Gauss-Newton steps, none uphill.
+        curvature = jnp.maximum(gauss_newton + r @ k, 0.25 * gauss_newton)
+        ok = gauss_newton > 0
+        theta = theta - jnp.where(ok, (j @ r) / jnp.where(ok, curvature, 1), 0) * e
+        if reach is None:
+            mean_square = jnp.sum(r * r) / n_real
+            reach = _POLISH_MAX_SIGMA * jnp.sqrt(mean_square / jnp.where(ok, gauss_newton, jnp.inf))
+    keep = jnp.all(jnp.isfinite(theta)) & (jnp.abs(theta[-1] - start[-1]) <= reach)
     return jnp.where(keep, theta, start)
 
 

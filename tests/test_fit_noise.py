@@ -174,3 +174,23 @@ def test_noise_reported_std_silhouette_determined(noise_draws):
     rel = _std_vs_spread(noise_draws)
     pick = [2, 6, 7]
     assert np.all(np.abs(rel[pick]) <= 0.3), {STD_NAMES[i]: round(float(rel[i]), 3) for i in pick}
+
+
+@pytest.mark.slow
+def test_float32_height_polished_to_float64(crb):
+    """Regression test (fifth session): a float32 fit stopped anywhere in a slab along the
+    height slide that its loss cannot resolve; on draw 26 of `noise_draws` its height came out
+    95 um from the float64 fit of the same image, 2.7x the height's std (35 um). After
+    `_fit._polish_height` the 50 draws' float32 heights are within 1.7 um rms (max 8 um) of
+    the float64 fits'. Tolerance: 0.25 of the float64 fit's reported std of height, which
+    tests above check against the spread over draws."""
+    depth0 = crb["depth"]
+    hit = depth0 > 0
+    rng = np.random.default_rng(20240604)  # noise_draws' generator: draw 26
+    for _ in range(27):
+        noisy = np.where(hit, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
+    f64 = conefit.fit_depth(noisy, CRB_CAMERA)
+    f32 = conefit.fit_depth(noisy.astype(np.float32), CRB_CAMERA)
+    assert f64.converged and f32.converged, (f64.message, f32.message)
+    gap = abs(float(f32.cone.height) - float(f64.cone.height))
+    assert gap <= 0.25 * float(f64.std.height), (gap, float(f64.std.height))
