@@ -38,7 +38,8 @@ ladder of sizes); the timing table separates those calls from the warm ones.
 Every new padded problem size compiles (about a minute on a loaded 2-core machine; 200 scenes
 have ~46 sizes) and leaves an executable, and its memory mappings, in the process: one process
 died at scene 52 on vm.max_map_count (LLVM "Unable to allocate section memory"). So the
-scenes run in child processes of `--chunk` scenes each; `--cache DIR` (JAX's persistent
+scenes run in child processes of `--chunk` scenes each (a child that dies hands the scenes it
+did not finish to the next one); `--cache DIR` (JAX's persistent
 compilation cache) lets later children load what earlier ones compiled; `--jsonl` keeps every
 scene's record, `--resume` skips scenes already in such files, `--from-jsonl` rebuilds the
 report without fitting.
@@ -540,25 +541,37 @@ def main(argv=None):
     order = order[::-1] if args.reverse else order
     todo = [i for i in order if i not in done]
     t_start = time.perf_counter()
+    lost = []
     if args.chunk and len(todo) > args.chunk:
         import tempfile
 
-        for k in range(0, len(todo), args.chunk):
-            part = todo[k : k + args.chunk]
+        # A child that dies (vm.max_map_count, see --chunk) hands the scenes it did not finish
+        # back to the next child; a scene that a fresh child dies on is lost (and reported).
+        pending = list(todo)
+        while pending:
+            part = pending[: args.chunk]
             with tempfile.NamedTemporaryFile("r", suffix=".jsonl", delete=False) as tmp:
                 cmd = [sys.executable, os.path.abspath(__file__), "--seed", str(args.seed), "--chunk", "0",
                        "--jsonl", tmp.name, "--only", *map(str, part)]
                 if args.cache:
                     cmd += ["--cache", args.cache]
                 subprocess.run(cmd, check=False)
+                got = set()
                 for r in _load_jsonl(tmp.name):
                     done[r["params"]["index"]] = r
+                    got.add(r["params"]["index"])
                     if sink:  # at once: a driver stopped midway keeps the chunks it finished
                         sink.write(json.dumps(r, default=str) + "\n")
                 if sink:
                     sink.flush()
             os.unlink(tmp.name)
+            missing = [i for i in part if i not in got]
+            if missing and not got:
+                lost.append(missing.pop(0))
+            pending = missing + pending[len(part) :]
         todo = []
+    if lost:
+        lines_machine.append(f"- scenes lost (a fresh child process died on them): {lost}")
     rows = [r for i, r in done.items() if args.start <= i < args.n]
     if args.only is not None:
         todo = args.only

@@ -34,11 +34,15 @@ import argparse
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "RESULTS.md")
+# bench_init's children share their compilations through JAX's persistent cache (each of its
+# 200 scenes is one of ~46 padded problem sizes).
+CACHE = os.path.join(tempfile.gettempdir(), "conefit-bench-init-cache")
 
 sys.path.insert(0, HERE)
 
@@ -55,7 +59,7 @@ def steps(quick: bool):
         ("batch", ["bench_batch.py", "--results", r] + (["--repeats", "1", "--sizes", "1", "8", "64"] if quick else []), "file"),
         ("masks_table", ["bench_masks.py", "--table", "--repeats", "1" if quick else "3", "--out", r], "file"),
         ("masks_scenes", ["bench_masks.py", "--scenes", "200", "--out", r], "file"),
-        ("init", ["bench_init.py", "--n", "200", "--results", r], "file"),
+        ("init", ["bench_init.py", "--n", "200", "--results", r, "--cache", CACHE], "file"),
     ]
 
 
