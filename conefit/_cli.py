@@ -1040,6 +1040,26 @@ def _demo_scene():
     return camera, cone
 
 
+def _grid_note(cone, camera) -> str | None:
+    """A line on what the ± leaves out, for a fit whose cap the camera does not see: height,
+    radius and the base along the axis then come from the silhouette alone, and where the pixel
+    grid cuts the rim is a fixed error (the same in every noise draw) that `FitResult.std` does
+    not cover. Up to ~0.1 of a pixel's footprint at the base: tests/test_fit.py's noise-free
+    fits, and the demo's own noise-free image (0.05 px, 0.25 mm in base z, ~4 of its std)."""
+    base = np.asarray(cone.base, np.float64)
+    axis = np.asarray(cone.axis, np.float64)
+    centre = np.asarray(camera.center, np.float64)
+    if not (centre - base) @ axis > 0:  # the camera is on the base's side: the cap is seen
+        return None
+    z = float(np.asarray(camera.world_to_camera(jnp.asarray(base)))[2])
+    if not z > 0:
+        return None
+    footprint = z / float(camera.fx)
+    return (f"(± is the spread the depth noise leaves. The cap is hidden: height, radius and the base "
+            f"along the axis come from the silhouette, and where the pixel grid cuts the rim adds a "
+            f"fixed error of up to ~0.1 px, {0.1 * footprint * 1e3:.2g} mm here, that ± does not include.)")
+
+
 def _cmd_demo(args) -> int:
     sigma = _non_negative("--noise", args.noise)
     if args.seed < 0:
@@ -1064,6 +1084,9 @@ def _cmd_demo(args) -> int:
             std = f" ± {_format_value(record['std'][name])}" if name in record["std"] else ""
             print(f"{name:<7}{_format_value(true[name]):<30}{_format_value(record[name])}{std}")
         print(_fit_summary(record)[-1])
+        note = _grid_note(result.cone, camera)
+        if note is not None:
+            print(note)
         if args.overlay is not None:
             print(f"overlay -> {args.overlay}")
     if not record["converged"]:
