@@ -553,6 +553,9 @@ def _fit_one(args, path: str, camera_path: str, scale: float, fixed) -> int:
     _write_all(writers)
     if not args.quiet:
         print("\n".join(_fit_summary(record)))
+        note = None if "height" in record["unidentified"] else _grid_note(result.cone, camera)
+        if note is not None:
+            print(note)
     if not record["converged"]:
         print(f"conefit fit: did not converge: {record['message']}", file=sys.stderr)
         return 1
