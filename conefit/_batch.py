@@ -37,7 +37,7 @@ import numpy as np
 import optimistix as optx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from . import _solvers
+from . import _jit_cache, _solvers
 from ._camera import Camera
 from ._cone import Cone
 from ._fit import (
@@ -356,6 +356,7 @@ def fit_depth_batch(
         return _stack([_pad_data(datas[i], n, nb) for i in rows], sharding)
 
     coarse_b, full_b = stacked(coarse), stacked(full)
+    _jit_cache.before_compiling(coarse_b, full_b)
 
     # ------------------------------------------------------------------ starts
     if inits is None:

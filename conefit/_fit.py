@@ -31,7 +31,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
-from . import _solvers
+from . import _jit_cache, _solvers
 from ._camera import Camera
 from ._cone import Cone
 from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette, render_mask
@@ -938,6 +938,7 @@ def fit_depth(
     stride = max(1, n_valid // _COARSE_PIXELS)
     coarse = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma, stride)
     data = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma)
+    _jit_cache.before_compiling(coarse, data)
     if init is None:
         # Rank the candidates by the fit's own cost at their start (trimmed of the worst 10%
         # of residuals for robust fits, so that outliers do not choose the start).

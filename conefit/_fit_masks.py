@@ -38,6 +38,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array
 
+from . import _jit_cache
 from ._camera import Camera
 from ._cone import Cone
 from ._fit import _disagreement as _fit_disagreement
@@ -592,6 +593,7 @@ def fit_masks(
         return _Views(edges, dv, capped)
 
     views = views_for(None)
+    _jit_cache.before_compiling(views)
     _, view_order = _edge_views(mask_obs, cameras, dtype)
     n_edges = [len(o.px) for o in mask_obs]
 
