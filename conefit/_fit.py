@@ -596,8 +596,11 @@ _MAX_STARTS = 4
 _MISFIT_LIMIT = 3.0
 # Below this many valid pixels the noise estimate is not trusted (see the check in fit_depth):
 # such a fit must explain the depth to a thousandth of the estimated noise level, as the right
-# cone does on a noise-free image, to count as converged.
-_MIN_CONVERGED_PIXELS = 100
+# cone does on a noise-free image, to count as converged. 300 (a ~17x17-pixel object), up from
+# 100 (fifth session): over bench_init's 200 random scenes with 1 mm noise, none of the 19
+# below 315 pixels was fitted right, and the three of 116-158 pixels that passed the 100-pixel
+# rule were false convergences (scenes 53, 137, 174: apex 7-34 mm off, height 7-14%).
+_MIN_CONVERGED_PIXELS = 300
 _SMALL_MISFIT_LIMIT = 1e-3
 _INIT_SMOOTH_PX = 2.0
 _INIT_SAMPLES = 6000
