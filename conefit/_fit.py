@@ -377,9 +377,9 @@ def _polish_height(model, data, theta):
     themselves. Newton, not Gauss-Newton: the band's residuals are not small (a soft mask
     against a binary one), r.k is about half of j.j, and Gauss-Newton steps along h
     overshoot by that much and oscillate (measured: each step -0.5 times the previous).
-    Over the 50 noise draws of tests/test_fit_noise.py's scene this brought float32 fits'
-    height from 1.2e-4 to 1.4e-5 m rms of the float64 fit's (the float64 spread over draws:
-    3.5e-5).
+    Over the 50 noise draws of tests/test_fit_noise.py's scene, float32 fits' height is now
+    within 1.7e-6 m rms of the float64 fit of the same image, and its spread over the draws
+    3.5e-5 m, the float64 one (1.2e-4 m without the polish).
     """
     e = jnp.zeros_like(theta).at[-1].set(1)
     f = lambda t: _residuals(t, (model, data))
@@ -1217,9 +1217,10 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
     corr = fisher * d[:, None] * d[None, :]
     evals, evecs = np.linalg.eigh(corr)
     null = evals <= max(evals[-1], 1.0) * np.finfo(np.float64).eps ** 0.75
-    inv = np.where(null, 0.0, 1 / np.where(null, 1, evals))
-    cov = (evecs * inv) @ evecs.T * d[:, None] * d[None, :]
-    if sandwich is not None:
+    if sandwich is None:
+        inv = np.where(null, 0.0, 1 / np.where(null, 1, evals))
+        cov = (evecs * inv) @ evecs.T * d[:, None] * d[None, :]
+    else:
         # theta = Q t over the determined directions (columns scaled to unit information).
         A, B = sandwich
         Q = evecs[:, ~null] * d[:, None]
