@@ -60,6 +60,7 @@ from ._fit import (
     _outcome,
     _planar,
     _polish_height,
+    _polishes,
     _Model,
     _observe,
     _positive_number,
@@ -161,7 +162,7 @@ def _linearise_all(mesh, free, cones, data):
     def one(cone, d):
         model = _model(cone, free)
         theta = model.initial(cone.height.dtype)
-        if d.depth_obs.dtype == jnp.float32 and free[3]:  # as `fit_depth` does (`_polished_jacobian`)
+        if _polishes(d, free):  # as `fit_depth` does (`_polished_jacobian`)
             model = _model(_next_cone(model, _polish_height(model, d, theta)), free)
             theta = model.initial(cone.height.dtype)
         J = jax.jacfwd(_residuals)(theta, (model, d))

@@ -402,11 +402,16 @@ def _polish_height(model, data, theta):
     return jnp.where(keep, theta, start)
 
 
+def _polishes(data, free) -> bool:
+    """Whether a solve ends with `_polish_height`: float32 residuals, h free (static)."""
+    return data.depth_obs.dtype == jnp.float32 and free[3]
+
+
 @eqx.filter_jit
 def _polished_jacobian(model, data, theta):
-    """(theta, J, residuals) at the end of a solve: theta polished along h first where the
-    residuals are float32 with h free (`_polish_height`)."""
-    if data.depth_obs.dtype == jnp.float32 and model.free[3]:
+    """(theta, J, residuals) at the end of a solve: theta polished along h first where
+    `_polishes`."""
+    if _polishes(data, model.free):
         theta = _polish_height(model, data, theta)
     return (theta,) + _linearise(model, data, theta)
 
