@@ -42,6 +42,7 @@ from ._camera import Camera
 from ._cone import Cone
 from ._fit import (
     _COARSE_PIXELS,
+    _MAX_CANDIDATES,
     _MAX_STARTS,
     _MISFIT_LIMIT,
     _WARM_STEP_SIZE,
@@ -52,6 +53,7 @@ from ._fit import (
     _check_arguments,
     _check_fixed,
     _disagreement,
+    _distinct_starts,
     _initial_candidates,
     _make_cone,
     _make_data,
@@ -372,8 +374,7 @@ def fit_depth_batch(
             if not cs:
                 raise ValueError(f"`depths[{i}]`: no starting cone could be derived from the image; pass `init`.")
             cands.append(cs)
-        k_max = 1 + 2 * 5  # `_initial_candidates`: the tangent-plane cone and 5 axes, both signs
-        k_max = max(k_max, max(len(c) for c in cands))
+        k_max = max(_MAX_CANDIDATES, max(len(c) for c in cands))
         grid = [[cands[i][min(k, len(cands[i]) - 1)] for k in range(k_max)] for i in rows]
         grid_cones = _make_cone(*(np.stack([np.stack([c[f] for c in row]) for row in grid]) for f in range(4)))
         costs = np.asarray(_rank_all(mesh, free, jax.device_put(grid_cones, sharding), coarse_b), np.float64)
@@ -382,7 +383,7 @@ def fit_depth_batch(
             ranked = [(float(costs[i, k]), k) for k in range(len(cands[i])) if math.isfinite(float(costs[i, k]))]
             if not ranked:
                 raise ValueError(f"`depths[{i}]`: no starting cone could be derived from the image; pass `init`.")
-            starts.append([cands[i][k] for _, k in sorted(ranked)][:_MAX_STARTS])
+            starts.append(list(_distinct_starts([cands[i][k] for _, k in sorted(ranked)], _MAX_STARTS)))
     else:
         starts = [[c] for c in inits]
 

@@ -594,8 +594,14 @@ _COARSE_PIXELS = 2000
 # Initial trust-region size of a refinement round (`_solvers.with_initial_step`): Levenberg-
 # Marquardt damping 1e-6 on the unit-norm scaled Jacobian, i.e. Gauss-Newton's step first.
 _WARM_STEP_SIZE = 1e6
-# Starts tried, best first, until one ends with noise-like residuals.
-_MAX_STARTS = 4
+# Starts tried, best first, until one ends with noise-like residuals: up to 6 of the ranked
+# candidates, skipping any that nearly repeat one already taken (`_distinct_starts`). 6, up
+# from 4, since `_cone_from_widths` and `_cone_from_cap` doubled the candidates: on
+# bench_init's scene 3 the four best-ranked were all too short and ended in one wrong minimum.
+_MAX_STARTS = 6
+# What `_initial_candidates` can return: the tangent-plane cone, 5 axes with both signs and two
+# methods each, and the cap's cone with its width-read twin (`fit_depth_batch` pads to it).
+_MAX_CANDIDATES = 1 + 5 * 2 * 2 + 2
 # Depth rms over the image's own noise level above which a fit is not taken as explaining
 # the data (1 for a right fit to Gaussian noise, well below 1 for noise-free images).
 _MISFIT_LIMIT = 3.0
@@ -756,13 +762,138 @@ def _cone_given_axis(p, n, points_all, u, size):
     return apex - h * u, u, h, h * slope
 
 
+_WIDTH_BIN_POINTS = 40
+_WIDTH_ITERATIONS = 3
+_WIDTH_MIN_SINE = 0.3
+
+
+def _cone_from_widths(points, u, size):
+    """The cone about an axis near u read from the object's width, or None.
+
+    Across the axis and the line of sight (e_w = u x view), the visible points of a
+    cross-section span its whole diameter, whichever side of the cone is seen: in slices
+    along the axis, half the span is rho(zeta) = tan(alpha) (zeta_apex - zeta), a line fit
+    that gives the apex and the opening. The span's midpoint, and the depth of the points
+    near it put back on the section's circle, trace the axis: a line through them corrects
+    u and places the apex off the axis line. Unlike `_cone_given_axis` this needs no surface
+    normals, whose tilt against a needle's axis (its half-angle) drowns in their noise, and it
+    is not misled by a visible cap (the disc spans the base's diameter too). Views within
+    asin(_WIDTH_MIN_SINE) of the axis (widths undefined) give None.
+    """
+    view = points.mean(0)
+    view = view / np.linalg.norm(view)
+    for it in range(_WIDTH_ITERATIONS):
+        e_w = np.cross(u, view)
+        if not np.linalg.norm(e_w) > _WIDTH_MIN_SINE:
+            return None
+        e_w = e_w / np.linalg.norm(e_w)
+        e_d = np.cross(e_w, u)
+        e_d = e_d if e_d @ view > 0 else -e_d  # away from the camera
+        zeta, w, d = points @ u, points @ e_w, points @ e_d
+        slices = np.array_split(np.argsort(zeta), int(np.clip(len(points) // _WIDTH_BIN_POINTS, 6, 60)))
+        rows = []
+        for b in slices:
+            lo, hi = np.percentile(w[b], [1, 99])
+            rho, mid = 0.5 * (hi - lo), 0.5 * (hi + lo)
+            s = (w[b] - mid) / max(rho, 1e-300)
+            near = np.abs(s) < 0.8  # the depth of the axis behind each point seen near the middle
+            axis_d = np.median(d[b][near] + rho * np.sqrt(1 - s[near] ** 2)) if near.any() else np.nan
+            rows.append((np.median(zeta[b]), rho, mid, axis_d))
+        zb, rho_b, mid_b, d_b = np.asarray(rows).T
+        wts = np.ones(len(zb))
+        A = np.stack([np.ones_like(zb), -zb], 1)
+        for _ in range(6):
+            a0, slope = _weighted_lstsq(A, rho_b, wts)
+            if not np.isfinite(slope):
+                return None
+            wts = _irls_weights(a0 - slope * zb - rho_b, 1e-4 * size)
+        ok = np.isfinite(d_b)
+        if not (slope > 1e-3) or ok.sum() < 3:
+            return None
+        # The axis line: (mid, axis_d) = c0 + c1 zeta in the (e_w, e_d) plane.
+        c0, c1 = np.linalg.lstsq(np.stack([np.ones(ok.sum()), zb[ok]], 1), np.stack([mid_b, d_b], 1)[ok], rcond=None)[0]
+        if it == _WIDTH_ITERATIONS - 1:
+            break
+        u_new = u + c1[0] * e_w + c1[1] * e_d
+        u_new = u_new / np.linalg.norm(u_new)
+        if u_new @ u < math.cos(math.radians(20)):
+            break  # a correction this large is not one: keep the last axis
+        u = u_new
+    zeta_apex = a0 / slope
+    apex = (c0[0] + c1[0] * zeta_apex) * e_w + (c0[1] + c1[1] * zeta_apex) * e_d + zeta_apex * u
+    h = float(zeta_apex - np.percentile(zeta, 0.5))
+    if not (h > 1e-3 * size):
+        return None
+    return apex - h * u, u, h, h * slope
+
+
+_CAP_TRIALS = 300
+_CAP_TRIAL_POINTS = 1500
+_CAP_MIN_FRACTION = 0.1
+
+
+def _cone_from_cap(points, noise, size, rng):
+    """The cone whose visible base disc is the image's largest plane, or None.
+
+    RANSAC for a plane (three-point trials scored on a subsample, then refined by a fit to
+    its inliers); it is a candidate cap when it holds _CAP_MIN_FRACTION of the points. A cap
+    seen faces the camera, so the axis points away from it; the disc's centre and radius come
+    from the inliers' footprint-weighted moments (a uniform disc has E[rho^2] = r^2 / 2), and
+    the height from the other points, whose distance from the axis falls linearly from r at
+    the base plane to 0 at the apex.
+    """
+    if len(points) < 30:
+        return None
+    thr = max(3 * noise, 1e-4 * size)
+    sub = points[rng.choice(len(points), min(len(points), _CAP_TRIAL_POINTS), replace=False)]
+    a, b, c = (sub[rng.integers(0, len(sub), _CAP_TRIALS)] for _ in range(3))
+    nrm = np.cross(b - a, c - a)
+    ln = np.linalg.norm(nrm, axis=1)
+    a, nrm = a[ln > 0], nrm[ln > 0] / ln[ln > 0, None]
+    if len(a) == 0:
+        return None
+    counts = (np.abs(np.einsum("tpk,tk->tp", sub[None] - a[:, None], nrm)) < thr).sum(1)
+    k = int(np.argmax(counts))
+    centre, normal = a[k], nrm[k]
+    for _ in range(3):
+        inl = np.abs((points - centre) @ normal) < thr
+        if inl.sum() < max(_CAP_MIN_FRACTION * len(points), 20):
+            return None
+        centre = points[inl].mean(0)
+        normal = np.linalg.svd(points[inl] - centre, full_matrices=False)[2][2]
+    u = normal if normal @ centre > 0 else -normal
+    disc = points[inl]
+    wts = disc[:, 2] ** 2  # a pixel's footprint grows as z^2
+    base = (wts[:, None] * disc).sum(0) / wts.sum()
+    q = disc - base
+    rho = np.linalg.norm(q - np.outer(q @ u, u), axis=1)
+    r = float(np.sqrt(2 * np.sum(wts * rho**2) / wts.sum()))
+    q = points[~inl] - base
+    z = q @ u
+    rho = np.linalg.norm(q - np.outer(z, u), axis=1)
+    keep = z > thr
+    if keep.sum() < 10 or not r > 0:
+        return None
+    z, rho = z[keep], rho[keep]
+    w = np.ones(len(z))
+    for _ in range(6):  # rho = r - (r / h) z through (0, r)
+        slope = np.sum(w * z * (r - rho)) / np.sum(w * z * z)
+        w = _irls_weights(r - slope * z - rho, 1e-4 * size)
+    if not (slope > 0 and np.isfinite(slope)):
+        return None
+    h = r / float(slope)
+    return (base, u, h, r) if h > 1e-3 * size else None
+
+
 def _initial_candidates(obs: _Observation, rng):
     """Starting cones (camera frame) from the depth image alone, to be ranked by cost.
 
     Axis candidates, each with both signs: the plane fit of the directions from the
     tangent-plane apex; the normal of the plane the normals lie on (n . u = sin(alpha));
-    the points' principal directions. For each, `_cone_given_axis` fills in the rest; the
-    tangent-plane apex with its axis is a candidate of its own.
+    the points' principal directions. For each, `_cone_given_axis` (from the normals) and
+    `_cone_from_widths` (from the silhouette's width) fill in the rest; the tangent-plane
+    apex with its axis is a candidate of its own, and so is the cone on the image's largest
+    plane taken as a visible cap (`_cone_from_cap`).
     """
     p, n, points_all, size = _surface_samples(obs, rng)
     if len(p) < _MIN_NORMALS:
@@ -788,10 +919,36 @@ def _initial_candidates(obs: _Observation, rng):
     axes += [evecs[:, 2], evecs[:, 0]]
     for a in axes:
         for u in (a, -a):
-            cone = _cone_given_axis(p, n, points_all, u / np.linalg.norm(u), size)
-            if cone is not None:
-                candidates.append(cone)
-    return [c for c in candidates if all(np.all(np.isfinite(x)) for x in c)]
+            u = u / np.linalg.norm(u)
+            candidates.append(_cone_given_axis(p, n, points_all, u, size))
+            # The same axis read from the silhouette's width instead of the normals: the
+            # start that finds needles seen from the side and cones seen past their cap.
+            candidates.append(_cone_from_widths(points_all, u, size))
+    cap = _cone_from_cap(points_all, obs.noise, size, rng)
+    if cap is not None:
+        candidates += [cap, _cone_from_widths(points_all, cap[1], size)]
+    return [c for c in candidates if c is not None and all(np.all(np.isfinite(x)) for x in c)]
+
+
+def _distinct_starts(ranked, n, fields=lambda c: c):
+    """The first `n` of `ranked` (best first; `fields(item)` gives `(base, axis, height,
+    radius)`) that do not nearly repeat an earlier pick: the axes within 2 degrees, the apices
+    within 2% of the height, heights and radii within 5%. Such twins (one axis found by two
+    of the candidates' methods) end in the same minimum, and each would cost a refinement."""
+    picked = []
+    for cone in ranked:
+        b, u, h, r = (np.asarray(x, np.float64) for x in fields(cone))
+        u = u / np.linalg.norm(u)
+        apex = b + h * u
+        if not any(
+            u @ u2 > math.cos(math.radians(2)) and np.linalg.norm(apex - a2) < 0.02 * max(h, h2)
+            and abs(h / h2 - 1) < 0.05 and abs(r / r2 - 1) < 0.05
+            for u2, a2, h2, r2 in picked
+        ):
+            picked.append((u, apex, float(h), float(r)))
+            yield cone
+            if len(picked) == n:
+                return
 
 
 def _to_world(camera: Camera, base_c, u_c):
@@ -963,7 +1120,8 @@ def fit_depth(
                 ranked.append((cost, len(ranked), cand))
         if not ranked:
             raise ValueError("`depth`: no starting cone could be derived from the image; pass `init`.")
-        starts = [c for _, _, c in sorted(ranked, key=lambda x: x[:2])][:_MAX_STARTS]
+        ranked = [c for _, _, c in sorted(ranked, key=lambda x: x[:2])]
+        starts = list(_distinct_starts(ranked, _MAX_STARTS, lambda c: (c.base, c.direction, c.height, c.radius)))
     else:
         starts = [jax.tree.map(lambda x: jnp.asarray(x, param_dtype), init)]
 
