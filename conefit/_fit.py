@@ -830,17 +830,22 @@ def _cone_from_widths(points, u, size):
 _CAP_TRIALS = 300
 _CAP_TRIAL_POINTS = 1500
 _CAP_MIN_FRACTION = 0.1
+_CAP_PLANES = 8
+_CAP_ROUNDNESS = 0.5
 
 
 def _cone_from_cap(points, noise, size, rng):
-    """The cone whose visible base disc is the image's largest plane, or None.
+    """The cone whose visible base disc is the image's largest round plane, or None.
 
-    RANSAC for a plane (three-point trials scored on a subsample, then refined by a fit to
-    its inliers); it is a candidate cap when it holds _CAP_MIN_FRACTION of the points. A cap
-    seen faces the camera, so the axis points away from it; the disc's centre and radius come
-    from the inliers' footprint-weighted moments (a uniform disc has E[rho^2] = r^2 / 2), and
-    the height from the other points, whose distance from the axis falls linearly from r at
-    the base plane to 0 at the apex.
+    RANSAC for planes: three-point trials scored on a subsample; the best few, each refined
+    by a fit to its inliers, are taken in turn until one holds _CAP_MIN_FRACTION of the
+    points in a round patch (the two in-plane moments within _CAP_ROUNDNESS of each other:
+    a disc, not the strip along a generatrix where a tangent plane of the lateral surface
+    meets it). A cap seen faces the camera, so the axis points away from it; the disc's
+    centre and radius come from the inliers' area-weighted moments (a uniform disc has
+    E[rho^2] = r^2 / 2; a pixel's footprint on a plane grows as z^3, see below), and the
+    height from the other points, whose distance from the axis falls linearly from r at the
+    base plane to 0 at the apex.
     """
     if len(points) < 30:
         return None
@@ -850,20 +855,30 @@ def _cone_from_cap(points, noise, size, rng):
     nrm = np.cross(b - a, c - a)
     ln = np.linalg.norm(nrm, axis=1)
     a, nrm = a[ln > 0], nrm[ln > 0] / ln[ln > 0, None]
-    if len(a) == 0:
-        return None
     counts = (np.abs(np.einsum("tpk,tk->tp", sub[None] - a[:, None], nrm)) < thr).sum(1)
-    k = int(np.argmax(counts))
-    centre, normal = a[k], nrm[k]
-    for _ in range(3):
-        inl = np.abs((points - centre) @ normal) < thr
-        if inl.sum() < max(_CAP_MIN_FRACTION * len(points), 20):
-            return None
-        centre = points[inl].mean(0)
-        normal = np.linalg.svd(points[inl] - centre, full_matrices=False)[2][2]
-    u = normal if normal @ centre > 0 else -normal
+    for k in np.argsort(-counts)[:_CAP_PLANES]:
+        centre, normal = a[k], nrm[k]
+        for _ in range(3):
+            inl = np.abs((points - centre) @ normal) < thr
+            if inl.sum() < max(_CAP_MIN_FRACTION * len(points), 20):
+                break
+            centre = points[inl].mean(0)
+            _, sv, vt = np.linalg.svd(points[inl] - centre, full_matrices=False)
+            normal = vt[2]
+        else:
+            if sv[1] ** 2 >= _CAP_ROUNDNESS * sv[0] ** 2:
+                return _cone_on_cap(points, inl, normal, thr, size)
+    return None
+
+
+def _cone_on_cap(points, inl, normal, thr, size):
+    """`_cone_from_cap`'s cone, given the cap's inliers and the plane's normal."""
+    u = normal if normal @ points[inl].mean(0) > 0 else -normal
     disc = points[inl]
-    wts = disc[:, 2] ** 2  # a pixel's footprint grows as z^2
+    # A pixel's solid angle is cos^3 of its ray's angle off the optical axis (over f^2); on a
+    # plane at distance d along its normal n it covers |p|^2 / |n . p / |p|| of that, and with
+    # cos = z / |p| and n . p = d the area is proportional to z^3.
+    wts = disc[:, 2] ** 3
     base = (wts[:, None] * disc).sum(0) / wts.sum()
     q = disc - base
     rho = np.linalg.norm(q - np.outer(q @ u, u), axis=1)
