@@ -790,16 +790,25 @@ def _cone_from_widths(points, u, size):
         e_d = np.cross(e_w, u)
         e_d = e_d if e_d @ view > 0 else -e_d  # away from the camera
         zeta, w, d = points @ u, points @ e_w, points @ e_d
-        slices = np.array_split(np.argsort(zeta), int(np.clip(len(points) // _WIDTH_BIN_POINTS, 6, 60)))
-        rows = []
-        for b in slices:
-            lo, hi = np.percentile(w[b], [1, 99])
-            rho, mid = 0.5 * (hi - lo), 0.5 * (hi + lo)
-            s = (w[b] - mid) / max(rho, 1e-300)
-            near = np.abs(s) < 0.8  # the depth of the axis behind each point seen near the middle
-            axis_d = np.median(d[b][near] + rho * np.sqrt(1 - s[near] ** 2)) if near.any() else np.nan
-            rows.append((np.median(zeta[b]), rho, mid, axis_d))
-        zb, rho_b, mid_b, d_b = np.asarray(rows).T
+        # Slices of equal counts along the axis (a remainder of < nb points left out), each
+        # sorted across it: its span from the 1st to the 99th percentile (by rank).
+        nb = int(np.clip(len(points) // _WIDTH_BIN_POINTS, 6, 60))
+        m = len(points) // nb
+        order = np.argsort(zeta)[: nb * m].reshape(nb, m)
+        order = np.take_along_axis(order, np.argsort(w[order], axis=1), axis=1)
+        ws = w[order]
+        lo, hi = ws[:, int(0.01 * (m - 1))], ws[:, int(math.ceil(0.99 * (m - 1)))]
+        rho_b, mid_b = 0.5 * (hi - lo), 0.5 * (hi + lo)
+        s = (ws - mid_b[:, None]) / np.maximum(rho_b, 1e-300)[:, None]
+        # The axis's depth behind each point seen near the middle (|s| < 0.8), put back on
+        # the section's circle; NaN rows (no such point) are left out of the line fit below.
+        near = np.abs(s) < 0.8
+        behind = np.where(near, d[order] + rho_b[:, None] * np.sqrt(np.maximum(1 - s**2, 0)), np.inf)
+        behind.sort(axis=1)
+        count, rows = near.sum(1), np.arange(nb)
+        mid_rank = behind[rows, np.maximum(count - 1, 0) // 2] + behind[rows, count // 2 - (count == 0)]
+        d_b = np.where(count > 0, 0.5 * mid_rank, np.nan)  # the median of each row's finite ones
+        zb = np.median(zeta[order], axis=1)
         wts = np.ones(len(zb))
         A = np.stack([np.ones_like(zb), -zb], 1)
         for _ in range(6):
@@ -855,25 +864,40 @@ def _cone_from_cap(points, noise, size, rng):
     nrm = np.cross(b - a, c - a)
     ln = np.linalg.norm(nrm, axis=1)
     a, nrm = a[ln > 0], nrm[ln > 0] / ln[ln > 0, None]
-    counts = (np.abs(np.einsum("tpk,tk->tp", sub[None] - a[:, None], nrm)) < thr).sum(1)
+    counts = (np.abs(sub @ nrm.T - np.sum(a * nrm, 1)) < thr).sum(0)
     for k in np.argsort(-counts)[:_CAP_PLANES]:
         centre, normal = a[k], nrm[k]
         for _ in range(3):
             inl = np.abs((points - centre) @ normal) < thr
             if inl.sum() < max(_CAP_MIN_FRACTION * len(points), 20):
                 break
-            centre = points[inl].mean(0)
-            _, sv, vt = np.linalg.svd(points[inl] - centre, full_matrices=False)
-            normal = vt[2]
+            centre, normal, moments = _plane_fit(points[inl])
         else:
-            if sv[1] ** 2 >= _CAP_ROUNDNESS * sv[0] ** 2:
+            if moments[1] >= _CAP_ROUNDNESS * moments[2]:
                 return _cone_on_cap(points, inl, normal, thr, size)
     return None
 
 
+def _plane_fit(points):
+    """Centroid, unit normal and the three second moments (ascending) of `points`."""
+    centre = points.mean(0)
+    q = points - centre
+    moments, vecs = np.linalg.eigh(q.T @ q)
+    return centre, vecs[:, 0], moments
+
+
 def _cone_on_cap(points, inl, normal, thr, size):
     """`_cone_from_cap`'s cone, given the cap's inliers and the plane's normal."""
-    u = normal if normal @ points[inl].mean(0) > 0 else -normal
+    # The lateral surface next to the rim lies within 3 noise levels of the plane too (40 of
+    # 860 inliers on tests/test_fit.py's visible cap, all on one side, moving the centroid
+    # 3% of r); the moments take the points within half that band, which keeps 87% of the
+    # cap's (a symmetric loss) and moves it 0.6% of r.
+    centre = points[inl].mean(0)
+    inl = np.abs((points - centre) @ normal) < 0.5 * thr
+    if inl.sum() < 20:
+        return None
+    centre, normal, _ = _plane_fit(points[inl])
+    u = normal if normal @ centre > 0 else -normal
     disc = points[inl]
     # A pixel's solid angle is cos^3 of its ray's angle off the optical axis (over f^2); on a
     # plane at distance d along its normal n it covers |p|^2 / |n . p / |p|| of that, and with
@@ -883,10 +907,10 @@ def _cone_on_cap(points, inl, normal, thr, size):
     q = disc - base
     rho = np.linalg.norm(q - np.outer(q @ u, u), axis=1)
     r = float(np.sqrt(2 * np.sum(wts * rho**2) / wts.sum()))
-    q = points[~inl] - base
+    q = points - base
     z = q @ u
     rho = np.linalg.norm(q - np.outer(z, u), axis=1)
-    keep = z > thr
+    keep = z > thr  # off the cap
     if keep.sum() < 10 or not r > 0:
         return None
     z, rho = z[keep], rho[keep]
