@@ -1086,8 +1086,10 @@ def fit_depth(
       invalid pixels. Every valid pixel is taken to be on the cone: mask the background out
       (set it to 0) first.
     - `camera`: the `Camera` that took it.
-    - `init`: a starting `Cone`; `None` derives one from the image (tangent planes through the
-      apex, then a plane fit of the directions from the apex).
+    - `init`: a starting `Cone`; `None` derives starts from the image (tangent planes through
+      the apex; axes from the normals and the points' principal directions, each completed
+      from the normals and from the silhouette's width; the largest round plane taken as the
+      cap), ranks them by the fit's cost and refines the best until one explains the depth.
     - `fixed`: names of Cone fields (`"base"`, `"axis"`, `"height"`, `"radius"`) held at
       `init`'s values.
     - `capped`: whether the base disc is part of the object (False: an open cone).

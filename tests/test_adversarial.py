@@ -219,21 +219,22 @@ def test_regression_hinges_zero_at_truth_and_positive_past_the_silhouette():
     assert front[0] > 0.5, front  # metres
 
 
-def test_regression_far_needle_right_or_not_converged():
+def test_regression_far_needle_fitted_right():
     """Regression: this needle (bench_init scene 37) came out converged=True with the apex
     1.2 m off and the height 377% too long (the model reached behind the camera, where it has
-    no silhouette residual). Now right within bench_init's success test (apex 5 mm, axis
-    1 degree, height and radius 5%), or not converged. (bench_init's own draw of it now fits
-    right; this one, its numbers rounded and another noise draw, ends in the same wrong
-    minimum, and the rendered-mask check refuses it.)"""
+    no silhouette residual); once the hinges and the rendered-mask check refused that, it came
+    out not converged, every start being in a wrong basin (the normals cannot place a
+    needle's apex). `_fit._cone_from_widths` now gives a start in the right one: the fit must
+    pass bench_init's success test (apex 5 mm, axis 1 degree, height and radius 5%) and say
+    converged."""
     cone, cam, depth = _needle_scene()
     fit = conefit.fit_depth(depth, cam)
     apex_err = float(np.linalg.norm(np.asarray(fit.cone.apex) - np.asarray(cone.apex)))
     axis_err = math.degrees(math.acos(min(1.0, float(np.asarray(fit.cone.direction) @ np.asarray(cone.direction)))))
     h_err = abs(float(fit.cone.height) / float(cone.height) - 1)
     r_err = abs(float(fit.cone.radius) / float(cone.radius) - 1)
-    right = apex_err < 5e-3 and axis_err < 1 and h_err < 0.05 and r_err < 0.05
-    assert right or not fit.converged, (apex_err, axis_err, h_err, r_err, fit.message)
+    assert fit.converged, fit.message
+    assert apex_err < 5e-3 and axis_err < 1 and h_err < 0.05 and r_err < 0.05, (apex_err, axis_err, h_err, r_err)
 
 
 def test_disc_seen_alone_is_not_determined():

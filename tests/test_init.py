@@ -1,0 +1,165 @@
+"""`fit_depth`'s starting cones from the image alone (`conefit._fit._initial_candidates`): the
+two methods added for bench_init's failures, each against the true cone, and two of those
+failures end to end.
+
+The candidates are starts, not fits: they need only land in the basin from which the
+refinement reaches the truth. Their tolerances are about twice what was measured on the
+scenes below (measured figures in each test), so that the defects they replaced fail them:
+`_cone_given_axis` on the needle's principal axis puts its apex 1.2 m off (the tilt of a
+needle's normals against its axis, its half-angle, drowns in their noise), and the cap's
+moments with z^2 weights or from the whole 3-sigma band put the height 12% and 7.5% short.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+
+import conefit
+from conefit import _fit
+
+from .test_adversarial import _needle_scene
+from .test_fit import HIDDEN, TRUTH, VISIBLE, depth_of
+
+
+def in_camera(cone, cam):
+    R, t = np.asarray(cam.R, np.float64), np.asarray(cam.t, np.float64)
+    return R @ np.asarray(cone.base, np.float64) + t, R @ np.asarray(cone.direction, np.float64)
+
+
+def start_errors(candidate, cone, cam):
+    """Errors of a camera-frame candidate (base, axis, height, radius): axis (degrees), base and
+    apex (metres), height and radius (relative, signed)."""
+    b, u, h, r = candidate
+    b_true, u_true = in_camera(cone, cam)
+    h_true, r_true = float(cone.height), float(cone.radius)
+    return dict(
+        axis=math.degrees(math.acos(min(1.0, float(u @ u_true)))),
+        base=float(np.linalg.norm(b - b_true)),
+        apex=float(np.linalg.norm(b + h * u - b_true - h_true * u_true)),
+        height=h / h_true - 1,
+        radius=r / r_true - 1,
+    )
+
+
+def samples(depth, cam):
+    obs = _fit._observe(depth, cam, 1.0)
+    _, _, points, size = _fit._surface_samples(obs, np.random.default_rng(0))
+    return obs, points, size
+
+
+def noisy(depth, seed, sigma=1e-3):
+    rng = np.random.default_rng(seed)
+    return np.where(depth > 0, depth + rng.normal(0, sigma, depth.shape), 0.0)
+
+
+# ----------------------------------------------------------------------------- the width
+
+
+def test_cone_from_widths_reads_a_needle_seen_from_the_side():
+    """bench_init scene 37 (r/h 0.098, 685 pixels, 2 m away, seen nearly side on): from the
+    points' principal axis (4.4 degrees off), the silhouette's width gives the cone to
+    0.4 degrees, apex 12 mm (3.7% of h), height +3%, radius -4% (measured). The axis pointing
+    the wrong way (the width grows towards the apex) gives no cone."""
+    cone, cam, depth = _needle_scene()
+    _, points, size = samples(depth, cam)
+    u = np.linalg.eigh(np.cov(points.T))[1][:, 2]
+    _, u_true = in_camera(cone, cam)
+    u = u if u @ u_true > 0 else -u
+    assert math.degrees(math.acos(float(u @ u_true))) > 3  # the start it corrects
+    err = start_errors(_fit._cone_from_widths(points, u, size), cone, cam)
+    h = float(cone.height)
+    assert err["axis"] < 1.0 and err["apex"] < 0.08 * h, err
+    assert abs(err["height"]) < 0.08 and abs(err["radius"]) < 0.08, err
+    assert _fit._cone_from_widths(points, -u, size) is None
+
+
+def test_cone_from_widths_none_looking_along_the_axis():
+    """Seen within asin(0.3) of the axis there is no width across it to read."""
+    _, points, size = samples(depth_of(TRUTH, HIDDEN), HIDDEN)
+    view = points.mean(0) / np.linalg.norm(points.mean(0))
+    assert _fit._cone_from_widths(points, view, size) is None
+
+
+# ----------------------------------------------------------------------------- the cap
+
+
+def test_cone_from_cap_on_a_visible_cap():
+    """tests/test_fit.py's cap-visible view (a third of the 2953 pixels on the cap). Noise-free
+    (measured): axis 0.03 degrees, base 0.12% of r, height -0.4%, radius +0.5%. With 1 mm
+    noise, five draws: axis <= 0.05 degrees, base <= 1.2% of r, height -2.9 to -3.3%, radius
+    +1.1 to +1.3%."""
+    clean = depth_of(TRUTH, VISIBLE)
+    r = float(TRUTH.radius)
+    cases = [(clean, dict(axis=0.1, base=0.005 * r, height=0.01, radius=0.01))]
+    cases += [(noisy(clean, seed), dict(axis=0.2, base=0.03 * r, height=0.06, radius=0.03)) for seed in range(1, 6)]
+    for depth, tol in cases:
+        obs, points, size = samples(depth, VISIBLE)
+        err = start_errors(_fit._cone_from_cap(points, obs.noise, size, np.random.default_rng(0)), TRUTH, VISIBLE)
+        assert err["axis"] < tol["axis"] and err["base"] < tol["base"], (err, tol)
+        assert abs(err["height"]) < tol["height"] and abs(err["radius"]) < tol["radius"], (err, tol)
+
+
+def test_regression_cone_from_cap_none_without_a_cap():
+    """Regression: with the cap hidden, RANSAC's largest plane was a tangent plane of the
+    lateral surface, the strip along a generatrix where it touches (noise draw 1: a 'cap'
+    110 degrees off). Such a strip is not round: no cap, for any of five draws. A disc seen
+    alone has a cap but nothing off it to give a height: no cone either."""
+    clean = depth_of(TRUTH, HIDDEN)
+    for depth in [clean] + [noisy(clean, seed) for seed in range(1, 6)]:
+        obs, points, size = samples(depth, HIDDEN)
+        assert _fit._cone_from_cap(points, obs.noise, size, np.random.default_rng(0)) is None
+    disc = conefit.Cone(np.zeros(3), np.array([0.1, 0.0, 1.0]), 1e-3, 0.15)
+    obs, points, size = samples(depth_of(disc, VISIBLE), VISIBLE)
+    assert _fit._cone_from_cap(points, obs.noise, size, np.random.default_rng(0)) is None
+
+
+# ----------------------------------------------------------------------------- the starts
+
+
+def test_distinct_starts_skips_twins_and_keeps_the_order():
+    u = np.array([0.0, 0.0, 1.0])
+    tilt = lambda deg: np.array([math.sin(math.radians(deg)), 0.0, math.cos(math.radians(deg))])
+    a = (np.zeros(3), u, 0.4, 0.1)
+    twin = (np.zeros(3), tilt(0.5), 0.405, 0.102)  # apex 6 mm (< 2% of h) off, h +1.25%, r +2%
+    tilted = (np.zeros(3), tilt(3.0), 0.4, 0.1)
+    longer = (np.zeros(3), u, 0.44, 0.1)
+    flipped = (np.zeros(3), -u, 0.4, 0.1)
+    picked = list(_fit._distinct_starts([a, twin, tilted, longer, flipped], 3))
+    assert [p is q for p, q in zip(picked, [a, tilted, longer])] == [True] * 3
+    assert len(list(_fit._distinct_starts([a, twin, tilted, longer, flipped], 9))) == 4
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+def _cap_scene():
+    """benchmarks/bench_init.py scene 34 (seed 0), its numbers rounded to 6 digits: r/h 0.23,
+    1189 pixels, 2.8 m from a 640x480 f = 500 camera that sees the cap 61 degrees below the
+    base plane."""
+    axis = np.array([0.756271, 0.35149, -0.551823])
+    cone = conefit.Cone(np.array([-0.161031, -0.074842, 0.117499]), axis / np.linalg.norm(axis), 0.425856, 0.096016)
+    f32 = lambda x: np.asarray(x, np.float32)
+    cam = conefit.Camera.look_at(
+        f32([-1.380257, -2.00707, 1.297661]), f32([0.0, 0.0, 0.0]), f32([-0.97746, -0.124506, 0.170498]),
+        f32(500), f32(500), f32(319.5), f32(239.5), 640, 480,
+    )
+    clean = np.asarray(jax.jit(conefit.render_depth)(cone, cam))
+    return cone, cam, noisy(clean, 34).astype(np.float32)
+
+
+def test_regression_cap_visible_fitted_from_no_guess():
+    """Regression (bench_init scene 34): every start was 120-170 degrees off (the cap's normals
+    read as lateral ones) and the fit ended 451 mm off, not converged. The cap's plane now
+    gives the start; the fit must pass bench_init's success test (apex 5 mm, axis 1 degree,
+    height and radius 5%) and say converged."""
+    cone, cam, depth = _cap_scene()
+    fit = conefit.fit_depth(depth, cam)
+    apex = float(np.linalg.norm(np.asarray(fit.cone.apex) - np.asarray(cone.apex)))
+    axis = math.degrees(math.acos(min(1.0, float(np.asarray(fit.cone.direction) @ np.asarray(cone.direction)))))
+    dh = abs(float(fit.cone.height) / float(cone.height) - 1)
+    dr = abs(float(fit.cone.radius) / float(cone.radius) - 1)
+    assert fit.converged, fit.message
+    assert apex < 5e-3 and axis < 1 and dh < 0.05 and dr < 0.05, (apex, axis, dh, dr)
