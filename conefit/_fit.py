@@ -385,19 +385,23 @@ def _polish_height(model, data, theta):
     f = lambda t: _residuals(t, (model, data))
     along = lambda t: jax.jvp(f, (t,), (e,))
     n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
-    start = theta
-    reach = None
-    for _ in range(_POLISH_STEPS):
+
+    def step(i, carry):
+        theta, reach = carry
         (r, j), (_, k) = jax.jvp(along, (theta,), (e,))
         gauss_newton = j @ j
         # The Newton curvature, kept within [1/4, oo) of Gauss-Newton's (which is positive
         # wherever h is seen at all): no step beyond 4 Gauss-Newton steps, none uphill.
         curvature = jnp.maximum(gauss_newton + r @ k, 0.25 * gauss_newton)
         ok = gauss_newton > 0
+        reach_here = _POLISH_MAX_SIGMA * jnp.sqrt(jnp.sum(r * r) / n_real / jnp.where(ok, gauss_newton, jnp.inf))
         theta = theta - jnp.where(ok, (j @ r) / jnp.where(ok, curvature, 1), 0) * e
-        if reach is None:
-            mean_square = jnp.sum(r * r) / n_real
-            reach = _POLISH_MAX_SIGMA * jnp.sqrt(mean_square / jnp.where(ok, gauss_newton, jnp.inf))
+        return theta, jnp.where(i == 0, reach_here, reach)
+
+    # A loop, not three unrolled copies of the second-order residual graph: that made this
+    # function's compile as long as the solver's (24 s against 23 s on a loaded 2-core machine).
+    start = theta
+    theta, reach = jax.lax.fori_loop(0, _POLISH_STEPS, step, (theta, jnp.zeros((), theta.dtype)))
     keep = jnp.all(jnp.isfinite(theta)) & (jnp.abs(theta[-1] - start[-1]) <= reach)
     return jnp.where(keep, theta, start)
 
