@@ -304,9 +304,25 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real):
     norms = jnp.linalg.norm(J, axis=0)
     scale = rms0 / jnp.where(norms > 0, norms, 1)
 
-    def scaled(phi, args):
+    def scaled_value(phi, args):
         model, data, theta0, scale, rms0 = args
         return residuals(theta0 + scale * phi, (model, data)) / rms0
+
+    # The solver linearises the residuals (`jax.linearize`) at every step, then materialises
+    # that linear map (J^T J for the normal equations) and transposes it (J^T r): three
+    # copies of the residual's tangent graph for XLA to compile. A custom JVP that forms J
+    # once with `jacfwd` hands it a matrix product instead, J @ dphi, whose transpose is
+    # J^T @ r.
+    @jax.custom_jvp
+    def scaled(phi, args):
+        return scaled_value(phi, args)
+
+    @scaled.defjvp
+    def _(primals, tangents):
+        phi, args = primals
+        dphi, _ = tangents
+        J, r = jax.jacfwd(lambda p: (scaled_value(p, args),) * 2, has_aux=True)(phi)
+        return r, J @ dphi
 
     sol = optx.least_squares(
         scaled, solver, jnp.zeros_like(theta0), args=(model, data, theta0, scale, rms0),
