@@ -402,6 +402,12 @@ def report(rows, args, argv, lines_machine, wall):
                 group("elevation within 10 deg of the base plane (cap edge-on)", lambda p: abs(p["elevation_deg"]) < 10),
                 group("disc only (lateral surface hidden)", lambda p: p["lateral_margin_deg"] < 0),
                 group("cap visible, lateral surface in view", lambda p: p["cap_visible"] and p["lateral_margin_deg"] >= 0),
+                group("lateral surface in view by < 1 deg (seen edge-on past the cap)", lambda p: 0 <= p["lateral_margin_deg"] < 1),
+                group("< 300 pixels (fit_depth's small-object rule)", lambda p: p["pixels"] < 300),
+                group(
+                    "lateral surface in view by >= 1 deg, >= 300 pixels",
+                    lambda p: p["lateral_margin_deg"] >= 1 and p["pixels"] >= 300,
+                ),
             ],
         ),
         "",
