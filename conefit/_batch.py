@@ -367,7 +367,7 @@ def fit_depth_batch(
         for i in range(batch):
             cs = []
             with _naming(i):
-                candidates = _initial_candidates(obs[i], np.random.default_rng(0))
+                candidates = _initial_candidates(obs[i], np.random.default_rng(0), capped)
             for base_c, u_c, h, r in candidates:
                 base_w, u_w = _to_world(cameras[i], base_c, u_c)
                 cs.append(tuple(np.asarray(x, param_dtype) for x in (base_w, u_w, h, r)))
@@ -444,8 +444,9 @@ def fit_depth_batch(
         # the price of a Jacobian, about one solver step.)
         last = list(current), _linearise_all(mesh, free, jax.device_put(_stack_cones([current[i] for i in rows], param_dtype), sharding), full_b)
         res = np.asarray(last[1][1], np.float64)
+        depth_w = np.asarray(full_b.depth_w, np.float64)
         for i in active:
-            misfit = _misfit(res[i, : n_valid[i]], None, obs[i].noise)
+            misfit = _misfit(res[i, : n_valid[i]], depth_w[i, : n_valid[i]], obs[i].noise)
             cone_i = _make_cone(*(np.asarray(x) for x in current[i]))
             wrong = _disagreement(cone_i, cameras[i], obs[i].valid, capped) if np.all(np.isfinite(res[i])) else 0
             bad = misfit > _MISFIT_LIMIT or wrong > _allowed_wrong(n_valid[i])

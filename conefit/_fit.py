@@ -473,6 +473,7 @@ class _Observation:
     hull_n: np.ndarray  # (_HULL_EDGES, 2), see `_observed_hull`
     hull_d: np.ndarray
     z_floor: float  # see `_front_hinge`; -inf where the object touches the image border
+    occluding: np.ndarray  # (H, W) bool: within _OCCLUSION_PX of a depth jump inside the object
 
 
 @jax.jit
@@ -522,7 +523,43 @@ def _observe(depth, camera: Camera, sigma: float) -> _Observation:
     hull_n, hull_d = _observed_hull(valid, x, y, camera)
     touches = valid[0].any() or valid[-1].any() or valid[:, 0].any() or valid[:, -1].any()
     z_floor = -1e30 if touches or not valid.any() else _FRONT_FLOOR * float(depth[valid].min())
-    return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor)
+    return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor, _occluding(depth, valid, noise))
+
+
+# `_occluding`: a jump between neighbouring valid pixels of more than _JUMP_RELATIVE of their
+# depth (and _JUMP_NOISE noise levels) and _JUMP_RATIO times the steps either side of it.
+_JUMP_RELATIVE = 0.05
+_JUMP_NOISE = 10.0
+_JUMP_RATIO = 3.0
+_OCCLUSION_PX = 2
+
+
+def _occluding(depth, valid, noise):
+    """Pixels within _OCCLUSION_PX of a depth discontinuity inside the valid region.
+
+    Looking into an open cone's open end, the near rim hides part of the inner wall: a jump
+    of 15-28% of the depth between neighbouring pixels (tests/test_fit.py's open-cone view).
+    Which surface such a pixel sees flips as the model's rim moves by a fraction of a pixel,
+    so its depth residual jumps by centimetres and has no useful derivative: the solve ended
+    0.5 mm from the truth, residuals 45x the noise. `fit_depth(capped=False)` leaves these
+    pixels to the silhouette. A capped cone is convex and has no such edge (and a limb, seen
+    at grazing incidence, steepens gradually: the ratio test spares it; its steps reach 4% of
+    the depth on tests/test_fit.py's cap-hidden view)."""
+    jump = np.zeros_like(valid)
+    for z, v, out in ((depth, valid, jump), (depth.T, valid.T, jump.T)):
+        d = np.abs(np.diff(z, axis=1))
+        ok = v[:, 1:] & v[:, :-1]
+        d = np.where(ok, d, 0.0)
+        left = np.pad(d, ((0, 0), (1, 0)))[:, :-1]
+        right = np.pad(d, ((0, 0), (0, 1)))[:, 1:]
+        big = d > np.maximum(_JUMP_RELATIVE * np.minimum(z[:, 1:], z[:, :-1]), _JUMP_NOISE * noise)
+        big &= ok & (d > _JUMP_RATIO * np.maximum(left, right))
+        out[:, 1:] |= big
+        out[:, :-1] |= big
+    if not jump.any():
+        return jump
+    k = 2 * _OCCLUSION_PX + 1
+    return cv2.dilate(jump.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool) & valid
 
 
 def _observed_hull(valid, ray_x, ray_y, camera):
@@ -569,6 +606,8 @@ def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, st
     (the coarse stage: the same least-squares problem on a uniform subsample)."""
     vi, ui = np.nonzero(obs.valid)
     w = np.ones(len(vi)) if weights is None else weights
+    if not capped:
+        w = w * ~obs.occluding[vi, ui]  # see `_occluding`
     vi, ui, w = vi[::stride], ui[::stride], w[::stride]
     n = _bucket(len(vi))
     bi, bu = np.nonzero(obs.band)
@@ -619,9 +658,9 @@ _WARM_STEP_SIZE = 1e6
 # from 4, since `_cone_from_widths` and `_cone_from_cap` doubled the candidates: on
 # bench_init's scene 3 the four best-ranked were all too short and ended in one wrong minimum.
 _MAX_STARTS = 6
-# What `_initial_candidates` can return: the tangent-plane cone, 5 axes with both signs and two
+# What `_initial_candidates` can return: the two tangent-plane cones, 5 axes with both signs and two
 # methods each, and the cap's cone with its width-read twin (`fit_depth_batch` pads to it).
-_MAX_CANDIDATES = 1 + 5 * 2 * 2 + 2
+_MAX_CANDIDATES = 2 + 5 * 2 * 2 + 2
 # Depth rms over the image's own noise level above which a fit is not taken as explaining
 # the data (1 for a right fit to Gaussian noise, well below 1 for noise-free images).
 _MISFIT_LIMIT = 3.0
@@ -704,6 +743,46 @@ def _apex_from_tangent_planes(p, n, size):
         V, *_ = np.linalg.lstsq(A.T @ n + 1e-9 * np.eye(3) * w.sum(), A.T @ b, rcond=None)
         w = _irls_weights(n @ V - b, 1e-4 * size)
     return V
+
+
+_APEX_TRIALS = 256
+
+
+def _apex_by_ransac(p, n, size, rng):
+    """The point most tangent planes pass through (three-plane trials, each scored by the
+    planes within 2e-3 of the scene's size of it), refined like `_apex_from_tangent_planes`
+    from there. Its least-squares start is pulled off by the normals that smoothing spoils
+    across a depth edge: looking into an open cone's open end, where the inner wall meets the
+    outer one, only 62% of them pass within a millimetre of the apex, and that fit ended
+    0.37 m from it (tests/test_fit.py::test_open_cone_open_end_visible)."""
+    if len(p) < 3:
+        return None
+    b = np.sum(n * p, 1)
+    k = rng.integers(0, len(p), (_APEX_TRIALS, 3))
+    A, rhs = n[k], b[k]
+    det = np.linalg.det(A)
+    ok = np.abs(det) > 1e-6
+    if not ok.any():
+        return None
+    V = np.linalg.solve(A[ok], rhs[ok][..., None])[..., 0]
+    score = (np.abs(V @ n.T - b) < 2e-3 * size).sum(1)
+    V = V[int(np.argmax(score))]
+    w = _irls_weights(n @ V - b, 1e-4 * size)
+    for _ in range(8):
+        Aw = n * w[:, None]
+        V, *_ = np.linalg.lstsq(Aw.T @ n + 1e-9 * np.eye(3) * w.sum(), Aw.T @ b, rcond=None)
+        w = _irls_weights(n @ V - b, 1e-4 * size)
+    return V
+
+
+def _cone_from_apex(V, points_all, size):
+    """The cone with apex V: its axis from the generatrices, its opening their median angle,
+    its height the points' axial reach."""
+    u = _axis_from_generatrices(points_all, V)
+    g = points_all - V
+    cos_a = float(np.clip(np.median(-(g @ u) / np.maximum(np.linalg.norm(g, axis=1), 1e-12)), 1e-3, 1 - 1e-6))
+    h = max(float(np.percentile(-(g @ u), 99.5)), 1e-3 * size)
+    return V - h * u, u, h, h * math.tan(math.acos(cos_a))
 
 
 def _axis_from_generatrices(points, V):
@@ -944,7 +1023,7 @@ def _cone_on_cap(points, inl, normal, thr, size):
     return (base, u, h, r) if h > 1e-3 * size else None
 
 
-def _initial_candidates(obs: _Observation, rng):
+def _initial_candidates(obs: _Observation, rng, capped: bool = True):
     """Starting cones (camera frame) from the depth image alone, to be ranked by cost.
 
     Axis candidates, each with both signs: the plane fit of the directions from the
@@ -963,13 +1042,15 @@ def _initial_candidates(obs: _Observation, rng):
             "measurable surface normal (the object is too thin or too small in the image) "
             "to derive a starting cone from; pass `init`."
         )
-    candidates = []
-    V = _apex_from_tangent_planes(p, n, size)
-    u_g = _axis_from_generatrices(points_all, V)
-    g = points_all - V
-    cos_a = float(np.clip(np.median(-(g @ u_g) / np.maximum(np.linalg.norm(g, axis=1), 1e-12)), 1e-3, 1 - 1e-6))
-    h = max(float(np.percentile(-(g @ u_g), 99.5)), 1e-3 * size)
-    candidates.append((V - h * u_g, u_g, h, h * math.tan(math.acos(cos_a))))
+    candidates = [_cone_from_apex(_apex_from_tangent_planes(p, n, size), points_all, size)]
+    u_g = candidates[0][1]
+    # An open cone seen into its open end spoils the least-squares apex (`_apex_by_ransac`).
+    # Only there: on capped cones the extra start changed which of two equally good ends a
+    # solve reached, and at one of them a single rim pixel's depth, on the cap, dominated the
+    # covariance (height std 23x the others' in one of tests/test_fit_noise.py's 50 draws).
+    V = None if capped else _apex_by_ransac(p, n, size, rng)
+    if V is not None:
+        candidates.append(_cone_from_apex(V, points_all, size))
     axes = [u_g]
     cov_n = np.cov(n.T)
     axes.append(np.linalg.eigh(cov_n)[1][:, 0])
@@ -1169,7 +1250,7 @@ def fit_depth(
         # Rank the candidates by the fit's own cost at their start (trimmed of the worst 10%
         # of residuals for robust fits, so that outliers do not choose the start).
         ranked = []
-        for base_c, u_c, h, r in _initial_candidates(obs, rng):
+        for base_c, u_c, h, r in _initial_candidates(obs, rng, capped):
             base_w, u_w = _to_world(camera, base_c, u_c)
             cand = _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w, h, r)))
             model = _Model(cand, _tangent_basis(cand.direction), free)
@@ -1241,7 +1322,8 @@ def fit_depth(
         theta, J, res = _polished_jacobian(model, full, model.initial(param_dtype))
         J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
         current = _cone_of(model, theta)
-        misfit = _misfit(res[:n_valid], weights, obs.noise)
+        # The weights the residuals were formed with (robust ones, and 0 on `_occluding` pixels).
+        misfit = _misfit(res[:n_valid], np.asarray(full.depth_w, np.float64)[:n_valid], obs.noise)
         wrong = _disagreement(current, camera, obs.valid, capped) if np.all(np.isfinite(res)) else 0
         bad = misfit > _MISFIT_LIMIT or wrong > allowed_wrong
         tried.append((bad, float(np.sum(res**2)), len(tried), (model, full, theta, J, res), result, misfit, wrong))

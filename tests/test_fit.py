@@ -193,21 +193,17 @@ def test_fixed_unknown_field():
 # ----------------------------------------------------------------------------- 4. open cone
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "fitter defect in the initialisation: looking into the open end, every start candidate "
-        "is far off (apex 0.37-0.95 m, axis 1-2 rad): the normals of the inner wall (seen "
-        "through the opening) and of the outer wall lie on two circles, n.u = +-sin(alpha), and "
-        "the candidates assume one. The residual itself is right (0 at the truth, which a fit "
-        "from the truth keeps), and the result is no longer reported as converged: "
-        "'the depth residuals are 531x the image's own noise level'"
-    ),
-)
 def test_open_cone_open_end_visible():
     """VISIBLE looks into the open end (the inner wall shows through it). Fitted with
     `capped=False` and no init; the rim is seen only where the pixel grid cuts it, so height
-    and radius are held to 0.1 of a footprint, the rest to 1e-6 relative."""
+    and radius are held to 0.1 of a footprint, the rest to 1e-6 relative.
+
+    Regression: a strict xfail until the sixth session. Every start was far off (apex
+    0.37-0.95 m: the least-squares tangent-plane apex is pulled off by the normals smoothing
+    spoils where the rim hides the inner wall; now `_fit._apex_by_ransac`), and from the
+    truth's basin the solve still stopped 0.5 mm off with residuals 45x the noise (pixels by
+    that depth jump flip between the walls as the rim moves; `_fit._occluding` now leaves
+    them to the silhouette)."""
     depth = depth_of(TRUTH, VISIBLE, capped=False)
     assert np.any(depth != depth_of(TRUTH, VISIBLE))  # the open end is in view
     fit = conefit.fit_depth(depth, VISIBLE, capped=False)

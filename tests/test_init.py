@@ -1,6 +1,7 @@
 """`fit_depth`'s starting cones from the image alone (`conefit._fit._initial_candidates`): the
-two methods added for bench_init's failures, each against the true cone, and two of those
-failures end to end.
+methods added in the sixth session for bench_init's failures (the silhouette's width, the
+visible cap) and for an open cone seen into its open end (the RANSAC apex, the occluding
+rim's pixels), each against the true cone, and two of bench_init's failures end to end.
 
 The candidates are starts, not fits: they need only land in the basin from which the
 refinement reaches the truth. Their tolerances are about twice what was measured on the
@@ -114,6 +115,45 @@ def test_regression_cone_from_cap_none_without_a_cap():
     disc = conefit.Cone(np.zeros(3), np.array([0.1, 0.0, 1.0]), 1e-3, 0.15)
     obs, points, size = samples(depth_of(disc, VISIBLE), VISIBLE)
     assert _fit._cone_from_cap(points, obs.noise, size, np.random.default_rng(0)) is None
+
+
+# ----------------------------------------------------------------------------- the apex
+
+
+def test_apex_by_ransac_looking_into_an_open_end():
+    """tests/test_fit.py's open cone seen into its open end, noise-free: only 62% of the
+    smoothed normals' tangent planes pass within 1 mm of the apex (the rest are spoilt where
+    the rim hides the inner wall), and the least-squares tangent-plane apex lands 0.37 m off.
+    The best-supported point of three-plane trials, refined, lands within 1 mm (measured);
+    the cone built on it has its axis within 0.1 degree."""
+    clean = depth_of(TRUTH, VISIBLE, capped=False)
+    obs = _fit._observe(clean, VISIBLE, 1.0)
+    p, n, points, size = _fit._surface_samples(obs, np.random.default_rng(0))
+    V = _fit._apex_by_ransac(p, n, size, np.random.default_rng(0))
+    b_true, u_true = in_camera(TRUTH, VISIBLE)
+    apex_true = b_true + float(TRUTH.height) * u_true
+    assert np.linalg.norm(V - apex_true) < 2e-3
+    err = start_errors(_fit._cone_from_apex(V, points, size), TRUTH, VISIBLE)
+    assert err["axis"] < 0.1, err
+
+
+# ----------------------------------------------------------------------------- occlusion
+
+
+def test_regression_occluding_pixels_only_inside_an_open_cone():
+    """`_fit._occluding` marks the pixels by the depth jump where an open cone's rim hides
+    its inner wall, and nothing on a capped cone (convex: no jump inside its silhouette; its
+    limb steepens gradually), noise-free or with 1 mm noise."""
+    for cone_depth, cam, expect in [
+        (depth_of(TRUTH, VISIBLE, capped=False), VISIBLE, True),
+        (depth_of(TRUTH, VISIBLE), VISIBLE, False),
+        (depth_of(TRUTH, HIDDEN), HIDDEN, False),
+    ]:
+        for depth in (cone_depth, noisy(cone_depth, 7)):
+            occluding = _fit._observe(depth, cam, 1.0).occluding
+            assert occluding.any() == expect, (cam is VISIBLE, expect, int(occluding.sum()))
+            if expect:  # a band along the rim's near edge, a small share of the object
+                assert 0.02 < occluding.sum() / np.count_nonzero(depth) < 0.25
 
 
 # ----------------------------------------------------------------------------- the starts
