@@ -854,7 +854,13 @@ def _cone_given_axis(p, n, points_all, u, size):
     if not (slope > 1e-3 and np.isfinite(slope)):
         return None
     zeta_apex = a0 / slope
-    apex = e @ c + zeta_apex * u
+    return _cone_below(e @ c + zeta_apex * u, u, zeta_apex, zeta, slope, size)
+
+
+def _cone_below(apex, u, zeta_apex, zeta, slope, size):
+    """The cone from `apex` down the axis u to the points' lowest axial coordinate (their
+    0.5th percentile of `zeta`), opening rho = slope * (zeta_apex - zeta); None if that height
+    is negligible against the scene's size."""
     h = float(zeta_apex - np.percentile(zeta, 0.5))
     if not (h > 1e-3 * size):
         return None
@@ -929,10 +935,7 @@ def _cone_from_widths(points, u, size):
         u = u_new
     zeta_apex = a0 / slope
     apex = (c0[0] + c1[0] * zeta_apex) * e_w + (c0[1] + c1[1] * zeta_apex) * e_d + zeta_apex * u
-    h = float(zeta_apex - np.percentile(zeta, 0.5))
-    if not (h > 1e-3 * size):
-        return None
-    return apex - h * u, u, h, h * slope
+    return _cone_below(apex, u, zeta_apex, zeta, slope, size)
 
 
 _CAP_TRIALS = 300

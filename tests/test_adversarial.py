@@ -228,7 +228,12 @@ def test_regression_far_needle_fitted_right():
     pass bench_init's success test (apex 5 mm, axis 1 degree, height and radius 5%) and say
     converged."""
     cone, cam, depth = _needle_scene()
-    fit = conefit.fit_depth(depth, cam)
+    assert_bench_init_success(conefit.fit_depth(depth, cam), cone)
+
+
+def assert_bench_init_success(fit, cone):
+    """benchmarks/bench_init.py's success test (apex 5 mm, axis 1 degree, height and radius
+    5%; its 1%-of-distance apex term is looser at these distances), and converged."""
     apex_err = float(np.linalg.norm(np.asarray(fit.cone.apex) - np.asarray(cone.apex)))
     axis_err = math.degrees(math.acos(min(1.0, float(np.asarray(fit.cone.direction) @ np.asarray(cone.direction)))))
     h_err = abs(float(fit.cone.height) / float(cone.height) - 1)

@@ -21,7 +21,7 @@ import numpy as np
 import conefit
 from conefit import _fit
 
-from .test_adversarial import _needle_scene
+from .test_adversarial import _needle_scene, assert_bench_init_success
 from .test_fit import HIDDEN, TRUTH, VISIBLE, depth_of
 
 
@@ -196,10 +196,4 @@ def test_regression_cap_visible_fitted_from_no_guess():
     gives the start; the fit must pass bench_init's success test (apex 5 mm, axis 1 degree,
     height and radius 5%) and say converged."""
     cone, cam, depth = _cap_scene()
-    fit = conefit.fit_depth(depth, cam)
-    apex = float(np.linalg.norm(np.asarray(fit.cone.apex) - np.asarray(cone.apex)))
-    axis = math.degrees(math.acos(min(1.0, float(np.asarray(fit.cone.direction) @ np.asarray(cone.direction)))))
-    dh = abs(float(fit.cone.height) / float(cone.height) - 1)
-    dr = abs(float(fit.cone.radius) / float(cone.radius) - 1)
-    assert fit.converged, fit.message
-    assert apex < 5e-3 and axis < 1 and dh < 0.05 and dr < 0.05, (apex, axis, dh, dr)
+    assert_bench_init_success(conefit.fit_depth(depth, cam), cone)
