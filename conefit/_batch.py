@@ -340,7 +340,7 @@ def fit_depth_batch(
     obs, n_valid, strides, coarse, full = [], [], [], [], []
     for i in range(batch):
         with _naming(i):
-            o = _observe(depths[i], cameras[i], sigma)
+            o = _observe(depths[i], cameras[i], sigma, capped)
         n = int(o.valid.sum())
         if n < 20:
             raise ValueError(f"`depths[{i}]` has {n} valid pixels; a cone fit needs at least 20.")

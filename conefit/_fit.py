@@ -473,7 +473,7 @@ class _Observation:
     hull_n: np.ndarray  # (_HULL_EDGES, 2), see `_observed_hull`
     hull_d: np.ndarray
     z_floor: float  # see `_front_hinge`; -inf where the object touches the image border
-    occluding: np.ndarray  # (H, W) bool: within _OCCLUSION_PX of a depth jump inside the object
+    occluding: np.ndarray  # (H, W) bool: within _OCCLUSION_PX of a depth jump inside the object (open cones)
 
 
 @jax.jit
@@ -481,7 +481,7 @@ def _pixel_rays(camera):
     return camera.pixel_rays()
 
 
-def _observe(depth, camera: Camera, sigma: float) -> _Observation:
+def _observe(depth, camera: Camera, sigma: float, capped: bool = True) -> _Observation:
     depth = np.asarray(depth)
     if depth.ndim != 2:
         raise ValueError(f"`depth` must be a 2-D (height, width) image, got shape {depth.shape}.")
@@ -523,7 +523,9 @@ def _observe(depth, camera: Camera, sigma: float) -> _Observation:
     hull_n, hull_d = _observed_hull(valid, x, y, camera)
     touches = valid[0].any() or valid[-1].any() or valid[:, 0].any() or valid[:, -1].any()
     z_floor = -1e30 if touches or not valid.any() else _FRONT_FLOOR * float(depth[valid].min())
-    return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor, _occluding(depth, valid, noise))
+    # Only an open cone can hide part of itself inside its silhouette (see `_occluding`).
+    occluding = np.zeros_like(valid) if capped else _occluding(depth, valid, noise)
+    return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor, occluding)
 
 
 # `_occluding`: a jump between neighbouring valid pixels of more than _JUMP_RELATIVE of their
@@ -606,8 +608,7 @@ def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, st
     (the coarse stage: the same least-squares problem on a uniform subsample)."""
     vi, ui = np.nonzero(obs.valid)
     w = np.ones(len(vi)) if weights is None else weights
-    if not capped:
-        w = w * ~obs.occluding[vi, ui]  # see `_occluding`
+    w = w * ~obs.occluding[vi, ui]  # see `_occluding` (none where capped)
     vi, ui, w = vi[::stride], ui[::stride], w[::stride]
     n = _bucket(len(vi))
     bi, bu = np.nonzero(obs.band)
@@ -1236,7 +1237,7 @@ def fit_depth(
     tol = 1e-6 if dtype == jnp.float64 else 1e-3
     solver_ = _make_solver(solver, tol if rtol is None else rtol, tol if atol is None else atol, verbose, dtype)
 
-    obs = _observe(depth, camera, sigma)
+    obs = _observe(depth, camera, sigma, capped)
     n_valid = int(obs.valid.sum())
     if n_valid < 20:
         raise ValueError(f"`depth` has {n_valid} valid pixels; a cone fit needs at least 20.")

@@ -143,14 +143,16 @@ def test_apex_by_ransac_looking_into_an_open_end():
 def test_regression_occluding_pixels_only_inside_an_open_cone():
     """`_fit._occluding` marks the pixels by the depth jump where an open cone's rim hides
     its inner wall, and nothing on a capped cone (convex: no jump inside its silhouette; its
-    limb steepens gradually), noise-free or with 1 mm noise."""
+    limb steepens gradually), noise-free or with 1 mm noise. (`fit_depth` computes it for
+    open cones only; it is called here on every view.)"""
     for cone_depth, cam, expect in [
         (depth_of(TRUTH, VISIBLE, capped=False), VISIBLE, True),
         (depth_of(TRUTH, VISIBLE), VISIBLE, False),
         (depth_of(TRUTH, HIDDEN), HIDDEN, False),
     ]:
         for depth in (cone_depth, noisy(cone_depth, 7)):
-            occluding = _fit._observe(depth, cam, 1.0).occluding
+            obs = _fit._observe(depth, cam, 1.0)
+            occluding = _fit._occluding(obs.depth, obs.valid, obs.noise)
             assert occluding.any() == expect, (cam is VISIBLE, expect, int(occluding.sum()))
             if expect:  # a band along the rim's near edge, a small share of the object
                 assert 0.02 < occluding.sum() / np.count_nonzero(depth) < 0.25
