@@ -734,11 +734,11 @@ def _surface_samples(obs: _Observation, rng):
     return p, n, points_all, size
 
 
-def _apex_from_tangent_planes(p, n, size):
-    """Every lateral point's tangent plane passes through the apex: n . V = n . p."""
-    w = np.ones(len(p))
+def _apex_from_tangent_planes(p, n, size, start=None):
+    """Every lateral point's tangent plane passes through the apex: n . V = n . p. Iteratively
+    reweighted least squares, from equal weights or from those of the point `start`."""
     b = np.sum(n * p, 1)
-    V = p.mean(0)
+    w = np.ones(len(p)) if start is None else _irls_weights(n @ start - b, 1e-4 * size)
     for _ in range(8):
         A = n * w[:, None]
         V, *_ = np.linalg.lstsq(A.T @ n + 1e-9 * np.eye(3) * w.sum(), A.T @ b, rcond=None)
@@ -767,13 +767,7 @@ def _apex_by_ransac(p, n, size, rng):
         return None
     V = np.linalg.solve(A[ok], rhs[ok][..., None])[..., 0]
     score = (np.abs(V @ n.T - b) < 2e-3 * size).sum(1)
-    V = V[int(np.argmax(score))]
-    w = _irls_weights(n @ V - b, 1e-4 * size)
-    for _ in range(8):
-        Aw = n * w[:, None]
-        V, *_ = np.linalg.lstsq(Aw.T @ n + 1e-9 * np.eye(3) * w.sum(), Aw.T @ b, rcond=None)
-        w = _irls_weights(n @ V - b, 1e-4 * size)
-    return V
+    return _apex_from_tangent_planes(p, n, size, start=V[int(np.argmax(score))])
 
 
 def _cone_from_apex(V, points_all, size):
@@ -822,6 +816,18 @@ def _weighted_lstsq(A, b, w):
     return np.array([M[1, 1] * v[0] - M[0, 1] * v[1], M[0, 0] * v[1] - M[1, 0] * v[0]]) / det
 
 
+def _robust_lstsq(A, b, size, iterations=6):
+    """`_weighted_lstsq` reweighted `iterations` times by Tukey weights of its residuals
+    A x - b (scale floored at 1e-4 of the scene's size); NaN once a system is singular."""
+    w = np.ones(len(b))
+    for _ in range(iterations):
+        x = _weighted_lstsq(A, b, w)
+        if not np.all(np.isfinite(x)):
+            break
+        w = _irls_weights(A @ x - b, 1e-4 * size)
+    return x
+
+
 def _cone_given_axis(p, n, points_all, u, size):
     """The cone with axis direction u that best explains the points and normals, or None.
 
@@ -839,19 +845,11 @@ def _cone_given_axis(p, n, points_all, u, size):
     if keep.sum() < 10:
         return None
     perp = np.stack([-N2[keep, 1], N2[keep, 0]], 1) / nlen[keep, None]
-    rhs = np.sum(perp * P2[keep], 1)
-    w = np.ones(keep.sum())
-    for _ in range(6):
-        c = _weighted_lstsq(perp, rhs, w)
-        w = _irls_weights(perp @ c - rhs, 1e-4 * size)
+    c = _robust_lstsq(perp, np.sum(perp * P2[keep], 1), size)
     q = points_all @ e - c
     rho = np.linalg.norm(q, axis=1)
     zeta = points_all @ u
-    w = np.ones(len(rho))
-    A = np.stack([np.ones_like(zeta), -zeta], 1)
-    for _ in range(6):
-        a0, slope = _weighted_lstsq(A, rho, w)
-        w = _irls_weights(a0 - slope * zeta - rho, 1e-4 * size)
+    a0, slope = _robust_lstsq(np.stack([np.ones_like(zeta), -zeta], 1), rho, size)
     if not (slope > 1e-3 and np.isfinite(slope)):
         return None
     zeta_apex = a0 / slope
@@ -915,13 +913,7 @@ def _cone_from_widths(points, u, size):
         mid_rank = behind[rows, np.maximum(count - 1, 0) // 2] + behind[rows, count // 2 - (count == 0)]
         d_b = np.where(count > 0, 0.5 * mid_rank, np.nan)  # the median of each row's finite ones
         zb = np.median(zeta[order], axis=1)
-        wts = np.ones(len(zb))
-        A = np.stack([np.ones_like(zb), -zb], 1)
-        for _ in range(6):
-            a0, slope = _weighted_lstsq(A, rho_b, wts)
-            if not np.isfinite(slope):
-                return None
-            wts = _irls_weights(a0 - slope * zb - rho_b, 1e-4 * size)
+        a0, slope = _robust_lstsq(np.stack([np.ones_like(zb), -zb], 1), rho_b, size)
         ok = np.isfinite(d_b)
         if not (slope > 1e-3) or ok.sum() < 3:
             return None
