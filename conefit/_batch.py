@@ -61,8 +61,7 @@ from ._fit import (
     _misfit,
     _outcome,
     _planar,
-    _polish_height,
-    _polishes,
+    _polished_linearisation,
     _Model,
     _observe,
     _positive_number,
@@ -164,12 +163,9 @@ def _linearise_all(mesh, free, cones, data):
     def one(cone, d):
         model = _model(cone, free)
         theta = model.initial(cone.height.dtype)
-        if _polishes(d, free):  # as `fit_depth` does (`_polished_jacobian`)
-            model = _model(_next_cone(model, _polish_height(model, d, theta)), free)
-            theta = model.initial(cone.height.dtype)
-        J = jax.jacfwd(_residuals)(theta, (model, d))
+        theta, J, res = _polished_linearisation(model, d, theta)  # as `fit_depth` does
         Jc = jax.jacfwd(lambda th: model.cone(th, th.dtype))(theta)
-        return J, _residuals(theta, (model, d)), Jc, _next_cone(model, theta)
+        return J, res, Jc, _next_cone(model, theta)
 
     return _over_batch(one, mesh, False)(cones, data)
 

@@ -365,75 +365,104 @@ def _residuals_at(model, data, theta):
 
 
 def _linearise(model, data, theta):
-    return jax.jacfwd(_residuals)(theta, (model, data)), _residuals(theta, (model, data))
+    """(J, residuals) at theta, from one forward pass: the residuals as `jacfwd`'s aux, not
+    a second evaluation (whose concatenation of the depth and gap residuals XLA CPU runs
+    3-4x slower than the pieces: 10 ms at 640x480)."""
+    def with_value(t):
+        r = _residuals(t, (model, data))
+        return r, r
+
+    return jax.jacfwd(with_value, has_aux=True)(theta)
 
 
 _jacobian = eqx.filter_jit(_linearise)
 
 
-# Newton steps along log h after a solve on float32 residuals (`_polish_height`), and how far
-# they may move log h in all: half the Gauss-Newton standard deviation of log h at the start,
-# in the loss's own units (the float32 solve stops within about 0.1 of it). A polish that
-# would go further is not next to the solve's minimum, and the solve is left as it is.
-_POLISH_STEPS = 3
+# Newton steps along log h after a solve on float32 residuals (`_polished_linearisation`), and
+# how far they may move log h in all: half the Gauss-Newton standard deviation of log h at the
+# start, in the loss's own units (the float32 solve stops within about 0.1 of it). A polish that
+# would go further is not next to the solve's minimum, and the solve is left as it is. The
+# curvature's first secant is taken over _POLISH_PROBE of that std.
+_POLISH_STEPS = 2
 _POLISH_MAX_SIGMA = 0.5
+_POLISH_PROBE = 0.05
 
 
-def _polish_height(model, data, theta):
-    """theta after `_POLISH_STEPS` Newton steps along log h alone (the last parameter), for
-    float32 residuals (to be called inside a jit).
+def _polished_linearisation(model, data, theta):
+    """(theta, J, residuals) at the end of a solve, theta polished along log h (the last
+    parameter) where `_polishes` (to be called inside a jit).
 
     With the cap hidden only the silhouette band sees h, on a weight far below the depth's, so
     a move of h by its own standard deviation changes the loss by much less than its float32
     rounding (~1e-2 noise variances; see `_MIN_REDUCTION`): Levenberg-Marquardt cannot tell
     such a step from no progress and stops anywhere in a slab along h (0.1 of the solver's
     own std of h, which is set by that small weight). A Newton step needs no loss: it reads
-    the gradient j.r and the curvature j.j + r.k (k: the residuals' second derivative along
-    h), whose rows are the band's and are computed to float32 precision relative to
-    themselves. Newton, not Gauss-Newton: the band's residuals are not small (a soft mask
-    against a binary one), r.k is about half of j.j, and Gauss-Newton steps along h
-    overshoot by that much and oscillate (measured: each step -0.5 times the previous).
-    Over the 50 noise draws of tests/test_fit_noise.py's scene, float32 fits' height is now
-    within 1.7e-6 m rms of the float64 fit of the same image, and its spread over the draws
-    3.5e-5 m, the float64 one (1.2e-4 m without the polish).
+    the gradient g = j.r (j: the residuals' derivative along log h, J's last column), whose
+    rows are the band's and are computed to float32 precision relative to themselves.
+    Newton, not Gauss-Newton: the band's residuals are not small (a soft mask against a
+    binary one), r.k is about half of j.j (k: the second derivative), and Gauss-Newton steps
+    along h overshoot by that much and oscillate (measured: each step -0.5 times the
+    previous). Over the 50 noise draws of tests/test_fit_noise.py's scene, float32 fits'
+    height is within a few um rms of the float64 fit of the same image (its spread over the
+    draws 3.5e-5 m, the float64 one; 1.2e-4 m without the polish).
+
+    The curvature j.j + r.k is g's secant (first over a probe step of _POLISH_PROBE std, then
+    between Newton iterates while they are at least half a probe apart), not `jax.jvp` of
+    `jax.jvp`: and every point, the probe's and the iterates', is evaluated by the one
+    `jacfwd` in a loop whose last pass is also the linearisation returned. Each copy of the
+    residual's tangent graph costs XLA seconds to compile: the second-order polish and a
+    separate Jacobian took 14 s of a first fit's 33 s of XLA compiles, against about 5 s now.
+    Where the steps stop depends on g alone; the curvature sets only how fast they get there.
     """
+    lin = lambda t: _linearise(model, data, t)
+    if not _polishes(data, model.free):
+        return (theta,) + lin(theta)
     e = jnp.zeros_like(theta).at[-1].set(1)
-    f = lambda t: _residuals(t, (model, data))
-    along = lambda t: jax.jvp(f, (t,), (e,))
     n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
 
-    def step(i, carry):
-        theta, reach = carry
-        (r, j), (_, k) = jax.jvp(along, (theta,), (e,))
-        gauss_newton = j @ j
-        # The Newton curvature, kept within [1/4, oo) of Gauss-Newton's (which is positive
-        # wherever h is seen at all): no step beyond 4 Gauss-Newton steps, none uphill.
-        curvature = jnp.maximum(gauss_newton + r @ k, 0.25 * gauss_newton)
-        ok = gauss_newton > 0
-        reach_here = _POLISH_MAX_SIGMA * jnp.sqrt(jnp.sum(r * r) / n_real / jnp.where(ok, gauss_newton, jnp.inf))
-        theta = theta - jnp.where(ok, (j @ r) / jnp.where(ok, curvature, 1), 0) * e
-        return theta, jnp.where(i == 0, reach_here, reach)
+    # Pass 0 evaluates theta, pass 1 the probe point theta + probe e (its secant against
+    # theta gives the first curvature), passes 2.. the Newton iterates; the last pass's J and
+    # r are at the last iterate. One `lin` call site: one compile of the Jacobian.
+    def body(k, carry):
+        x, x_prev, g_prev, curv, sigma_h, _, _, J0, r0 = carry
+        J, r = lin(x)
+        j = J[:, -1]
+        g, gn = j @ r, j @ j
+        first = k == 0
+        # The Gauss-Newton std of log h in the loss's own units, at theta.
+        pos = gn > 0
+        sigma_h = jnp.where(first, jnp.sqrt(r @ r / n_real / jnp.where(pos, gn, jnp.inf)), sigma_h)
+        probe = _POLISH_PROBE * sigma_h
+        dx = x[-1] - x_prev[-1]
+        secant = (g - g_prev) / jnp.where(dx != 0, dx, 1)
+        curv = jnp.where(~first & (jnp.abs(dx) >= 0.5 * probe), secant, curv)
+        # Kept within [1/4, oo) of Gauss-Newton's (positive wherever h is seen at all): no
+        # step beyond 4 Gauss-Newton steps, none uphill.
+        curv = jnp.maximum(curv, 0.25 * gn)
+        newton = jnp.where(pos, g / jnp.where(pos, curv, 1), 0)
+        x_next = x - jnp.where(first, -probe, newton) * e
+        J0, r0 = jnp.where(first, J, J0), jnp.where(first, r, r0)
+        return x_next, x, g, curv, sigma_h, J, r, J0, r0
 
-    # A loop, not three unrolled copies of the second-order residual graph: that made this
-    # function's compile as long as the solver's (24 s against 23 s on a loaded 2-core machine).
-    start = theta
-    theta, reach = jax.lax.fori_loop(0, _POLISH_STEPS, step, (theta, jnp.zeros((), theta.dtype)))
-    keep = jnp.all(jnp.isfinite(theta)) & (jnp.abs(theta[-1] - start[-1]) <= reach)
-    return jnp.where(keep, theta, start)
+    nd = data.depth_obs.shape[0] * 2 + data.band_obs.shape[0] + 1 + _HINGE_RIM_POINTS + 2
+    J_shape = jnp.zeros((nd, theta.shape[0]), theta.dtype)
+    r_shape = jnp.zeros((nd,), theta.dtype)
+    zero = jnp.zeros((), theta.dtype)
+    carry = (theta, theta, zero, zero, zero, J_shape, r_shape, J_shape, r_shape)
+    _, x_last, _, _, sigma_h, J, r, J0, r0 = jax.lax.fori_loop(0, _POLISH_STEPS + 2, body, carry)
+    keep = (sigma_h > 0) & jnp.all(jnp.isfinite(x_last)) & jnp.all(jnp.isfinite(r))
+    keep &= jnp.abs(x_last[-1] - theta[-1]) <= _POLISH_MAX_SIGMA * sigma_h
+    return jnp.where(keep, x_last, theta), jnp.where(keep, J, J0), jnp.where(keep, r, r0)
 
 
 def _polishes(data, free) -> bool:
-    """Whether a solve ends with `_polish_height`: float32 residuals, h free (static)."""
+    """Whether a solve ends with the height polish: float32 residuals, h free (static)."""
     return data.depth_obs.dtype == jnp.float32 and free[3]
 
 
 @eqx.filter_jit
 def _polished_jacobian(model, data, theta):
-    """(theta, J, residuals) at the end of a solve: theta polished along h first where
-    `_polishes`."""
-    if _polishes(data, model.free):
-        theta = _polish_height(model, data, theta)
-    return (theta,) + _linearise(model, data, theta)
+    return _polished_linearisation(model, data, theta)
 
 
 @eqx.filter_jit

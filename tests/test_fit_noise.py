@@ -170,7 +170,7 @@ def test_noise_reported_std_silhouette_determined(noise_draws):
     by their own variance, as if they were noise (they are the pixel grid's cut of the rim),
     and reported 1.7x / 5.6x / 11.5x the float64 spread of height / radius / base z; and
     float32 fits stopped anywhere in a slab along h that the float32 loss cannot resolve,
-    which made their spread 3.6x / 9.4x / 17x the float64 fits' (`_fit._polish_height`)."""
+    which made their spread 3.6x / 9.4x / 17x the float64 fits' (`_fit._polished_linearisation`)."""
     rel = _std_vs_spread(noise_draws)
     pick = [2, 6, 7]
     assert np.all(np.abs(rel[pick]) <= 0.3), {STD_NAMES[i]: round(float(rel[i]), 3) for i in pick}
@@ -181,7 +181,7 @@ def test_float32_height_polished_to_float64(crb):
     """Regression test (fifth session): a float32 fit stopped anywhere in a slab along the
     height slide that its loss cannot resolve; on draw 26 of `noise_draws` its height came out
     95 um from the float64 fit of the same image, 2.7x the height's std (35 um). After
-    `_fit._polish_height` the 50 draws' float32 heights are within 1.7 um rms (max 8 um) of
+    `_fit._polished_linearisation` the 50 draws' float32 heights are within 1.7 um rms (max 8 um) of
     the float64 fits'. Tolerance: 0.25 of the float64 fit's reported std of height, which
     tests above check against the spread over draws."""
     depth0 = crb["depth"]
