@@ -43,6 +43,13 @@ from optimistix._solver.trust_region import _TrustRegionState as _OptxState
 # uncapped, optimistix grew the size 3.5x every good step, to 5e8 in one round, and then
 # needed 14 rejected steps, each bringing it down 4x, before the damping took effect.
 _MAX_STEP_SIZE = 1e6
+# The trust region's size after a rejected step is at most this. A refinement round starts at
+# _MAX_STEP_SIZE (damping 1e-6, Gauss-Newton's step); where that step is rejected, shrinking
+# 4x, 16x, 64x gave the same step again, every time rejected, until the damping reached the
+# scale of the weak directions' eigenvalues (about 1e-2 of the unit diagonal): in traces of
+# bench_fit's 640x480 float32 fits, 4 of the 6 steps of a round and a third of all full-size
+# steps. Damping 1/16 is where the step first shrinks.
+_REJECTED_STEP_SIZE = 16.0
 
 
 class _TrustRegionState(eqx.Module):
@@ -53,11 +60,12 @@ class _TrustRegionState(eqx.Module):
 
 class _TrustRegion(optx.ClassicalTrustRegion):
     """`optx.ClassicalTrustRegion` with a (dynamic) first step size, a ceiling on the step
-    size, a faster shrink on consecutive rejections, and the predicted reduction of the step
+    size, a faster shrink on consecutive rejections and a cap on the size after one, and the predicted reduction of the step
     it judged kept in its state (for `_StallStop`)."""
 
     initial_step_size: jnp.ndarray = eqx.field(default_factory=lambda: jnp.array(1.0), converter=jnp.asarray)
     max_step_size: float = _MAX_STEP_SIZE
+    rejected_step_size: float = _REJECTED_STEP_SIZE
 
     def init(self, y, f_info_struct):
         del f_info_struct
@@ -75,6 +83,9 @@ class _TrustRegion(optx.ClassicalTrustRegion):
         # The k-th rejection in a row shrinks by low_constant^k (Nielsen's doubling of the
         # damping factor, in this trust region's terms).
         step_size = jnp.where(accept, step_size, state.step_size * self.low_constant ** rejections.astype(step_size.dtype))
+        # A rejected step also brings the size down to `rejected_step_size` at once: above it
+        # the damping is too small to change the step (see _REJECTED_STEP_SIZE).
+        step_size = jnp.where(accept, step_size, jnp.minimum(step_size, self.rejected_step_size))
         step_size = jnp.minimum(step_size, self.max_step_size)
         dtype = state.predicted_reduction.dtype
         return step_size, accept, result, _TrustRegionState(step_size.astype(state.step_size.dtype), jnp.asarray(predicted, dtype), rejections)

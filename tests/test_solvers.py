@@ -1,8 +1,9 @@
-"""conefit._solvers: optimistix's Levenberg-Marquardt and Dogleg with the stall stop and the
-step-size ceiling (see that module's docstring), on small problems with known answers."""
+"""conefit._solvers: optimistix's Levenberg-Marquardt and Dogleg with the stall stop, the
+step-size ceiling and the cap after a rejection (see that module's docstring), on small problems with known answers."""
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -82,3 +83,23 @@ def test_initial_step_size_is_a_dynamic_leaf():
     assert jax.tree.structure(warm) == jax.tree.structure(solver)
     plain = optx.LevenbergMarquardt(1e-3, 1e-3)
     assert _solvers.with_initial_step(plain, 1e6) is plain
+
+
+def test_rejection_from_an_undamped_start_drops_the_size_at_once():
+    """From trust-region size 1e6 (damping 1e-6, what a refinement round starts with) a
+    rejected step used to shrink the size 4x, 16x, 64x: the same step again, rejected every
+    time, until the damping reached the problem's scale (in bench_fit's 640x480 float32 fits,
+    4 of a round's 6 steps). Capping the size at 16 after a rejection skips those. Here
+    exp(y) - 1 from y = -3, whose Gauss-Newton step (+19) overshoots: the plain search needs
+    16 steps, 4 of them rejected, the capped one 12; both reach the root y = 0 (to 1e-8:
+    tolerance 1e-10 on the steps of a problem whose Jacobian at the root is 1)."""
+    lsolver = lx.Normal(lx.Cholesky())
+    ours = _solvers.with_initial_step(_solvers.LevenbergMarquardt(1e-10, 1e-10, linear_solver=lsolver), 1e6)
+    plain = eqx.tree_at(lambda s: s.search, ours, _solvers._TrustRegion(initial_step_size=1e6, rejected_step_size=np.inf))
+    fn = lambda y, args: jnp.exp(y) - 1
+    y0 = jnp.asarray([-3.0], jnp.float64)
+    a, b = _solve(ours, fn, y0), _solve(plain, fn, y0)
+    assert a.result == b.result == optx.RESULTS.successful
+    np.testing.assert_allclose(np.asarray(a.value), [0.0], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(b.value), [0.0], rtol=0, atol=1e-8)
+    assert int(a.stats["num_steps"]) < int(b.stats["num_steps"]), (a.stats["num_steps"], b.stats["num_steps"])
