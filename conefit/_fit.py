@@ -444,11 +444,9 @@ def _polished_linearisation(model, data, theta):
         J0, r0 = jnp.where(first, J, J0), jnp.where(first, r, r0)
         return x_next, x, g, curv, sigma_h, J, r, J0, r0
 
-    nd = data.depth_obs.shape[0] * 2 + data.band_obs.shape[0] + 1 + _HINGE_RIM_POINTS + 2
-    J_shape = jnp.zeros((nd, theta.shape[0]), theta.dtype)
-    r_shape = jnp.zeros((nd,), theta.dtype)
+    J_like, r_like = (jnp.zeros(a.shape, a.dtype) for a in jax.eval_shape(lin, theta))
     zero = jnp.zeros((), theta.dtype)
-    carry = (theta, theta, zero, zero, zero, J_shape, r_shape, J_shape, r_shape)
+    carry = (theta, theta, zero, zero, zero, J_like, r_like, J_like, r_like)
     _, x_last, _, _, sigma_h, J, r, J0, r0 = jax.lax.fori_loop(0, _POLISH_STEPS + 2, body, carry)
     keep = (sigma_h > 0) & jnp.all(jnp.isfinite(x_last)) & jnp.all(jnp.isfinite(r))
     keep &= jnp.abs(x_last[-1] - theta[-1]) <= _POLISH_MAX_SIGMA * sigma_h
