@@ -402,9 +402,9 @@ def _polished_linearisation(model, data, theta):
     Newton, not Gauss-Newton: the band's residuals are not small (a soft mask against a
     binary one), r.k is about half of j.j (k: the second derivative), and Gauss-Newton steps
     along h overshoot by that much and oscillate (measured: each step -0.5 times the
-    previous). Over the 50 noise draws of tests/test_fit_noise.py's scene, float32 fits'
-    height is within a few um rms of the float64 fit of the same image (its spread over the
-    draws 3.5e-5 m, the float64 one; 1.2e-4 m without the polish).
+    previous). On tests/test_fit_noise.py's scene float32 fits' height is within 0.04 of its
+    std (about 1.3 um) rms of the float64 fit of the same image (11 draws; the spread over the
+    draws is 3.5e-5 m, the float64 one, against 1.2e-4 m without the polish).
 
     The curvature j.j + r.k is g's secant (first over a probe step of _POLISH_PROBE std, then
     between Newton iterates while they are at least half a probe apart), not `jax.jvp` of

@@ -46,9 +46,10 @@ _MAX_STEP_SIZE = 1e6
 # The trust region's size after a rejected step is at most this. A refinement round starts at
 # _MAX_STEP_SIZE (damping 1e-6, Gauss-Newton's step); where that step is rejected, shrinking
 # 4x, 16x, 64x gave the same step again, every time rejected, until the damping reached the
-# scale of the weak directions' eigenvalues (about 1e-2 of the unit diagonal): in traces of
-# bench_fit's 640x480 float32 fits, 4 of the 6 steps of a round and a third of all full-size
-# steps. Damping 1/16 is where the step first shrinks.
+# scale of the weak directions' eigenvalues (about 1e-2 of the unit diagonal): 4 of the 6
+# steps of a round in a trace of bench_fit's 640x480 float32 draw 3. Damping 1/16 is where
+# the step first shrinks. Over 8 draws of that scene: float64 steps 343 -> 327, float32
+# 177 -> 174, the same errors.
 _REJECTED_STEP_SIZE = 16.0
 
 
@@ -60,8 +61,8 @@ class _TrustRegionState(eqx.Module):
 
 class _TrustRegion(optx.ClassicalTrustRegion):
     """`optx.ClassicalTrustRegion` with a (dynamic) first step size, a ceiling on the step
-    size, a faster shrink on consecutive rejections and a cap on the size after one, and the predicted reduction of the step
-    it judged kept in its state (for `_StallStop`)."""
+    size, a faster shrink on consecutive rejections, a cap on the size after any rejection,
+    and the predicted reduction of the step it judged kept in its state (for `_StallStop`)."""
 
     initial_step_size: jnp.ndarray = eqx.field(default_factory=lambda: jnp.array(1.0), converter=jnp.asarray)
     max_step_size: float = _MAX_STEP_SIZE
