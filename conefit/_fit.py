@@ -223,7 +223,8 @@ def _hull_hinge(sil, data, dtype):
     return jnp.where(sil["in_front"], jnp.maximum(outside - _HINGE_MARGIN_PX, 0), 0)
 
 
-def _residuals(theta, args):
+def _residual_parts(theta, args):
+    """The residuals in the pieces of `_residuals`' layout, each in the parameters' dtype."""
     model, data = args
     dtype = data.depth_obs.dtype
     cone = model.cone(theta, dtype)
@@ -239,9 +240,13 @@ def _residuals(theta, args):
     r_sil = jnp.where(sil["in_front"], soft - data.band_obs, 0) * data.band_w * data.silhouette_weight
     r_hinge = _hull_hinge(sil, data, dtype) * _HINGE_WEIGHT
     r_front = _front_hinge(frame, data)
-    # The solver works in the parameters' dtype (see `_solve`). Layout: depth (nd), gap (nd),
-    # band (nb), hinges (1 + _HINGE_RIM_POINTS + 2).
-    return jnp.concatenate([r_depth, r_gap, r_sil, r_hinge, r_front]).astype(theta.dtype)
+    # The solver works in the parameters' dtype (see `_solve`).
+    return tuple(r.astype(theta.dtype) for r in (r_depth, r_gap, r_sil, r_hinge, r_front))
+
+
+def _residuals(theta, args):
+    """Layout: depth (nd), gap (nd), band (nb), hinges (1 + _HINGE_RIM_POINTS + 2)."""
+    return jnp.concatenate(_residual_parts(theta, args))
 
 
 # ----------------------------------------------------------------------------- the solve
@@ -358,10 +363,17 @@ def _cone_of(model, theta):
 
 
 @eqx.filter_jit
-def _residuals_at(model, data, theta):
-    """The residuals, compiled: evaluated eagerly they dispatch some hundreds of small
-    operations one by one (each compiled on first use), slower than the fit's own steps."""
-    return _residuals(theta, (model, data))
+def _residual_parts_at(model, data, theta):
+    return _residual_parts(theta, (model, data))
+
+
+def _residuals_at(model, data, theta) -> np.ndarray:
+    """The residuals, compiled (evaluated eagerly they dispatch some hundreds of small
+    operations one by one, each compiled on first use, slower than the fit's own steps) and
+    joined on the host: XLA CPU runs a concatenation of the depth and gap residuals 3-4x
+    slower than computing them (640x480: 10.3 ms against 2.9 ms; the coarse pixels that rank
+    the starts: 1.5 ms against 0.7 ms). The values agree to float32 rounding (5e-7 m)."""
+    return np.concatenate([np.asarray(r) for r in _residual_parts_at(model, data, theta)])
 
 
 def _linearise(model, data, theta):
