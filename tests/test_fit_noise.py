@@ -180,10 +180,12 @@ def test_noise_reported_std_silhouette_determined(noise_draws):
 def test_float32_height_polished_to_float64(crb):
     """Regression test (fifth session): a float32 fit stopped anywhere in a slab along the
     height slide that its loss cannot resolve; on draw 26 of `noise_draws` its height came out
-    95 um from the float64 fit of the same image, 2.7x the height's std (35 um). After
-    `_fit._polished_linearisation` the 50 draws' float32 heights are within 1.7 um rms (max 8 um) of
-    the float64 fits'. Tolerance: 0.25 of the float64 fit's reported std of height, which
-    tests above check against the spread over draws."""
+    95 um from the float64 fit of the same image, 2.7x the height's std (35 um). After the
+    height polish (fifth session) the 50 draws' float32 heights were within 1.7 um rms (max
+    8 um) of the float64 fits'; in its one-Jacobian form (`_fit._polished_linearisation`,
+    seventh session) 11 of them are within 0.037 of the height's std rms (about 1.3 um).
+    Tolerance: 0.25 of the float64 fit's reported std of height, which tests above check
+    against the spread over draws."""
     depth0 = crb["depth"]
     hit = depth0 > 0
     rng = np.random.default_rng(20240604)  # noise_draws' generator: draw 26
