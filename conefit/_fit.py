@@ -420,7 +420,7 @@ def _polished_linearisation(model, data, theta):
 
     The curvature j.j + r.k is g's secant (first over a probe step of _POLISH_PROBE std, then
     between Newton iterates while they are at least half a probe apart), not `jax.jvp` of
-    `jax.jvp`: and every point, the probe's and the iterates', is evaluated by the one
+    `jax.jvp`, and every point, the probe's and the iterates', is evaluated by the one
     `jacfwd` in a loop whose last pass is also the linearisation returned. Each copy of the
     residual's tangent graph costs XLA seconds to compile: the second-order polish and a
     separate Jacobian took 14 s of a first fit's 33 s of XLA compiles, against about 5 s now.
@@ -470,9 +470,7 @@ def _polishes(data, free) -> bool:
     return data.depth_obs.dtype == jnp.float32 and free[3]
 
 
-@eqx.filter_jit
-def _polished_jacobian(model, data, theta):
-    return _polished_linearisation(model, data, theta)
+_polished_jacobian = eqx.filter_jit(_polished_linearisation)
 
 
 @eqx.filter_jit

@@ -1,5 +1,6 @@
 """conefit._solvers: optimistix's Levenberg-Marquardt and Dogleg with the stall stop, the
-step-size ceiling and the cap after a rejection (see that module's docstring), on small problems with known answers."""
+step-size ceiling and the cap after a rejection (see that module's docstring), on small
+problems with known answers."""
 
 from __future__ import annotations
 
@@ -88,8 +89,8 @@ def test_initial_step_size_is_a_dynamic_leaf():
 def test_rejection_from_an_undamped_start_drops_the_size_at_once():
     """From trust-region size 1e6 (damping 1e-6, what a refinement round starts with) a
     rejected step used to shrink the size 4x, 16x, 64x: the same step again, rejected every
-    time, until the damping reached the problem's scale (in bench_fit's 640x480 float32 fits,
-    4 of a round's 6 steps). Capping the size at 16 after a rejection skips those. Here
+    time, until the damping reached the problem's scale (in a trace of bench_fit's 640x480
+    float32 draw 3, 4 of a round's 6 steps). Capping the size at 16 after a rejection skips those. Here
     exp(y) - 1 from y = -3, whose Gauss-Newton step (+19) overshoots: the plain search needs
     16 steps, 4 of them rejected, the capped one 12; both reach the root y = 0 (to 1e-8:
     tolerance 1e-10 on the steps of a problem whose Jacobian at the root is 1)."""
