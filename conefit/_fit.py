@@ -286,7 +286,7 @@ def _make_solver(solver, rtol, atol, verbose, residual_dtype=jnp.float64):
 _MIN_REDUCTION = {True: 0.5 * 0.1**2, False: 0.5 * 1e-4**2}
 
 
-def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real):
+def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, linearised=None):
     """Least squares on `residuals(theta, (model, data))` from theta0, in scaled coordinates
     (to be called inside a jit; the fitters share it with their own residual functions).
 
@@ -296,6 +296,8 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real):
     deviation" for both. Without the column scaling Levenberg-Marquardt's damping swamps
     the silhouette-only direction (whose column is ~1e-4 of the depth-determined ones) and
     stops "converged" far along the slide. `n_real`: the number of non-padding residuals.
+    `linearised`: (J, residuals) at theta0 if the caller has them, from a separately compiled
+    `jacfwd` of the same function (see `_solve`); else they are formed here.
 
     Returns (theta, result, steps, cost at theta0, cost at theta).
     """
@@ -303,7 +305,7 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real):
         r = residuals(t, (model, data))
         return r, r
 
-    J, r0 = jax.jacfwd(with_value, has_aux=True)(theta0)
+    J, r0 = jax.jacfwd(with_value, has_aux=True)(theta0) if linearised is None else linearised
     tiny = jnp.finfo(r0.dtype).tiny
     rms0 = jnp.maximum(jnp.sqrt(jnp.sum(r0 * r0) / n_real), jnp.sqrt(tiny))
     norms = jnp.linalg.norm(J, axis=0)
@@ -346,9 +348,13 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real):
 
 
 @eqx.filter_jit
-def _solve(solver, model, data, theta0, max_steps):
+def _solve(solver, model, data, theta0, max_steps, linearised=None):
+    """`_solve_scaled` on `_residuals`. `fit_depth` passes `linearised` from `_jacobian`, the
+    executable that also serves the polish and the covariance: each copy of the residual's
+    tangent graph in an executable costs XLA about 4 s to compile (2 cores), and the solve
+    then holds one (its steps') instead of two."""
     n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
-    return _solve_scaled(_residuals, solver, model, data, theta0, max_steps, n_real)
+    return _solve_scaled(_residuals, solver, model, data, theta0, max_steps, n_real, linearised)
 
 
 @eqx.filter_jit
@@ -402,7 +408,8 @@ _POLISH_PROBE = 0.05
 
 def _polished_linearisation(model, data, theta):
     """(theta, J, residuals) at the end of a solve, theta polished along log h (the last
-    parameter) where `_polishes` (to be called inside a jit).
+    parameter) where `_polishes` (to be called inside a jit: `fit_depth_batch`; `fit_depth`
+    runs the same passes from the host, `_polished_jacobian`).
 
     With the cap hidden only the silhouette band sees h, on a weight far below the depth's, so
     a move of h by its own standard deviation changes the loss by much less than its float32
@@ -423,46 +430,66 @@ def _polished_linearisation(model, data, theta):
     `jax.jvp`, and every point, the probe's and the iterates', is evaluated by the one
     `jacfwd` in a loop whose last pass is also the linearisation returned. Each copy of the
     residual's tangent graph costs XLA seconds to compile: the second-order polish and a
-    separate Jacobian took 14 s of a first fit's 33 s of XLA compiles, against about 5 s now.
+    separate Jacobian took 14 s of a first fit's 33 s of XLA compiles, against about 5 s for
+    this loop (seventh session) and none for `_polished_jacobian`, which reuses `_jacobian`.
     Where the steps stop depends on g alone; the curvature sets only how fast they get there.
     """
     lin = lambda t: _linearise(model, data, t)
     if not _polishes(data, model.free):
         return (theta,) + lin(theta)
-    e = jnp.zeros_like(theta).at[-1].set(1)
     n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
 
-    # Pass 0 evaluates theta, pass 1 the probe point theta + probe e (its secant against
-    # theta gives the first curvature), passes 2.. the Newton iterates; the last pass's J and
-    # r are at the last iterate. One `lin` call site: one compile of the Jacobian.
+    # One `lin` call site: one compile of the Jacobian.
     def body(k, carry):
-        x, x_prev, g_prev, curv, sigma_h, _, _, J0, r0 = carry
-        J, r = lin(x)
-        j = J[:, -1]
-        g, gn = j @ r, j @ j
-        first = k == 0
-        # The Gauss-Newton std of log h in the loss's own units, at theta.
-        pos = gn > 0
-        sigma_h = jnp.where(first, jnp.sqrt(r @ r / n_real / jnp.where(pos, gn, jnp.inf)), sigma_h)
-        probe = _POLISH_PROBE * sigma_h
-        dx = x[-1] - x_prev[-1]
-        secant = (g - g_prev) / jnp.where(dx != 0, dx, 1)
-        curv = jnp.where(~first & (jnp.abs(dx) >= 0.5 * probe), secant, curv)
-        # Kept within [1/4, oo) of Gauss-Newton's (positive wherever h is seen at all): no
-        # step beyond 4 Gauss-Newton steps, none uphill.
-        curv = jnp.maximum(curv, 0.25 * gn)
-        newton = jnp.where(pos, g / jnp.where(pos, curv, 1), 0)
-        x_next = x - jnp.where(first, -probe, newton) * e
-        J0, r0 = jnp.where(first, J, J0), jnp.where(first, r, r0)
-        return x_next, x, g, curv, sigma_h, J, r, J0, r0
+        state, _, _, J0, r0 = carry
+        J, r = lin(state[0])
+        J0, r0 = jnp.where(k == 0, J, J0), jnp.where(k == 0, r, r0)
+        return _polish_update(k, state, J, r, n_real), J, r, J0, r0
 
     J_like, r_like = (jnp.zeros(a.shape, a.dtype) for a in jax.eval_shape(lin, theta))
+    carry = (_polish_start(theta), J_like, r_like, J_like, r_like)
+    state, J, r, J0, r0 = jax.lax.fori_loop(0, _POLISH_STEPS + 2, body, carry)
+    keep = _polish_keeps(theta, state, r)
+    return jnp.where(keep, state[1], theta), jnp.where(keep, J, J0), jnp.where(keep, r, r0)
+
+
+def _polish_start(theta):
+    """The polish's state before pass 0: (point to evaluate next, last point evaluated, g
+    there, curvature, the Gauss-Newton std of log h at theta)."""
     zero = jnp.zeros((), theta.dtype)
-    carry = (theta, theta, zero, zero, zero, J_like, r_like, J_like, r_like)
-    _, x_last, _, _, sigma_h, J, r, J0, r0 = jax.lax.fori_loop(0, _POLISH_STEPS + 2, body, carry)
+    return theta, theta, zero, zero, zero
+
+
+def _polish_update(k, state, J, r, n_real):
+    """The polish's state after pass k, given (J, r) at the point it evaluated, `state[0]`.
+    Pass 0 evaluates theta, pass 1 the probe point theta + probe e (its secant against theta
+    gives the first curvature), passes 2.. the Newton iterates."""
+    x, x_prev, g_prev, curv, sigma_h = state
+    e = jnp.zeros_like(x).at[-1].set(1)
+    j = J[:, -1]
+    g, gn = j @ r, j @ j
+    first = k == 0
+    # The Gauss-Newton std of log h in the loss's own units, at theta.
+    pos = gn > 0
+    sigma_h = jnp.where(first, jnp.sqrt(r @ r / n_real / jnp.where(pos, gn, jnp.inf)), sigma_h)
+    probe = _POLISH_PROBE * sigma_h
+    dx = x[-1] - x_prev[-1]
+    secant = (g - g_prev) / jnp.where(dx != 0, dx, 1)
+    curv = jnp.where(~first & (jnp.abs(dx) >= 0.5 * probe), secant, curv)
+    # Kept within [1/4, oo) of Gauss-Newton's (positive wherever h is seen at all): no step
+    # beyond 4 Gauss-Newton steps, none uphill.
+    curv = jnp.maximum(curv, 0.25 * gn)
+    newton = jnp.where(pos, g / jnp.where(pos, curv, 1), 0)
+    x_next = x - jnp.where(first, -probe, newton) * e
+    return x_next, x, g, curv, sigma_h
+
+
+def _polish_keeps(theta, state, r):
+    """Whether the last point evaluated, `state[1]` (with residuals r), replaces theta: finite,
+    and within _POLISH_MAX_SIGMA of the height's std of theta."""
+    _, x_last, _, _, sigma_h = state
     keep = (sigma_h > 0) & jnp.all(jnp.isfinite(x_last)) & jnp.all(jnp.isfinite(r))
-    keep &= jnp.abs(x_last[-1] - theta[-1]) <= _POLISH_MAX_SIGMA * sigma_h
-    return jnp.where(keep, x_last, theta), jnp.where(keep, J, J0), jnp.where(keep, r, r0)
+    return keep & (jnp.abs(x_last[-1] - theta[-1]) <= _POLISH_MAX_SIGMA * sigma_h)
 
 
 def _polishes(data, free) -> bool:
@@ -470,7 +497,28 @@ def _polishes(data, free) -> bool:
     return data.depth_obs.dtype == jnp.float32 and free[3]
 
 
-_polished_jacobian = eqx.filter_jit(_polished_linearisation)
+_polish_update_at = eqx.filter_jit(_polish_update)
+_polish_keeps_at = eqx.filter_jit(_polish_keeps)
+
+
+def _polished_jacobian(model, data, theta, lin=None):
+    """`_polished_linearisation` on the host: its passes as calls of `_jacobian`, the
+    executable the solves' starting linearisations use, instead of a compile of its own
+    (about 6 s on 2 cores, for the same arithmetic). `lin`: `_jacobian` at theta, if the
+    caller has it."""
+    lin = _jacobian(model, data, theta) if lin is None else lin
+    if not _polishes(data, model.free):
+        return (theta,) + tuple(lin)
+    n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
+    state = _polish_start(theta)
+    for k in range(_POLISH_STEPS + 2):
+        J, r = lin if k == 0 else _jacobian(model, data, state[0])
+        if k == 0:
+            J0, r0 = J, r
+        state = _polish_update_at(jnp.asarray(k), state, J, r, n_real)
+    if bool(_polish_keeps_at(theta, state, r)):
+        return state[1], J, r
+    return theta, J0, r0
 
 
 @eqx.filter_jit
@@ -1300,6 +1348,13 @@ def fit_depth(
     else:
         starts = [jax.tree.map(lambda x: jnp.asarray(x, param_dtype), init)]
 
+    def solve(solver, model, d):
+        # The full-size rounds take their starting linearisation from `_jacobian`, which the
+        # polish and the covariance need anyway; the coarse round forms its own (see `_solve`).
+        theta0 = model.initial(param_dtype)
+        lin = None if d is coarse else _jacobian(model, d, theta0)
+        return _solve(solver, model, d, theta0, max_steps, lin)
+
     def refine(start):
         """Coarse round, then rounds on every pixel: re-linearise the axis and re-scale the
         parameters at the last solution, and (robust fits) re-weight, until a round no
@@ -1318,7 +1373,7 @@ def fit_depth(
 
         if stride > 1:
             model = _Model(current, _tangent_basis(current.direction), free)
-            theta, _, n, cost0, cost1 = _solve(solver_, model, coarse, model.initial(param_dtype), max_steps)
+            theta, _, n, cost0, cost1 = solve(solver_, model, coarse)
             steps += int(n)
             current = accept(model, theta, cost0, cost1) or current
         for k in range(max_rounds):
@@ -1326,7 +1381,7 @@ def fit_depth(
             # A round after the first starts next to the minimum: undamped (see `_solvers`).
             warm = k > 0 or stride > 1
             solver_k = _solvers.with_initial_step(solver_, _WARM_STEP_SIZE) if warm else solver_
-            theta, result, n, cost0, cost1 = _solve(solver_k, model, full, model.initial(param_dtype), max_steps)
+            theta, result, n, cost0, cost1 = solve(solver_k, model, full)
             steps += int(n)
             cost0, cost1 = float(cost0), float(cost1)
             current = accept(model, theta, cost0, cost1) or current
