@@ -1358,12 +1358,17 @@ def fit_depth(
     def refine(start):
         """Coarse round, then rounds on every pixel: re-linearise the axis and re-scale the
         parameters at the last solution, and (robust fits) re-weight, until a round no
-        longer lowers the cost. A round can stop early when Levenberg-Marquardt's damping
-        makes its steps tiny without being at a minimum (the Cauchy test cannot tell the two
-        apart); the next round starts undamped."""
+        longer lowers the cost by `progress`, or a Gauss-Newton step from its end promises
+        less than the solver would act on (`_gauss_newton_gain`). A round can stop early
+        when Levenberg-Marquardt's damping makes its steps tiny without being at a minimum
+        (the Cauchy test cannot tell the two apart); the next round starts undamped.
+
+        Returns (cone, robust weights, data, steps, result, lin): `lin` is `_jacobian` at the
+        cone where the last test formed it, else None."""
         weights, steps, result = None, 0, optx.RESULTS.successful
         progress = 1e-10 if dtype == jnp.float64 else 1e-5
         current, full = start, data
+        n_real = int(np.sum(np.asarray(data.depth_w) > 0) + np.sum(np.asarray(data.band_w) > 0))
 
         def accept(model, theta, cost0, cost1):
             if np.all(np.isfinite(np.asarray(theta))) and float(cost1) <= float(cost0):
@@ -1395,7 +1400,17 @@ def fit_depth(
                     continue
             if not (cost0 - cost1 > progress * cost0):
                 break
-        return current, weights, full, steps, result
+            if robust is None and k + 1 < max_rounds:
+                # Where a Gauss-Newton step from the round's end would lower the loss by less
+                # than the solver acts on (`_MIN_REDUCTION`, in units of the residuals' mean
+                # square there), another round would end where this one did, and the round
+                # that would find that out (2-7 steps, 10-20% of a fit) is skipped. The
+                # linearisation is the one the fit ends with (or the polish's first pass).
+                at = _Model(current, _tangent_basis(current.direction), free)
+                lin = _jacobian(at, full, at.initial(param_dtype))
+                if 0.5 * _gauss_newton_gain(*lin) * n_real <= _MIN_REDUCTION[dtype == jnp.float32] * cost1:
+                    return current, weights, full, steps, result, lin
+        return current, weights, full, steps, result, None
 
     # Multi-start only when needed: a fit whose depth residuals are not noise-like (see
     # `_misfit`) was caught in a wrong minimum; the next-ranked start gets its chance.
@@ -1403,11 +1418,11 @@ def fit_depth(
     tried = []
     allowed_wrong = _allowed_wrong(n_valid)
     for start in starts:
-        current, weights, full, n, result = refine(start)
+        current, weights, full, n, result, lin = refine(start)
         steps += n
         # Linearised at the solution (delta = 0): the misfit test now, the covariance below.
         model = _Model(current, _tangent_basis(current.direction), free)
-        theta, J, res = _polished_jacobian(model, full, model.initial(param_dtype))
+        theta, J, res = _polished_jacobian(model, full, model.initial(param_dtype), lin)
         J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
         current = _cone_of(model, theta)
         # The weights the residuals were formed with (robust ones, and 0 on `_occluding` pixels).
@@ -1427,6 +1442,22 @@ def fit_depth(
         silhouette_weight, result, misfit, wrong, n_valid, _planar(obs),
     )
     return _fit_result(cone_out, std_cone, converged, message, steps, rms, unidentified)
+
+
+def _gauss_newton_gain(J, res) -> float:
+    """How much a Gauss-Newton step from (J, residuals) would lower the sum of squares,
+    |J d|^2 for d = argmin |res + J d|: the gradient in the model's own metric, 0 at a
+    stationary point. Columns scaled to unit norm; directions below 1e-12 of the largest
+    eigenvalue of the scaled J^T J (none seen by the data) contribute nothing."""
+    J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
+    if not (np.all(np.isfinite(J)) and np.all(np.isfinite(res))):
+        return math.inf
+    norms = np.linalg.norm(J, axis=0)
+    Js = J / np.where(norms > 0, norms, 1)
+    lam, V = np.linalg.eigh(Js.T @ Js)
+    g = V.T @ (Js.T @ res)
+    seen = lam > 1e-12 * max(float(lam[-1]), 0.0)
+    return float(np.sum(g[seen] ** 2 / lam[seen]))
 
 
 def _fit_result(cone, std, converged, message, steps, rms, unidentified) -> FitResult:

@@ -421,3 +421,73 @@ def test_other_solvers_agree_with_lm(solver, hidden_fit):
         check_depth_determined(err)
         assert err["height"] <= 0.1 * fp, (err, fp)
         assert err["radius"] <= 0.1 * fp, (err, fp)
+
+
+# ----------------------------------------------------------------------------- 10. rounds and the polish
+
+
+def test_gauss_newton_gain_against_lstsq():
+    """`_fit._gauss_newton_gain` (eigen-decomposition of the column-scaled normal matrix)
+    against LAPACK's least squares, |J d|^2 for d = lstsq(J, -r): full rank with columns
+    scaled over seven decades, and rank-deficient (a column repeated, scaled: the null
+    direction adds nothing). 1e-8 relative: the scaled normal matrix here has a condition
+    number of about 10, squared by the normal equations; infinite for non-finite input."""
+    rng = np.random.default_rng(3)
+    J = rng.standard_normal((400, 7)) * np.array([1.0, 10.0, 1e-4, 3.0, 1.0, 1.0, 1e3])
+    r = rng.standard_normal(400)
+    for Jk in (J, np.column_stack([J[:, :3], 5 * J[:, 2], J[:, 4:]])):
+        d = np.linalg.lstsq(Jk, -r, rcond=None)[0]
+        np.testing.assert_allclose(conefit._fit._gauss_newton_gain(Jk, r), np.sum((Jk @ d) ** 2), rtol=1e-8)
+    assert conefit._fit._gauss_newton_gain(J, np.where(np.arange(400) == 7, np.nan, r)) == math.inf
+
+
+def test_round_skipped_where_gauss_newton_promises_nothing(monkeypatch):
+    """A refinement round is skipped where a Gauss-Newton step from the last one's end would
+    lower the loss by less than the solver acts on (`_fit._MIN_REDUCTION`). Against the same
+    fit with every such round run (the gain forced to infinity): fewer steps, and the same
+    cone to 1e-3 of each field's std. That round, when run, stops within its tolerance
+    (rtol 1e-6 of the noise-scaled parameters, about 1e-6 std) of where it started, and the
+    gain test bounds what it skips at 1e-4 std (float64). Measured on this draw: 17 steps
+    against 19, the same cone to the last digit (the extra round accepted no step).
+    Regression test for the rounds' stopping rule: it fails if the skip is removed (equal
+    steps) or skips a round that would have moved the fit."""
+    rng = np.random.default_rng(11)
+    depth0 = depth_of(TRUTH, HIDDEN)
+    noisy = np.where(depth0 > 0, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
+    skipped = conefit.fit_depth(noisy, HIDDEN)
+    monkeypatch.setattr(conefit._fit, "_gauss_newton_gain", lambda J, r: math.inf)
+    every = conefit.fit_depth(noisy, HIDDEN)
+    assert skipped.converged and every.converged, (skipped.message, every.message)
+    assert skipped.steps < every.steps, (skipped.steps, every.steps)
+    for f in ("base", "axis", "height", "radius"):
+        gap = np.abs(np.asarray(getattr(skipped.cone, f)) - np.asarray(getattr(every.cone, f)))
+        assert np.all(gap <= 1e-3 * np.asarray(getattr(every.std, f))), (f, gap)
+
+
+def test_polish_from_the_host_matches_the_jitted_loop():
+    """`fit_depth` runs the float32 height polish's passes from the host through `_jacobian`
+    (`_fit._polished_jacobian`); `fit_depth_batch` runs them in one jit
+    (`_fit._polished_linearisation`). From the fit's end with log h moved 0.3 of its std
+    (along the solver's last parameter, the apex held), both must move it back by the same
+    step and return the same linearisation. Tolerances: 1e-6 of the std of log h, and 1e-6
+    relative on J and the residuals: two executables of one float32 arithmetic, which XLA may
+    fuse differently (measured: the same log h, J within 1.1e-8 relative, equal residuals)."""
+    import jax.numpy as jnp
+
+    depth = depth_of(TRUTH, HIDDEN).astype(np.float32)
+    rng = np.random.default_rng(12)
+    depth = np.where(depth > 0, depth + np.float32(SIGMA) * rng.standard_normal(depth.shape).astype(np.float32), 0)
+    fit = conefit.fit_depth(depth, HIDDEN)
+    obs = conefit._fit._observe(depth, HIDDEN, 1.0, True)
+    data = conefit._fit._make_data(obs, HIDDEN, jnp.float32, None, True, 5e-5, 1.0)
+    cone = conefit._fit._make_cone(*(jnp.asarray(getattr(fit.cone, f), jnp.float64) for f in ("base", "axis", "height", "radius")))
+    model = conefit._fit._Model(cone, conefit._fit._tangent_basis(cone.direction), (True,) * 4)
+    sigma_logh = float(fit.std.height) / float(fit.cone.height)
+    theta0 = model.initial(jnp.float64).at[-1].add(0.3 * sigma_logh)
+    host = conefit._fit._polished_jacobian(model, data, theta0)
+    jitted = jax.jit(conefit._fit._polished_linearisation)(model, data, theta0)
+    moved = (float(host[0][-1]) - float(theta0[-1])) / sigma_logh
+    assert -0.45 <= moved <= -0.15, moved  # back towards the fit's log h
+    assert abs(float(host[0][-1]) - float(jitted[0][-1])) <= 1e-6 * sigma_logh
+    for a, b in zip(host[1:], jitted[1:]):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6 * float(np.max(np.abs(b))))
