@@ -725,12 +725,26 @@ def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, st
 # ----------------------------------------------------------------------------- initialisation
 
 
+def _median(a) -> float:
+    """`np.median` of a 1-D array, the same number (NaN if any is), without its generic
+    machinery: 3x faster on the initialisation's thousand residuals (77 -> 25 us), where its
+    ~1000 calls a fit cost 25 ms."""
+    m = len(a)
+    if m == 0 or np.isnan(a).any():
+        return math.nan
+    k = m // 2
+    part = np.partition(a, k)  # one pivot: every entry before k is at most part[k]
+    if m % 2:
+        return float(part[k])
+    return float((part[:k].max() + part[k]) / 2)
+
+
 def _irls_weights(res, scale_floor):
     # The scale from every k-th residual, about a thousand of them (the median is the
     # initialisation's main cost otherwise): within a few per cent of the full median, which
     # is all a Tukey weight's cut-off at 3 scales needs.
     step = max(1, len(res) // 1000)
-    scale = max(1.4826 * float(np.median(np.abs(res[::step]))), scale_floor)
+    scale = max(1.4826 * _median(np.abs(res[::step])), scale_floor)
     x = np.abs(res) / (3 * scale)
     return np.where(x < 1, (1 - x**2) ** 2, 0.0)  # Tukey's biweight
 
@@ -891,14 +905,17 @@ def _weighted_lstsq(A, b, w):
     """argmin_x sum (w (A x - b))^2 for a tall A of two columns, from the 2x2 normal equations
     (LAPACK's SVD-based lstsq on a 6000 x 2 matrix costs 30x more and adds nothing at this
     conditioning: the columns are a constant and an axial coordinate, or two unit-vector
-    components); a singular system gives NaN, which the callers' finiteness checks drop."""
-    Aw = A * (w * w)[:, None]
-    M = Aw.T @ A
-    v = Aw.T @ b
-    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
-    if not det > 1e-12 * abs(M[0, 0] * M[1, 1]) or not det > 0:
+    components), formed column by column (a third faster than `A.T @ A` on the strided
+    matrix); a singular system gives NaN, which the callers' finiteness checks drop."""
+    w2 = w * w
+    a0, a1 = np.ascontiguousarray(A[:, 0]), np.ascontiguousarray(A[:, 1])
+    wa0, wa1 = w2 * a0, w2 * a1
+    m00, m01, m11 = wa0 @ a0, wa0 @ a1, wa1 @ a1
+    v0, v1 = wa0 @ b, wa1 @ b
+    det = m00 * m11 - m01 * m01
+    if not det > 1e-12 * abs(m00 * m11) or not det > 0:
         return np.full(2, np.nan)
-    return np.array([M[1, 1] * v[0] - M[0, 1] * v[1], M[0, 0] * v[1] - M[1, 0] * v[0]]) / det
+    return np.array([m11 * v0 - m01 * v1, m00 * v1 - m01 * v0]) / det
 
 
 def _robust_lstsq(A, b, size, iterations=6):
@@ -921,9 +938,10 @@ def _cone_given_axis(p, n, points_all, u, size):
     coordinate, rho = tan(alpha) (zeta_apex - zeta): a robust line fit gives alpha and the
     apex. The height is the points' axial extent below the apex.
     """
-    e = np.asarray(_tangent_basis(jnp.asarray(u, jnp.float32)), np.float64)
-    e = e - np.outer(u, u @ e)
-    e = e / np.linalg.norm(e, axis=0)
+    # An orthonormal pair across u (`_tangent_basis` in numpy: no dispatches).
+    e1 = np.cross(u, (1.0, 0.0, 0.0) if abs(u[0]) < 0.9 else (0.0, 1.0, 0.0))
+    e1 = e1 / np.linalg.norm(e1)
+    e = np.stack([e1, np.cross(u, e1)], axis=1)
     P2, N2 = p @ e, n @ e
     nlen = np.linalg.norm(N2, axis=1)
     keep = nlen > 0.1  # cap normals are along u: no meridian information

@@ -199,3 +199,36 @@ def test_regression_cap_visible_fitted_from_no_guess():
     height and radius 5%) and say converged."""
     cone, cam, depth = _cap_scene()
     assert_bench_init_success(conefit.fit_depth(depth, cam), cone)
+
+
+# ----------------------------------------------------------------------------- helpers' speedups
+
+
+def test_median_is_numpys():
+    """`_fit._median` (the robust weights' scale, 3x faster than `np.median`) returns the same
+    number as `np.median` bit for bit: odd and even lengths, ties, a single entry; NaN
+    wherever numpy's is NaN (any NaN entry, or an empty array)."""
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 4, 7, 10, 999, 1000):
+        for _ in range(20):
+            a = np.abs(rng.standard_normal(n))
+            a[rng.integers(0, n, n // 3)] = a[0]  # ties
+            assert _fit._median(a) == float(np.median(a)), n
+    assert math.isnan(_fit._median(np.array([1.0, np.nan, 2.0])))
+    assert math.isnan(_fit._median(np.array([])))
+
+
+def test_weighted_lstsq_against_lapack():
+    """`_fit._weighted_lstsq` (2x2 normal equations, column by column) against LAPACK's lstsq
+    on the weighted system: 1e-9 relative (the columns' condition number here is about 10,
+    squared by the normal equations: some 100 eps); NaN for a singular system."""
+    rng = np.random.default_rng(6)
+    for _ in range(20):
+        n = int(rng.integers(10, 6000))
+        A = np.stack([np.ones(n), rng.normal(0.3, 0.1, n)], 1)
+        b = A @ rng.standard_normal(2) + 0.01 * rng.standard_normal(n)
+        w = rng.uniform(0, 1, n)
+        ref = np.linalg.lstsq(A * w[:, None], b * w, rcond=None)[0]
+        np.testing.assert_allclose(_fit._weighted_lstsq(A, b, w), ref, rtol=1e-9, atol=1e-12)
+    A = np.stack([np.ones(50), np.ones(50)], 1)
+    assert np.all(np.isnan(_fit._weighted_lstsq(A, np.ones(50), np.ones(50))))
