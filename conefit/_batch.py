@@ -275,6 +275,8 @@ def fit_depth_batch(
     The answer for each image is `fit_depth`'s on that image (the same starts, rounds,
     multi-start rule, misfit and mask tests and covariance; results agree within rounding and
     the solver's tolerance), computed for all images together: see this module's docstring.
+    (`fit_depth` skips a last round where a Gauss-Newton step from the one before promises
+    less than the solver acts on; the batch runs it, for one round's more steps.)
 
     **Arguments:**
 

@@ -10,7 +10,9 @@ share one compilation of each batched stage.
 
 Tolerances, and where they come from:
 
-- batch against `fit_depth`: both run the same rounds on the same residuals; they differ by
+- batch against `fit_depth`: both run the same rounds on the same residuals (except a last
+  round that `fit_depth` skips where a Gauss-Newton step promises less than 1e-4 std, and
+  the batch runs: it moves the fit by less than its own stopping test), so they differ by
   floating-point rounding only (padding to another length, a batched program), which the
   solver's stopping test (a step below rtol = 1e-6 of the noise-scaled parameters, in which a
   unit is about one standard deviation at the start of a round) turns into a difference of a
