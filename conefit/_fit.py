@@ -138,6 +138,14 @@ class _Model(eqx.Module):
         return _make_cone(base, u, h, r)
 
 
+@eqx.filter_jit
+def _initial_at(model, dtype):
+    """`model.initial(dtype)` from the host: one dispatch instead of a dozen eager operations
+    (0.3-0.5 ms against 4-5 ms a call, and a fit makes 10-20 calls). Equal to the eager value
+    to rounding (XLA may fuse the apex's base + h u into one multiply-add)."""
+    return model.initial(dtype)
+
+
 def _make_cone(base, axis, height, radius) -> Cone:
     cone = object.__new__(Cone)
     object.__setattr__(cone, "base", base)
@@ -1353,7 +1361,7 @@ def fit_depth(
             base_w, u_w = _to_world(camera, base_c, u_c)
             cand = _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w, h, r)))
             model = _Model(cand, _tangent_basis(cand.direction), free)
-            res = np.asarray(_residuals_at(model, coarse, model.initial(param_dtype)), np.float64)
+            res = np.asarray(_residuals_at(model, coarse, _initial_at(model, param_dtype)), np.float64)
             if robust is not None:
                 res = np.sort(res**2)[: int(0.9 * len(res))]
             cost = float(np.sum(res**2))
@@ -1369,7 +1377,7 @@ def fit_depth(
     def solve(solver, model, d):
         # The full-size rounds take their starting linearisation from `_jacobian`, which the
         # polish and the covariance need anyway; the coarse round forms its own (see `_solve`).
-        theta0 = model.initial(param_dtype)
+        theta0 = _initial_at(model, param_dtype)
         lin = None if d is coarse else _jacobian(model, d, theta0)
         return _solve(solver, model, d, theta0, max_steps, lin)
 
@@ -1410,7 +1418,7 @@ def fit_depth(
             current = accept(model, theta, cost0, cost1) or current
             if robust is not None:
                 at = _Model(current, _tangent_basis(current.direction), free)
-                res = np.asarray(_residuals_at(at, full, at.initial(param_dtype)))
+                res = np.asarray(_residuals_at(at, full, _initial_at(at, param_dtype)))
                 w = np.maximum(np.asarray(full.depth_w)[:n_valid], 1e-300)
                 weights = _robust_weights(robust, res[:n_valid] / w)
                 full = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
@@ -1425,7 +1433,7 @@ def fit_depth(
                 # that would find that out (2-7 steps, 10-20% of a fit) is skipped. The
                 # linearisation is the one the fit ends with (or the polish's first pass).
                 at = _Model(current, _tangent_basis(current.direction), free)
-                lin = _jacobian(at, full, at.initial(param_dtype))
+                lin = _jacobian(at, full, _initial_at(at, param_dtype))
                 if 0.5 * _gauss_newton_gain(*lin) * n_real <= _MIN_REDUCTION[dtype == jnp.float32] * cost1:
                     return current, weights, full, steps, result, lin
         return current, weights, full, steps, result, None
@@ -1440,7 +1448,7 @@ def fit_depth(
         steps += n
         # Linearised at the solution (delta = 0): the misfit test now, the covariance below.
         model = _Model(current, _tangent_basis(current.direction), free)
-        theta, J, res = _polished_jacobian(model, full, model.initial(param_dtype), lin)
+        theta, J, res = _polished_jacobian(model, full, _initial_at(model, param_dtype), lin)
         J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
         current = _cone_of(model, theta)
         # The weights the residuals were formed with (robust ones, and 0 on `_occluding` pixels).

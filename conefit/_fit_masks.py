@@ -44,6 +44,7 @@ from ._cone import Cone
 from ._fit import _disagreement as _fit_disagreement
 from ._fit import (
     _cone_jacobian,
+    _initial_at,
     _solve_scaled,
     _inf_fields,
     FIELDS,
@@ -627,7 +628,7 @@ def fit_masks(
                 continue
             cand = _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w / np.linalg.norm(u_w), h, r)))
             model = _Model(cand, _tangent_basis(cand.direction), free)
-            cost = float(_cost(model, views, model.initial(param_dtype)))
+            cost = float(_cost(model, views, _initial_at(model, param_dtype)))
             if math.isfinite(cost):
                 ranked.append((cost, len(ranked), cand))
         if not ranked:
@@ -641,7 +642,7 @@ def fit_masks(
     def edge_residuals(cone):
         """Signed distances (pixels) of each view's edge points to the silhouette of `cone`."""
         at = _Model(cone, _tangent_basis(cone.direction), free)
-        res = np.asarray(_residuals_at(at, unweighted, at.initial(param_dtype)), np.float64)
+        res = np.asarray(_residuals_at(at, unweighted, _initial_at(at, param_dtype)), np.float64)
         out, i = {}, 0
         for v in unweighted.edges:
             for slot in range(v.px.shape[0]):
@@ -655,7 +656,7 @@ def fit_masks(
         current, vws = start, views
         for k in range(max_rounds):
             model = _Model(current, _tangent_basis(current.direction), free)
-            theta, result, n, cost0, cost1 = _solve(solver_, model, vws, model.initial(param_dtype), max_steps)
+            theta, result, n, cost0, cost1 = _solve(solver_, model, vws, _initial_at(model, param_dtype), max_steps)
             steps += int(n)
             cost0, cost1 = float(cost0), float(cost1)
             if np.all(np.isfinite(np.asarray(theta))) and cost1 <= cost0:
@@ -677,7 +678,7 @@ def fit_masks(
         own residual variance: (std, unidentified, finite)."""
         model = _Model(current, _tangent_basis(current.direction), free)
         vws = views_for(weights)
-        theta = model.initial(param_dtype)
+        theta = _initial_at(model, param_dtype)
         J, res = _jacobian(model, vws, theta)
         J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
         p = model.size
