@@ -355,13 +355,19 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, lin
     return theta, sol.result, sol.stats["num_steps"], jnp.sum(r0 * r0), cost1
 
 
+def _n_real(data):
+    """The number of residuals that are not padding (depth and band entries of nonzero
+    weight), as a JAX integer: inside a jit, or eagerly from the host."""
+    return jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
+
+
 @eqx.filter_jit
 def _solve(solver, model, data, theta0, max_steps, linearised=None):
     """`_solve_scaled` on `_residuals`. `fit_depth` passes `linearised` from `_jacobian`, the
     executable that also serves the polish and the covariance: each copy of the residual's
     tangent graph in an executable costs XLA about 4 s to compile (2 cores), and the solve
     then holds one (its steps') instead of two."""
-    n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
+    n_real = _n_real(data)
     return _solve_scaled(_residuals, solver, model, data, theta0, max_steps, n_real, linearised)
 
 
@@ -445,7 +451,7 @@ def _polished_linearisation(model, data, theta):
     lin = lambda t: _linearise(model, data, t)
     if not _polishes(data, model.free):
         return (theta,) + lin(theta)
-    n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
+    n_real = _n_real(data)
 
     # One `lin` call site: one compile of the Jacobian.
     def body(k, carry):
@@ -517,7 +523,7 @@ def _polished_jacobian(model, data, theta, lin=None):
     lin = _jacobian(model, data, theta) if lin is None else lin
     if not _polishes(data, model.free):
         return (theta,) + tuple(lin)
-    n_real = jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
+    n_real = _n_real(data)
     state = _polish_start(theta)
     for k in range(_POLISH_STEPS + 2):
         J, r = lin if k == 0 else _jacobian(model, data, state[0])
@@ -1394,7 +1400,7 @@ def fit_depth(
         weights, steps, result = None, 0, optx.RESULTS.successful
         progress = 1e-10 if dtype == jnp.float64 else 1e-5
         current, full = start, data
-        n_real = int(np.sum(np.asarray(data.depth_w) > 0) + np.sum(np.asarray(data.band_w) > 0))
+        n_real = int(_n_real(data))
 
         def accept(model, theta, cost0, cost1):
             if np.all(np.isfinite(np.asarray(theta))) and float(cost1) <= float(cost0):
