@@ -1380,11 +1380,13 @@ def fit_depth(
     else:
         starts = [jax.tree.map(lambda x: jnp.asarray(x, param_dtype), init)]
 
-    def solve(solver, model, d):
+    def solve(solver, model, d, lin=None):
         # The full-size rounds take their starting linearisation from `_jacobian`, which the
-        # polish and the covariance need anyway; the coarse round forms its own (see `_solve`).
+        # polish and the covariance need anyway (`lin`, if the caller formed it at this start);
+        # the coarse round forms its own (see `_solve`).
         theta0 = _initial_at(model, param_dtype)
-        lin = None if d is coarse else _jacobian(model, d, theta0)
+        if lin is None and d is not coarse:
+            lin = _jacobian(model, d, theta0)
         return _solve(solver, model, d, theta0, max_steps, lin)
 
     def refine(start):
@@ -1413,12 +1415,14 @@ def fit_depth(
             theta, _, n, cost0, cost1 = solve(solver_, model, coarse)
             steps += int(n)
             current = accept(model, theta, cost0, cost1) or current
+        lin = None  # `_jacobian` at `current` on `full`, where the stopping test below formed it
         for k in range(max_rounds):
             model = _Model(current, _tangent_basis(current.direction), free)
             # A round after the first starts next to the minimum: undamped (see `_solvers`).
             warm = k > 0 or stride > 1
             solver_k = _solvers.with_initial_step(solver_, _WARM_STEP_SIZE) if warm else solver_
-            theta, result, n, cost0, cost1 = solve(solver_k, model, full)
+            theta, result, n, cost0, cost1 = solve(solver_k, model, full, lin)
+            lin = None
             steps += int(n)
             cost0, cost1 = float(cost0), float(cost1)
             current = accept(model, theta, cost0, cost1) or current
@@ -1437,7 +1441,8 @@ def fit_depth(
                 # than the solver acts on (`_MIN_REDUCTION`, in units of the residuals' mean
                 # square there), another round would end where this one did, and the round
                 # that would find that out (2-7 steps, 10-20% of a fit) is skipped. The
-                # linearisation is the one the fit ends with (or the polish's first pass).
+                # linearisation is the one the fit ends with (or the polish's first pass);
+                # otherwise it is the next round's start.
                 at = _Model(current, _tangent_basis(current.direction), free)
                 lin = _jacobian(at, full, _initial_at(at, param_dtype))
                 if 0.5 * _gauss_newton_gain(*lin) * n_real <= _MIN_REDUCTION[dtype == jnp.float32] * cost1:
