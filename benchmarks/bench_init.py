@@ -29,6 +29,13 @@ when all of:
   (where the cap is hidden these come from the silhouette only, about a pixel's footprint,
   which is well under 5% for any cone spanning more than ~20 pixels).
 
+A scene whose camera sees only the base disc (the eye inside the cone continued past the
+base, `lateral_margin_deg` < 0) cannot succeed: nothing in its image fixes the height. There
+the most a fit can do is counted apart (`disc_recovered`): the base, axis and radius right
+(base within max(5 mm, 1% of the camera-base distance), axis 1 degree, radius 5%) and the
+height named in `unidentified`. The report gives both the strict success rate and "success,
+or the disc recovered".
+
 Also reported: the `converged` flag's rate, false convergences (`converged=True` but not a
 success), `unidentified`, the fit's own standard deviations against its errors (|error| /
 std: a failure at a few std is a hard scene, one at hundreds a wrong basin), and fit times.
@@ -182,6 +189,7 @@ def errors(fit_cone, params):
     fh, fr = float(fit_cone.height), float(fit_cone.radius)
     return dict(
         apex_mm=1e3 * float(np.linalg.norm(fa - apex)),
+        base_mm=1e3 * float(np.linalg.norm(np.asarray(fit_cone.base, np.float64) - base)),
         axis_deg=math.degrees(math.acos(float(np.clip(fu @ axis, -1, 1)))),
         height_rel=abs(fh - h) / h,
         radius_rel=abs(fr - r) / r,
@@ -193,6 +201,20 @@ def success(err, params):
     return (
         err["apex_mm"] < apex_tol_mm and err["axis_deg"] < 1.0 and err["height_rel"] < 0.05
         and err["radius_rel"] < 0.05
+    )
+
+
+def disc_recovered(err, params, fit_unidentified, converged):
+    """On a scene whose camera sees the base disc only (`lateral_margin_deg` < 0: nothing in
+    the image fixes the height), the most a fit can do: base within max(5 mm, 1% of the
+    camera-base distance), axis within 1 degree, radius within 5%, and the height reported
+    unidentified (so converged=False)."""
+    if lateral_margin_deg(params) >= 0 or "base_mm" not in err:
+        return False
+    cam_base = float(np.linalg.norm(np.asarray(params["eye"]) - np.asarray(params["base"])))
+    return (
+        err["base_mm"] < max(5.0, 10.0 * cam_base) and err["axis_deg"] < 1.0 and err["radius_rel"] < 0.05
+        and "height" in fit_unidentified and not converged
     )
 
 
@@ -247,6 +269,7 @@ def fit_scene(seed, index, verbose=False):
         params=params, size=size, new_size=new_size, seconds=seconds, err=err, ok=ok, converged=bool(fit.converged),
         false_conv=bool(fit.converged) and not ok, message=fit.message, steps=int(fit.steps),
         rms_mm=1e3 * fit.rms, unidentified=list(fit.unidentified), std_ratio=std_ratio(fit, params),
+        disc_ok=disc_recovered(err, params, fit.unidentified, bool(fit.converged)),
         fit=dict(apex=np.asarray(fit.cone.apex, np.float64).tolist(),
                  axis=np.asarray(fit.cone.direction, np.float64).tolist(),
                  height=float(fit.cone.height), radius=float(fit.cone.radius)),
@@ -351,6 +374,7 @@ def report(rows, args, argv, lines_machine, wall):
     warm = [r["seconds"] for r in rows if not r.get("new_size", True)]
     cold = [r["seconds"] for r in rows if r.get("new_size", True)]
     steps = [r["steps"] for r in rows if "steps" in r]
+    n_either = ok + sum(bool(r.get("disc_ok")) for r in rows if r["params"]["lateral_margin_deg"] < 0)
     md = lambda xs: f"{1e3 * statistics.median(xs):.0f} ms" if xs else "n/a"
     out = [f"## Initialisation: {n} random scenes, `fit_depth(depth, camera)` with no init", ""]
     out += lines_machine + ([f"- total wall time {wall / 60:.1f} min"] if math.isfinite(wall) else []) + [""]
@@ -361,10 +385,10 @@ def report(rows, args, argv, lines_machine, wall):
         "< 1 deg, height and radius within 5%.",
         "",
         table(
-            ["scenes", "redrawn (not fully in view)", "success", "converged flag", "false convergence",
-             "raised", "unidentified non-empty", "target"],
-            [[n, redraws, f"{ok} ({100 * ok / n:.1f}%)", f"{conv} ({100 * conv / n:.1f}%)", false_conv, errored,
-              unident, ">= 99% success"]],
+            ["scenes", "redrawn (not fully in view)", "success", "success or disc recovered (disc-only scenes)",
+             "converged flag", "false convergence", "raised", "unidentified non-empty", "target"],
+            [[n, redraws, f"{ok} ({100 * ok / n:.1f}%)", f"{n_either} ({100 * n_either / n:.1f}%)",
+              f"{conv} ({100 * conv / n:.1f}%)", false_conv, errored, unident, ">= 99% success"]],
         ),
         "",
     ]
@@ -380,12 +404,17 @@ def report(rows, args, argv, lines_machine, wall):
     ident = [r for r in rows if r["params"]["lateral_margin_deg"] >= 0]
     ok_i = sum(r["ok"] for r in ident)
     refused = sum(not r["converged"] for r in disc)
+    disc_ok = sum(bool(r.get("disc_ok")) for r in disc)
+    either = ok + disc_ok
     out += [
         f"Scenes whose camera sees the base disc only (the eye inside the cone continued past the base: the "
         f"lateral surface is hidden behind the cap, so nothing in the image fixes the apex or the height): "
-        f"{len(disc)}; the fit said so (converged=False) on {refused} of them. Over the other {len(ident)} "
-        f"scenes: success {ok_i} ({100 * ok_i / max(len(ident), 1):.1f}%), false convergence "
-        f"{sum(r['false_conv'] for r in ident)}.",
+        f"{len(disc)}; the fit said so (converged=False) on {refused} of them, and on {disc_ok} of them it "
+        f"recovered the disc (base within max(5 mm, 1% of the distance), axis within 1 deg, radius within 5%) "
+        f"and named the height unidentified (`disc_recovered` in bench_init.py; no strict success is possible "
+        f"there). Over the other {len(ident)} scenes: success {ok_i} ({100 * ok_i / max(len(ident), 1):.1f}%), "
+        f"false convergence {sum(r['false_conv'] for r in ident)}. Success, or the disc recovered on a disc-only "
+        f"scene: {either} of {n} ({100 * either / n:.1f}%).",
         "",
     ]
     out += [
@@ -430,7 +459,7 @@ def report(rows, args, argv, lines_machine, wall):
     if fails:
         out += [f"### Failures ({len(fails)}); rebuild one with `python benchmarks/bench_init.py --seed {args.seed} --scene INDEX`", ""]
         hdr = ["index", "h m", "r m", "r/h", "dist m", "cap", "elev deg", "lateral margin deg", "pixels", "apex err mm", "axis err deg",
-               "h err %", "r err %", "converged", "steps", "err/std", "message"]
+               "h err %", "r err %", "converged", "steps", "err/std", "disc recovered", "message"]
         trs = []
         for r in fails:
             p = r["params"]
@@ -441,9 +470,10 @@ def report(rows, args, argv, lines_machine, wall):
                 x = r["err"]
                 e = [f"{x['apex_mm']:.1f}", f"{x['axis_deg']:.2f}", f"{100 * x['height_rel']:.1f}", f"{100 * x['radius_rel']:.1f}"]
                 conv, st, ratio, msg = r["converged"], r["steps"], f"{r['std_ratio']:.0f}", r["message"]
+            dsc = "-" if p["lateral_margin_deg"] >= 0 else ("yes" if r.get("disc_ok") else "no")
             trs.append([p["index"], f"{p['height']:.3f}", f"{p['radius']:.3f}", f"{p['ratio']:.2f}", f"{p['distance']:.2f}",
                         "visible" if p["cap_visible"] else "hidden", f"{p['elevation_deg']:.0f}", f"{p['lateral_margin_deg']:.0f}", p["pixels"], *e, conv, st,
-                        ratio, msg])
+                        ratio, dsc, msg])
         out += [table(hdr, trs), ""]
         out += ["Scene parameters of each failure (axis, base, eye, up in world metres; camera looks at the origin):", "", "```"]
         for r in fails:

@@ -617,7 +617,10 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True) -> _Obser
     border[:, :b] = border[:, -b:] = True
     near_cut = cv2.dilate((valid & border).astype(np.uint8), np.ones((2 * b + 1, 2 * b + 1), np.uint8)).astype(bool)
     band &= ~near_cut
-    noise = _image_noise(depth, valid)
+    # Floored at _NOISE_FLOOR of the depth: a plane rendered in float64 has second differences
+    # of 1e-15 m, and the fit of a disc to it, pulled by its silhouette, depth residuals of
+    # 1e-11 m, which `_misfit` would take for a wrong minimum; a wrong minimum leaves millimetres.
+    noise = max(_image_noise(depth, valid), _NOISE_FLOOR * (float(np.median(depth[valid])) if valid.any() else 0.0))
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     hull_n, hull_d = _observed_hull(valid, x, y, camera)
     touches = valid[0].any() or valid[-1].any() or valid[:, 0].any() or valid[:, -1].any()
@@ -626,6 +629,10 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True) -> _Obser
     occluding = np.zeros_like(valid) if capped else _occluding(depth, valid, noise)
     return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor, occluding)
 
+
+# The least depth noise level `_observe` assumes, relative to the depth (1 nm at 1 m): far
+# below any sensor's, and float32's rounding (6e-8 relative).
+_NOISE_FLOOR = 1e-9
 
 # `_occluding`: a jump between neighbouring valid pixels of more than _JUMP_RELATIVE of their
 # depth (and _JUMP_NOISE noise levels) and _JUMP_RATIO times the steps either side of it.
@@ -1359,7 +1366,27 @@ def fit_depth(
     coarse = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma, stride)
     data = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma)
     _jit_cache.before_compiling(coarse, data)
-    if init is None:
+    # The base disc seen alone (see `_disc_height_bound`): one start, the disc's, with the
+    # height held below what would show the lateral surface (the user's, if fixed).
+    planar = _planar(obs)
+    if capped and planar:
+        base_c, u_c, r0 = _disc_start(obs, camera, init)
+        if "axis" in fixed:
+            u_c = np.asarray(camera.R, np.float64) @ np.asarray(init.direction, np.float64)
+        bound = _disc_height_bound(base_c, u_c, r0)
+        base_w, u_w = _to_world(camera, base_c, u_c)
+        disc_cone = lambda h: _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w, h, r0)))
+        if "height" in fixed:
+            attempts = [(disc_cone(float(init.height)), free, None)]
+        else:
+            h0 = min(r0 if init is None else float(init.height), _DISC_HEIGHT_FRACTION * bound)
+            attempts = [(disc_cone(h0), free[:3] + (False,), bound)]
+            if math.isfinite(bound):
+                # `_planar` drops the worst 10% of the residuals: a sliver of lateral surface
+                # seen just past the rim passes it, and then fixes the height, a little above
+                # the bound (bench_init scene 179, in view by 0.5 degrees).
+                attempts.append((disc_cone(_DISC_SLIVER_HEIGHT * bound), free, None))
+    elif init is None:
         # Rank the candidates by the fit's own cost at their start (trimmed of the worst 10%
         # of residuals for robust fits, so that outliers do not choose the start).
         ranked = []
@@ -1377,8 +1404,9 @@ def fit_depth(
             raise ValueError("`depth`: no starting cone could be derived from the image; pass `init`.")
         ranked = [c for _, _, c in sorted(ranked, key=lambda x: x[:2])]
         starts = list(_distinct_starts(ranked, _MAX_STARTS, lambda c: (c.base, c.direction, c.height, c.radius)))
+        attempts = [(start, free, None) for start in starts]
     else:
-        starts = [jax.tree.map(lambda x: jnp.asarray(x, param_dtype), init)]
+        attempts = [(jax.tree.map(lambda x: jnp.asarray(x, param_dtype), init), free, None)]
 
     def solve(solver, model, d, lin=None):
         # The full-size rounds take their starting linearisation from `_jacobian`, which the
@@ -1389,7 +1417,7 @@ def fit_depth(
             lin = _jacobian(model, d, theta0)
         return _solve(solver, model, d, theta0, max_steps, lin)
 
-    def refine(start):
+    def refine(start, free):
         """Coarse round, then rounds on every pixel: re-linearise the axis and re-scale the
         parameters at the last solution, and (robust fits) re-weight, until a round no
         longer lowers the cost by `progress`, or a Gauss-Newton step from its end promises
@@ -1454,8 +1482,8 @@ def fit_depth(
     steps = 0
     tried = []
     allowed_wrong = _allowed_wrong(n_valid)
-    for start in starts:
-        current, weights, full, n, result, lin = refine(start)
+    for start, free, disc_bound in attempts:
+        current, weights, full, n, result, lin = refine(start, free)
         steps += n
         # Linearised at the solution (delta = 0): the misfit test now, the covariance below.
         model = _Model(current, _tangent_basis(current.direction), free)
@@ -1466,17 +1494,23 @@ def fit_depth(
         misfit = _misfit(res[:n_valid], np.asarray(full.depth_w, np.float64)[:n_valid], obs.noise)
         wrong = _disagreement(current, camera, obs.valid, capped) if np.all(np.isfinite(res)) else 0
         bad = misfit > _MISFIT_LIMIT or wrong > allowed_wrong
-        tried.append((bad, float(np.sum(res**2)), len(tried), (model, full, theta, J, res), result, misfit, wrong))
+        tried.append((bad, float(np.sum(res**2)), len(tried), (model, full, theta, J, res, free, disc_bound),
+                      result, misfit, wrong))
         if not bad:
             break
-    _, _, _, (model, data, theta, J, res), result, misfit, wrong = min(tried, key=lambda x: x[:3])
+    _, _, _, (model, data, theta, J, res, free, disc_bound), result, misfit, wrong = min(tried, key=lambda x: x[:3])
 
     # Covariance and verdict at the solution.
     nd = len(data.depth_obs)
     Jc, cone_out = _cone_jacobian(model, theta)
+    if disc_bound is not None:
+        # The bound at the fitted disc, for the message.
+        R, t = np.asarray(camera.R, np.float64), np.asarray(camera.t, np.float64)
+        disc_bound = _disc_height_bound(R @ np.asarray(cone_out.base, np.float64) + t,
+                                        R @ np.asarray(cone_out.direction, np.float64), float(cone_out.radius))
     std_cone, converged, message, rms, unidentified = _outcome(
         J, res, Jc, cone_out, np.asarray(data.depth_w, np.float64), np.asarray(data.band_w) > 0, nd, free,
-        silhouette_weight, result, misfit, wrong, n_valid, _planar(obs),
+        silhouette_weight, result, misfit, wrong, n_valid, planar and not capped, disc_bound,
     )
     return _fit_result(cone_out, std_cone, converged, message, steps, rms, unidentified)
 
@@ -1650,6 +1684,85 @@ def _planar(obs: _Observation) -> bool:
     return _misfit(res, None, obs.noise) <= _PLANE_MISFIT
 
 
+# ----------------------------------------------------------------------------- a disc seen alone
+#
+# A planar depth image of a capped cone (`_planar`) is its base disc seen from past the base
+# plane, the lateral surface hidden behind it. The disc fixes the base centre, the axis line
+# and the radius; which way the axis points is fixed too, bar a cone flat to within the noise
+# (one pointing at the camera would show its lateral surface, curved by its height); the height
+# is not fixed at all, except from above: a taller cone would show its lateral surface past the
+# rim (`_disc_height_bound`). Fitting all four lets the solver wander along that free height
+# (bench_init: 21 of 200 scenes, 9 of them ended in wrong minima with the radius 20-180% off);
+# `fit_depth` fits the disc with the height held below the bound and says the height is not
+# determined.
+
+# The held height as a fraction of `_disc_height_bound` (its lateral surface then stays hidden
+# with a margin), and at most the radius (a 45-degree cone) where the bound is far above it.
+_DISC_HEIGHT_FRACTION = 0.5
+# The second start where the held disc leaves residuals (a sliver of lateral surface): height
+# free, just above the bound, so that the sliver is in the model's view from the start.
+_DISC_SLIVER_HEIGHT = 1.05
+
+
+def _disc_height_bound(base_c, u_c, r) -> float:
+    """The tallest cone on this disc (camera frame, the camera at the origin, `u_c` pointing
+    away from it) whose lateral surface the camera does not see: the camera must be inside the
+    cone's nappe continued past the base. With the camera a distance a behind the base plane
+    and b off the axis, that is b / (a + h) <= r / h, so h <= r a / (b - r) when b > r, and
+    any height when the camera is within the disc's cylinder (b <= r)."""
+    c = np.asarray(base_c, np.float64)
+    u = np.asarray(u_c, np.float64)
+    a = float(u @ c)
+    b = float(np.linalg.norm(c - a * u))
+    return r * a / (b - r) if b > r and a > 0 else math.inf
+
+
+def _disc_start(obs: _Observation, camera: Camera, init):
+    """(base, axis, radius) in the camera frame, the axis pointing away from the camera: from
+    `init` (its axis turned away) or, without one, from the valid pixels: a plane fit (twice
+    trimmed to the points within 3 noise levels) and the disc's area-weighted moments (see
+    `_cone_on_cap`)."""
+    if init is not None:
+        R = np.asarray(camera.R, np.float64)
+        t = np.asarray(camera.t, np.float64)
+        base = R @ np.asarray(init.base, np.float64) + t
+        u = R @ np.asarray(init.direction, np.float64)
+        return base, (u if u @ base > 0 else -u), float(init.radius)
+    vi, ui = np.nonzero(obs.valid)
+    step = max(1, len(vi) // (4 * _PLANE_SAMPLES))
+    vi, ui = vi[::step], ui[::step]
+    z = obs.depth[vi, ui]
+    points = np.stack([obs.ray_x[vi, ui] * z, obs.ray_y[vi, ui] * z, z], 1)
+    size = float(np.linalg.norm(points.max(0) - points.min(0)))
+    keep = np.ones(len(points), bool)
+    for _ in range(2):
+        centre, normal, _ = _plane_fit(points[keep])
+        kept = np.abs((points - centre) @ normal) < max(3 * obs.noise, 1e-6 * size)
+        if kept.sum() < 20:
+            break
+        keep = kept
+    centre, normal, _ = _plane_fit(points[keep])
+    u = normal if normal @ centre > 0 else -normal
+    disc = points[keep]
+    wts = disc[:, 2] ** 3
+    base = (wts[:, None] * disc).sum(0) / wts.sum()
+    q = disc - base
+    rho = np.linalg.norm(q - np.outer(q @ u, u), axis=1)
+    return base, u, float(np.sqrt(2 * np.sum(wts * rho**2) / wts.sum()))
+
+
+def _disc_message(unidentified, bound) -> str:
+    limit = "any height" if not math.isfinite(bound) else f"any height below {bound:.4g} m"
+    others = [f for f in unidentified if f != "height"]
+    also = f"; nor does it determine {', '.join(others)}" if others else ""
+    return (
+        "the depth is a plane to within its noise: the camera sees the base disc alone, which fixes the base, "
+        f"the axis (pointing away from the camera) and the radius; it does not determine the height ({limit} "
+        "hides the lateral surface behind the disc; a cone pointing at the camera would have to be flat to within "
+        f"the noise){also}; pass `init` with fixed=('height',) to fit the rest at a known height"
+    )
+
+
 def _result_message(result) -> str:
     for name in ("max_steps_reached", "nonlinear_max_steps_reached"):
         if result == optx.RESULTS._name_to_item[name]:
@@ -1720,10 +1833,12 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
 
 
 def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid,
-             planar=False):
+             planar=False, disc_bound=None):
     """One image's (std, converged, message, rms, unidentified) from its linearisation at the
     solution, for `fit_depth` and `fit_depth_batch`: the covariance, and the verdict.
-    `planar`: `_planar` of the image's observation.
+    `planar`: `_planar` of the image's observation, where the fit took it for a cone (axis and
+    height then unidentified). `disc_bound`: None, or `_disc_height_bound` where `fit_depth`
+    fitted a disc seen alone with the height held (the height then unidentified).
 
     The covariance is the sandwich A^-1 B A^-1 of the solution's linearisation, A = J^T J in
     the weights the solver minimised, B = var_d J_d^T J_d with J_d the depth rows: noise
@@ -1770,9 +1885,14 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
         # scene 17: a disc-only view fitted, converged, with the axis reversed and h ~ 0).
         unidentified = tuple(sorted(set(unidentified) | set(flat), key=FIELDS.index))
         std_cone = _inf_fields(std_cone, unidentified)
+    if disc_bound is not None:
+        unidentified = tuple(sorted(set(unidentified) | {"height"}, key=FIELDS.index))
+        std_cone = _inf_fields(std_cone, unidentified)
     ok, message = _verdict(finite, result, misfit, wrong, _allowed_wrong(n_valid), n_valid, unidentified)
     if disc and ok:
         message = ("the depth is a plane to within its noise (a disc seen alone): the image does not determine "
                    + ", ".join(unidentified))
+    if disc_bound is not None and ok:
+        message = _disc_message(unidentified, disc_bound)
     converged = ok and not unidentified and math.isfinite(rms)
     return std_cone, converged, message, rms, unidentified

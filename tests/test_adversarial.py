@@ -26,12 +26,12 @@ import numpy as np
 import pytest
 
 import conefit
-from conefit._fit import _observe, _planar
+from conefit._fit import _disc_height_bound, _observe, _planar
 
 
 # The scenes of tests/test_fit.py: its 320x240 camera, its cone, its cap-hidden view (2837 cone
 # pixels, 2109 band pixels).
-from .test_fit import HIDDEN, TRUTH, H, W, camera, depth_of  # noqa: E402
+from .test_fit import HIDDEN, TRUTH, H, W, camera, depth_of, footprint  # noqa: E402
 
 
 def buckets(depth, cam):
@@ -242,25 +242,83 @@ def assert_bench_init_success(fit, cone):
     assert apex_err < 5e-3 and axis_err < 1 and h_err < 0.05 and r_err < 0.05, (apex_err, axis_err, h_err, r_err)
 
 
-def test_disc_seen_alone_is_not_determined():
-    """Regression (bench_init scene 17): a flat cone (r/h = 1.81) seen from 66 degrees below its
-    base plane shows only its cap, a plane to within the 1 mm noise. A flat cone of almost no
-    height pointing the other way explains that disc as well as the truth does; a fit reported
-    it converged, axis reversed, h ~ 3e-6 m. The depth's planarity (`_planar`) now marks the
-    axis and height unidentified, whatever the Jacobian at the fitted cone says."""
+def _disc_scene():
+    """bench_init scene 17's shape: a flat cone (r/h = 1.81) seen from 66 degrees below its
+    base plane, which shows only its cap: (cone, camera, noise-free depth, depth with 1 mm noise)."""
     flat = conefit.Cone(np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.28, 0.507)
     e = math.radians(-66.0)
     cam = camera((math.cos(e), 0.3 * math.cos(e), math.sin(e)), 3.0, target=(0.0, 0.0, 0.14))
     clean = depth_of(flat, cam)
     assert buckets(clean, cam) == (5536, 2600)
     rng = np.random.default_rng(17)
-    depth = np.where(clean > 0, clean + 1e-3 * rng.standard_normal(clean.shape), 0.0)
+    return flat, cam, clean, np.where(clean > 0, clean + 1e-3 * rng.standard_normal(clean.shape), 0.0)
+
+
+def _disc_errors(fit, truth):
+    return dict(
+        base=float(np.linalg.norm(np.asarray(fit.cone.base) - np.asarray(truth.base))),
+        axis=errors(fit.cone, truth)["axis"],
+        radius=abs(float(fit.cone.radius) - float(truth.radius)),
+    )
+
+
+def test_disc_seen_alone_fits_the_disc_not_the_height():
+    """Regression (bench_init scenes 17, 51, 78 and 18 more): the camera sees the base disc
+    alone, a plane to within the 1 mm noise. One fit reported converged with the axis reversed
+    and h ~ 3e-6 m (a flat cone pointing the other way explains a disc too); after that was
+    caught, fits over all four fields wandered along the free height and ended with the radius
+    20-180% off. Now the disc is fitted with the height held: base, axis and radius come out
+    right, the height is named unidentified (std inf), and converged is False.
+
+    Tolerances: the axis is the plane's normal, fixed by the depth: 5 of its reported std. The
+    disc's centre and radius in its plane are fixed by the silhouette alone, which the pixel
+    grid cuts: a quarter of a pixel's footprint (issue 4's bound for silhouette-determined
+    fields), as the reported std holds only the depth noise."""
+    flat, cam, _, depth = _disc_scene()
     assert _planar(_observe(depth, cam, 1.0))
-    outcome = fit_or_refusal(depth, cam)
-    assert_honest(outcome, flat, cam)
-    assert isinstance(outcome, str) or not outcome.converged
-    if not isinstance(outcome, str):
-        assert {"axis", "height"} <= set(outcome.unidentified), outcome.unidentified
+    fit = conefit.fit_depth(depth, cam)
+    assert not fit.converged and fit.unidentified == ("height",), (fit.unidentified, fit.message)
+    assert "does not determine the height" in fit.message, fit.message
+    assert math.isinf(float(fit.std.height))
+    err = _disc_errors(fit, flat)
+    fp = footprint(flat, cam)
+    assert err["axis"] <= 5 * float(np.linalg.norm(np.asarray(fit.std.axis))), err
+    assert err["base"] <= 0.25 * fp and err["radius"] <= 0.25 * fp, (err, fp)
+
+
+def test_disc_seen_alone_at_a_known_height_converges():
+    """With the height given (`init`, fixed=("height",)) a disc seen alone determines the rest:
+    from a start 1 cm, 1.7 degrees and 5% off, the noise-free float64 fit converges, the axis
+    to 1e-6 rad (the plane's normal, to rounding and the silhouette's pull on it), base and
+    radius to 0.1 of a pixel's footprint (issue 4's noise-free bound where the grid cuts the
+    rim)."""
+    flat, cam, clean, _ = _disc_scene()
+    init = conefit.Cone(np.array([0.01, -0.01, 0.005]), np.array([0.03, 0.0, 1.0]), 0.28, 0.53)
+    fit = conefit.fit_depth(clean, cam, init=init, fixed=("height",))
+    assert fit.converged and fit.unidentified == (), fit.message
+    assert float(fit.cone.height) == 0.28
+    err = _disc_errors(fit, flat)
+    fp = footprint(flat, cam)
+    assert err["axis"] <= 1e-6, err
+    assert err["base"] <= 0.1 * fp and err["radius"] <= 0.1 * fp, (err, fp)
+
+
+def test_disc_height_bound_against_the_renderer():
+    """`_disc_height_bound` (the tallest cone on a disc whose lateral surface the camera does
+    not see) against `render_depth`, on the disc scene's base with two radii: a cone 0.95x the
+    bound renders exactly the depth of one 0.01x the bound (the disc alone), and one 1.2x the
+    bound covers pixels past the rim (its lateral surface; measured: none at 0.99x, 6-8 at
+    1.01-1.05x, 72-74 at 1.2x). The scene's own cone lies below the bound."""
+    flat, cam, _, _ = _disc_scene()
+    R, t = np.asarray(cam.R), np.asarray(cam.t)
+    base_c, u_c = R @ np.asarray(flat.base) + t, R @ np.asarray(flat.direction)
+    for r in (0.507, 1.0):
+        bound = _disc_height_bound(base_c, u_c, r)
+        assert math.isfinite(bound) and float(flat.height) < bound
+        depth = {k: depth_of(conefit.Cone(flat.base, flat.axis, k * bound, r), cam) for k in (0.01, 0.95, 1.2)}
+        np.testing.assert_array_equal(depth[0.95] > 0, depth[0.01] > 0)
+        np.testing.assert_allclose(depth[0.95], depth[0.01], rtol=0, atol=1e-12)
+        assert ((depth[1.2] > 0) & ~(depth[0.01] > 0)).sum() > 20
 
 
 def test_planar_check_passes_a_cone():
