@@ -54,6 +54,7 @@ from ._fit import (
     _check_fixed,
     _disagreement,
     _distinct_starts,
+    fit_depth,
     _initial_candidates,
     _make_cone,
     _make_data,
@@ -252,6 +253,32 @@ def _check_init(init, batch, dtype):
     )
 
 
+def _merged(batch, alone, rest, sub, sharding, n_devices) -> FitResult:
+    """One batch FitResult from single-image ones (`alone`, by index) and a batch one for
+    the other indices (`rest`, `sub`)."""
+    where = {i: (alone[i], None) for i in alone} | {i: (sub, j) for j, i in enumerate(rest)}
+
+    def field(tree_of, name):
+        def one(i):
+            r, j = where[i]
+            x = np.asarray(getattr(tree_of(r), name))
+            return x if j is None else x[j]
+        return np.stack([one(i) for i in range(batch)])
+
+    def static(name):
+        return tuple(getattr(r, name) if j is None else getattr(r, name)[j] for r, j in (where[i] for i in range(batch)))
+
+    cone = _make_cone(*(field(lambda r: r.cone, f) for f in FIELDS))
+    if batch % n_devices == 0:
+        cone = jax.device_put(cone, sharding)
+    return FitResult(
+        cone=jax.tree.map(jnp.asarray, cone),
+        std=jax.tree.map(jnp.asarray, _make_cone(*(field(lambda r: r.std, f) for f in FIELDS))),
+        converged=static("converged"), message=static("message"), steps=static("steps"), rms=static("rms"),
+        unidentified=static("unidentified"),
+    )
+
+
 def fit_depth_batch(
     depths,
     camera_or_cameras: Camera | Sequence[Camera],
@@ -275,6 +302,8 @@ def fit_depth_batch(
     The answer for each image is `fit_depth`'s on that image (the same starts, rounds,
     multi-start rule, misfit and mask tests and covariance; results agree within rounding and
     the solver's tolerance), computed for all images together: see this module's docstring.
+    Images whose depth is a plane (a capped cone's base disc seen alone) are fitted by
+    `fit_depth` itself, one by one, and their results put in their places.
     (`fit_depth` skips a last round where a Gauss-Newton step from the one before promises
     less than the solver acts on; the batch runs it, for one round's more steps.)
 
@@ -348,6 +377,22 @@ def fit_depth_batch(
         strides.append(stride)
         coarse.append(_make_data(o, cameras[i], dtype, None, capped, silhouette_weight, sigma, stride))
         full.append(_make_data(o, cameras[i], dtype, None, capped, silhouette_weight, sigma))
+    discs = [i for i in range(batch) if capped and _planar(obs[i])]
+    if discs:
+        # `fit_depth` fits a disc seen alone with its height held (see `_fit._disc_start`),
+        # another set of parameters than the batch's: those images go through `fit_depth`
+        # one by one, and the rest through the batch.
+        options = dict(fixed=fixed, capped=capped, solver=solver, rtol=rtol, atol=atol, max_steps=max_steps,
+                       max_rounds=max_rounds, sigma=sigma, silhouette_weight=silhouette_weight, dtype=dtype)
+        cone_at = lambda fields: _make_cone(*(jnp.asarray(x) for x in fields))
+        alone = {i: fit_depth(depths[i], cameras[i], init=None if inits is None else cone_at(inits[i]), **options)
+                 for i in discs}
+        rest = [i for i in range(batch) if i not in alone]
+        sub = None
+        if rest:
+            sub_init = None if inits is None else cone_at(np.stack(f) for f in zip(*(inits[i] for i in rest)))
+            sub = fit_depth_batch(depths[rest], [cameras[i] for i in rest], init=sub_init, devices=devices, **options)
+        return _merged(batch, alone, rest, sub, sharding, len(devices))
     padded = -(-batch // len(devices)) * len(devices)
     rows = list(range(batch)) + [batch - 1] * (padded - batch)  # image behind each batch row
 

@@ -261,3 +261,25 @@ def test_two_host_devices(scenes, init_fit, tmp_path):
                 gap = np.abs(z[f"{name}_{f}"][j] - ref_cone[f]) / ref_std[f]
                 assert np.max(gap) <= 0.1, (name, j, f, gap)
                 np.testing.assert_allclose(z[f"{name}_std_{f}"][j], ref_std[f], rtol=1e-3, atol=0)
+
+
+def test_disc_seen_alone_in_a_batch(scenes):
+    """A disc seen alone (tests/test_adversarial.py's scene) in a batch with a cone: `fit_depth`
+    fits it with its height held (see `_fit._disc_start`), so the batch hands it to
+    `fit_depth` and its entry is that result exactly; the cone's entry is the batch's own,
+    against its single-image fit as in `test_matches_fit_depth`."""
+    from .test_adversarial import _disc_scene
+
+    depths, cams, singles = scenes
+    _, disc_cam, _, disc_depth = _disc_scene()
+    alone = conefit.fit_depth(disc_depth, disc_cam)
+    fit = conefit.fit_depth_batch(np.stack([disc_depth, depths[0]]), [disc_cam, cams[0]])
+    cone, std = pick(fit, 0)
+    for f in FIELDS:
+        np.testing.assert_array_equal(cone[f], np.asarray(getattr(alone.cone, f)), err_msg=f)
+        np.testing.assert_array_equal(std[f], np.asarray(getattr(alone.std, f)), err_msg=f)
+    assert (fit.message[0], fit.converged[0], fit.unidentified[0], fit.steps[0]) == (
+        alone.message, alone.converged, alone.unidentified, alone.steps)
+    assert fit.unidentified[0] == ("height",)
+    check_close(*pick(fit, 1), singles[0])
+    assert fit.message[1] == singles[0].message and fit.converged[1] == singles[0].converged
