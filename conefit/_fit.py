@@ -1369,7 +1369,10 @@ def fit_depth(
     # The base disc seen alone (see `_disc_height_bound`): one start, the disc's, with the
     # height held below what would show the lateral surface (the user's, if fixed).
     planar = _planar(obs)
-    if capped and planar:
+    # Not below _MIN_CONVERGED_PIXELS: there the noise estimate is mostly the surface's own
+    # curvature, and a needle of 87 pixels passed `_planar` (bench_init scene 112).
+    disc = capped and planar and n_valid >= _MIN_CONVERGED_PIXELS
+    if disc:
         base_c, u_c, r0 = _disc_start(obs, camera, init)
         if "axis" in fixed:
             u_c = np.asarray(camera.R, np.float64) @ np.asarray(init.direction, np.float64)
@@ -1510,7 +1513,7 @@ def fit_depth(
                                         R @ np.asarray(cone_out.direction, np.float64), float(cone_out.radius))
     std_cone, converged, message, rms, unidentified = _outcome(
         J, res, Jc, cone_out, np.asarray(data.depth_w, np.float64), np.asarray(data.band_w) > 0, nd, free,
-        silhouette_weight, result, misfit, wrong, n_valid, planar and not capped, disc_bound,
+        silhouette_weight, result, misfit, wrong, n_valid, planar and not disc, disc_bound,
     )
     return _fit_result(cone_out, std_cone, converged, message, steps, rms, unidentified)
 
