@@ -31,7 +31,7 @@ from conefit._fit import _disc_height_bound, _observe, _planar
 
 # The scenes of tests/test_fit.py: its 320x240 camera, its cone, its cap-hidden view (2837 cone
 # pixels, 2109 band pixels).
-from .test_fit import HIDDEN, TRUTH, H, W, camera, depth_of, footprint  # noqa: E402
+from .test_fit import HIDDEN, TRUTH, H, W, camera, depth_of, footprint, unit  # noqa: E402
 
 
 def buckets(depth, cam):
@@ -329,3 +329,25 @@ def test_planar_check_passes_a_cone():
     noisy = np.where(depth > 0, depth + 1e-3 * rng.standard_normal(depth.shape), 0.0)
     for d in (depth, noisy):
         assert not _planar(_observe(d, HIDDEN, 1.0))
+
+
+def test_small_needle_that_looks_planar_is_not_fitted_as_a_disc():
+    """Regression (bench_init scene 112, float32, 1 mm noise): a needle (r/h = 0.07) 2.8 m away
+    covers 87 pixels, too few for the second-difference noise estimate to be anything but the
+    surface's curvature, and `_planar` takes its depth for a plane (for every noise draw tried).
+    Fitted as a disc seen alone, its axis came out 93 degrees off. Below 300 pixels (the
+    small-object rule) the disc route is not taken: the cone's own starts give the axis to
+    within 2 degrees (measured 0.75; the fit still says not converged, being this small)."""
+    axis = unit((-0.724116, -0.540495, -0.428394))
+    h, r = 0.20156358162146534, 0.014387899525071914
+    f = lambda x: np.asarray(x, np.float32)
+    cam = conefit.Camera.look_at(f((0.859396, -1.015177, -2.487891)), f((0, 0, 0)), f((-0.692098, -0.192785, 0.695582)),
+                                 f(500.0), f(500.0), f(319.5), f(239.5), 640, 480)
+    needle = conefit.Cone(f(-0.5 * h * axis), f(axis), np.float32(h), np.float32(r))
+    clean = np.asarray(conefit.render_depth(needle, cam))
+    rng = np.random.default_rng(0)
+    depth = np.where(clean > 0, clean + rng.normal(0, 1e-3, clean.shape), 0).astype(np.float32)
+    assert int((depth > 0).sum()) == 87 and _planar(_observe(depth, cam, 1.0))
+    fit = conefit.fit_depth(depth, cam)
+    assert "plane" not in fit.message and not fit.converged, fit.message
+    assert math.degrees(errors(fit.cone, needle)["axis"]) < 2.0, errors(fit.cone, needle)
