@@ -1336,6 +1336,12 @@ def fit_depth(
     - `verbose`: print the solver's progress at every step.
 
     **Returns:** a `FitResult`.
+
+    A capped cone whose depth image is a plane to within its noise (`_planar`; from 300 valid
+    pixels up) is its base disc seen alone: the fit is then the disc's (base, the axis pointing
+    away from the camera, radius) with the height held below the tallest that keeps the
+    lateral surface hidden (`init`'s, if lower), and `unidentified` names the height; with
+    `fixed=("height",)` the given height is used and the fit can converge.
     """
     _check_arguments(camera, init, capped, max_steps, max_rounds)
     fixed = _check_fixed(fixed, init)
