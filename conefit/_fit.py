@@ -1701,7 +1701,7 @@ def _planar(obs: _Observation) -> bool:
 # (one pointing at the camera would show its lateral surface, curved by its height); the height
 # is not fixed at all, except from above: a taller cone would show its lateral surface past the
 # rim (`_disc_height_bound`). Fitting all four lets the solver wander along that free height
-# (bench_init: 21 of 200 scenes, 9 of them ended in wrong minima with the radius 20-180% off);
+# (bench_init: 21 of 200 scenes, 9 of them ended in wrong minima with the radius 7-180% off);
 # `fit_depth` fits the disc with the height held below the bound and says the height is not
 # determined.
 

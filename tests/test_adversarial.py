@@ -267,7 +267,7 @@ def test_disc_seen_alone_fits_the_disc_not_the_height():
     alone, a plane to within the 1 mm noise. One fit reported converged with the axis reversed
     and h ~ 3e-6 m (a flat cone pointing the other way explains a disc too); after that was
     caught, fits over all four fields wandered along the free height and ended with the radius
-    20-180% off. Now the disc is fitted with the height held: base, axis and radius come out
+    7-180% off. Now the disc is fitted with the height held: base, axis and radius come out
     right, the height is named unidentified (std inf), and converged is False.
 
     Tolerances: the axis is the plane's normal, fixed by the depth: 5 of its reported std. The
