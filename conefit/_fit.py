@@ -1390,10 +1390,13 @@ def fit_depth(
         else:
             h0 = min(r0 if init is None else float(init.height), _DISC_HEIGHT_FRACTION * bound)
             attempts = [(disc_cone(h0), free[:3] + (False,), bound)]
-            if math.isfinite(bound):
+            if math.isfinite(bound) and robust is None:
                 # `_planar` drops the worst 10% of the residuals: a sliver of lateral surface
                 # seen just past the rim passes it, and then fixes the height, a little above
-                # the bound (bench_init scene 179, in view by 0.5 degrees).
+                # the bound (bench_init scene 179, in view by 0.5 degrees). Not for robust
+                # fits, which cannot tell a sliver's few pixels from outliers: with 5% of a
+                # disc's pixels at random depths, this start "converged" on a cone 6x too tall
+                # with the radius 1.2 pixel footprints off.
                 attempts.append((disc_cone(_DISC_SLIVER_HEIGHT * bound), free, None))
     elif init is None:
         # Rank the candidates by the fit's own cost at their start (trimmed of the worst 10%
@@ -1426,7 +1429,7 @@ def fit_depth(
             lin = _jacobian(model, d, theta0)
         return _solve(solver, model, d, theta0, max_steps, lin)
 
-    def refine(start, free):
+    def refine(start, free, weights=None):
         """Coarse round, then rounds on every pixel: re-linearise the axis and re-scale the
         parameters at the last solution, and (robust fits) re-weight, until a round no
         longer lowers the cost by `progress`, or a Gauss-Newton step from its end promises
@@ -1434,11 +1437,16 @@ def fit_depth(
         when Levenberg-Marquardt's damping makes its steps tiny without being at a minimum
         (the Cauchy test cannot tell the two apart); the next round starts undamped.
 
+        `weights`: robust weights to start from (then no coarse round: the start is taken to
+        be close already, and the coarse data are unweighted).
+
         Returns (cone, robust weights, data, steps, result, lin): `lin` is `_jacobian` at the
         cone where the last test formed it, else None."""
-        weights, steps, result = None, 0, optx.RESULTS.successful
+        steps, result = 0, optx.RESULTS.successful
         progress = 1e-10 if dtype == jnp.float64 else 1e-5
         current, full = start, data
+        if weights is not None:
+            full = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
         n_real = int(_n_real(data))
 
         def accept(model, theta, cost0, cost1):
@@ -1447,7 +1455,8 @@ def fit_depth(
                 return _make_cone(c.base, c.axis, c.height, c.radius)
             return None
 
-        if stride > 1:
+        coarse_done = stride > 1 and weights is None
+        if coarse_done:
             model = _Model(current, _tangent_basis(current.direction), free)
             theta, _, n, cost0, cost1 = solve(solver_, model, coarse)
             steps += int(n)
@@ -1456,7 +1465,7 @@ def fit_depth(
         for k in range(max_rounds):
             model = _Model(current, _tangent_basis(current.direction), free)
             # A round after the first starts next to the minimum: undamped (see `_solvers`).
-            warm = k > 0 or stride > 1
+            warm = k > 0 or coarse_done
             solver_k = _solvers.with_initial_step(solver_, _WARM_STEP_SIZE) if warm else solver_
             theta, result, n, cost0, cost1 = solve(solver_k, model, full, lin)
             lin = None
@@ -1492,7 +1501,15 @@ def fit_depth(
     tried = []
     allowed_wrong = _allowed_wrong(n_valid)
     for start, free, disc_bound in attempts:
-        current, weights, full, n, result, lin = refine(start, free)
+        weights0 = None
+        if disc and robust is not None:
+            # The disc's start (a trimmed plane fit) is close: weigh its residuals before the
+            # first round, which unweighted was dragged off by the outliers it then kept
+            # (5% of the pixels at random depths: the disc 7000 pixels off).
+            at = _Model(start, _tangent_basis(start.direction), free)
+            res = np.asarray(_residuals_at(at, data, _initial_at(at, param_dtype)))
+            weights0 = _robust_weights(robust, res[:n_valid] / np.maximum(np.asarray(data.depth_w)[:n_valid], 1e-300))
+        current, weights, full, n, result, lin = refine(start, free, weights0)
         steps += n
         # Linearised at the solution (delta = 0): the misfit test now, the covariance below.
         model = _Model(current, _tangent_basis(current.direction), free)
@@ -1673,8 +1690,9 @@ _PLANE_SAMPLES = 6000
 
 def _planar(obs: _Observation) -> bool:
     """Whether a plane explains the valid depths as well as noise allows (see _PLANE_MISFIT):
-    the plane of least perpendicular distance through a subsample of the points, its depth
-    along each pixel's ray, and the rms of the 90% smallest depth residuals."""
+    the plane of least perpendicular distance through a subsample of the points (refitted to
+    the 90% nearest it), its depth along each pixel's ray, and the rms of the 90% smallest
+    depth residuals."""
     vi, ui = np.nonzero(obs.valid)
     if len(vi) < 3:
         return False
@@ -1683,13 +1701,18 @@ def _planar(obs: _Observation) -> bool:
     z = obs.depth[vi, ui]
     rays = np.stack([obs.ray_x[vi, ui], obs.ray_y[vi, ui], np.ones_like(z)], 1)
     p = rays * z[:, None]
-    centre = p.mean(0)
-    n = np.linalg.svd(p - centre, full_matrices=False)[2][2]
-    along = rays @ n
-    if not np.all(np.abs(along) > 1e-12):
-        return False
-    res = z - (centre @ n) / along
-    res = np.sort(np.abs(res))[: max(1, int(0.9 * len(res)))]
+    keep = np.ones(len(z), bool)
+    for _ in range(2):
+        # The second fit is to the 90% of the points nearest the first plane: outlier depths
+        # (robust fits; 5% of the pixels at random depths) tilt a least-squares plane.
+        centre = p[keep].mean(0)
+        n = np.linalg.svd(p[keep] - centre, full_matrices=False)[2][2]
+        along = rays @ n
+        if not np.all(np.abs(along) > 1e-12):
+            return False
+        res = np.abs(z - (centre @ n) / along)
+        keep = res <= np.quantile(res, 0.9)
+    res = np.sort(res)[: max(1, int(0.9 * len(res)))]
     return _misfit(res, None, obs.noise) <= _PLANE_MISFIT
 
 
@@ -1728,9 +1751,9 @@ def _disc_height_bound(base_c, u_c, r) -> float:
 
 def _disc_start(obs: _Observation, camera: Camera, init):
     """(base, axis, radius) in the camera frame, the axis pointing away from the camera: from
-    `init` (its axis turned away) or, without one, from the valid pixels: a plane fit (twice
-    trimmed to the points within 3 noise levels) and the disc's area-weighted moments (see
-    `_cone_on_cap`)."""
+    `init` (its axis turned away) or, without one, from the valid pixels: a plane fit (refitted
+    to the points within 3 noise levels of it, or while those are under half, to the 90%
+    nearest it) and the disc's area-weighted moments over those points (see `_cone_on_cap`)."""
     if init is not None:
         R = np.asarray(camera.R, np.float64)
         t = np.asarray(camera.t, np.float64)
@@ -1744,12 +1767,13 @@ def _disc_start(obs: _Observation, camera: Camera, init):
     points = np.stack([obs.ray_x[vi, ui] * z, obs.ray_y[vi, ui] * z, z], 1)
     size = float(np.linalg.norm(points.max(0) - points.min(0)))
     keep = np.ones(len(points), bool)
-    for _ in range(2):
+    for _ in range(4):
         centre, normal, _ = _plane_fit(points[keep])
-        kept = np.abs((points - centre) @ normal) < max(3 * obs.noise, 1e-6 * size)
-        if kept.sum() < 20:
-            break
-        keep = kept
+        off = np.abs((points - centre) @ normal)
+        kept = off < max(3 * obs.noise, 1e-6 * size)
+        # Until the plane is near the disc (outlier depths tilt the first fits), the 90%
+        # nearest it, as in `_planar`.
+        keep = kept if kept.sum() >= 0.5 * len(points) else off <= np.quantile(off, 0.9)
     centre, normal, _ = _plane_fit(points[keep])
     u = normal if normal @ centre > 0 else -normal
     disc = points[keep]

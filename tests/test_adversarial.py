@@ -286,6 +286,29 @@ def test_disc_seen_alone_fits_the_disc_not_the_height():
     assert err["base"] <= 0.25 * fp and err["radius"] <= 0.25 * fp, (err, fp)
 
 
+def test_disc_seen_alone_with_outliers_robust():
+    """Regression: the disc scene with 5% of its pixels replaced by random depths (2-4 m; issue
+    4's outlier test). `_planar` fitted one least-squares plane, which the outliers tilted, so
+    the disc went unnoticed; once it was refitted to the 90% nearest, the disc's start was
+    right but an unweighted first round dragged it 7000 pixels off, and the second start (a
+    sliver of lateral surface) then "converged" on a cone 6x too tall. Now the start's own
+    residuals weigh the first round and robust fits take no sliver start: huber and cauchy
+    recover the disc like the clean fit, to a quarter of a pixel's footprint (as in
+    `test_disc_seen_alone_fits_the_disc_not_the_height`), and name the height unidentified."""
+    flat, cam, clean, depth = _disc_scene()
+    rng = np.random.default_rng(5)
+    idx = np.flatnonzero(clean > 0)
+    out = depth.copy()
+    out.flat[rng.choice(idx, int(0.05 * len(idx)), replace=False)] = rng.uniform(2.0, 4.0, int(0.05 * len(idx)))
+    assert _planar(_observe(out, cam, 1.0))
+    fp = footprint(flat, cam)
+    for robust in ("huber", "cauchy"):
+        fit = conefit.fit_depth(out, cam, robust=robust)
+        assert not fit.converged and fit.unidentified == ("height",), (robust, fit.message)
+        err = _disc_errors(fit, flat)
+        assert err["base"] <= 0.25 * fp and err["radius"] <= 0.25 * fp and err["axis"] < 1e-3, (robust, err, fp)
+
+
 def test_disc_seen_alone_at_a_known_height_converges():
     """With the height given (`init`, fixed=("height",)) a disc seen alone determines the rest:
     from a start 1 cm, 1.7 degrees and 5% off, the noise-free float64 fit converges, the axis
