@@ -175,6 +175,7 @@ class _Data(eqx.Module):
     hull_n: Array  # (_HULL_EDGES, 2) outward unit normals of the observed silhouette's hull
     hull_d: Array  # (_HULL_EDGES,) their offsets, ideal pixels (padding: -inf half-planes)
     z_floor: Array  # camera-frame z below which no point of the cone lies (`_front_hinge`)
+    touches: Array  # 1.0 where the object touches the image border, else 0.0 (`_hull_hinge`)
     capped: bool = eqx.field(static=True)
 
 
@@ -228,6 +229,13 @@ def _hull_hinge(sil, data, dtype):
     v = jnp.stack([jnp.cos(phi), jnp.sin(phi)], axis=-1)
     points = jnp.concatenate([sil["a"][None], sil["c"] + v @ sqrt_s.T])
     outside = jnp.max(points @ data.hull_n.T - data.hull_d[None], axis=1)
+    # Where the object touches the image border, a point past it may lie anywhere: the hull's
+    # half-planes, extended beyond the image, cut into the part the image does not show (a
+    # rim point of a disc cut by the border 6 px "outside" at the truth shrank the fitted
+    # disc by two pixel footprints, tests/test_adversarial.py).
+    W, H = data.camera.width, data.camera.height
+    beyond = (points[:, 0] < -0.5) | (points[:, 0] > W - 0.5) | (points[:, 1] < -0.5) | (points[:, 1] > H - 0.5)
+    outside = jnp.where(beyond & (data.touches > 0), 0, outside)
     return jnp.where(sil["in_front"], jnp.maximum(outside - _HINGE_MARGIN_PX, 0), 0)
 
 
@@ -572,6 +580,7 @@ class _Observation:
     hull_n: np.ndarray  # (_HULL_EDGES, 2), see `_observed_hull`
     hull_d: np.ndarray
     z_floor: float  # see `_front_hinge`; -inf where the object touches the image border
+    touches: bool  # whether the object touches the image border
     occluding: np.ndarray  # (H, W) bool: within _OCCLUSION_PX of a depth jump inside the object (open cones)
 
 
@@ -627,7 +636,7 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True) -> _Obser
     z_floor = -1e30 if touches or not valid.any() else _FRONT_FLOOR * float(depth[valid].min())
     # Only an open cone can hide part of itself inside its silhouette (see `_occluding`).
     occluding = np.zeros_like(valid) if capped else _occluding(depth, valid, noise)
-    return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor, occluding)
+    return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor, bool(touches), occluding)
 
 
 # The least depth noise level `_observe` assumes, relative to the depth (1 nm at 1 m): far
@@ -690,14 +699,14 @@ def _observed_hull(valid, ray_x, ray_y, camera):
     if len(idx) < 3:
         return hull_n, hull_d
     p, q = pts[idx], pts[np.roll(idx, -1)]
-    pix_p = np.stack([ui[idx], vi[idx]], 1)
-    pix_q = np.roll(pix_p, -1, axis=0)
     n = np.stack([q[:, 1] - p[:, 1], p[:, 0] - q[:, 0]], 1)
     length = np.linalg.norm(n, axis=1)
     keep = length > 0
     n = n / np.where(keep, length, 1)[:, None]
     centroid = pts[idx].mean(0)
     n = np.where((np.sum(n * (centroid - p), 1) > 0)[:, None], -n, n)
+    pix_p = np.stack([ui[idx], vi[idx]], 1)
+    pix_q = np.roll(pix_p, -1, axis=0)
     on_border = np.zeros(len(idx), bool)
     for axis, last in ((0, W - 1), (1, H - 1)):
         for value in (0, last):
@@ -739,6 +748,7 @@ def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, st
         hull_n=arr(obs.hull_n),
         hull_d=arr(obs.hull_d),
         z_floor=arr(obs.z_floor),
+        touches=arr(float(obs.touches)),
         capped=capped,
     )
 

@@ -309,6 +309,29 @@ def test_disc_seen_alone_with_outliers_robust():
         assert err["base"] <= 0.25 * fp and err["radius"] <= 0.25 * fp and err["axis"] < 1e-3, (robust, err, fp)
 
 
+def test_disc_cut_by_the_border():
+    """Regression: the disc scene's base seen from 1 m with the bottom of the disc past the
+    image border (196 border pixels). The containment hinge (`_fit._hull_hinge`) tested rim
+    points past the border against the observed hull's half-planes extended beyond the image;
+    one such point lay 6 px "outside" at the truth, and the fit shrank the disc to match:
+    radius 10.7 mm and base 13.8 mm off (2.1 and 2.7 pixel footprints), with a radius std of
+    0.015 mm. Points past the border of an object that touches it are now left out of the
+    hinge: the visible arc fixes the disc to a quarter of a pixel's footprint, as uncut."""
+    flat, _, _, _ = _disc_scene()
+    e = math.radians(-66.0)
+    cam = camera((math.cos(e), 0.3 * math.cos(e), math.sin(e)), 1.0, target=(0.6, 0.2, 0.0))
+    clean = depth_of(flat, cam)
+    rng = np.random.default_rng(3)
+    depth = np.where(clean > 0, clean + 1e-3 * rng.standard_normal(clean.shape), 0.0)
+    valid = depth > 0
+    assert valid[-1].sum() == 196 and not (valid[0].any() or valid[:, 0].any() or valid[:, -1].any())
+    fit = conefit.fit_depth(depth, cam)
+    assert not fit.converged and fit.unidentified == ("height",), fit.message
+    err = _disc_errors(fit, flat)
+    fp = footprint(flat, cam)
+    assert err["base"] <= 0.25 * fp and err["radius"] <= 0.25 * fp and err["axis"] < 1e-3, (err, fp)
+
+
 def test_disc_seen_alone_at_a_known_height_converges():
     """With the height given (`init`, fixed=("height",)) a disc seen alone determines the rest:
     from a start 1 cm, 1.7 degrees and 5% off, the noise-free float64 fit converges, the axis
