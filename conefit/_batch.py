@@ -378,7 +378,7 @@ def fit_depth_batch(
         strides.append(stride)
         coarse.append(_make_data(o, cameras[i], dtype, None, capped, silhouette_weight, sigma, stride))
         full.append(_make_data(o, cameras[i], dtype, None, capped, silhouette_weight, sigma))
-    discs = [i for i in range(batch) if capped and n_valid[i] >= _MIN_CONVERGED_PIXELS and _planar(obs[i])]
+    discs = [i for i in range(batch) if capped and n_valid[i] >= _MIN_CONVERGED_PIXELS and _planar(obs[i], refit=True)]
     if discs:
         # `fit_depth` fits a disc seen alone with its height held (see `_fit._disc_start`),
         # another set of parameters than the batch's: those images go through `fit_depth`

@@ -1382,12 +1382,15 @@ def fit_depth(
     coarse = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma, stride)
     data = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma)
     _jit_cache.before_compiling(coarse, data)
-    # The base disc seen alone (see `_disc_height_bound`): one start, the disc's, with the
-    # height held below what would show the lateral surface (the user's, if fixed).
-    planar = _planar(obs)
-    # Not below _MIN_CONVERGED_PIXELS: there the noise estimate is mostly the surface's own
-    # curvature, and a needle of 87 pixels passed `_planar` (bench_init scene 112).
-    disc = capped and planar and n_valid >= _MIN_CONVERGED_PIXELS
+    # The base disc seen alone (see `_disc_height_bound`): the disc's start first, with the
+    # height held below what would show the lateral surface (the user's, if fixed). Not below
+    # _MIN_CONVERGED_PIXELS: there the noise estimate is mostly the surface's own curvature,
+    # and a needle of 87 pixels passed `_planar` (bench_init scene 112). `_planar` with the
+    # refit lets outliers through, and with them cones whose lateral surface covers under a
+    # tenth of the pixels (bench_init scenes 3, 30, 32, 88: in view by 1.6-5.9 degrees): where
+    # the disc does not explain the image, the usual starts follow.
+    disc = capped and n_valid >= _MIN_CONVERGED_PIXELS and _planar(obs, refit=True)
+    disc_attempts = []
     if disc:
         base_c, u_c, r0 = _disc_start(obs, camera, init)
         if "axis" in fixed:
@@ -1396,10 +1399,10 @@ def fit_depth(
         base_w, u_w = _to_world(camera, base_c, u_c)
         disc_cone = lambda h: _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w, h, r0)))
         if "height" in fixed:
-            attempts = [(disc_cone(float(init.height)), free, None)]
+            disc_attempts = [(disc_cone(float(init.height)), free, None, "disc")]
         else:
             h0 = min(r0 if init is None else float(init.height), _DISC_HEIGHT_FRACTION * bound)
-            attempts = [(disc_cone(h0), free[:3] + (False,), bound)]
+            disc_attempts = [(disc_cone(h0), free[:3] + (False,), bound, "disc")]
             if math.isfinite(bound) and robust is None:
                 # `_planar` drops the worst 10% of the residuals: a sliver of lateral surface
                 # seen just past the rim passes it, and then fixes the height, a little above
@@ -1407,8 +1410,13 @@ def fit_depth(
                 # fits, which cannot tell a sliver's few pixels from outliers: with 5% of a
                 # disc's pixels at random depths, this start "converged" on a cone 6x too tall
                 # with the radius 1.2 pixel footprints off.
-                attempts.append((disc_cone(_DISC_SLIVER_HEIGHT * bound), free, None))
-    elif init is None:
+                disc_attempts.append((disc_cone(_DISC_SLIVER_HEIGHT * bound), free, None, "sliver"))
+
+    def usual_attempts():
+        """The candidates' starts (or `init`), formed only when needed."""
+        if init is not None:
+            yield jax.tree.map(lambda x: jnp.asarray(x, param_dtype), init), free, None, "usual"
+            return
         # Rank the candidates by the fit's own cost at their start (trimmed of the worst 10%
         # of residuals for robust fits, so that outliers do not choose the start).
         ranked = []
@@ -1426,9 +1434,11 @@ def fit_depth(
             raise ValueError("`depth`: no starting cone could be derived from the image; pass `init`.")
         ranked = [c for _, _, c in sorted(ranked, key=lambda x: x[:2])]
         starts = list(_distinct_starts(ranked, _MAX_STARTS, lambda c: (c.base, c.direction, c.height, c.radius)))
-        attempts = [(start, free, None) for start in starts]
-    else:
-        attempts = [(jax.tree.map(lambda x: jnp.asarray(x, param_dtype), init), free, None)]
+        yield from ((start, free, None, "usual") for start in starts)
+
+    def attempts():
+        yield from disc_attempts
+        yield from usual_attempts()
 
     def solve(solver, model, d, lin=None):
         # The full-size rounds take their starting linearisation from `_jacobian`, which the
@@ -1510,19 +1520,19 @@ def fit_depth(
     steps = 0
     tried = []
     allowed_wrong = _allowed_wrong(n_valid)
-    for start, free, disc_bound in attempts:
+    for start, free_k, bound_k, kind in attempts():  # (`free` itself is read by `usual_attempts`)
         weights0 = None
-        if disc and robust is not None:
+        if bound_k is not None and robust is not None:
             # The disc's start (a trimmed plane fit) is close: weigh its residuals before the
             # first round, which unweighted was dragged off by the outliers it then kept
             # (5% of the pixels at random depths: the disc 7000 pixels off).
-            at = _Model(start, _tangent_basis(start.direction), free)
+            at = _Model(start, _tangent_basis(start.direction), free_k)
             res = np.asarray(_residuals_at(at, data, _initial_at(at, param_dtype)))
             weights0 = _robust_weights(robust, res[:n_valid] / np.maximum(np.asarray(data.depth_w)[:n_valid], 1e-300))
-        current, weights, full, n, result, lin = refine(start, free, weights0)
+        current, weights, full, n, result, lin = refine(start, free_k, weights0)
         steps += n
         # Linearised at the solution (delta = 0): the misfit test now, the covariance below.
-        model = _Model(current, _tangent_basis(current.direction), free)
+        model = _Model(current, _tangent_basis(current.direction), free_k)
         theta, J, res = _polished_jacobian(model, full, _initial_at(model, param_dtype), lin)
         J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
         current = _cone_of(model, theta)
@@ -1530,11 +1540,11 @@ def fit_depth(
         misfit = _misfit(res[:n_valid], np.asarray(full.depth_w, np.float64)[:n_valid], obs.noise)
         wrong = _disagreement(current, camera, obs.valid, capped) if np.all(np.isfinite(res)) else 0
         bad = misfit > _MISFIT_LIMIT or wrong > allowed_wrong
-        tried.append((bad, float(np.sum(res**2)), len(tried), (model, full, theta, J, res, free, disc_bound),
+        tried.append((bad, float(np.sum(res**2)), len(tried), (model, full, theta, J, res, free_k, bound_k, kind),
                       result, misfit, wrong))
         if not bad:
             break
-    _, _, _, (model, data, theta, J, res, free, disc_bound), result, misfit, wrong = min(tried, key=lambda x: x[:3])
+    _, _, _, (model, data, theta, J, res, free_k, disc_bound, kind), result, misfit, wrong = min(tried, key=lambda x: x[:3])
 
     # Covariance and verdict at the solution.
     nd = len(data.depth_obs)
@@ -1545,8 +1555,8 @@ def fit_depth(
         disc_bound = _disc_height_bound(R @ np.asarray(cone_out.base, np.float64) + t,
                                         R @ np.asarray(cone_out.direction, np.float64), float(cone_out.radius))
     std_cone, converged, message, rms, unidentified = _outcome(
-        J, res, Jc, cone_out, np.asarray(data.depth_w, np.float64), np.asarray(data.band_w) > 0, nd, free,
-        silhouette_weight, result, misfit, wrong, n_valid, planar and not disc, disc_bound,
+        J, res, Jc, cone_out, np.asarray(data.depth_w, np.float64), np.asarray(data.band_w) > 0, nd, free_k,
+        silhouette_weight, result, misfit, wrong, n_valid, kind == "usual" and _planar(obs), disc_bound,
     )
     return _fit_result(cone_out, std_cone, converged, message, steps, rms, unidentified)
 
@@ -1698,11 +1708,11 @@ _PLANE_MISFIT = 1.5
 _PLANE_SAMPLES = 6000
 
 
-def _planar(obs: _Observation) -> bool:
+def _planar(obs: _Observation, refit: bool = False) -> bool:
     """Whether a plane explains the valid depths as well as noise allows (see _PLANE_MISFIT):
-    the plane of least perpendicular distance through a subsample of the points (refitted to
-    the 90% nearest it), its depth along each pixel's ray, and the rms of the 90% smallest
-    depth residuals."""
+    the plane of least perpendicular distance through a subsample of the points (`refit`:
+    then refitted to the 90% nearest it), its depth along each pixel's ray, and the rms of the
+    90% smallest depth residuals."""
     vi, ui = np.nonzero(obs.valid)
     if len(vi) < 3:
         return False
@@ -1712,9 +1722,10 @@ def _planar(obs: _Observation) -> bool:
     rays = np.stack([obs.ray_x[vi, ui], obs.ray_y[vi, ui], np.ones_like(z)], 1)
     p = rays * z[:, None]
     keep = np.ones(len(z), bool)
-    for _ in range(2):
-        # The second fit is to the 90% of the points nearest the first plane: outlier depths
-        # (robust fits; 5% of the pixels at random depths) tilt a least-squares plane.
+    for _ in range(1 + refit):
+        # `refit`: a second fit to the 90% of the points nearest the first plane, as outlier
+        # depths (5% of the pixels at random depths) tilt a least-squares plane; it passes a
+        # cone whose lateral surface covers under a tenth of the pixels too.
         centre = p[keep].mean(0)
         n = np.linalg.svd(p[keep] - centre, full_matrices=False)[2][2]
         along = rays @ n

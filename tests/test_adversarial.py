@@ -288,8 +288,10 @@ def test_disc_seen_alone_fits_the_disc_not_the_height():
 
 def test_disc_seen_alone_with_outliers_robust():
     """Regression: the disc scene with 5% of its pixels replaced by random depths (2-4 m; issue
-    4's outlier test). `_planar` fitted one least-squares plane, which the outliers tilted, so
-    the disc went unnoticed; once it was refitted to the 90% nearest, the disc's start was
+    4's outlier test). `_planar` fits one least-squares plane, which the outliers tilt, so
+    the disc went unnoticed; once it was refitted to the 90% nearest (`refit=True`, the test
+    `fit_depth` takes the disc's start on; the cone's own starts follow where the disc does
+    not explain the image), the disc's start was
     right but an unweighted first round dragged it 7000 pixels off, and the second start (a
     sliver of lateral surface) then "converged" on a cone 6x too tall. Now the start's own
     residuals weigh the first round and robust fits take no sliver start: huber and cauchy
@@ -300,7 +302,7 @@ def test_disc_seen_alone_with_outliers_robust():
     idx = np.flatnonzero(clean > 0)
     out = depth.copy()
     out.flat[rng.choice(idx, int(0.05 * len(idx)), replace=False)] = rng.uniform(2.0, 4.0, int(0.05 * len(idx)))
-    assert _planar(_observe(out, cam, 1.0))
+    assert not _planar(_observe(out, cam, 1.0)) and _planar(_observe(out, cam, 1.0), refit=True)
     fp = footprint(flat, cam)
     for robust in ("huber", "cauchy"):
         fit = conefit.fit_depth(out, cam, robust=robust)
