@@ -1080,8 +1080,7 @@ def _cone_from_cap(points, noise, size, rng):
     points in a round patch (the two in-plane moments within _CAP_ROUNDNESS of each other:
     a disc, not the strip along a generatrix where a tangent plane of the lateral surface
     meets it). A cap seen faces the camera, so the axis points away from it; the disc's
-    centre and radius come from the inliers' area-weighted moments (a uniform disc has
-    E[rho^2] = r^2 / 2; a pixel's footprint on a plane grows as z^3, see below), and the
+    centre and radius come from the inliers' area-weighted moments (`_disc_moments`), and the
     height from the other points, whose distance from the axis falls linearly from r at the
     base plane to 0 at the apex.
     """
@@ -1115,6 +1114,19 @@ def _plane_fit(points):
     return centre, vecs[:, 0], moments
 
 
+def _disc_moments(disc, u):
+    """Centre and radius of a uniform disc with unit normal `u` from its points (camera
+    frame), by area-weighted moments: E[rho^2] = r^2 / 2. A pixel's solid angle is cos^3 of
+    its ray's angle off the optical axis (over f^2); on a plane at distance d along its normal
+    n it covers |p|^2 / |n . p / |p|| of that, and with cos = z / |p| and n . p = d the area
+    is proportional to z^3."""
+    wts = disc[:, 2] ** 3
+    base = (wts[:, None] * disc).sum(0) / wts.sum()
+    q = disc - base
+    rho = np.linalg.norm(q - np.outer(q @ u, u), axis=1)
+    return base, float(np.sqrt(2 * np.sum(wts * rho**2) / wts.sum()))
+
+
 def _cone_on_cap(points, inl, normal, thr, size):
     """`_cone_from_cap`'s cone, given the cap's inliers and the plane's normal."""
     # The lateral surface next to the rim lies within 3 noise levels of the plane too (40 of
@@ -1127,15 +1139,7 @@ def _cone_on_cap(points, inl, normal, thr, size):
         return None
     centre, normal, _ = _plane_fit(points[inl])
     u = normal if normal @ centre > 0 else -normal
-    disc = points[inl]
-    # A pixel's solid angle is cos^3 of its ray's angle off the optical axis (over f^2); on a
-    # plane at distance d along its normal n it covers |p|^2 / |n . p / |p|| of that, and with
-    # cos = z / |p| and n . p = d the area is proportional to z^3.
-    wts = disc[:, 2] ** 3
-    base = (wts[:, None] * disc).sum(0) / wts.sum()
-    q = disc - base
-    rho = np.linalg.norm(q - np.outer(q @ u, u), axis=1)
-    r = float(np.sqrt(2 * np.sum(wts * rho**2) / wts.sum()))
+    base, r = _disc_moments(points[inl], u)
     q = points - base
     z = q @ u
     rho = np.linalg.norm(q - np.outer(z, u), axis=1)
@@ -1774,7 +1778,7 @@ def _disc_start(obs: _Observation, camera: Camera, init):
     """(base, axis, radius) in the camera frame, the axis pointing away from the camera: from
     `init` (its axis turned away) or, without one, from the valid pixels: a plane fit (refitted
     to the points within 3 noise levels of it, or while those are under half, to the 90%
-    nearest it) and the disc's area-weighted moments over those points (see `_cone_on_cap`)."""
+    nearest it) and the disc's area-weighted moments over those points (`_disc_moments`)."""
     if init is not None:
         R = np.asarray(camera.R, np.float64)
         t = np.asarray(camera.t, np.float64)
@@ -1797,12 +1801,8 @@ def _disc_start(obs: _Observation, camera: Camera, init):
         keep = kept if kept.sum() >= 0.5 * len(points) else off <= np.quantile(off, 0.9)
     centre, normal, _ = _plane_fit(points[keep])
     u = normal if normal @ centre > 0 else -normal
-    disc = points[keep]
-    wts = disc[:, 2] ** 3
-    base = (wts[:, None] * disc).sum(0) / wts.sum()
-    q = disc - base
-    rho = np.linalg.norm(q - np.outer(q @ u, u), axis=1)
-    return base, u, float(np.sqrt(2 * np.sum(wts * rho**2) / wts.sum()))
+    base, r = _disc_moments(points[keep], u)
+    return base, u, r
 
 
 def _disc_message(unidentified, bound) -> str:
