@@ -699,14 +699,14 @@ def _observed_hull(valid, ray_x, ray_y, camera):
     if len(idx) < 3:
         return hull_n, hull_d
     p, q = pts[idx], pts[np.roll(idx, -1)]
+    pix_p = np.stack([ui[idx], vi[idx]], 1)
+    pix_q = np.roll(pix_p, -1, axis=0)
     n = np.stack([q[:, 1] - p[:, 1], p[:, 0] - q[:, 0]], 1)
     length = np.linalg.norm(n, axis=1)
     keep = length > 0
     n = n / np.where(keep, length, 1)[:, None]
     centroid = pts[idx].mean(0)
     n = np.where((np.sum(n * (centroid - p), 1) > 0)[:, None], -n, n)
-    pix_p = np.stack([ui[idx], vi[idx]], 1)
-    pix_q = np.roll(pix_p, -1, axis=0)
     on_border = np.zeros(len(idx), bool)
     for axis, last in ((0, W - 1), (1, H - 1)):
         for value in (0, last):
@@ -1453,6 +1453,13 @@ def fit_depth(
             lin = _jacobian(model, d, theta0)
         return _solve(solver, model, d, theta0, max_steps, lin)
 
+    def robust_weights_at(cone, free, d):
+        """`robust`'s weights of the depth residuals of `cone` on `d` (each divided by its
+        weight in `d`: the depth misfit itself)."""
+        at = _Model(cone, _tangent_basis(cone.direction), free)
+        res = np.asarray(_residuals_at(at, d, _initial_at(at, param_dtype)))
+        return _robust_weights(robust, res[:n_valid] / np.maximum(np.asarray(d.depth_w)[:n_valid], 1e-300))
+
     def refine(start, free, weights=None):
         """Coarse round, then rounds on every pixel: re-linearise the axis and re-scale the
         parameters at the last solution, and (robust fits) re-weight, until a round no
@@ -1497,10 +1504,7 @@ def fit_depth(
             cost0, cost1 = float(cost0), float(cost1)
             current = accept(model, theta, cost0, cost1) or current
             if robust is not None:
-                at = _Model(current, _tangent_basis(current.direction), free)
-                res = np.asarray(_residuals_at(at, full, _initial_at(at, param_dtype)))
-                w = np.maximum(np.asarray(full.depth_w)[:n_valid], 1e-300)
-                weights = _robust_weights(robust, res[:n_valid] / w)
+                weights = robust_weights_at(current, free, full)
                 full = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
                 if k < 2:
                     continue
@@ -1530,9 +1534,7 @@ def fit_depth(
             # The disc's start (a trimmed plane fit) is close: weigh its residuals before the
             # first round, which unweighted was dragged off by the outliers it then kept
             # (5% of the pixels at random depths: the disc 7000 pixels off).
-            at = _Model(start, _tangent_basis(start.direction), free_k)
-            res = np.asarray(_residuals_at(at, data, _initial_at(at, param_dtype)))
-            weights0 = _robust_weights(robust, res[:n_valid] / np.maximum(np.asarray(data.depth_w)[:n_valid], 1e-300))
+            weights0 = robust_weights_at(start, free_k, data)
         current, weights, full, n, result, lin = refine(start, free_k, weights0)
         steps += n
         # Linearised at the solution (delta = 0): the misfit test now, the covariance below.
