@@ -374,7 +374,8 @@ def report(rows, args, argv, lines_machine, wall):
     warm = [r["seconds"] for r in rows if not r.get("new_size", True)]
     cold = [r["seconds"] for r in rows if r.get("new_size", True)]
     steps = [r["steps"] for r in rows if "steps" in r]
-    n_either = ok + sum(bool(r.get("disc_ok")) for r in rows if r["params"]["lateral_margin_deg"] < 0)
+    disc_ok = sum(bool(r.get("disc_ok")) for r in rows)  # only ever true on disc-only scenes
+    n_either = ok + disc_ok
     md = lambda xs: f"{1e3 * statistics.median(xs):.0f} ms" if xs else "n/a"
     out = [f"## Initialisation: {n} random scenes, `fit_depth(depth, camera)` with no init", ""]
     out += lines_machine + ([f"- total wall time {wall / 60:.1f} min"] if math.isfinite(wall) else []) + [""]
@@ -404,8 +405,6 @@ def report(rows, args, argv, lines_machine, wall):
     ident = [r for r in rows if r["params"]["lateral_margin_deg"] >= 0]
     ok_i = sum(r["ok"] for r in ident)
     refused = sum(not r["converged"] for r in disc)
-    disc_ok = sum(bool(r.get("disc_ok")) for r in disc)
-    either = ok + disc_ok
     out += [
         f"Scenes whose camera sees the base disc only (the eye inside the cone continued past the base: the "
         f"lateral surface is hidden behind the cap, so nothing in the image fixes the apex or the height): "
@@ -414,7 +413,7 @@ def report(rows, args, argv, lines_machine, wall):
         f"and named the height unidentified (`disc_recovered` in bench_init.py; no strict success is possible "
         f"there). Over the other {len(ident)} scenes: success {ok_i} ({100 * ok_i / max(len(ident), 1):.1f}%), "
         f"false convergence {sum(r['false_conv'] for r in ident)}. Success, or the disc recovered on a disc-only "
-        f"scene: {either} of {n} ({100 * either / n:.1f}%).",
+        f"scene: {n_either} of {n} ({100 * n_either / n:.1f}%).",
         "",
     ]
     out += [
