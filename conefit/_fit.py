@@ -302,7 +302,7 @@ def _make_solver(solver, rtol, atol, verbose, residual_dtype=jnp.float64):
 _MIN_REDUCTION = {True: 0.5 * 0.1**2, False: 0.5 * 1e-4**2}
 
 
-def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, linearised=None):
+def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, linearised=None, eval_dtype=None):
     """Least squares on `residuals(theta, (model, data))` from theta0, in scaled coordinates
     (to be called inside a jit; the fitters share it with their own residual functions).
 
@@ -313,15 +313,14 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, lin
     the silhouette-only direction (whose column is ~1e-4 of the depth-determined ones) and
     stops "converged" far along the slide. `n_real`: the number of non-padding residuals.
     `linearised`: (J, residuals) at theta0 if the caller has them, from a separately compiled
-    `jacfwd` of the same function (see `_solve`); else they are formed here.
+    `jacfwd` of the same function (see `_solve`); else they are formed here. `eval_dtype`: the
+    dtype the residuals are computed in, if narrower than theta0's (see `_jacfwd_in`).
 
     Returns (theta, result, steps, cost at theta0, cost at theta).
     """
-    def with_value(t):
-        r = residuals(t, (model, data))
-        return r, r
-
-    J, r0 = jax.jacfwd(with_value, has_aux=True)(theta0) if linearised is None else linearised
+    eval_dtype = theta0.dtype if eval_dtype is None else eval_dtype
+    f = lambda t: residuals(t, (model, data))
+    J, r0 = _jacfwd_in(f, theta0, eval_dtype) if linearised is None else linearised
     tiny = jnp.finfo(r0.dtype).tiny
     rms0 = jnp.maximum(jnp.sqrt(jnp.sum(r0 * r0) / n_real), jnp.sqrt(tiny))
     norms = jnp.linalg.norm(J, axis=0)
@@ -344,8 +343,9 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, lin
     def _(primals, tangents):
         phi, args = primals
         dphi, _ = tangents
-        J, r = jax.jacfwd(lambda p: (scaled_value(p, args),) * 2, has_aux=True)(phi)
-        return r, J @ dphi
+        model, data, theta0, scale, rms0 = args
+        J, r = _jacfwd_in(lambda t: residuals(t, (model, data)), theta0 + scale * phi, eval_dtype)
+        return r / rms0, (J * (scale / rms0)) @ dphi
 
     sol = optx.least_squares(
         scaled, solver, jnp.zeros_like(theta0), args=(model, data, theta0, scale, rms0),
@@ -363,6 +363,21 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, lin
     return theta, sol.result, sol.stats["num_steps"], jnp.sum(r0 * r0), cost1
 
 
+def _jacfwd_in(residuals, theta, eval_dtype):
+    """(J, residuals) of `residuals` at theta, both in theta's dtype, with the forward pass in
+    `eval_dtype`. A float32 fit under `jax_enable_x64` keeps its parameters in float64 (see
+    `fit_depth`'s `dtype`) but evaluates the residuals in float32, which `residuals` casts
+    theta to first: the Jacobian's tangents are then float32 either way, and taking them from
+    a float32 theta leaves XLA one cast of J instead of a float64 copy of every piece and
+    their concatenation (640x480: 9.0 -> 6.6 ms a Jacobian, to rounding the same J)."""
+    def with_value(t):
+        r = residuals(t)
+        return r, r
+
+    J, r = jax.jacfwd(with_value, has_aux=True)(theta.astype(eval_dtype))
+    return J.astype(theta.dtype), r.astype(theta.dtype)
+
+
 def _n_real(data):
     """The number of residuals that are not padding (depth and band entries of nonzero
     weight), as a JAX integer: inside a jit, or eagerly from the host."""
@@ -376,7 +391,7 @@ def _solve(solver, model, data, theta0, max_steps, linearised=None):
     tangent graph in an executable costs XLA about 4 s to compile (2 cores), and the solve
     then holds one (its steps') instead of two."""
     n_real = _n_real(data)
-    return _solve_scaled(_residuals, solver, model, data, theta0, max_steps, n_real, linearised)
+    return _solve_scaled(_residuals, solver, model, data, theta0, max_steps, n_real, linearised, data.depth_obs.dtype)
 
 
 @eqx.filter_jit
@@ -407,12 +422,8 @@ def _residuals_at(model, data, theta) -> np.ndarray:
 def _linearise(model, data, theta):
     """(J, residuals) at theta, from one forward pass: the residuals as `jacfwd`'s aux, not
     a second evaluation (whose concatenation of the depth and gap residuals XLA CPU runs
-    3-4x slower than the pieces: 10 ms at 640x480)."""
-    def with_value(t):
-        r = _residuals(t, (model, data))
-        return r, r
-
-    return jax.jacfwd(with_value, has_aux=True)(theta)
+    3-4x slower than the pieces: 10 ms at 640x480), in the residuals' dtype (`_jacfwd_in`)."""
+    return _jacfwd_in(lambda t: _residuals(t, (model, data)), theta, data.depth_obs.dtype)
 
 
 _jacobian = eqx.filter_jit(_linearise)
