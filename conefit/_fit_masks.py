@@ -45,6 +45,7 @@ from ._fit import _disagreement as _fit_disagreement
 from ._fit import (
     _cone_jacobian,
     _initial_at,
+    _jacfwd_in,
     _solve_scaled,
     _inf_fields,
     FIELDS,
@@ -133,7 +134,7 @@ def _residuals(theta, args):
 @eqx.filter_jit
 def _solve(solver, model, views, theta0, max_steps):
     n_real = sum(jnp.sum(v.w > 0) for v in views.edges) + sum(2 * jnp.sum(d.w > 0) for d in views.depths)
-    return _solve_scaled(_residuals, solver, model, views, theta0, max_steps, n_real)
+    return _solve_scaled(_residuals, solver, model, views, theta0, max_steps, n_real, eval_dtype=views.edges[0].px.dtype)
 
 
 @eqx.filter_jit
@@ -150,7 +151,8 @@ def _residuals_at(model, views, theta):
 
 @eqx.filter_jit
 def _jacobian(model, views, theta):
-    return jax.jacfwd(_residuals)(theta, (model, views)), _residuals(theta, (model, views))
+    # One forward pass, in the residuals' dtype (see `_fit._jacfwd_in`).
+    return _jacfwd_in(lambda t: _residuals(t, (model, views)), theta, views.edges[0].px.dtype)
 
 
 def _disagreement(cone, cameras, obs) -> int:
