@@ -285,6 +285,44 @@ def test_float32_depth_with_x64():
     assert err["radius"] <= 0.1 * fp, (err, fp)
 
 
+def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
+    """`_jacobian` on float32 residuals with a float64 theta (a float32 fit with x64 on) takes
+    its tangents from theta cast to float32 (`_fit._jacfwd_in`, for speed). It must still
+    return theta's dtype, the residuals at theta, and the Jacobian that float64 tangents give
+    (`jax.jacfwd` straight through the residuals, which cast theta to float32 themselves).
+    Both push the same float32 tangents, so they differ only where XLA fuses differently:
+    the residuals by a few float32 ulps of the depth (measured 4.6; allowed 8), the Jacobian's
+    rows by 2e-6 of each column's norm (about 30 float32 eps) except at pixels the perturbed
+    start just misses, where the extended depth's square root near tangency amplifies rounding
+    (measured: 65 of 9227 rows, up to 6.5e-5; allowed 2% of the rows, 1e-4), and the
+    Gauss-Newton step both give, what the solver takes from them, to 1e-4 of its length
+    (measured J^T J: 1.6e-5 relative)."""
+    import jax.numpy as jnp
+
+    from conefit import _fit
+
+    depth = depth_of(TRUTH, HIDDEN).astype(np.float32)
+    obs = _fit._observe(depth, HIDDEN, 1.0)
+    data = _fit._make_data(obs, HIDDEN, jnp.float32, None, True, 5e-5, 1.0)
+    start = perturbed(TRUTH)
+    model = _fit._Model(start, _fit._tangent_basis(start.direction), (True,) * 4)
+    theta = _fit._initial_at(model, jnp.float64)
+    J, r = _fit._jacobian(model, data, theta)
+    assert J.dtype == r.dtype == jnp.float64 and theta.dtype == jnp.float64
+    J_ref = np.asarray(jax.jacfwd(lambda t: _fit._residuals(t, (model, data)))(theta))
+    r_ref = _fit._residuals_at(model, data, theta)
+    ulp = np.finfo(np.float32).eps * float(depth.max())
+    np.testing.assert_allclose(np.asarray(r), r_ref, rtol=0, atol=8 * ulp)
+    norms = np.linalg.norm(J_ref, axis=0)
+    assert np.all(norms > 0)
+    J = np.asarray(J)
+    diff = (np.abs(J - J_ref) / norms).max(axis=1)
+    assert np.mean(diff > 2e-6) <= 0.02 and diff.max() <= 1e-4, (np.mean(diff > 2e-6), diff.max())
+    step = lambda J, r: np.linalg.solve(J.T @ J, -J.T @ r)
+    s_new, s_ref = step(J / norms, np.asarray(r)), step(J_ref / norms, r_ref)
+    assert np.linalg.norm(s_new - s_ref) <= 1e-4 * np.linalg.norm(s_ref), (s_new, s_ref)
+
+
 _X64_OFF_SCRIPT = textwrap.dedent(
     """
     import json, math
