@@ -327,7 +327,7 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, lin
     scale = rms0 / jnp.where(norms > 0, norms, 1)
 
     def scaled_value(phi, args):
-        model, data, theta0, scale, rms0 = args
+        model, data, theta0, scale, rms0, _, _ = args
         return residuals(theta0 + scale * phi, (model, data)) / rms0
 
     # The solver linearises the residuals (`jax.linearize`) at every step, then materialises
@@ -343,12 +343,16 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, lin
     def _(primals, tangents):
         phi, args = primals
         dphi, _ = tangents
-        model, data, theta0, scale, rms0 = args
-        J, r = _jacfwd_in(lambda t: residuals(t, (model, data)), theta0 + scale * phi, eval_dtype)
+        model, data, theta0, scale, rms0, J0, r0 = args
+        # The solver's first step linearises at phi = 0, where (J, r) are known already: one
+        # Jacobian less a solve (6.6 ms at 640x480 float32). A `cond` runs one branch (under
+        # `vmap`, as in `fit_depth_batch`, both, with the same result).
+        at = lambda p: _jacfwd_in(lambda t: residuals(t, (model, data)), theta0 + scale * p, eval_dtype)
+        J, r = jax.lax.cond(jnp.all(phi == 0), lambda p: (J0, r0), at, phi)
         return r / rms0, (J * (scale / rms0)) @ dphi
 
     sol = optx.least_squares(
-        scaled, solver, jnp.zeros_like(theta0), args=(model, data, theta0, scale, rms0),
+        scaled, solver, jnp.zeros_like(theta0), args=(model, data, theta0, scale, rms0, J, r0),
         max_steps=max_steps, throw=False,
     )
     theta = theta0 + scale * sol.value
