@@ -492,7 +492,7 @@ def fit_depth_batch(
         for i in active:
             misfit = _misfit(res[i, : n_valid[i]], depth_w[i, : n_valid[i]], obs[i].noise)
             cone_i = _make_cone(*(np.asarray(x) for x in current[i]))
-            wrong = _disagreement(cone_i, cameras[i], obs[i].valid, capped) if np.all(np.isfinite(res[i])) else 0
+            wrong = _disagreement(cone_i, cameras[i], obs[i].valid, capped, (obs[i].dist_out, obs[i].dist_in)) if np.all(np.isfinite(res[i])) else 0
             bad = misfit > _MISFIT_LIMIT or wrong > _allowed_wrong(n_valid[i])
             tried[i].append((bad, float(np.sum(res[i] ** 2)), len(tried[i]), current[i], results[i], misfit, wrong))
             if not bad:

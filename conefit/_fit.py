@@ -597,6 +597,9 @@ class _Observation:
     z_floor: float  # see `_front_hinge`; -inf where the object touches the image border
     touches: bool  # whether the object touches the image border
     occluding: np.ndarray  # (H, W) bool: within _OCCLUSION_PX of a depth jump inside the object (open cones)
+    dist_out: np.ndarray  # (H, W) float32: L2 distance transforms of ~valid and of valid (`_disagreement`)
+    dist_in: np.ndarray
+    planar: tuple | None = None  # `_plane_tests`, once asked
 
 
 @jax.jit
@@ -651,7 +654,7 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True) -> _Obser
     z_floor = -1e30 if touches or not valid.any() else _FRONT_FLOOR * float(depth[valid].min())
     # Only an open cone can hide part of itself inside its silhouette (see `_occluding`).
     occluding = np.zeros_like(valid) if capped else _occluding(depth, valid, noise)
-    return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor, bool(touches), occluding)
+    return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor, bool(touches), occluding, dist_out, dist_in)
 
 
 # The least depth noise level `_observe` assumes, relative to the depth (1 nm at 1 m): far
@@ -1559,7 +1562,7 @@ def fit_depth(
         current = _cone_of(model, theta)
         # The weights the residuals were formed with (robust ones, and 0 on `_occluding` pixels).
         misfit = _misfit(res[:n_valid], np.asarray(full.depth_w, np.float64)[:n_valid], obs.noise)
-        wrong = _disagreement(current, camera, obs.valid, capped) if np.all(np.isfinite(res)) else 0
+        wrong = _disagreement(current, camera, obs.valid, capped, (obs.dist_out, obs.dist_in)) if np.all(np.isfinite(res)) else 0
         bad = misfit > _MISFIT_LIMIT or wrong > allowed_wrong
         tried.append((bad, float(np.sum(res**2)), len(tried), (model, full, theta, J, res, free_k, bound_k, kind),
                       result, misfit, wrong))
@@ -1682,16 +1685,17 @@ def _allowed_wrong(n_valid) -> float:
     return max(_MAX_WRONG_PIXELS, _MAX_WRONG_FRACTION * n_valid)
 
 
-def _disagreement(cone, camera, mask, capped) -> int:
+def _disagreement(cone, camera, mask, capped, distances=None) -> int:
     """Pixels where the cone's rendered mask and the observed `mask` (here: the valid pixels)
     disagree more than 1.5 px from the observed edge. The misfit test sees only the valid pixels' depths and the band
     only pixels near the observed edge: a needle fitted with its axis flipped (apex where
     the base is) explained both to 3x the noise on small images (benchmarks/bench_init.py,
     scenes 11, 24 and 64) while its rendered silhouette covered other pixels."""
     fit = np.asarray(_render_mask_jit(cone, camera, capped=capped))
-    m = mask.astype(np.uint8)
-    d_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
-    d_in = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+    if distances is None:
+        m = mask.astype(np.uint8)
+        distances = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5), cv2.distanceTransform(m, cv2.DIST_L2, 5)
+    d_out, d_in = distances  # of `mask`'s outside and inside (`_observe` has them of the valid pixels)
     return int(np.sum(fit & (d_out > 1.5)) + np.sum(~fit & (d_in > 1.5)))
 
 
@@ -1733,29 +1737,39 @@ def _planar(obs: _Observation, refit: bool = False) -> bool:
     """Whether a plane explains the valid depths as well as noise allows (see _PLANE_MISFIT):
     the plane of least perpendicular distance through a subsample of the points (`refit`:
     then refitted to the 90% nearest it), its depth along each pixel's ray, and the rms of the
-    90% smallest depth residuals."""
+    90% smallest depth residuals. Both answers come from one pass (the refit's first plane is
+    the plain test's), kept on `obs`: `fit_depth` asks for both."""
+    if obs.planar is None:
+        obs.planar = _plane_tests(obs)
+    return obs.planar[refit]
+
+
+def _plane_tests(obs: _Observation) -> tuple[bool, bool]:
+    """`_planar(obs)` and `_planar(obs, refit=True)`."""
     vi, ui = np.nonzero(obs.valid)
     if len(vi) < 3:
-        return False
+        return False, False
     step = max(1, len(vi) // _PLANE_SAMPLES)
     vi, ui = vi[::step], ui[::step]
     z = obs.depth[vi, ui]
     rays = np.stack([obs.ray_x[vi, ui], obs.ray_y[vi, ui], np.ones_like(z)], 1)
     p = rays * z[:, None]
     keep = np.ones(len(z), bool)
-    for _ in range(1 + refit):
-        # `refit`: a second fit to the 90% of the points nearest the first plane, as outlier
+    out = []
+    for _ in range(2):
+        # The refit: a second fit to the 90% of the points nearest the first plane, as outlier
         # depths (5% of the pixels at random depths) tilt a least-squares plane; it passes a
         # cone whose lateral surface covers under a tenth of the pixels too.
         centre = p[keep].mean(0)
         n = np.linalg.svd(p[keep] - centre, full_matrices=False)[2][2]
         along = rays @ n
         if not np.all(np.abs(along) > 1e-12):
-            return False
+            break  # a plane through the camera: not a plane seen
         res = np.abs(z - (centre @ n) / along)
         keep = res <= np.quantile(res, 0.9)
-    res = np.sort(res)[: max(1, int(0.9 * len(res)))]
-    return _misfit(res, None, obs.noise) <= _PLANE_MISFIT
+        best = np.sort(res)[: max(1, int(0.9 * len(res)))]
+        out.append(bool(_misfit(best, None, obs.noise) <= _PLANE_MISFIT))
+    return tuple(out + [False] * (2 - len(out)))
 
 
 # ----------------------------------------------------------------------------- a disc seen alone
