@@ -338,7 +338,7 @@ def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
         base_w, u_w = _fit._to_world(cam, base_c, u_c)
         cand = _fit._make_cone(*(jnp.asarray(x, jnp.float64) for x in (base_w, u_w, h, r)))
         model = _fit._Model(cand, _fit._tangent_basis(cand.direction), (True, True, True, True))
-        res = np.asarray(_fit._residuals_at(model, coarse, model.initial(jnp.float64)), np.float64)
+        res = np.asarray(_fit._residuals_at(model, coarse, _fit._initial_at(model, jnp.float64)), np.float64)
         cost = float(np.sum(res**2))
         if cost < best_cost:
             best, best_cost = cand, cost
