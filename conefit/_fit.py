@@ -345,8 +345,8 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, lin
         dphi, _ = tangents
         model, data, theta0, scale, rms0, J0, r0 = args
         # The solver's first step linearises at phi = 0, where (J, r) are known already: one
-        # Jacobian less a solve (6.6 ms at 640x480 float32). A `cond` runs one branch (under
-        # `vmap`, as in `fit_depth_batch`, both, with the same result).
+        # Jacobian fewer per solve (6.6 ms at 640x480 float32). A `cond` runs one branch
+        # (under `vmap`, as in `fit_depth_batch`, both, with the same result).
         at = lambda p: _jacfwd_in(lambda t: residuals(t, (model, data)), theta0 + scale * p, eval_dtype)
         J, r = jax.lax.cond(jnp.all(phi == 0), lambda p: (J0, r0), at, phi)
         return r / rms0, (J * (scale / rms0)) @ dphi
