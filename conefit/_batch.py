@@ -44,7 +44,6 @@ from ._fit import (
     _COARSE_PIXELS,
     _MAX_CANDIDATES,
     _MAX_STARTS,
-    _MIN_CONVERGED_PIXELS,
     _MISFIT_LIMIT,
     _WARM_STEP_SIZE,
     FIELDS,
@@ -54,6 +53,7 @@ from ._fit import (
     _check_arguments,
     _check_fixed,
     _disagreement,
+    _disc_seen_alone,
     _distinct_starts,
     fit_depth,
     _initial_candidates,
@@ -365,20 +365,16 @@ def fit_depth_batch(
     free = ("base" not in fixed, "axis" not in fixed, "radius" not in fixed, "height" not in fixed)
 
     # ------------------------------------------------------------------ per image, numpy
-    obs, n_valid, strides, coarse, full = [], [], [], [], []
+    obs, n_valid = [], []
     for i in range(batch):
         with _naming(i):
             o = _observe(depths[i], cameras[i], sigma, capped)
         n = int(o.valid.sum())
         if n < 20:
             raise ValueError(f"`depths[{i}]` has {n} valid pixels; a cone fit needs at least 20.")
-        stride = max(1, n // _COARSE_PIXELS)
         obs.append(o)
         n_valid.append(n)
-        strides.append(stride)
-        coarse.append(_make_data(o, cameras[i], dtype, None, capped, silhouette_weight, sigma, stride))
-        full.append(_make_data(o, cameras[i], dtype, None, capped, silhouette_weight, sigma))
-    discs = [i for i in range(batch) if capped and n_valid[i] >= _MIN_CONVERGED_PIXELS and _planar(obs[i], refit=True)]
+    discs = [i for i in range(batch) if _disc_seen_alone(obs[i], n_valid[i], capped)]
     if discs:
         # `fit_depth` fits a disc seen alone with its height held (see `_fit._disc_start`),
         # another set of parameters than the batch's: those images go through `fit_depth`
@@ -394,6 +390,9 @@ def fit_depth_batch(
             sub_init = None if inits is None else cone_at(np.stack(f) for f in zip(*(inits[i] for i in rest)))
             sub = fit_depth_batch(depths[rest], [cameras[i] for i in rest], init=sub_init, devices=devices, **options)
         return _merged(batch, alone, rest, sub, sharding, len(devices))
+    strides = [max(1, n // _COARSE_PIXELS) for n in n_valid]
+    coarse = [_make_data(o, c, dtype, None, capped, silhouette_weight, sigma, k) for o, c, k in zip(obs, cameras, strides)]
+    full = [_make_data(o, c, dtype, None, capped, silhouette_weight, sigma) for o, c in zip(obs, cameras)]
     padded = -(-batch // len(devices)) * len(devices)
     rows = list(range(batch)) + [batch - 1] * (padded - batch)  # image behind each batch row
 

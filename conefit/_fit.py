@@ -1411,9 +1411,8 @@ def fit_depth(
     # refit lets outliers through, and with them cones whose lateral surface covers under a
     # tenth of the pixels (bench_init scenes 3, 30, 32, 88: in view by 1.6-5.9 degrees): where
     # the disc does not explain the image, the usual starts follow.
-    disc = capped and n_valid >= _MIN_CONVERGED_PIXELS and _planar(obs, refit=True)
     disc_attempts = []
-    if disc:
+    if _disc_seen_alone(obs, n_valid, capped):
         base_c, u_c, r0 = _disc_start(obs, camera, init)
         if "axis" in fixed:
             u_c = np.asarray(camera.R, np.float64) @ np.asarray(init.direction, np.float64)
@@ -1770,6 +1769,12 @@ def _plane_tests(obs: _Observation) -> tuple[bool, bool]:
         best = np.sort(res)[: max(1, int(0.9 * len(res)))]
         out.append(bool(_misfit(best, None, obs.noise) <= _PLANE_MISFIT))
     return tuple(out + [False] * (2 - len(out)))
+
+
+def _disc_seen_alone(obs: _Observation, n_valid: int, capped: bool) -> bool:
+    """Whether `fit_depth` tries the disc's starts first (see there): a capped cone, at least
+    _MIN_CONVERGED_PIXELS valid pixels, and a plane by `_planar`'s refitted test."""
+    return capped and n_valid >= _MIN_CONVERGED_PIXELS and _planar(obs, refit=True)
 
 
 # ----------------------------------------------------------------------------- a disc seen alone
