@@ -1568,6 +1568,12 @@ def fit_depth(
         if not bad:
             break
     _, _, _, (model, data, theta, J, res, free_k, disc_bound, kind), result, misfit, wrong = min(tried, key=lambda x: x[:3])
+    # A planar depth leaves a cone's axis and height undetermined (`_outcome`) only where a disc
+    # could have made the image: not where the disc's starts were tried and every one of them
+    # ended with an outline the image contradicts. A needle seen from the side, 10 mm thick at
+    # 0.6 m (1125 pixels), passes `_planar`; its disc fits disagreed with the valid pixels on
+    # 690 and 828 pixels, its cone fit on none, and the silhouette fixes its axis and height.
+    disc_refuted = bool(disc_attempts) and all(t[6] > allowed_wrong for t in tried if t[3][7] != "usual")
 
     # Covariance and verdict at the solution.
     nd = len(data.depth_obs)
@@ -1579,7 +1585,7 @@ def fit_depth(
                                         R @ np.asarray(cone_out.direction, np.float64), float(cone_out.radius))
     std_cone, converged, message, rms, unidentified = _outcome(
         J, res, Jc, cone_out, np.asarray(data.depth_w, np.float64), np.asarray(data.band_w) > 0, nd, free_k,
-        silhouette_weight, result, misfit, wrong, n_valid, kind == "usual" and _planar(obs), disc_bound,
+        silhouette_weight, result, misfit, wrong, n_valid, kind == "usual" and _planar(obs) and not disc_refuted, disc_bound,
     )
     return _fit_result(cone_out, std_cone, converged, message, steps, rms, unidentified)
 

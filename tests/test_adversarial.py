@@ -401,3 +401,39 @@ def test_small_needle_that_looks_planar_is_not_fitted_as_a_disc():
     fit = conefit.fit_depth(depth, cam)
     assert "plane" not in fit.message and not fit.converged, fit.message
     assert math.degrees(errors(fit.cone, needle)["axis"]) < 2.0, errors(fit.cone, needle)
+
+
+def test_needle_seen_from_the_side_that_looks_planar_is_determined():
+    """Regression (a probe of bench_init-like scenes through other cameras, float32, 1 mm
+    noise): a needle 10 mm in radius and 164 mm long, 0.55 m away and seen from the side
+    (1125 pixels), passes `_planar` (its depth relief across the pixels is a few noise levels,
+    and the plane test drops the worst 10%). The disc's starts were tried first and rejected by
+    their outlines (disagreeing with the valid pixels on hundreds of pixels); the cone's own
+    start then explained the image, but because the depth was "planar" the fit reported the
+    axis and height unidentified, converged=False, with a disc's message. The silhouette
+    determines both: the fit must converge with nothing unidentified.
+
+    Tolerances: axis within 5 reported std (its angle against the norm of the axis std; this
+    draw 0.086 degrees, 1.0 std); radius and base, which the depth determines, within 5
+    reported std (measured 0.7 and 0.8); the height, which the needle's sub-pixel tip sets,
+    within 4 reported std and 5% (bench_init's test; measured -3.9 mm, 2.9 std, 2.4%: the
+    worst of 4 noise draws, the others 0.2-0.7 std)."""
+    axis = unit((-0.016484, -0.408164, 0.91276))
+    h, r = 0.16384303343633835, 0.009922121128315335
+    f = lambda x: np.asarray(x, np.float32)
+    cam = conefit.Camera.look_at(f((0.368752, -0.406092, -0.252538)), f((0, 0, 0)), f((-0.38776, 0.206538, -0.898323)),
+                                 f(500.0), f(500.0), f(319.5), f(239.5), 640, 480)
+    needle = conefit.Cone(f(-0.5 * h * axis), f(axis), np.float32(h), np.float32(r))
+    clean = np.asarray(conefit.render_depth(needle, cam))
+    rng = np.random.default_rng(0)
+    depth = np.where(clean > 0, clean + rng.normal(0, 1e-3, clean.shape), 0).astype(np.float32)
+    assert int((depth > 0).sum()) == 1125 and _planar(_observe(depth, cam, 1.0), refit=True)
+    fit = conefit.fit_depth(depth, cam)
+    assert fit.converged and fit.unidentified == () and "plane" not in fit.message, (fit.message, fit.unidentified)
+    err = errors(fit.cone, needle)
+    std = fit.std
+    assert err["axis"] < 5 * float(np.linalg.norm(np.asarray(std.axis))), (err, std.axis)
+    assert err["radius"] < 5 * float(std.radius), (err, std.radius)
+    base_err = float(np.linalg.norm(np.asarray(fit.cone.base) - np.asarray(needle.base)))
+    assert base_err < 5 * float(np.linalg.norm(np.asarray(std.base))), (base_err, std.base)
+    assert err["height"] < min(4 * float(std.height), 0.05 * h), (err, std.height)
