@@ -647,7 +647,12 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True) -> _Obser
     # Floored at _NOISE_FLOOR of the depth: a plane rendered in float64 has second differences
     # of 1e-15 m, and the fit of a disc to it, pulled by its silhouette, depth residuals of
     # 1e-11 m, which `_misfit` would take for a wrong minimum; a wrong minimum leaves millimetres.
-    noise = max(_image_noise(depth, valid), _NOISE_FLOOR * (float(np.median(depth[valid])) if valid.any() else 0.0))
+    # And at the rounding of depths stored on a grid of steps q (a 16-bit PNG: q = 1 / depth
+    # scale), whose error, uniform in [-q/2, q/2], is q / sqrt(12) rms: on a smooth surface most
+    # second differences of such depths are 0, and a millimetre-rounded render of a cone, fitted
+    # to 0.02 mm, had an estimated noise of 4e-8 m and its residuals "7999x the noise level".
+    noise = max(_image_noise(depth, valid), _NOISE_FLOOR * (float(np.median(depth[valid])) if valid.any() else 0.0),
+                _depth_step(depth[valid]) / math.sqrt(12))
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     hull_n, hull_d = _observed_hull(valid, x, y, camera)
     touches = valid[0].any() or valid[-1].any() or valid[:, 0].any() or valid[:, -1].any()
@@ -1702,6 +1707,45 @@ def _disagreement(cone, camera, mask, capped, distances=None) -> int:
         distances = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5), cv2.distanceTransform(m, cv2.DIST_L2, 5)
     d_out, d_in = distances  # of `mask`'s outside and inside (`_observe` has them of the valid pixels)
     return int(np.sum(fit & (d_out > 1.5)) + np.sum(~fit & (d_in > 1.5)))
+
+
+# `_depth_step`: the most levels a grid of depth steps is taken for (a 16-bit image's), the
+# points it reads, and how far (in steps) a depth may lie from the grid.
+_STEP_MAX_LEVELS = 65536
+_STEP_SAMPLES = 20000
+_STEP_TOLERANCE = 0.02
+
+
+def _depth_step(z) -> float:
+    """The step q of the grid the depths `z` (valid, > 0) were stored on, every one of them
+    a + k q for an integer k (a 16-bit PNG read with a depth scale s: q = 1 / s, k up to
+    65535), or 0 if they are not on one. The step is read from the gaps between distinct
+    values: their mean among those under 1.5x the least (a float32 copy rounds each level by
+    up to 6e-8 relative, 1e-4 of a millimetre step at 1 m and 1e-3 of a 0.1 mm one; the mean
+    of adjacent gaps telescopes, where their median is off by one rounding), then a line
+    through (k, level) fixes it; the levels must lie within _STEP_TOLERANCE steps of
+    that line. Depths with float noise have a least gap near their rounding, and more than
+    65536 such gaps across their span: 0."""
+    z = np.asarray(z, np.float64)
+    if len(z) > _STEP_SAMPLES:
+        z = z[:: len(z) // _STEP_SAMPLES]
+    levels = np.unique(z)
+    if len(levels) == 2 and len(z) >= 20:
+        return float(levels[1] - levels[0])  # a flat patch square to the view, in two steps
+    if len(levels) < 3:
+        return 0.0
+    gaps = np.diff(levels)
+    gap = float(gaps.min())
+    span = float(levels[-1] - levels[0])
+    if not (gap > 0 and span / gap < _STEP_MAX_LEVELS):
+        return 0.0
+    q0 = float(np.mean(gaps[gaps < 1.5 * gap]))
+    k = np.round((levels - levels[0]) / q0)
+    q, a = np.polyfit(k, levels, 1)
+    if not q > 0:
+        return 0.0
+    off = np.abs(levels - (a + q * k)) / q
+    return float(q) if float(off.max()) < _STEP_TOLERANCE else 0.0
 
 
 def _image_noise(depth, valid) -> float:

@@ -40,6 +40,7 @@ import numpy as np
 import pytest
 
 import conefit
+from conefit._fit import _depth_step
 
 
 # ----------------------------------------------------------------------------- scenes
@@ -283,6 +284,47 @@ def test_float32_depth_with_x64():
     fp = footprint(TRUTH, HIDDEN)
     assert err["height"] <= 0.1 * fp, (err, fp)
     assert err["radius"] <= 0.1 * fp, (err, fp)
+
+
+def test_depth_step_reads_the_grid_of_rounded_depths():
+    """`_depth_step` finds the grid a 16-bit depth image was stored on (depth scales 1000, 5000,
+    10000 and 4000/3 units per metre, the values as float32 and float64), and none in depths
+    with float noise or in levels off any grid. The step is recovered to 1e-6 relative (it is
+    fitted through every level; float32 rounds each by 6e-8 relative)."""
+    rng = np.random.default_rng(0)
+    z = rng.uniform(0.8, 1.3, 30000)
+    for scale in (1000.0, 5000.0, 10000.0, 4000.0 / 3):
+        stored = np.round(z * scale).astype(np.uint16)
+        for read in (stored / scale, (stored.astype(np.float32) / np.float32(scale))):
+            assert _depth_step(read) == pytest.approx(1 / scale, rel=1e-6), scale
+    assert _depth_step(z) == 0 and _depth_step(z.astype(np.float32)) == 0
+    assert _depth_step(z + 1e-3 * rng.standard_normal(z.shape)) == 0
+    assert _depth_step(np.array([1.0, 1.001, 1.002, 1.0035])) == 0
+
+
+def test_depth_rounded_to_a_grid_converges():
+    """Regression: the noise-free cap-hidden render rounded to 2 mm steps (a 16-bit PNG at a
+    depth scale of 500 units per metre), read as float32. On a smooth surface most second
+    differences of rounded depths can be 0 (here all but a few: at 2 mm, not at 1 mm; on
+    bench_fit's 640x480 scene at 1 mm): the image's noise was estimated at the 1e-9 floor,
+    and a fit to within 0.03 mm of the true apex was refused as depth residuals hundreds of
+    thousands of times the noise level. The rounding's own noise, step / sqrt(12), is now the
+    least the estimate can be (`_depth_step`).
+
+    Tolerances: depth residuals of that rms within 10% (measured 0.2% under); the axis, which
+    the depth determines, within 5 reported std (measured 0.3); apex, base, height and radius
+    within 0.1 of a pixel's footprint, issue 4's silhouette limit (measured 0.005, 0.025, 0.021
+    and 0.011)."""
+    step = 2e-3
+    depth = (np.round(depth_of(TRUTH, HIDDEN) / step) * step).astype(np.float32)
+    fit = conefit.fit_depth(depth, HIDDEN)
+    assert fit.converged, fit.message
+    assert fit.rms == pytest.approx(step / math.sqrt(12), rel=0.1)
+    err = errors(fit.cone)
+    assert err["axis"] <= 5 * float(np.linalg.norm(np.asarray(fit.std.axis))), (err, fit.std.axis)
+    fp = footprint(TRUTH, HIDDEN)
+    for name in ("apex", "base", "height", "radius"):
+        assert err[name] <= 0.1 * fp, (name, err, fp)
 
 
 def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
