@@ -1,7 +1,7 @@
 """Regenerate the measured sections of `benchmarks/RESULTS.md` with one command.
 
     python benchmarks/run_all.py            # everything (hours on 2 cores: the 200-scene runs)
-    python benchmarks/run_all.py --quick    # fewer repeats and draws, no 200-scene runs (~20 min)
+    python benchmarks/run_all.py --quick    # fewer repeats and draws, no 200-scene runs or bench_unseen (~20 min)
     python benchmarks/run_all.py --only fit masks_table   # some steps
 
 Each step runs one benchmark script in a child process (so that compiled programs and their
@@ -23,7 +23,9 @@ average and versions. Steps:
   host devices, peak memory of a batch of 64);
 - `masks_table`, `masks_scenes`: `bench_masks.py` (time and error against views and
   resolution; convergence over 200 random scenes);
-- `init`: `bench_init.py` (fit_depth from no guess over 200 random scenes).
+- `init`: `bench_init.py` (fit_depth from no guess over 200 random scenes);
+- `unseen`: `bench_unseen.py` (fit_depth from no guess through other cameras, and on
+  sensor-like depth; about 10 minutes).
 
 A step that fails is reported and the others still run; the exit code is then 1.
 """
@@ -60,6 +62,7 @@ def steps(quick: bool):
         ("masks_table", ["bench_masks.py", "--table", "--repeats", "1" if quick else "3", "--out", r], "file"),
         ("masks_scenes", ["bench_masks.py", "--scenes", "200", "--out", r], "file"),
         ("init", ["bench_init.py", "--n", "200", "--results", r, "--cache", CACHE], "file"),
+        ("unseen", ["bench_unseen.py", "--results", r], "file"),
     ]
 
 
@@ -78,7 +81,7 @@ def main(argv=None):
             ap.error(f"unknown step(s) {unknown}; the steps are {names}")
         plan = [s for s in plan if s[0] in args.only]
     elif args.quick:
-        plan = [s for s in plan if s[0] not in ("masks_scenes", "init")]
+        plan = [s for s in plan if s[0] not in ("masks_scenes", "init", "unseen")]
     failed = []
     env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
     for name, cmd, sink in plan:
