@@ -1082,10 +1082,12 @@ def _cmd_demo(args) -> int:
     if not args.quiet:
         true = cone_to_dict(truth)
         print(f"{camera.width}x{camera.height} depth, noise {sigma * 1e3:g} mm, no initial guess")
-        print(f"{'':<7}{'truth':<30}fit ± one standard deviation")
+        # The truth column as wide as its widest entry and two spaces (a vector fills 30).
+        width = max(len(_format_value(true[name])) for name in (*_FIELDS, "apex")) + 2
+        print(f"{'':<7}{'truth':<{width}}fit ± one standard deviation")
         for name in (*_FIELDS, "apex"):
             std = f" ± {_format_value(record['std'][name])}" if name in record["std"] else ""
-            print(f"{name:<7}{_format_value(true[name]):<30}{_format_value(record[name])}{std}")
+            print(f"{name:<7}{_format_value(true[name]):<{width}}{_format_value(record[name])}{std}")
         print(_fit_summary(record)[-1])
         note = _grid_note(result.cone, camera)
         if note is not None:

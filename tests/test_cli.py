@@ -492,6 +492,9 @@ def test_demo(capsys, fake_fit, tmp_path):
     code, out, err = _run(capsys, "demo", "--overlay", overlay, "--noise", 0.001)
     assert code == 0 and err == ""
     assert "truth" in out and "160x120" in out
+    # The truth and fit columns stay apart: the base line shows two vectors, not "][".
+    base_line = next(line for line in out.splitlines() if line.startswith("base "))
+    assert base_line.count("[") >= 2 and "][" not in base_line, base_line
     (depth, camera, kwargs), = fake_fit.calls
     assert kwargs == {} and depth.shape == (120, 160) and (depth > 0).sum() > 1000
     assert _read_png(overlay).shape == (120, 160, 3)
