@@ -62,7 +62,7 @@ from ._fit import (
     _make_solver,
     _misfit,
     _outcome,
-    _planar,
+    _planar_ambiguous,
     _polished_linearisation,
     _Model,
     _observe,
@@ -515,7 +515,8 @@ def fit_depth_batch(
         pick = lambda tree: jax.tree.map(lambda x: x[i], tree)
         outcomes.append(
             _outcome(J_all[i], res_all[i], pick(Jc_np), pick(cone_np), depth_w_all[i], band_w_all[i], nd,
-                     free, silhouette_weight, best[i][4], best[i][5], best[i][6], n_valid[i], _planar(obs[i]))
+                     free, silhouette_weight, best[i][4], best[i][5], best[i][6], n_valid[i],
+                     _planar_ambiguous(obs[i], pick(cone_np), cameras[i]))
         )
     std = _make_cone(*(np.stack([np.asarray(getattr(o[0], f)) for o in outcomes]) for f in FIELDS))
     cone = cone_all if padded == batch else jax.tree.map(lambda x: x[:batch], cone_all)

@@ -1575,12 +1575,6 @@ def fit_depth(
         if not bad:
             break
     _, _, _, (model, data, theta, J, res, free_k, disc_bound, kind), result, misfit, wrong = min(tried, key=lambda x: x[:3])
-    # A planar depth leaves a cone's axis and height undetermined (`_outcome`) only where a disc
-    # could have made the image: not where the disc's starts were tried and every one of them
-    # ended with an outline the image contradicts. A needle seen from the side, 10 mm thick at
-    # 0.6 m (1125 pixels), passes `_planar`; its disc fits disagreed with the valid pixels on
-    # 690 and 828 pixels, its cone fit on none, and the silhouette fixes its axis and height.
-    disc_refuted = bool(disc_attempts) and all(t[6] > allowed_wrong for t in tried if t[3][7] != "usual")
 
     # Covariance and verdict at the solution.
     nd = len(data.depth_obs)
@@ -1592,7 +1586,7 @@ def fit_depth(
                                         R @ np.asarray(cone_out.direction, np.float64), float(cone_out.radius))
     std_cone, converged, message, rms, unidentified = _outcome(
         J, res, Jc, cone_out, np.asarray(data.depth_w, np.float64), np.asarray(data.band_w) > 0, nd, free_k,
-        silhouette_weight, result, misfit, wrong, n_valid, kind == "usual" and _planar(obs) and not disc_refuted, disc_bound,
+        silhouette_weight, result, misfit, wrong, n_valid, kind == "usual" and _planar_ambiguous(obs, cone_out, camera), disc_bound,
     )
     return _fit_result(cone_out, std_cone, converged, message, steps, rms, unidentified)
 
@@ -1821,6 +1815,39 @@ def _plane_tests(obs: _Observation) -> tuple[bool, bool]:
         best = np.sort(res)[: max(1, int(0.9 * len(res)))]
         out.append(bool(_misfit(best, None, obs.noise) <= _PLANE_MISFIT))
     return tuple(out + [False] * (2 - len(out)))
+
+
+@eqx.filter_jit
+def _apex_outside_rim(cone, camera):
+    """How far (ideal pixels) the apex's image lies outside the rim's ellipse, max over
+    720 directions of n.a - h_E(n) (negative inside)."""
+    dtype = camera.fx.dtype
+    sil = _silhouette(cone, camera, dtype)
+    th = jnp.arange(720, dtype=dtype) * (2 * jnp.pi / 720)
+    n = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)
+    nSn = jnp.einsum("ki,ij,kj->k", n, sil["S"], n)
+    h_e = n @ sil["c"] + jnp.sqrt(jnp.maximum(nSn, 0))
+    return jnp.where(sil["in_front"], jnp.max(n @ sil["a"] - h_e), jnp.inf)
+
+
+# An apex whose image lies within this many pixels of the inside of the rim's ellipse is not
+# seen: the silhouette is (up to the pixels) the ellipse alone (`_planar_ambiguous`; `fit_masks`
+# asks it of every view).
+_APEX_SEEN_PX = 2.0
+
+
+def _planar_ambiguous(obs: _Observation, cone, camera: Camera) -> bool:
+    """Whether the image leaves a fitted cone's axis and height undetermined because its depth
+    is a plane (`_planar`; see `_outcome`): a flat cone of small height and the cap of a tall one
+    fit such depth alike, and both outline the rim's ellipse. Not where the fitted cone's apex
+    is seen outside that ellipse (by more than _APEX_SEEN_PX): the outline then has the apex's
+    vertex, which neither explains, and the silhouette fixes the axis and the height. A needle
+    seen from the side, 10 mm thick at 0.55 m (1125 pixels), is a plane to within its noise; so
+    is, open, the same needle (`capped=False`, where no disc start is tried at all)."""
+    if not _planar(obs):
+        return False
+    seen = float(_apex_outside_rim(cone, camera))
+    return not (math.isfinite(seen) and seen > _APEX_SEEN_PX)
 
 
 def _disc_seen_alone(obs: _Observation, n_valid: int, capped: bool) -> bool:

@@ -43,6 +43,8 @@ from ._camera import Camera
 from ._cone import Cone
 from ._fit import _disagreement as _fit_disagreement
 from ._fit import (
+    _APEX_SEEN_PX,
+    _apex_outside_rim,
     _cone_jacobian,
     _initial_at,
     _jacfwd_in,
@@ -163,24 +165,6 @@ def _disagreement(cone, cameras, obs) -> int:
     to the wrong side, poking out of the rim's ellipse) can fit them all but a few; the
     rendered mask shows the spike."""
     return sum(_fit_disagreement(cone, cam, o.mask, True) for cam, o in zip(cameras, obs))
-
-
-@eqx.filter_jit
-def _apex_outside_rim(cone, camera):
-    """How far (ideal pixels) the apex's image lies outside the rim's ellipse, max over
-    720 directions of n.a - h_E(n) (negative inside)."""
-    dtype = camera.fx.dtype
-    sil = _silhouette(cone, camera, dtype)
-    th = jnp.arange(720, dtype=dtype) * (2 * jnp.pi / 720)
-    n = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)
-    nSn = jnp.einsum("ki,ij,kj->k", n, sil["S"], n)
-    h_e = n @ sil["c"] + jnp.sqrt(jnp.maximum(nSn, 0))
-    return jnp.where(sil["in_front"], jnp.max(n @ sil["a"] - h_e), jnp.inf)
-
-
-# An apex whose image lies within this many pixels of the inside of the rim's ellipse in every
-# view is not seen: each silhouette is (up to the pixels) the ellipse alone.
-_APEX_SEEN_PX = 2.0
 
 
 @eqx.filter_jit

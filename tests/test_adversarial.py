@@ -403,15 +403,17 @@ def test_small_needle_that_looks_planar_is_not_fitted_as_a_disc():
     assert math.degrees(errors(fit.cone, needle)["axis"]) < 2.0, errors(fit.cone, needle)
 
 
-def test_needle_seen_from_the_side_that_looks_planar_is_determined():
-    """Regression (a probe of bench_init-like scenes through other cameras, float32, 1 mm
-    noise): a needle 10 mm in radius and 164 mm long, 0.55 m away and seen from the side
-    (1125 pixels), passes `_planar` (its depth relief across the pixels is a few noise levels,
-    and the plane test drops the worst 10%). The disc's starts were tried first and rejected by
-    their outlines (disagreeing with the valid pixels on hundreds of pixels); the cone's own
-    start then explained the image, but because the depth was "planar" the fit reported the
-    axis and height unidentified, converged=False, with a disc's message. The silhouette
-    determines both: the fit must converge with nothing unidentified.
+@pytest.mark.parametrize("capped", [True, False], ids=["capped", "open"])
+def test_needle_seen_from_the_side_that_looks_planar_is_determined(capped):
+    """Regression (bench_unseen's scene 6 before the fix, the probe of bench_init-like scenes
+    through other cameras; float32, 1 mm noise): a needle 10 mm in radius and 164 mm long,
+    0.55 m away and seen from the side (1125 pixels), passes `_planar` (its depth relief across
+    the pixels is a few noise levels, and the plane test drops the worst 10%). Capped, the
+    disc's starts were tried first and rejected by their outlines; open, none are tried. Either
+    way the cone's own start then explained the image, but because the depth was "planar" the
+    fit reported the axis and height unidentified, converged=False, with a disc's message. The
+    apex is seen far outside the rim's ellipse, and the silhouette determines both: the fit must
+    converge with nothing unidentified (`_planar_ambiguous`).
 
     Tolerances: axis within 5 reported std (its angle against the norm of the axis std; this
     draw 0.086 degrees, 1.0 std); radius and base, which the depth determines, within 5
@@ -424,11 +426,13 @@ def test_needle_seen_from_the_side_that_looks_planar_is_determined():
     cam = conefit.Camera.look_at(f((0.368752, -0.406092, -0.252538)), f((0, 0, 0)), f((-0.38776, 0.206538, -0.898323)),
                                  f(500.0), f(500.0), f(319.5), f(239.5), 640, 480)
     needle = conefit.Cone(f(-0.5 * h * axis), f(axis), np.float32(h), np.float32(r))
-    clean = np.asarray(conefit.render_depth(needle, cam))
+    clean = np.asarray(conefit.render_depth(needle, cam, capped=capped))
     rng = np.random.default_rng(0)
     depth = np.where(clean > 0, clean + rng.normal(0, 1e-3, clean.shape), 0).astype(np.float32)
-    assert int((depth > 0).sum()) == 1125 and _planar(_observe(depth, cam, 1.0), refit=True)
-    fit = conefit.fit_depth(depth, cam)
+    obs = _observe(depth, cam, 1.0, capped)
+    assert _planar(obs) and (_planar(obs, refit=True) or not capped)
+    assert int((depth > 0).sum()) == 1125
+    fit = conefit.fit_depth(depth, cam, capped=capped)
     assert fit.converged and fit.unidentified == () and "plane" not in fit.message, (fit.message, fit.unidentified)
     err = errors(fit.cone, needle)
     std = fit.std
