@@ -313,7 +313,11 @@ def _extended_depth(frame, x, y, capped: bool):
 
     - a ray that crosses the base plane outside the rim on the cap's side (it meets the lower
       nappe below the base, the cap facing the camera) takes the base plane's depth, the
-      cap continued past the rim;
+      cap continued past the rim. The same for an open cone whose open end faces the camera:
+      the plane meets the rim where the inner wall does, and the lower nappe's hit there
+      can be the far side's, 0.3 m off the rim's depth one pixel away in tests/test_fit.py's
+      view into an open end (the fits' depth residuals then jumped as the rim moved across a
+      pixel, and right fits were refused as 8-80x the noise level);
     - a ray that meets the lower nappe otherwise takes that hit: the lateral surface continued
       below the base;
     - a ray that misses the nappe takes the depth of its point nearest it (the vertex -B/A of
@@ -338,7 +342,7 @@ def _extended_depth(frame, x, y, capped: bool):
     d_u = _dot(d, u)
     facing = d_u > 0  # the cap's outward normal -u faces the camera
     t_plane = _dot(base, u) / jnp.where(facing, d_u, 1)
-    use_plane = capped & facing & (t_plane > 0) & lat & (along < -h)
+    use_plane = facing & (t_plane > 0) & lat & (along < -h)
     # The vertex of the lateral quadratic, for rays that miss (origin 0, apex frame).
     v_par = _dot(apex, u)
     d_perp = (x - d_u * u[0], y - d_u * u[1], 1 - d_u * u[2])

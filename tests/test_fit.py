@@ -36,10 +36,12 @@ import sys
 import textwrap
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import conefit
+from conefit import _fit
 from conefit._fit import _depth_step
 
 
@@ -215,6 +217,48 @@ def test_open_cone_open_end_visible():
     fp = footprint(TRUTH, VISIBLE)
     assert err["height"] <= 0.1 * fp, (err, fp)
     assert err["radius"] <= 0.1 * fp, (err, fp)
+
+
+def test_open_cone_depth_extension_is_continuous_at_the_rim():
+    """Regression: the fit's depth prediction for pixels the model just misses (`_extended_depth`)
+    must meet the rendered depth across the silhouette. Looking into an open end it took the
+    lower nappe's hit past the rim, up to 0.33 m from the depth of the hit pixel next to it;
+    now the base plane, as for a capped cone. Bound: the largest such step of the capped cone
+    in the same view, +10% (both are set where the limb is seen at grazing incidence, 0.034 m
+    there; measured 0.035 m open)."""
+    from conefit._render import _camera_frame, _extended_depth
+
+    x, y = (jnp.asarray(a) for a in _fit._pixel_rays(VISIBLE))
+
+    def largest_step(capped):
+        real = depth_of(TRUTH, VISIBLE, capped=capped)
+        ext, _ = _extended_depth(_camera_frame(TRUTH, VISIBLE, jnp.float64), x, y, capped)
+        ext, hit, step = np.asarray(ext), real > 0, 0.0
+        for shift in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+            edge = ~hit & np.roll(hit, shift, (0, 1))
+            step = max(step, float(np.max(np.abs(ext[edge] - np.roll(real, shift, (0, 1))[edge]))))
+        return step
+
+    assert largest_step(False) <= 1.1 * largest_step(True), (largest_step(False), largest_step(True))
+
+
+def test_open_cone_open_end_visible_with_noise():
+    """Regression: the open cone of `test_open_cone_open_end_visible` with 1 mm noise (float64,
+    draw 2): the solve came within 1.4 mm of the apex but pixels on the rim's silhouette, their
+    depth predicted from the far side of the continued surface (see the test above), left
+    residuals 8.4x the noise level and the fit refused. Tolerances: depth residuals of the
+    noise's rms within 10%; the axis within 5 reported std; height and radius within a quarter
+    of a pixel's footprint (issue 4's target under noise; measured 0.05 and 0.007)."""
+    clean = depth_of(TRUTH, VISIBLE, capped=False)
+    rng = np.random.default_rng(2)
+    depth = np.where(clean > 0, clean + SIGMA * rng.standard_normal(clean.shape), 0)
+    fit = conefit.fit_depth(depth, VISIBLE, capped=False)
+    assert fit.converged, fit.message
+    assert fit.rms == pytest.approx(SIGMA, rel=0.1)
+    err = errors(fit.cone)
+    assert err["axis"] <= 5 * float(np.linalg.norm(np.asarray(fit.std.axis))), (err, fit.std.axis)
+    fp = footprint(TRUTH, VISIBLE)
+    assert err["height"] <= 0.25 * fp and err["radius"] <= 0.25 * fp, (err, fp)
 
 
 # ----------------------------------------------------------------------------- 5. unidentified
