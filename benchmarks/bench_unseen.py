@@ -14,6 +14,11 @@ covers it), the cone covers at least 300 pixels (fit_depth's small-object rule),
 rendered pixel lies within 3 pixels of the border; otherwise redrawn. Rendered with
 `render_depth` (float32), 1 mm Gaussian noise, float32. Success is bench_init's test (apex
 within max(5 mm, 1% of the camera-apex distance), axis 1 degree, height and radius 5%).
+The first `--n-variants` scenes are also fitted two more ways: **open** (the same cone rendered
+and fitted with `capped=False`: where the cap was visible, the camera looks into the open end),
+and **outliers** (5% of the cone's pixels replaced by depths uniform over the object's depth
+range widened by 0.1 m, fitted with `robust="huber"`); the noise and outliers of scene `i`
+come from `numpy.random.default_rng([99, i])`.
 
 **Sensor-like depth** on bench_fit's two 640x480 scenes (cap hidden and visible, f = 500, the
 cone ~1 m away), each fitted with `robust=None` and `robust="huber"`:
@@ -24,8 +29,9 @@ cone ~1 m away), each fitted with `robust=None` and `robust="huber"`:
 - 1 mm noise with 30% of the object's edge pixels "flying" (depth x U(1.05, 2)).
 Errors are against the truth; the fit's own height std is shown beside the height error.
 
-Run: `python benchmarks/bench_unseen.py [--n 24] [--results benchmarks/RESULTS.md]
-[--cache DIR]`; about 10 minutes on 2 cores (each problem size compiles once).
+Run: `python benchmarks/bench_unseen.py [--n 24] [--n-variants 12] [--results
+benchmarks/RESULTS.md] [--cache DIR]`; about 20 minutes on 2 cores (each problem size compiles
+once).
 """
 
 from __future__ import annotations
@@ -102,18 +108,37 @@ def draw_camera_scene(index, seed=7):
         return params, camera, noisy
 
 
-def fit_camera_scene(index):
+def variant_depth(index, params, camera, noisy, variant):
+    """The depth image and `fit_depth` options of scene `index`'s variant ("closed", "open",
+    "outliers")."""
+    if variant == "closed":
+        return noisy, {}
+    rng = np.random.default_rng([99, index])
+    if variant == "open":
+        cone = conefit.Cone(*(np.asarray(params[k], np.float32) for k in ("base", "axis", "height", "radius")))
+        clean = np.asarray(_render(cone, camera, capped=False))
+        return np.where(clean > 0, clean + rng.normal(0, bench_init.NOISE, clean.shape), 0).astype(np.float32), {"capped": False}
+    depth = noisy.copy()
+    vi, ui = np.nonzero(depth > 0)
+    pick = rng.choice(len(vi), int(0.05 * len(vi)), replace=False)
+    lo, hi = float(depth[vi, ui].min()), float(depth[vi, ui].max())
+    depth[vi[pick], ui[pick]] = rng.uniform(lo - 0.1, hi + 0.1, len(pick)).astype(np.float32)
+    return depth, {"robust": "huber"}
+
+
+def fit_camera_scene(index, variant="closed"):
     params, camera, noisy = draw_camera_scene(index)
+    noisy, options = variant_depth(index, params, camera, noisy, variant)
     t0 = time.perf_counter()
     try:
-        fit = conefit.fit_depth(noisy, camera)
+        fit = conefit.fit_depth(noisy, camera, **options)
     except Exception as e:  # noqa: BLE001 - recorded as a failure with its reason
         return dict(params=params, ok=False, converged=False, error=f"{type(e).__name__}: {e}",
-                    seconds=time.perf_counter() - t0)
+                    seconds=time.perf_counter() - t0, variant=variant)
     err = bench_init.errors(fit.cone, params)
     ok = bench_init.success(err, params)
     return dict(params=params, ok=ok, converged=bool(fit.converged), err=err, message=fit.message,
-                unidentified=list(fit.unidentified), seconds=time.perf_counter() - t0)
+                unidentified=list(fit.unidentified), seconds=time.perf_counter() - t0, variant=variant)
 
 
 def sensor_cases(clean, rng):
@@ -164,10 +189,22 @@ def report(cam_rows, sensor_rows, argv, wall):
     lines = ["## Scenes, cameras and inputs bench_init does not draw (`bench_unseen.py`)", ""]
     lines += bench_init.machine_lines(argv) + [f"- wall time {wall / 60:.1f} min", ""]
     lines += ["What is drawn and how success is judged: the docstring of `benchmarks/bench_unseen.py`.", ""]
+    titles = {"closed": "Other cameras", "open": "Other cameras, open cones (`capped=False`)",
+              "outliers": "Other cameras, 5% outliers, `robust=\"huber\"`"}
+    for variant in ("closed", "open", "outliers"):
+        rows = [r for r in cam_rows if r.get("variant", "closed") == variant]
+        if rows:
+            lines += _camera_table(titles[variant], rows)
+    lines += ["The seconds include compiling each new problem size (most scenes have their own).", ""]
+    lines += _sensor_table(sensor_rows)
+    return "\n".join(lines) + "\n"
+
+
+def _camera_table(title, cam_rows):
     ok = sum(r["ok"] for r in cam_rows)
     conv = sum(r["converged"] for r in cam_rows)
     false_conv = sum(r["converged"] and not r["ok"] for r in cam_rows)
-    lines += [f"### Other cameras: {len(cam_rows)} scenes; success {ok}, converged flag {conv}, false convergence {false_conv}", ""]
+    lines = [f"### {title}: {len(cam_rows)} scenes; success {ok}, converged flag {conv}, false convergence {false_conv}", ""]
     lines += ["| scene | camera | f px | k1 | cap | r/h | pixels | apex err mm | axis err deg | h err % | r err % | success | converged | s | message |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in cam_rows:
@@ -183,8 +220,11 @@ def report(cam_rows, sensor_rows, argv, wall):
         cells += ["yes" if r["ok"] else "**no**", "yes" if r["converged"] else "no", f"{r['seconds']:.1f}",
                   msg if len(msg) < 90 else msg[:87] + "..."]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "The seconds include compiling each new problem size (most scenes have their own).", ""]
-    lines += ["### Sensor-like depth, bench_fit's 640x480 scenes", "",
+    return lines + [""]
+
+
+def _sensor_table(sensor_rows):
+    lines = ["### Sensor-like depth, bench_fit's 640x480 scenes", "",
               "| cap | depth | robust | converged | apex err mm | axis err deg | h err mm | h std mm | r err mm | message |",
               "|---|---|---|---|---|---|---|---|---|---|"]
     for r in sensor_rows:
@@ -192,12 +232,14 @@ def report(cam_rows, sensor_rows, argv, wall):
         lines.append(f"| {r['cap']} | {r['case']} | {r['robust']} | {'yes' if r['converged'] else 'no'} | "
                      f"{r['apex_mm']:.3f} | {r['axis_deg']:.3f} | {r['height_mm']:+.3f} | {r['std_height_mm']:.3f} | "
                      f"{r['radius_mm']:+.3f} | {msg} |")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--n", type=int, default=24, help="camera scenes (default 24)")
+    parser.add_argument("--n-variants", type=int, default=12,
+                        help="of those, how many are also fitted open and with outliers (default 12)")
     parser.add_argument("--results", help="markdown file to write the section into")
     parser.add_argument("--cache", help="JAX persistent compilation cache directory")
     args = parser.parse_args(argv)
@@ -211,6 +253,13 @@ def main(argv=None):
         r = cam_rows[-1]
         print(json.dumps(dict(index=i, ok=r["ok"], converged=r["converged"], seconds=round(r["seconds"], 1),
                               err=r.get("err"), message=r.get("message", r.get("error")))), flush=True)
+    for variant in ("open", "outliers"):
+        for i in range(min(args.n_variants, args.n)):
+            cam_rows.append(fit_camera_scene(i, variant))
+            r = cam_rows[-1]
+            print(json.dumps(dict(index=i, variant=variant, ok=r["ok"], converged=r["converged"],
+                                  seconds=round(r["seconds"], 1), err=r.get("err"),
+                                  message=r.get("message", r.get("error")))), flush=True)
     sensor_rows = run_sensor_cases()
     text = report(cam_rows, sensor_rows, ["benchmarks/bench_unseen.py"] + (argv if argv is not None else sys.argv[1:]),
                   time.perf_counter() - t0)
