@@ -1378,9 +1378,10 @@ def fit_depth(
     pixels up) is its base disc seen alone: the fit is then the disc's (base, the axis pointing
     away from the camera, radius) with the height held below the tallest that keeps the
     lateral surface hidden (`init`'s, if lower), and `unidentified` names the height; with
-    `fixed=("height",)` the given height is used and the fit can converge. Where the disc's
-    outline contradicts the valid pixels (a thin needle seen from the side can be a plane to
-    within its noise), the cone's own starts follow and the fit is judged as any other.
+    `fixed=("height",)` the given height is used and the fit can converge. Where the disc does
+    not explain the image, the cone's own starts follow; a planar image then leaves the axis
+    and height unidentified only where the fitted apex is not seen outside the rim's ellipse
+    (`_planar_ambiguous`: a thin needle seen from the side can be a plane to within its noise).
     """
     _check_arguments(camera, init, capped, max_steps, max_rounds)
     fixed = _check_fixed(fixed, init)
