@@ -648,9 +648,10 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True) -> _Obser
     # of 1e-15 m, and the fit of a disc to it, pulled by its silhouette, depth residuals of
     # 1e-11 m, which `_misfit` would take for a wrong minimum; a wrong minimum leaves millimetres.
     # And at the rounding of depths stored on a grid of steps q (a 16-bit PNG: q = 1 / depth
-    # scale), whose error, uniform in [-q/2, q/2], is q / sqrt(12) rms: on a smooth surface most
-    # second differences of such depths are 0, and a millimetre-rounded render of a cone, fitted
-    # to 0.02 mm, had an estimated noise of 4e-8 m and its residuals "7999x the noise level".
+    # scale; a stereo sensor's disparity, see `_depth_step`), whose error, uniform in
+    # [-q/2, q/2], is q / sqrt(12) rms: on a smooth surface most second differences of such
+    # depths are 0, and a millimetre-rounded render of a cone, fitted to 0.02 mm, had an
+    # estimated noise of 4e-8 m and its residuals "7999x the noise level".
     noise = max(_image_noise(depth, valid), _NOISE_FLOOR * (float(np.median(depth[valid])) if valid.any() else 0.0),
                 _depth_step(depth[valid]) / math.sqrt(12))
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
@@ -1714,18 +1715,29 @@ _STEP_TOLERANCE = 0.02
 
 
 def _depth_step(z) -> float:
-    """The step q of the grid the depths `z` (valid, > 0) were stored on, every one of them
-    a + k q for an integer k (a 16-bit PNG read with a depth scale s: q = 1 / s, k up to
-    65535), or 0 if they are not on one. The step is read from the gaps between distinct
-    values: their mean among those under 1.5x the least (a float32 copy rounds each level by
-    up to 6e-8 relative, 1e-4 of a millimetre step at 1 m and 1e-3 of a 0.1 mm one; the mean
-    of adjacent gaps telescopes, where their median is off by one rounding), then a line
-    through (k, level) fixes it; the levels must lie within _STEP_TOLERANCE steps of
-    that line. Depths with float noise have a least gap near their rounding, and more than
-    65536 such gaps across their span: 0."""
+    """The rounding step of depths `z` (valid, > 0) stored on a grid, or 0 if they are not on
+    one: a grid of depth (a 16-bit PNG read with a depth scale s: step 1 / s), or of inverse
+    depth (a stereo sensor's disparity d = f B / z rounded to 1/k pixel: steps of z^2 / (k f B)
+    in depth, taken at the median depth). See `_grid_step`."""
     z = np.asarray(z, np.float64)
     if len(z) > _STEP_SAMPLES:
         z = z[:: len(z) // _STEP_SAMPLES]
+    step = _grid_step(z)
+    if step == 0 and len(z) and np.all(z > 0):
+        inverse = _grid_step(1 / z)
+        step = inverse * float(np.median(z)) ** 2
+    return step
+
+
+def _grid_step(z) -> float:
+    """The step q of the grid the values `z` lie on, every one of them a + k q for an integer
+    k (k up to 65535), or 0 if they are not on one. The step is read from the gaps between
+    distinct values: their mean among those under 1.5x the least (a float32 copy rounds each
+    level by up to 6e-8 relative, 1e-4 of a millimetre step at 1 m and 1e-3 of a 0.1 mm one;
+    the mean of adjacent gaps telescopes, where their median is off by one rounding), then a
+    line through (k, level) fixes it; the levels must lie within _STEP_TOLERANCE steps of that
+    line. Values with float noise have a least gap near their rounding, and more than 65536
+    such gaps across their span: 0."""
     levels = np.unique(z)
     if len(levels) == 2 and len(z) >= 20:
         return float(levels[1] - levels[0])  # a flat patch square to the view, in two steps

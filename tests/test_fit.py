@@ -344,6 +344,13 @@ def test_depth_step_reads_the_grid_of_rounded_depths():
     assert _depth_step(z) == 0 and _depth_step(z.astype(np.float32)) == 0
     assert _depth_step(z + 1e-3 * rng.standard_normal(z.shape)) == 0
     assert _depth_step(np.array([1.0, 1.001, 1.002, 1.0035])) == 0
+    # Depth from a stereo disparity d = f B / z rounded to 1/k pixel: steps z^2 / (k f B) in
+    # depth, reported at the median depth (to the 1e-3 the gap changes across one step there).
+    for fB, k in ((25.0, 32), (40.0, 16)):
+        disparity = np.round(fB / z * k) / k
+        for read in (fB / disparity, (fB / disparity).astype(np.float32)):
+            want = float(np.median(read)) ** 2 / (k * fB)
+            assert _depth_step(read) == pytest.approx(want, rel=1e-3), (fB, k)
 
 
 def test_depth_rounded_to_a_grid_converges():
@@ -364,6 +371,32 @@ def test_depth_rounded_to_a_grid_converges():
     fit = conefit.fit_depth(depth, HIDDEN)
     assert fit.converged, fit.message
     assert fit.rms == pytest.approx(step / math.sqrt(12), rel=0.1)
+    err = errors(fit.cone)
+    assert err["axis"] <= 5 * float(np.linalg.norm(np.asarray(fit.std.axis))), (err, fit.std.axis)
+    fp = footprint(TRUTH, HIDDEN)
+    for name in ("apex", "base", "height", "radius"):
+        assert err[name] <= 0.1 * fp, (name, err, fp)
+
+
+def test_depth_from_rounded_disparity_converges():
+    """Regression: the noise-free cap-hidden render as a stereo sensor stores it, its disparity
+    f B / z (f = 250 px, baseline 0.1 m) rounded to 1/32 px: depth steps of z^2 / (k f B),
+    1.8 mm here, not uniform, so the depth grid test found none; the second differences gave a
+    noise level of 3e-5 m against the rounding's 0.5 mm, and a right fit was refused as 16x
+    the noise. The step is now read from the inverse depths' grid.
+
+    Tolerances: depth residuals within 10% of the rounding's own rms (computed here from the
+    render); the axis within 5 reported std; apex, base, height and radius within 0.1 of a
+    pixel's footprint (issue 4's silhouette limit)."""
+    clean = depth_of(TRUTH, HIDDEN)
+    hit = clean > 0
+    fB, k = 25.0, 32
+    disparity = np.round(fB / np.where(hit, clean, 1) * k) / k
+    depth = np.where(hit, fB / disparity, 0).astype(np.float32)
+    rounding = float(np.sqrt(np.mean((depth - clean)[hit] ** 2)))
+    fit = conefit.fit_depth(depth, HIDDEN)
+    assert fit.converged, fit.message
+    assert fit.rms == pytest.approx(rounding, rel=0.1), (fit.rms, rounding)
     err = errors(fit.cone)
     assert err["axis"] <= 5 * float(np.linalg.norm(np.asarray(fit.std.axis))), (err, fit.std.axis)
     fp = footprint(TRUTH, HIDDEN)
