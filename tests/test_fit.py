@@ -353,6 +353,19 @@ def test_depth_step_reads_the_grid_of_rounded_depths():
             assert _depth_step(read) == pytest.approx(want, rel=1e-3), (fB, k)
 
 
+def check_rounded_depth_fit(fit, rounding_rms):
+    """The checks of a fit of TRUTH seen by HIDDEN from rounded depth: converged, the depth
+    residuals within 10% of the rounding's rms, the axis within 5 reported std, apex, base,
+    height and radius within 0.1 of a pixel's footprint (the tests' docstrings say why)."""
+    assert fit.converged, fit.message
+    assert fit.rms == pytest.approx(rounding_rms, rel=0.1), (fit.rms, rounding_rms)
+    err = errors(fit.cone)
+    assert err["axis"] <= 5 * float(np.linalg.norm(np.asarray(fit.std.axis))), (err, fit.std.axis)
+    fp = footprint(TRUTH, HIDDEN)
+    for name in ("apex", "base", "height", "radius"):
+        assert err[name] <= 0.1 * fp, (name, err, fp)
+
+
 def test_depth_rounded_to_a_grid_converges():
     """Regression: the noise-free cap-hidden render rounded to 2 mm steps (a 16-bit PNG at a
     depth scale of 500 units per metre), read as float32. On a smooth surface most second
@@ -369,13 +382,7 @@ def test_depth_rounded_to_a_grid_converges():
     step = 2e-3
     depth = (np.round(depth_of(TRUTH, HIDDEN) / step) * step).astype(np.float32)
     fit = conefit.fit_depth(depth, HIDDEN)
-    assert fit.converged, fit.message
-    assert fit.rms == pytest.approx(step / math.sqrt(12), rel=0.1)
-    err = errors(fit.cone)
-    assert err["axis"] <= 5 * float(np.linalg.norm(np.asarray(fit.std.axis))), (err, fit.std.axis)
-    fp = footprint(TRUTH, HIDDEN)
-    for name in ("apex", "base", "height", "radius"):
-        assert err[name] <= 0.1 * fp, (name, err, fp)
+    check_rounded_depth_fit(fit, step / math.sqrt(12))
 
 
 def test_depth_from_rounded_disparity_converges():
@@ -395,13 +402,7 @@ def test_depth_from_rounded_disparity_converges():
     depth = np.where(hit, fB / disparity, 0).astype(np.float32)
     rounding = float(np.sqrt(np.mean((depth - clean)[hit] ** 2)))
     fit = conefit.fit_depth(depth, HIDDEN)
-    assert fit.converged, fit.message
-    assert fit.rms == pytest.approx(rounding, rel=0.1), (fit.rms, rounding)
-    err = errors(fit.cone)
-    assert err["axis"] <= 5 * float(np.linalg.norm(np.asarray(fit.std.axis))), (err, fit.std.axis)
-    fp = footprint(TRUTH, HIDDEN)
-    for name in ("apex", "base", "height", "radius"):
-        assert err[name] <= 0.1 * fp, (name, err, fp)
+    check_rounded_depth_fit(fit, rounding)
 
 
 def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
