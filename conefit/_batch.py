@@ -52,6 +52,7 @@ from ._fit import (
     _bucket,
     _check_arguments,
     _check_fixed,
+    _check_noise,
     _disagreement,
     _disc_seen_alone,
     _distinct_starts,
@@ -208,6 +209,28 @@ def _naming(i):
         raise ValueError(str(e).replace("`depth`", f"`depths[{i}]`", 1)) from None
 
 
+def _check_noises(noise, batch) -> list[float | None]:
+    """`fit_depth_batch`'s `noise` as one entry per image (each checked by `_check_noise`)."""
+    if noise is None or isinstance(noise, (int, float, np.number)):
+        return [_check_noise(noise)] * batch
+    try:
+        if isinstance(noise, (str, bytes)):
+            raise TypeError
+        noises = list(noise)
+    except TypeError:
+        raise ValueError(f"`noise` must be None, a positive number of metres or a sequence of {batch}, "
+                         f"got {noise!r}.") from None
+    if len(noises) != batch:
+        raise ValueError(f"`noise` has {len(noises)} entries for {batch} images.")
+    out = []
+    for i, n in enumerate(noises):
+        try:
+            out.append(_check_noise(n))
+        except ValueError as err:
+            raise ValueError(f"`noise[{i}]`: {err}") from None
+    return out
+
+
 def _check_cameras(camera_or_cameras, batch, height, width) -> list[Camera]:
     if isinstance(camera_or_cameras, Camera):
         cameras = [camera_or_cameras] * batch
@@ -294,6 +317,7 @@ def fit_depth_batch(
     max_rounds: int = 6,
     sigma: float = 1.0,
     silhouette_weight: float = 5e-5,
+    noise=None,
     dtype=None,
     devices: Sequence[jax.Device] | None = None,
 ) -> FitResult:
@@ -320,6 +344,8 @@ def fit_depth_batch(
       `silhouette_weight`, `dtype`: as for `fit_depth`, the same for every image. (`robust`
       is not offered: its re-weighting rounds are not batched; fit such images with
       `fit_depth`.)
+    - `noise`: as for `fit_depth` (None: each image's own estimate), one level for every
+      image, or a sequence of B levels (None entries estimated).
     - `devices`: the devices to spread the batch over (default `jax.devices()`). The batch is
       padded to a multiple of their number with copies of its last image.
 
@@ -365,10 +391,11 @@ def fit_depth_batch(
     free = ("base" not in fixed, "axis" not in fixed, "radius" not in fixed, "height" not in fixed)
 
     # ------------------------------------------------------------------ per image, numpy
+    noises = _check_noises(noise, batch)
     obs, n_valid = [], []
     for i in range(batch):
         with _naming(i):
-            o = _observe(depths[i], cameras[i], sigma, capped)
+            o = _observe(depths[i], cameras[i], sigma, capped, noises[i])
         n = int(o.valid.sum())
         if n < 20:
             raise ValueError(f"`depths[{i}]` has {n} valid pixels; a cone fit needs at least 20.")
@@ -382,13 +409,15 @@ def fit_depth_batch(
         options = dict(fixed=fixed, capped=capped, solver=solver, rtol=rtol, atol=atol, max_steps=max_steps,
                        max_rounds=max_rounds, sigma=sigma, silhouette_weight=silhouette_weight, dtype=dtype)
         cone_at = lambda fields: _make_cone(*(jnp.asarray(x) for x in fields))
-        alone = {i: fit_depth(depths[i], cameras[i], init=None if inits is None else cone_at(inits[i]), **options)
+        alone = {i: fit_depth(depths[i], cameras[i], init=None if inits is None else cone_at(inits[i]),
+                              noise=noises[i], **options)
                  for i in discs}
         rest = [i for i in range(batch) if i not in alone]
         sub = None
         if rest:
             sub_init = None if inits is None else cone_at(np.stack(f) for f in zip(*(inits[i] for i in rest)))
-            sub = fit_depth_batch(depths[rest], [cameras[i] for i in rest], init=sub_init, devices=devices, **options)
+            sub = fit_depth_batch(depths[rest], [cameras[i] for i in rest], init=sub_init, devices=devices,
+                                  noise=[noises[i] for i in rest], **options)
         return _merged(batch, alone, rest, sub, sharding, len(devices))
     strides = [max(1, n // _COARSE_PIXELS) for n in n_valid]
     coarse = [_make_data(o, c, dtype, None, capped, silhouette_weight, sigma, k) for o, c, k in zip(obs, cameras, strides)]
@@ -516,7 +545,7 @@ def fit_depth_batch(
         outcomes.append(
             _outcome(J_all[i], res_all[i], pick(Jc_np), pick(cone_np), depth_w_all[i], band_w_all[i], nd,
                      free, silhouette_weight, best[i][4], best[i][5], best[i][6], n_valid[i],
-                     _planar_ambiguous(obs[i], pick(cone_np), cameras[i]))
+                     _planar_ambiguous(obs[i], pick(cone_np), cameras[i]), None, (obs[i].noise, obs[i].noise_given))
         )
     std = _make_cone(*(np.stack([np.asarray(getattr(o[0], f)) for o in outcomes]) for f in FIELDS))
     cone = cone_all if padded == batch else jax.tree.map(lambda x: x[:batch], cone_all)

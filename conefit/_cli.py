@@ -502,6 +502,8 @@ def _cmd_fit(args) -> int:
     fixed = _parse_fix(args.fix)
     if fixed and args.init is None:
         raise _UsageError("--fix needs --init: fixed fields are held at the guess's values")
+    if args.noise is not None:
+        _positive("--noise", args.noise)
     views, any_pattern = _expand_patterns(args.views)
     if not views:
         raise _UsageError("nothing to fit: give depth images (DEPTH ...) or --mask MASK views, "
@@ -541,7 +543,7 @@ def _fit_one(args, path: str, camera_path: str, scale: float, fixed) -> int:
     init = None if args.init is None else read_cone(args.init)
     result = _call_fitter(
         fit_depth, depth, camera, init=init, fixed=fixed, capped=not args.open,
-        robust=args.robust, verbose=args.verbose,
+        robust=args.robust, noise=args.noise, verbose=args.verbose,
     )
 
     record = _fit_record(result)
@@ -837,7 +839,7 @@ def _fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fi
     batched = (fit_depth_batch is not None and args.batch_size > 1 and args.robust is None
                and not args.verbose)
     size = min(args.batch_size, len(paths)) if batched else 1
-    fit_options = dict(init=init, fixed=fixed, capped=not args.open)
+    fit_options = dict(init=init, fixed=fixed, capped=not args.open, noise=args.noise)
 
     def fit_one(depth, camera):
         return _call_fitter(fit_depth, depth, camera, **fit_options, robust=args.robust,
@@ -916,6 +918,9 @@ def _fit_views(args, views, camera_paths: Sequence[str], scale, fixed) -> int:
                               "--mask make one fit: use --json and --overlay")
     if args.robust is not None:
         raise _UsageError("--robust applies to fits of depth images alone, not with --mask")
+    if args.noise is not None:
+        raise _UsageError("--noise applies to fits of depth images alone, not with --mask (there "
+                          "each depth image is weighted by its own estimated noise)")
     masks = sum(kind == "mask" for kind, _ in views)
     if len(camera_paths) != len(views):
         depths = len(views) - masks
@@ -1199,6 +1204,11 @@ Fit a cone; print the fit with standard deviations.
                      "(default: least squares)")
     fit.add_argument("--open", action="store_true",
                      help="the cone has no base disc (default: capped)")
+    fit.add_argument("--noise", type=float, metavar="SIGMA",
+                     help="the depth's noise level (standard deviation, metres) that the fit "
+                     "is judged against (default: estimated from each image's pixel-to-pixel "
+                     "differences, which miss smoothed depth and a rendered mesh's flat facets); "
+                     "it weighs no residual, only decides whether a fit counts as converged")
     fit.add_argument("--json", metavar="OUT.json",
                      help="write the fit as JSON: base, axis, height, radius, apex (metres), std "
                      "per field, converged, message, steps, rms (metres: depth residual; with "

@@ -591,7 +591,7 @@ class _Observation:
     ray_x: np.ndarray  # (H, W) ideal normalised coordinates
     ray_y: np.ndarray
     band: np.ndarray  # (H, W) bool: pixels near the observed silhouette
-    noise: float  # the image's own depth noise level, metres
+    noise: float  # the depth noise level the fit is judged against, metres (`_observe`)
     hull_n: np.ndarray  # (_HULL_EDGES, 2), see `_observed_hull`
     hull_d: np.ndarray
     z_floor: float  # see `_front_hinge`; -inf where the object touches the image border
@@ -600,6 +600,7 @@ class _Observation:
     dist_out: np.ndarray  # (H, W) float32: L2 distance transforms of ~valid and of valid (`_disagreement`)
     dist_in: np.ndarray
     planar: tuple | None = None  # `_plane_tests`, once asked
+    noise_given: bool = False  # whether `noise` is the caller's, not the image's estimate
 
 
 @jax.jit
@@ -607,7 +608,9 @@ def _pixel_rays(camera):
     return camera.pixel_rays()
 
 
-def _observe(depth, camera: Camera, sigma: float, capped: bool = True) -> _Observation:
+def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: float | None = None) -> _Observation:
+    """The image's valid pixels, rays, silhouette band, hull and noise level: `noise` if the
+    caller gives one (checked by `_check_noise`), else the image's own (see below)."""
     depth = np.asarray(depth)
     if depth.ndim != 2:
         raise ValueError(f"`depth` must be a 2-D (height, width) image, got shape {depth.shape}.")
@@ -652,15 +655,25 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True) -> _Obser
     # [-q/2, q/2], is q / sqrt(12) rms: on a smooth surface most second differences of such
     # depths are 0, and a millimetre-rounded render of a cone, fitted to 0.02 mm, had an
     # estimated noise of 4e-8 m and its residuals "7999x the noise level".
-    noise = max(_image_noise(depth, valid), _NOISE_FLOOR * (float(np.median(depth[valid])) if valid.any() else 0.0),
-                _depth_step(depth[valid]) / math.sqrt(12))
+    given = noise is not None
+    if not given:
+        noise = max(_image_noise(depth, valid), _NOISE_FLOOR * (float(np.median(depth[valid])) if valid.any() else 0.0),
+                    _depth_step(depth[valid]) / math.sqrt(12))
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     hull_n, hull_d = _observed_hull(valid, x, y, camera)
     touches = valid[0].any() or valid[-1].any() or valid[:, 0].any() or valid[:, -1].any()
     z_floor = -1e30 if touches or not valid.any() else _FRONT_FLOOR * float(depth[valid].min())
     # Only an open cone can hide part of itself inside its silhouette (see `_occluding`).
     occluding = np.zeros_like(valid) if capped else _occluding(depth, valid, noise)
-    return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor, bool(touches), occluding, dist_out, dist_in)
+    return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor, bool(touches), occluding, dist_out, dist_in,
+                        noise_given=given)
+
+
+def _check_noise(noise) -> float | None:
+    """`noise` as fit_depth takes it: None, or a positive finite number of metres."""
+    if noise is None:
+        return None
+    return _positive_number("noise", noise, "None or the depth noise level, a positive number of metres")
 
 
 # The least depth noise level `_observe` assumes, relative to the depth (1 nm at 1 m): far
@@ -1334,6 +1347,7 @@ def fit_depth(
     max_rounds: int = 6,
     sigma: float = 1.0,
     silhouette_weight: float = 5e-5,
+    noise: float | None = None,
     dtype=None,
     verbose: bool = False,
 ) -> FitResult:
@@ -1367,6 +1381,18 @@ def fit_depth(
     - `silhouette_weight`: how many metres of depth residual a fully wrong silhouette pixel
       counts as (default 5e-5: a twentieth of a millimetre, small enough not to bias what the
       depth determines; the silhouette matters only along directions depth cannot see).
+    - `noise`: the depth's noise level (standard deviation, metres) the fit is judged
+      against: it is converged only where the depth residuals' rms is within 3x of it, and a
+      depth that is a plane to within 1.5x of it is taken for a disc seen alone. It does not
+      weigh the residuals: it changes the fitted cone only through those verdicts (a start
+      whose fit is refused is followed by the next one). `None` (the default)
+      estimates it from the image: the spread of its pixel-to-pixel second differences,
+      floored at the rounding of depths stored on a grid (a 16-bit PNG, a stereo sensor's
+      disparity). Give it where the depth's errors are not independent from pixel to pixel,
+      which that estimate misses: smoothed sensor depth, or a noise-free render of a
+      triangle mesh, whose flat facets depart from the cone by up to r (1 - cos(pi / N))
+      for N facets around (0.2 mm for a 64-facet mesh of radius 0.15 m) while their second
+      differences are 0.
     - `dtype`: the floating dtype of the residual evaluation (default: `depth`'s if it is a
       float32/float64 array, else JAX's default float). The solver's own parameter vector is
       JAX's default float (float64 with `jax_enable_x64`), which works around optimistix
@@ -1400,7 +1426,7 @@ def fit_depth(
     tol = 1e-6 if dtype == jnp.float64 else 1e-3
     solver_ = _make_solver(solver, tol if rtol is None else rtol, tol if atol is None else atol, verbose, dtype)
 
-    obs = _observe(depth, camera, sigma, capped)
+    obs = _observe(depth, camera, sigma, capped, _check_noise(noise))
     n_valid = int(obs.valid.sum())
     if n_valid < 20:
         raise ValueError(f"`depth` has {n_valid} valid pixels; a cone fit needs at least 20.")
@@ -1589,6 +1615,7 @@ def fit_depth(
     std_cone, converged, message, rms, unidentified = _outcome(
         J, res, Jc, cone_out, np.asarray(data.depth_w, np.float64), np.asarray(data.band_w) > 0, nd, free_k,
         silhouette_weight, result, misfit, wrong, n_valid, kind == "usual" and _planar_ambiguous(obs, cone_out, camera), disc_bound,
+        (obs.noise, obs.noise_given),
     )
     return _fit_result(cone_out, std_cone, converged, message, steps, rms, unidentified)
 
@@ -1617,10 +1644,11 @@ def _fit_result(cone, std, converged, message, steps, rms, unidentified) -> FitR
     )
 
 
-def _verdict(finite, result, misfit, wrong, allowed_wrong, n_valid, unidentified):
+def _verdict(finite, result, misfit, wrong, allowed_wrong, n_valid, unidentified, noise=None):
     """(ok, message) of a fit from its checks, in order of precedence; shared by `fit_depth`
     and `fit_depth_batch`. `ok` is the solver's success less the checks that failed; the fit
-    is converged when it is ok and nothing is unidentified."""
+    is converged when it is ok and nothing is unidentified. `noise`: None, or (the noise
+    level `misfit` is in units of, in metres; whether the caller gave it)."""
     ok = bool(result == optx.RESULTS.successful)
     if not finite:
         ok = False
@@ -1629,10 +1657,23 @@ def _verdict(finite, result, misfit, wrong, allowed_wrong, n_valid, unidentified
         message = "solver stopped: " + _result_message(result)
     elif misfit > _MISFIT_LIMIT:
         ok = False
-        message = (
-            f"the depth residuals are {misfit:.1f}x the image's own noise level: "
-            "a wrong local minimum, outliers (try robust='huber') or pixels that are not on the cone"
-        )
+        level, given = (None, False) if noise is None else noise
+        if given:
+            message = (
+                f"the depth residuals are {misfit:.1f}x the given noise level ({_mm(level)}): a wrong "
+                "local minimum, outliers (try robust='huber') or pixels that are not on the cone"
+            )
+        else:
+            # The estimate sees only what changes from pixel to pixel: a surface that is not
+            # quite a cone (a triangle mesh's flat facets) or smoothed depth leaves residuals
+            # far above it at the right cone (a noise-free 64-facet mesh: 180x).
+            of = "" if level is None else f" ({_mm(level)}, from its pixel-to-pixel differences)"
+            message = (
+                f"the depth residuals are {misfit:.1f}x the image's own noise level{of}: a wrong "
+                "local minimum, outliers (try robust='huber'), pixels that are not on the cone, or "
+                "depth errors that this estimate does not see (a triangle mesh's flat facets, "
+                "smoothed depth: pass `noise`, the depth error to accept, in metres)"
+            )
     elif wrong > allowed_wrong:
         ok = False
         message = (
@@ -1647,15 +1688,20 @@ def _verdict(finite, result, misfit, wrong, allowed_wrong, n_valid, unidentified
         # cone fitted with a 7-sigma wrong axis, misfit 0.37). Only a fit that explains the
         # depth far better than that estimate is trusted.
         ok = False
+        of = "given" if noise is not None and noise[1] else "image's estimated"
         message = (
             f"only {n_valid} valid pixels, too few to tell a wrong local minimum from noise "
-            f"(depth residuals {misfit:.2g}x the image's estimated noise level); pass `init`"
+            f"(depth residuals {misfit:.2g}x the {of} noise level); pass `init`"
         )
     elif unidentified:
         message = "the image does not determine " + ", ".join(unidentified)
     else:
         message = "converged"
     return ok, message
+
+
+def _mm(metres) -> str:
+    return f"{1e3 * metres:.3g} mm"
 
 
 # A band pixel "sees the rim" when its soft mask changes by more than this per unit of
@@ -2015,12 +2061,13 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
 
 
 def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid,
-             planar=False, disc_bound=None):
+             planar=False, disc_bound=None, noise=None):
     """One image's (std, converged, message, rms, unidentified) from its linearisation at the
     solution, for `fit_depth` and `fit_depth_batch`: the covariance, and the verdict.
     `planar`: `_planar` of the image's observation, where the fit took it for a cone (axis and
     height then unidentified). `disc_bound`: None, or `_disc_height_bound` where `fit_depth`
-    fitted a disc seen alone with the height held (the height then unidentified).
+    fitted a disc seen alone with the height held (the height then unidentified). `noise`:
+    (the noise level `misfit` is in units of, whether the caller gave it), for the message.
 
     The covariance is the sandwich A^-1 B A^-1 of the solution's linearisation, A = J^T J in
     the weights the solver minimised, B = var_d J_d^T J_d with J_d the depth rows: noise
@@ -2070,7 +2117,7 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
     if disc_bound is not None:
         unidentified = tuple(sorted(set(unidentified) | {"height"}, key=FIELDS.index))
         std_cone = _inf_fields(std_cone, unidentified)
-    ok, message = _verdict(finite, result, misfit, wrong, _allowed_wrong(n_valid), n_valid, unidentified)
+    ok, message = _verdict(finite, result, misfit, wrong, _allowed_wrong(n_valid), n_valid, unidentified, noise)
     if disc and ok:
         message = ("the depth is a plane to within its noise (a disc seen alone): the image does not determine "
                    + ", ".join(unidentified))

@@ -152,3 +152,46 @@ def surface_points(rng, cones, part=None):
     cap = cones["base"] + rho * radial
     is_cap = (part == 2)[:, None]
     return np.where(is_cap, cap, lat), np.where(is_cap, -u, n_lat), part
+
+
+def mesh_depth(base, axis, height, radius, fx, fy, cx, cy, width, height_px, R, t, facets, capped=True):
+    """z-depth of a cone as a triangle mesh (what a mesh renderer, Open3D's RaycastingScene,
+    Blender, draws): `facets` triangles from the apex to a regular polygon inscribed in the
+    rim (vertices on the true cone), and, capped, `facets` triangles closing the base.
+    Möller-Trumbore ray-triangle tests in float64 numpy for the rays K^-1 (u, v, 1) through
+    pixel centres (OpenCV's convention, no distortion), shared with none of conefit's
+    quadric algebra. Returns (height_px, width) with 0 where no triangle is hit."""
+    base, axis = np.asarray(base, np.float64), np.asarray(axis, np.float64)
+    axis = axis / np.linalg.norm(axis)
+    e1 = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    ang = 2 * np.pi * np.arange(facets) / facets
+    rim = base + radius * (np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2)
+    nxt = np.roll(rim, -1, axis=0)
+    apex = base + height * axis
+    tris = [np.stack([np.broadcast_to(apex, rim.shape), rim, nxt], 1)]
+    if capped:
+        tris.append(np.stack([np.broadcast_to(base, rim.shape), nxt, rim], 1))
+    tris = np.concatenate(tris)  # (T, 3 vertices, 3)
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height_px, dtype=np.float64))
+    d_cam = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).reshape(-1, 3)
+    d = d_cam @ R  # world directions R^T d_cam; camera z = 1 along each, so t is z-depth
+    o = -R.T @ t
+    v0, a, b = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+    best = np.full(len(d), np.inf)
+    for s in range(0, len(d), 4096):
+        dd = d[s : s + 4096, None, :]
+        p = np.cross(dd, b[None])
+        det = np.einsum("tk,rtk->rt", a, p)
+        ok = np.abs(det) > 1e-15
+        inv = 1 / np.where(ok, det, 1)
+        sv = (o - v0)[None]
+        uu = np.einsum("rtk,rtk->rt", np.broadcast_to(sv, p.shape), p) * inv
+        q = np.cross(np.broadcast_to(sv, p.shape), a[None])
+        vv = np.einsum("rtk,rtk->rt", dd, q) * inv
+        tt = np.einsum("tk,rtk->rt", b, q) * inv
+        hit = ok & (uu >= 0) & (vv >= 0) & (uu + vv <= 1) & (tt > 0)
+        best[s : s + 4096] = np.where(hit, tt, np.inf).min(axis=1)
+    return np.where(np.isfinite(best), best, 0.0).reshape(height_px, width)

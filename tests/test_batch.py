@@ -194,6 +194,29 @@ def test_bad_input(scenes, make, match):
         conefit.fit_depth_batch(*make(d))
 
 
+@pytest.mark.parametrize("noise, match", [
+    ([1e-3], r"`noise` has 1 entries for 2 images"),
+    ([1e-3, 0.0], r"`noise\[1\]`: `noise` must be None or the depth noise level"),
+    (-1.0, r"`noise` must be None or the depth noise level"),
+    ("1mm", r"`noise` must be None, a positive number of metres or a sequence of 2"),
+])
+def test_bad_noise(scenes, noise, match):
+    depths, _, _ = scenes
+    with pytest.raises(ValueError, match=match):
+        conefit.fit_depth_batch(np.stack(depths[:2]), HIDDEN, noise=noise)
+
+
+def test_noise_per_image(scenes):
+    """`noise` per image: the first image judged against 0.01 mm, a hundredth of its 1 mm
+    noise, is refused and says so; the second, estimated, converges on `fit_depth`'s answer
+    (within the batch's own rounding: see the module docstring)."""
+    depths, cams, singles = scenes
+    fit = conefit.fit_depth_batch(np.stack(depths[:2]), cams[:2], noise=[1e-5, None])
+    assert fit.converged == (False, True)
+    assert "x the given noise level (0.01 mm)" in fit.message[0], fit.message[0]
+    check_close(*pick(fit, 1), singles[1])
+
+
 def test_bad_init_and_empty_image(scenes):
     depths, _, _ = scenes
     d = np.stack(depths[:2])

@@ -432,6 +432,10 @@ def test_fit_not_available(capsys, monkeypatch, scene, depth_png, tmp_path, comm
     (["--fix", "base,hieght"], "unknown field 'hieght'"),
     (["--fix", "axis"], "--fix needs --init"),
     (["--depth-scale", "0"], "--depth-scale"),
+    (["--noise", "0"], "--noise must be a finite number > 0, got 0"),
+    (["--noise", "-0.001"], "--noise must be a finite number > 0, got -0.001"),
+    (["--noise", "nan"], "--noise must be a finite number > 0, got nan"),
+    (["--noise", "1mm"], "argument --noise: invalid float value: '1mm'"),
     (["--json", "{depth}"], "refusing to overwrite an input"),
 ])
 def test_fit_option_errors(capsys, fake_fit, scene, depth_png, extra, expected):
@@ -448,7 +452,7 @@ def test_fit_outputs(capsys, monkeypatch, scene, depth_png, tmp_path, converged)
     monkeypatch.setitem(sys.modules, "conefit._fit", types.SimpleNamespace(fit_depth=fake))
     out_json, overlay = tmp_path / "fit.json", tmp_path / "overlay.png"
     code, out, err = _run(capsys, "fit", depth_png, "--camera", scene[0], "--init", scene[1],
-                          "--fix", "axis,height", "--robust", "huber", "--open",
+                          "--fix", "axis,height", "--robust", "huber", "--open", "--noise", "0.002",
                           "--json", out_json, "--overlay", overlay)
     assert code == (0 if converged else 1)
     assert ("did not converge" in err) == (not converged)
@@ -457,7 +461,7 @@ def test_fit_outputs(capsys, monkeypatch, scene, depth_png, tmp_path, converged)
     (depth, camera, kwargs), = fake.calls
     assert depth.shape == (36, 48) and camera.width == 48
     assert kwargs["fixed"] == ("axis", "height") and kwargs["capped"] is False
-    assert kwargs["robust"] == "huber" and kwargs["verbose"] is False
+    assert kwargs["robust"] == "huber" and kwargs["verbose"] is False and kwargs["noise"] == 0.002
     assert isinstance(kwargs["init"], conefit.Cone)
 
     record = json.loads(out_json.read_text())

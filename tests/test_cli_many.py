@@ -369,8 +369,8 @@ def test_batches(capsys, fake_batch, fake_depth, tmp_path):
     assert batches == [[0.50, 0.52], [0.54, 0.54], [0.56, 0.58]]
     for depths, cameras, kwargs in fake_batch.calls:
         assert depths.shape == (2, 36, 48) and [c.width for c in cameras] == [48, 48]
-        assert set(kwargs) == {"init", "fixed", "capped"}
-        assert kwargs["fixed"] == ("radius",) and kwargs["capped"] is False
+        assert set(kwargs) == {"init", "fixed", "capped", "noise"}
+        assert kwargs["fixed"] == ("radius",) and kwargs["capped"] is False and kwargs["noise"] is None
     rows = list(csv.DictReader(out_csv.open()))
     assert [row["file"] for row in rows] == paths
     assert [row["height"] for row in rows] == [
@@ -596,6 +596,7 @@ def test_one_mask_view(capsys, fake_masks, views, tmp_path):
     ("--mask {d2} --camera {c3} --mask {m1} --camera {c1}",
      "d2.npy: float32 array; a mask .npy must be bool or integer"),
     ("--mask {m1} --camera {c1} --robust huber", "--robust applies to fits of depth images"),
+    ("--mask {m1} --camera {c1} --noise 0.001", "--noise applies to fits of depth images"),
     ("--mask {m1} --camera {c1} --csv {tmp}/s.csv", "--csv is for depth images fitted one by"),
     ("--mask {m1} --camera {c1} --json-dir {tmp}", "--json-dir is for depth images"),
     ("--mask {m1} --camera {c1} --json {m1}", "refusing to overwrite an input"),

@@ -44,6 +44,8 @@ import conefit
 from conefit import _fit
 from conefit._fit import _depth_step
 
+from .helpers import mesh_depth
+
 
 # ----------------------------------------------------------------------------- scenes
 
@@ -403,6 +405,61 @@ def test_depth_from_rounded_disparity_converges():
     rounding = float(np.sqrt(np.mean((depth - clean)[hit] ** 2)))
     fit = conefit.fit_depth(depth, HIDDEN)
     check_rounded_depth_fit(fit, rounding)
+
+
+MESH_FACETS = 24
+
+
+@pytest.fixture(scope="module")
+def mesh_depth_hidden():
+    """TRUTH seen by HIDDEN as a noise-free render of a 24-facet triangle mesh (vertices on
+    the cone; `helpers.mesh_depth`), float32, and the facets' largest departure from the cone,
+    r (1 - cos(pi / 24)) = 1.28 mm."""
+    c = HIDDEN
+    depth = mesh_depth(np.asarray(TRUTH.base), np.asarray(TRUTH.axis), float(TRUTH.height), float(TRUTH.radius),
+                       float(c.fx), float(c.fy), float(c.cx), float(c.cy), c.width, c.height,
+                       np.asarray(c.R), np.asarray(c.t), MESH_FACETS)
+    return depth.astype(np.float32), float(TRUTH.radius) * (1 - math.cos(math.pi / MESH_FACETS))
+
+
+def test_mesh_render_is_refused_with_a_word_on_noise(mesh_depth_hidden):
+    """Regression (twelfth session): a noise-free render of a triangle mesh, what another
+    renderer (Open3D, Blender) gives, has second differences of 0 inside its flat facets, so
+    the image's noise estimate is far below the facets' departure from any cone, and the fit
+    is refused (142x the estimate here; 180x for bench_fit's cone as a 64-facet Open3D mesh
+    at 640x480). The refusal stands (the depth is not a cone to within its pixel-to-pixel
+    noise), but its message said only "a wrong local minimum, outliers or pixels that are not
+    on the cone"; it now gives the level and names `noise` as the way to state the error to
+    accept."""
+    depth, _ = mesh_depth_hidden
+    fit = conefit.fit_depth(depth, HIDDEN)
+    assert not fit.converged
+    assert "own noise level (" in fit.message and "flat facets" in fit.message
+    assert "pass `noise`" in fit.message, fit.message
+
+
+def test_mesh_render_with_its_error_as_noise_converges(mesh_depth_hidden):
+    """`noise` set to the facets' largest departure from the cone, delta = r (1 - cos(pi/N)):
+    converged. The mesh lies between the cone and the one of radius r cos(pi/N) with the same
+    apex and axis, so its best cone's radius is taken to lie in [r - delta, r] and its apex
+    within delta of the true one; with the cap hidden the height is the silhouette's, held
+    to delta plus issue 4's 0.1 px footprint (measured: apex 0.02 px footprints = 0.09 mm,
+    radius -0.92 mm, height 0.03 px, against delta 1.28 mm). The depth rms cannot exceed
+    delta (measured 0.66 mm)."""
+    depth, delta = mesh_depth_hidden
+    fit = conefit.fit_depth(depth, HIDDEN, noise=delta)
+    assert fit.converged, fit.message
+    assert fit.rms <= delta
+    err, fp = errors(fit.cone), footprint(TRUTH, HIDDEN)
+    assert err["apex"] <= delta, err
+    assert -delta <= float(fit.cone.radius) - float(TRUTH.radius) <= 0.1 * fp, (float(fit.cone.radius), delta)
+    assert err["height"] <= delta + 0.1 * fp, err
+
+
+@pytest.mark.parametrize("noise", [0, -1e-3, math.nan, math.inf, "1mm", True, [1e-3]])
+def test_bad_noise(noise, mesh_depth_hidden):
+    with pytest.raises(ValueError, match="`noise` must be None or the depth noise level"):
+        conefit.fit_depth(mesh_depth_hidden[0], HIDDEN, noise=noise)
 
 
 def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
