@@ -25,7 +25,9 @@ average and versions. Steps:
   resolution; convergence over 200 random scenes);
 - `init`: `bench_init.py` (fit_depth from no guess over 200 random scenes);
 - `unseen`: `bench_unseen.py` (fit_depth from no guess through other cameras, and on
-  sensor-like depth; about 10 minutes).
+  sensor-like depth; about 20 minutes);
+- `mesh`: `bench_mesh.py` (fit_depth on the cone drawn as a triangle mesh, by Open3D when it
+  imports, else by numpy ray-triangle tests; about 2 minutes).
 
 A step that fails is reported and the others still run; the exit code is then 1.
 """
@@ -63,6 +65,7 @@ def steps(quick: bool):
         ("masks_scenes", ["bench_masks.py", "--scenes", "200", "--out", r], "file"),
         ("init", ["bench_init.py", "--n", "200", "--results", r, "--cache", CACHE], "file"),
         ("unseen", ["bench_unseen.py", "--results", r], "file"),
+        ("mesh", ["bench_mesh.py", "--results", r], "file"),
     ]
 
 
