@@ -5,8 +5,10 @@ rendered as meshes of N = 20 (Open3D's `create_cone` default), 64, 256 and 1024 
 N triangles from the apex to a regular N-gon inscribed in the rim (vertices on the true cone)
 and N closing the base. With Open3D importable (`open3d.t.geometry.RaycastingScene`, rays
 through pixel centres by OpenCV's convention) it renders them; otherwise the float64 numpy
-ray-triangle test of `tests/helpers.py` (`mesh_depth`) does, which gives the same pixels (the
-renderer is named in the output). The facets depart from the cone by up to
+ray-triangle test of `tests/helpers.py` (`mesh_depth`) does (the renderer is named in the
+output). The two build the same kind of mesh but start the polygon at other angles about the
+axis, so their images differ where the facets' edges fall (20 facets: 23 and 109 pixels of
+the silhouette, depths by up to 12 and 29 mm at grazing pixels; 256 facets: no pixel, 0.3 mm). The facets depart from the cone by up to
 delta = r (1 - cos(pi / N)) (1.85 mm for N = 20, r = 0.15 m), smoothly within each facet, so
 the image's own noise estimate (second differences) sees none of it.
 

@@ -175,7 +175,17 @@ def mesh_depth(base, axis, height, radius, fx, fy, cx, cy, width, height_px, R, 
         tris.append(np.stack([np.broadcast_to(base, rim.shape), nxt, rim], 1))
     tris = np.concatenate(tris)  # (T, 3 vertices, 3)
     R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height_px, dtype=np.float64))
+    # Only the pixels in the box around the vertices' images can see the (convex) mesh.
+    cam = tris.reshape(-1, 3) @ R.T + t
+    u0, u1, v0_, v1 = 0, width, 0, height_px
+    if np.all(cam[:, 2] > 0):
+        pu, pv = fx * cam[:, 0] / cam[:, 2] + cx, fy * cam[:, 1] / cam[:, 2] + cy
+        u0, u1 = max(0, int(np.floor(pu.min())) - 1), min(width, int(np.ceil(pu.max())) + 2)
+        v0_, v1 = max(0, int(np.floor(pv.min())) - 1), min(height_px, int(np.ceil(pv.max())) + 2)
+    out = np.zeros((height_px, width))
+    if u0 >= u1 or v0_ >= v1:
+        return out
+    u, v = np.meshgrid(np.arange(u0, u1, dtype=np.float64), np.arange(v0_, v1, dtype=np.float64))
     d_cam = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).reshape(-1, 3)
     d = d_cam @ R  # world directions R^T d_cam; camera z = 1 along each, so t is z-depth
     o = -R.T @ t
@@ -194,4 +204,5 @@ def mesh_depth(base, axis, height, radius, fx, fy, cx, cy, width, height_px, R, 
         tt = np.einsum("tk,rtk->rt", b, q) * inv
         hit = ok & (uu >= 0) & (vv >= 0) & (uu + vv <= 1) & (tt > 0)
         best[s : s + 4096] = np.where(hit, tt, np.inf).min(axis=1)
-    return np.where(np.isfinite(best), best, 0.0).reshape(height_px, width)
+    out[v0_:v1, u0:u1] = np.where(np.isfinite(best), best, 0.0).reshape(v1 - v0_, u1 - u0)
+    return out
