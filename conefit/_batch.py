@@ -335,7 +335,8 @@ def fit_depth_batch(
     **Arguments:**
 
     - `depths`: `(B, height, width)` camera-frame z in metres, B >= 1; 0, NaN and inf mark
-      invalid pixels. Every valid pixel is taken to be on the cone.
+      invalid pixels. Every valid pixel is taken to be on the cone (and, as in `fit_depth`,
+      every invalid one inside their convex hull).
     - `camera_or_cameras`: one `Camera` for every image, or a sequence of B cameras, all of
       the images' size.
     - `init`: `None` (derive a start from each image), one `Cone` for every image, or a Cone

@@ -634,11 +634,18 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     valid = np.isfinite(depth) & (depth > 0)
     depth = np.where(valid, depth, 0.0)
     x, y = _pixel_rays(camera)
-    m = valid.astype(np.uint8)
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    # Invalid pixels inside the hull of the valid ones see the cone (`_enclosed`): they are
+    # neither background nor depth. The silhouette's pixels are those of `valid | enclosed`,
+    # and the band leaves the enclosed ones out (a 32x32 dropout inside the object read as
+    # background: a right fit refused for 900 pixels of disagreement, and its band pulled the
+    # rim towards the hole).
+    enclosed = _enclosed(valid, x, y, camera)
+    m = (valid | enclosed).astype(np.uint8)
     dist_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
     dist_in = cv2.distanceTransform(m, cv2.DIST_L2, 5)
     width = 3 * sigma + 2
-    band = np.where(valid, dist_in <= width, dist_out <= width)
+    band = np.where(valid, dist_in <= width, dist_out <= width) & ~enclosed
     # Where the object reaches the image border its silhouette is not seen: the pixels there
     # say nothing about where the cone ends, so they are left out of the band.
     border = np.zeros_like(valid)
@@ -659,7 +666,6 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     if not given:
         noise = max(_image_noise(depth, valid), _NOISE_FLOOR * (float(np.median(depth[valid])) if valid.any() else 0.0),
                     _depth_step(depth[valid]) / math.sqrt(12))
-    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     hull_n, hull_d = _observed_hull(valid, x, y, camera)
     touches = valid[0].any() or valid[-1].any() or valid[:, 0].any() or valid[:, -1].any()
     z_floor = -1e30 if touches or not valid.any() else _FRONT_FLOOR * float(depth[valid].min())
@@ -714,6 +720,67 @@ def _occluding(depth, valid, noise):
         return jump
     k = 2 * _OCCLUSION_PX + 1
     return cv2.dilate(jump.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool) & valid
+
+
+# `_enclosed`: how far inside the valid pixels' hull (ideal pixels) an invalid pixel's centre
+# must lie to be taken as enclosed, against the rounding of the hull's float32 search.
+_ENCLOSED_MARGIN_PX = 0.01
+
+
+def _enclosed(valid, ray_x, ray_y, camera) -> np.ndarray:
+    """The invalid pixels whose centres lie inside the convex hull of the valid pixels' centres,
+    in ideal (undistorted) pixel coordinates: (H, W) bool.
+
+    A cone is a convex solid, and a central projection maps segments in front of the camera to
+    segments, so the image of the part of it in front of the camera is convex in ideal pixel
+    coordinates, and so is every pixel inside the hull of pixels that see it: such an invalid
+    pixel sees the cone too, and its depth was lost (a sensor's dropout, a specular spot, an
+    occluder the caller masked out), not the background. (Open cones too: a ray into the open
+    end meets the inner surface. The one exception, a camera inside an open cone looking out
+    of its opening, loses the opening's pixels as background, not information.) A valid pixel
+    off the cone (a flying pixel) widens the hull; the pixels it encloses are then taken as
+    unknown, which drops silhouette information but biases nothing.
+
+    Point in convex polygon by the wedge around the vertices' centroid that holds the pixel
+    (binary search on the vertices' angles), then the side of that wedge's edge."""
+    out = np.zeros_like(valid)
+    edge = valid & ~cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0).astype(bool)
+    vi, ui = np.nonzero(edge)
+    if len(vi) < 3:
+        return out
+    fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
+    ideal = lambda r, c: np.stack([fx * ray_x[r, c] + cx, fy * ray_y[r, c] + cy], axis=-1)
+    pts = ideal(vi, ui)
+    v = pts[cv2.convexHull(pts.astype(np.float32), returnPoints=False).reshape(-1)]
+    if len(v) < 3:
+        return out
+    e = np.roll(v, -1, axis=0) - v
+    area = 0.5 * np.sum(v[:, 0] * e[:, 1] - v[:, 1] * e[:, 0])
+    if not abs(area) > 1.0:  # (ideal pixels^2) a line of pixels encloses nothing
+        return out
+    if area < 0:
+        v = v[::-1]
+    c = v.mean(axis=0)
+    ang = np.arctan2(v[:, 1] - c[1], v[:, 0] - c[0])
+    first = int(np.argmin(ang))
+    v, ang = np.roll(v, -first, axis=0), np.roll(ang, -first)
+    e = np.roll(v, -1, axis=0) - v
+    # Candidates: the invalid pixels of the valid ones' box, widened by what distortion can bend.
+    rows, cols = np.nonzero(valid.any(1))[0], np.nonzero(valid.any(0))[0]
+    H, W = valid.shape
+    r0, r1 = max(rows[0] - 3, 0), min(rows[-1] + 4, H)
+    c0, c1 = max(cols[0] - 3, 0), min(cols[-1] + 4, W)
+    qi, qu = np.nonzero(~valid[r0:r1, c0:c1])
+    if len(qi) == 0:
+        return out
+    qi, qu = qi + r0, qu + c0
+    q = ideal(qi, qu)
+    k = np.searchsorted(ang, np.arctan2(q[:, 1] - c[1], q[:, 0] - c[0]), side="right") - 1
+    k = np.where(k < 0, len(v) - 1, k)
+    d = q - v[k]
+    inside = (e[k, 0] * d[:, 1] - e[k, 1] * d[:, 0]) >= _ENCLOSED_MARGIN_PX * np.linalg.norm(e[k], axis=1)
+    out[qi[inside], qu[inside]] = True
+    return out
 
 
 def _observed_hull(valid, ray_x, ray_y, camera):
@@ -1357,7 +1424,9 @@ def fit_depth(
 
     - `depth`: `(camera.height, camera.width)` camera-frame z in metres; 0, NaN and inf mark
       invalid pixels. Every valid pixel is taken to be on the cone: mask the background out
-      (set it to 0) first.
+      (set it to 0) first. Invalid pixels inside the convex hull of the valid ones (dropouts,
+      an occluder masked out) are taken as the cone's with their depth lost, not as
+      background: a cone's silhouette is convex (`_enclosed`).
     - `camera`: the `Camera` that took it.
     - `init`: a starting `Cone`; `None` derives starts from the image (tangent planes through
       the apex; axes from the normals and the points' principal directions, each completed
@@ -1749,8 +1818,10 @@ def _disagreement(cone, camera, mask, capped, distances=None) -> int:
     if distances is None:
         m = mask.astype(np.uint8)
         distances = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5), cv2.distanceTransform(m, cv2.DIST_L2, 5)
-    d_out, d_in = distances  # of `mask`'s outside and inside (`_observe` has them of the valid pixels)
-    return int(np.sum(fit & (d_out > 1.5)) + np.sum(~fit & (d_in > 1.5)))
+    # Of `mask`'s outside and inside; `_observe` has them of the valid pixels and the invalid
+    # ones they enclose (`_enclosed`), which count neither way.
+    d_out, d_in = distances
+    return int(np.sum(fit & (d_out > 1.5)) + np.sum(~fit & mask & (d_in > 1.5)))
 
 
 # `_depth_step`: the most levels a grid of depth steps is taken for (a 16-bit image's), the

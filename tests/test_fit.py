@@ -407,6 +407,63 @@ def test_depth_from_rounded_disparity_converges():
     check_rounded_depth_fit(fit, rounding)
 
 
+@pytest.mark.parametrize("occluder", ["hole", "bar"])
+def test_lost_depth_inside_the_object_is_not_background(occluder):
+    """Regression (twelfth session): invalid pixels enclosed by valid ones (a sensor's dropout,
+    a specular spot, an occluder the caller masked out) were taken as background. A 12x12
+    hole in the middle of the noise-free cap-hidden image (144 pixels; the disagreement test
+    allows 28 here), or a 5-pixel bar across it, had a right fit refused ("the fitted cone's
+    silhouette and the valid pixels disagree on N pixels"), and the hole's edge put band
+    pixels where the rim is not. On bench_fit's 640x480 scenes: a 32x32 hole refused both,
+    16x16 the cap-visible one. A cone's silhouette is convex (`_fit._enclosed`), so a pixel
+    inside the valid pixels' hull sees the cone: it is now in neither the band nor the test.
+
+    Tolerances: those of test_noise_free_cap_hidden (the depth determines apex, axis and
+    opening to 1e-6 relative on noise-free data; height and radius within 0.1 of a pixel's
+    footprint), which the fit now meets on the rest of the pixels."""
+    depth = depth_of(TRUTH, HIDDEN).copy()
+    vi, ui = np.nonzero(depth > 0)
+    cv, cu = int(np.median(vi)), int(np.median(ui))
+    if occluder == "hole":
+        depth[cv - 6 : cv + 6, cu - 6 : cu + 6] = 0
+    else:
+        depth[:, cu - 2 : cu + 3] = 0
+    fit = conefit.fit_depth(depth, HIDDEN)
+    assert fit.converged, fit.message
+    err = errors(fit.cone)
+    check_depth_determined(err)
+    fp = footprint(TRUTH, HIDDEN)
+    assert err["height"] <= 0.1 * fp and err["radius"] <= 0.1 * fp, (err, fp)
+
+
+def test_enclosed_against_opencv_point_polygon_test():
+    """`_enclosed` against OpenCV's pointPolygonTest on the hull of the valid pixels' ideal
+    positions (no distortion: ideal = pixel coordinates; with distortion, the ideal positions
+    from the camera's own undistortion): the invalid pixels more than 0.01 px inside it, and
+    no others (0.01 px: `_ENCLOSED_MARGIN_PX`; points within 1e-3 px of that margin are left
+    out of the comparison, where float32 rounding of OpenCV's test decides)."""
+    import cv2
+
+    valid = (depth_of(TRUTH, HIDDEN) > 0).copy()
+    vi, ui = np.nonzero(valid)
+    cv_, cu = int(np.median(vi)), int(np.median(ui))
+    valid[cv_ - 5 : cv_ + 5, cu - 9 : cu + 1] = False
+    valid[:, cu + 8 : cu + 11] = False
+    distorted = conefit.Camera(F, F, (W - 1) / 2 + 3, (H - 1) / 2 - 2, W, H, R=np.asarray(HIDDEN.R), t=np.asarray(HIDDEN.t),
+                               dist=np.array([-0.15, 0.04, 1e-3, -1e-3, 0.0]))
+    for cam in (HIDDEN, distorted):
+        x, y = (np.asarray(a, np.float64) for a in cam.pixel_rays())
+        got = _fit._enclosed(valid, x, y, cam)
+        px = np.stack([float(cam.fx) * x + float(cam.cx), float(cam.fy) * y + float(cam.cy)], -1)
+        hull = cv2.convexHull(px[valid].astype(np.float32))
+        qi, qu = np.nonzero(~valid)
+        dist = np.array([cv2.pointPolygonTest(hull, (float(a), float(b)), True) for a, b in px[qi, qu]])
+        clear = np.abs(dist - _fit._ENCLOSED_MARGIN_PX) > 1e-3
+        assert np.array_equal(got[qi, qu][clear], (dist >= _fit._ENCLOSED_MARGIN_PX)[clear])
+        assert got[qi, qu].sum() >= 100 + 3 * 20  # the hole and the bar's inside part, at least
+        assert not got[valid].any()
+
+
 MESH_FACETS = 24
 
 
