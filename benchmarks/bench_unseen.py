@@ -26,7 +26,10 @@ cone ~1 m away), each fitted with `robust=None` and `robust="huber"`:
 - noise 1.5e-3 z^2 (a structured-light sensor's growth with depth), then rounded to 1 mm;
 - 1 mm noise with 2% of the cone's pixels dropped at random (holes, set to 0);
 - 1 mm noise with an 8x8-pixel hole in the middle of the object;
-- 1 mm noise with 30% of the object's edge pixels "flying" (depth x U(1.05, 2)).
+- 1 mm noise with 30% of the object's edge pixels "flying" (depth x U(1.05, 2));
+- 1 mm noise with a 32x32-pixel hole in the middle of the object;
+- 1 mm noise with a vertical bar 20 pixels wide through the object's middle set to 0 (an
+  occluder masked out; it crosses the silhouette's edge at the top and bottom).
 Errors are against the truth; the fit's own height std is shown beside the height error.
 
 Run: `python benchmarks/bench_unseen.py [--n 24] [--n-variants 12] [--results
@@ -160,6 +163,13 @@ def sensor_cases(clean, rng):
     m = edge & (rng.random(clean.shape) < 0.3)
     fly[m] = noisy[m] * rng.uniform(1.05, 2.0, int(m.sum()))
     cases["1 mm noise, 30% of the edge pixels flying"] = fly
+    # Lost depth the valid pixels enclose (no random draws: the cases above keep theirs).
+    big = noisy.copy()
+    big[cy - 16 : cy + 16, cx - 16 : cx + 16] = 0
+    cases["1 mm noise, a 32x32 hole inside"] = big
+    bar = noisy.copy()
+    bar[:, cx - 10 : cx + 10] = 0
+    cases["1 mm noise, a 20-pixel bar across (an occluder)"] = bar
     return cases
 
 
