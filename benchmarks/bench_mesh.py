@@ -12,6 +12,10 @@ the silhouette, depths by up to 12 and 29 mm at grazing pixels; 256 facets: no p
 delta = r (1 - cos(pi / N)) (1.85 mm for N = 20, r = 0.15 m), smoothly within each facet, so
 the image's own noise estimate (second differences) sees none of it.
 
+With Open3D, the 1024-facet meshes are also cast through the rays of Open3D's own
+`create_rays_pinhole`, which centres pixel u at u + 0.5, and fitted with the same K and with
+cx, cy - 0.5.
+
 Each image is fitted from no guess in float32, noise-free and with 1 mm Gaussian noise
 (`numpy.random.default_rng([5, N])`), with `noise=None` (estimated from the image); the
 noise-free ones again with `noise=delta`, the facets' own error. Errors are against the true
@@ -45,8 +49,9 @@ FACETS = (20, 64, 256, 1024)
 NOISE = 1e-3
 
 
-def open3d_depth(cone, cam, facets):
-    """z-depth of `cone` as an Open3D mesh of `facets` facets, or None without Open3D."""
+def open3d_depth(cone, cam, facets, rays=None):
+    """z-depth of `cone` as an Open3D mesh of `facets` facets, or None without Open3D; `rays`:
+    Open3D's to cast (default: cam's through pixel centres by OpenCV's convention)."""
     try:
         import open3d as o3d
     except (ImportError, OSError):
@@ -63,6 +68,9 @@ def open3d_depth(cone, cam, facets):
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
                         o3d.core.Tensor(np.asarray(mesh.triangles).astype(np.uint32)))
+    if rays is not None:
+        hit = scene.cast_rays(rays)["t_hit"].numpy()  # directions with camera z = 1: z-depth
+        return np.where(np.isfinite(hit), hit, 0.0), f"Open3D {o3d.__version__} RaycastingScene"
     R, t = np.asarray(cam.R, np.float64), np.asarray(cam.t, np.float64)
     u, w = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64))
     d_cam = np.stack([(u - float(cam.cx)) / float(cam.fx), (w - float(cam.cy)) / float(cam.fy), np.ones_like(u)], -1)
@@ -71,6 +79,31 @@ def open3d_depth(cone, cam, facets):
     rays = np.concatenate([o, d], -1).reshape(-1, 6).astype(np.float32)
     hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(cam.height, cam.width)
     return np.where(np.isfinite(hit), hit, 0.0), f"Open3D {o3d.__version__} RaycastingScene"
+
+
+def open3d_pinhole_rows(cam):
+    """bench_fit's cones as 1024-facet Open3D meshes, noise-free, through the rays of Open3D's
+    own `create_rays_pinhole` with cam's K: fitted with that K, and with cx, cy - 0.5 (that
+    function centres pixel u at u + 0.5; OpenCV and conefit at u). None without Open3D."""
+    try:
+        import open3d as o3d
+    except (ImportError, OSError):
+        return None
+    K = np.array([[float(cam.fx), 0, float(cam.cx)], [0, float(cam.fy), float(cam.cy)], [0, 0, 1.0]])
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(o3d.core.Tensor(K), o3d.core.Tensor(np.eye(4)),
+                                                              cam.width, cam.height)
+    rows = []
+    for cap in ("hidden", "visible"):
+        truth = bench_fit.truth(cap)
+        depth = open3d_depth(truth, cam, 1024, rays)[0]
+        for label, shift in (("K as given", 0.0), ("cx - 0.5, cy - 0.5", 0.5)):
+            c = conefit.Camera(cam.fx, cam.fy, float(cam.cx) - shift, float(cam.cy) - shift, cam.width, cam.height)
+            fit = conefit.fit_depth(depth.astype(np.float32), c)
+            apex, axis, dh, dr = errors(fit, truth)
+            rows.append((cap, label, "yes" if fit.converged else "no", f"{apex:.3f}", f"{axis:.4f}", f"{dh:+.3f}",
+                         f"{dr:+.3f}", f"{1e3 * fit.rms:.4f}"))
+            print(" | ".join(rows[-1]), flush=True)
+    return rows
 
 
 def numpy_depth(cone, cam, facets):
@@ -115,6 +148,7 @@ def main(argv=None):
                              "yes" if fit.converged else "no", f"{apex:.3f}", f"{axis:.4f}", f"{dh:+.3f}",
                              f"{dr:+.3f}", f"{1e3 * fit.rms:.3f}", msg))
                 print(" | ".join(str(x) for x in rows[-1]), flush=True)
+    pinhole = None if args.numpy else open3d_pinhole_rows(cam)
     wall = time.time() - t_start
     lines = ["## Depth from another renderer: the cone as a triangle mesh (`benchmarks/bench_mesh.py`)", ""]
     command = ["benchmarks/bench_mesh.py"] + (argv if argv is not None else sys.argv[1:])
@@ -126,6 +160,12 @@ def main(argv=None):
     lines.append(bench_init.table(
         ("cap", "facets N", "delta mm", "pixels", "depth noise", "`noise`", "converged", "apex err",
          "axis err deg", "h err", "r err", "rms mm", "message"), rows))
+    if pinhole:
+        lines += ["", "Pixel centres: the 1024-facet meshes, noise-free, through the rays of Open3D's own "
+                  "`RaycastingScene.create_rays_pinhole(K, I, 640, 480)`, which centres pixel u at u + 0.5 "
+                  "(OpenCV and conefit: at u), fitted with that K and with cx, cy - 0.5:", ""]
+        lines.append(bench_init.table(("cap", "camera given to fit_depth", "converged", "apex err", "axis err deg",
+                                       "h err", "r err", "rms mm"), pinhole))
     text = "\n".join(lines)
     print(text)
     if args.results:
