@@ -632,6 +632,7 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
             " depths are camera-frame z > 0, with 0, NaN or inf marking invalid pixels."
         )
     valid = np.isfinite(depth) & (depth > 0)
+    _check_background_value(depth, valid)
     depth = np.where(valid, depth, 0.0)
     x, y = _pixel_rays(camera)
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
@@ -673,6 +674,36 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     occluding = np.zeros_like(valid) if capped else _occluding(depth, valid, noise)
     return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor, bool(touches), occluding, dist_out, dist_in,
                         noise_given=given)
+
+
+# `_check_background_value`: one depth value on at least this share of the valid pixels, and
+# this many times the median of the others, is a background or no-data value, not the cone.
+_BACKGROUND_SHARE = 0.05
+_BACKGROUND_RATIO = 10.0
+
+
+def _check_background_value(depth, valid) -> None:
+    """Raise where the valid depths' largest value fills a share of them and lies far beyond the
+    rest: a renderer's or sensor's background or no-data value left in (Blender's Z pass puts
+    1e10 m behind the object, a 16-bit sensor image 65535, 65.5 m at 1000 units per metre),
+    which `fit_depth` would take as cone pixels, and its fit fail with a misleading message. A
+    cone's depths are continuous: a value repeated that often (a disc facing the camera,
+    rounded to a grid) is not 10x the median of the others."""
+    z = depth[valid]
+    if len(z) < 20:
+        return
+    top = z.max()
+    at_top = z == top
+    n = int(at_top.sum())
+    if n < _BACKGROUND_SHARE * len(z) or n == len(z):
+        return
+    rest = float(np.median(z[~at_top]))
+    if top > _BACKGROUND_RATIO * rest:
+        raise ValueError(
+            f"`depth` has {n} valid pixels ({100 * n / len(z):.0f}%) at the same depth {top:.6g} m, "
+            f"{top / rest:.3g}x the median of the others: a background or no-data value? Set such "
+            "pixels to 0, NaN or inf (invalid): every valid pixel is taken to be on the cone."
+        )
 
 
 def _check_noise(noise) -> float | None:

@@ -446,6 +446,19 @@ def test_fit_option_errors(capsys, fake_fit, scene, depth_png, extra, expected):
     assert fake_fit.calls == []
 
 
+def test_fit_background_value_is_one_line(capsys, scene, tmp_path, truth):
+    """A 16-bit depth PNG whose background is 65535 (a no-data value), fitted with the real
+    fit_depth: one line naming the value, exit 2, no output written."""
+    depth, _ = truth
+    png = tmp_path / "bg.png"
+    assert cv2.imwrite(str(png), np.where(depth > 0, np.round(depth * 1000), 65535).astype(np.uint16))
+    out_json = tmp_path / "fit.json"
+    code, out, err = _run(capsys, "fit", png, "--camera", scene[0], "--json", out_json)
+    assert code == 2 and out == "" and err.count("\n") == 1, err
+    assert err.startswith("conefit fit: error: ") and "at the same depth 65.535 m" in err
+    assert not out_json.exists()
+
+
 @pytest.mark.parametrize("converged", [True, False])
 def test_fit_outputs(capsys, monkeypatch, scene, depth_png, tmp_path, converged):
     fake = _FakeFit(converged)

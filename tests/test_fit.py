@@ -464,6 +464,32 @@ def test_enclosed_against_opencv_point_polygon_test():
         assert not got[valid].any()
 
 
+@pytest.mark.parametrize("background", [1e10, 65.535])
+def test_background_value_left_in_is_refused(background):
+    """A renderer's or sensor's background value left in the image (Blender's Z pass: 1e10 m;
+    a 16-bit image's 65535 at 1000 units per metre: 65.535 m) made every background pixel a
+    cone pixel, and the fit failed with "a wrong local minimum". Now a ValueError names it."""
+    depth = np.where(depth_of(TRUTH, HIDDEN) > 0, depth_of(TRUTH, HIDDEN), background)
+    with pytest.raises(ValueError, match=r"`depth` has \d+ valid pixels \(\d+%\) at the same depth .* a background or no-data value\?"):
+        conefit.fit_depth(depth, HIDDEN)
+
+
+def test_repeated_depths_of_a_cone_are_not_a_background():
+    """The check above must not refuse a cone's own repeated depths: a third of the pixels at
+    the farthest depth passes where that depth is 1.1x the others' median (a disc facing the
+    camera, rounded to a grid, next to the lateral surface) and fails only beyond 10x; an
+    image that is one depth throughout (a disc seen face on) passes."""
+    rng = np.random.default_rng(0)
+    z = rng.uniform(1.0, 1.2, (60, 60))
+    z[:20] = 1.2
+    valid = np.ones_like(z, bool)
+    _fit._check_background_value(z, valid)
+    _fit._check_background_value(np.full_like(z, 1.3), valid)
+    z[:20] = 12.0
+    with pytest.raises(ValueError, match=r"at the same depth 12 m"):
+        _fit._check_background_value(z, valid)
+
+
 MESH_FACETS = 24
 
 
