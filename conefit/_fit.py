@@ -1761,18 +1761,22 @@ def _verdict(finite, result, misfit, wrong, allowed_wrong, n_valid, unidentified
         if given:
             message = (
                 f"the depth residuals are {misfit:.1f}x the given noise level ({_mm(level)}): a wrong "
-                "local minimum, outliers (try robust='huber') or pixels that are not on the cone"
+                "local minimum, outliers (try robust='huber'), pixels that are not on the cone, or "
+                "depth that is not camera-frame z (a distance along each ray)"
             )
         else:
             # The estimate sees only what changes from pixel to pixel: a surface that is not
             # quite a cone (a triangle mesh's flat facets) or smoothed depth leaves residuals
-            # far above it at the right cone (a noise-free 64-facet mesh: 180x).
+            # far above it at the right cone (a noise-free 64-facet mesh: 180x). A range image
+            # (distance along unit rays, what many ray tracers return) passed as z: 3.5-6x with
+            # 1 mm noise on bench_fit's scenes, the apex 6-10 mm off.
             of = "" if level is None else f" ({_mm(level)}, from its pixel-to-pixel differences)"
             message = (
                 f"the depth residuals are {misfit:.1f}x the image's own noise level{of}: a wrong "
-                "local minimum, outliers (try robust='huber'), pixels that are not on the cone, or "
-                "depth errors that this estimate does not see (a triangle mesh's flat facets, "
-                "smoothed depth: pass `noise`, the depth error to accept, in metres)"
+                "local minimum, outliers (try robust='huber'), pixels that are not on the cone, "
+                "depth that is not camera-frame z (a distance along each ray), or depth errors that "
+                "this estimate does not see (a triangle mesh's flat facets, smoothed depth: pass "
+                "`noise`, the depth error to accept, in metres)"
             )
     elif wrong > allowed_wrong:
         ok = False

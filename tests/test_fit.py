@@ -490,6 +490,17 @@ def test_repeated_depths_of_a_cone_are_not_a_background():
         _fit._check_background_value(z, valid)
 
 
+def test_range_image_passed_as_depth_is_refused_with_a_word():
+    """A range image (distance along each pixel's unit ray, what many ray tracers return)
+    passed as z-depth: no cone explains it, and the refusal names that cause among the others
+    (on bench_fit's scenes with 1 mm noise the fit ends 6-10 mm off, at 3.5-6x the noise)."""
+    z = depth_of(TRUTH, HIDDEN)
+    x, y = (np.asarray(a, np.float64) for a in HIDDEN.pixel_rays())
+    fit = conefit.fit_depth(z * np.sqrt(1 + x**2 + y**2), HIDDEN)
+    assert not fit.converged
+    assert "depth that is not camera-frame z (a distance along each ray)" in fit.message, fit.message
+
+
 MESH_FACETS = 24
 
 
