@@ -918,10 +918,10 @@ def _fit_views(args, views, camera_paths: Sequence[str], scale, fixed) -> int:
                               "--mask make one fit: use --json and --overlay")
     if args.robust is not None:
         raise _UsageError("--robust applies to fits of depth images alone, not with --mask")
-    if args.noise is not None:
-        raise _UsageError("--noise applies to fits of depth images alone, not with --mask (there "
-                          "each depth image is weighted by its own estimated noise)")
     masks = sum(kind == "mask" for kind, _ in views)
+    if args.noise is not None and masks == len(views):
+        raise _UsageError("--noise is the depth images' noise level, and these views are all "
+                          "--mask views")
     if len(camera_paths) != len(views):
         depths = len(views) - masks
         kinds = f"{masks} --mask" + (f" and {_count(depths, 'depth image')}" if depths else "")
@@ -959,7 +959,8 @@ def _fit_views(args, views, camera_paths: Sequence[str], scale, fixed) -> int:
     try:
         result = _call_fitter(
             fit_masks, mask_images, cameras, init=init, fixed=fixed, capped=not args.open,
-            depths=depth_images if masks < len(views) else None, verbose=args.verbose,
+            depths=depth_images if masks < len(views) else None, noise=args.noise,
+            verbose=args.verbose,
         )
     except _UsageError as err:
         # fit_masks names a view by its index (`masks[1]`); name its file too.
@@ -1208,7 +1209,9 @@ Fit a cone; print the fit with standard deviations.
                      help="the depth's noise level (standard deviation, metres) that the fit "
                      "is judged against (default: estimated from each image's pixel-to-pixel "
                      "differences, which miss smoothed depth and a rendered mesh's flat facets); "
-                     "it weighs no residual, only decides whether a fit counts as converged")
+                     "fitting depth images alone it weighs no residual, only decides whether a "
+                     "fit counts as converged; beside --mask views it weighs the depth against "
+                     "the edges")
     fit.add_argument("--json", metavar="OUT.json",
                      help="write the fit as JSON: base, axis, height, radius, apex (metres), std "
                      "per field, converged, message, steps, rms (metres: depth residual; with "

@@ -55,6 +55,7 @@ from ._fit import (
     _fit_result,
     _bucket,
     _check_fixed,
+    _check_noise,
     _field_covariance,
     _make_cone,
     _make_solver,
@@ -485,6 +486,7 @@ def fit_masks(
     fixed: Sequence[str] = (),
     capped: bool = True,
     depths: Sequence | None = None,
+    noise: float | None = None,
     solver=None,
     rtol: float | None = None,
     atol: float | None = None,
@@ -511,6 +513,10 @@ def fit_masks(
       open and capped cones have the same silhouette).
     - `depths`: `None`, or V entries each a depth image in metres for that view (0, NaN, inf
       invalid) or `None`; every valid depth pixel is taken to be on the cone.
+    - `noise`: the depth images' noise level (standard deviation, metres), which weighs their
+      residuals against the edges'; `None` (the default) takes each image's own estimate, as
+      `fit_depth` does (which misses errors that do not change from pixel to pixel: a
+      triangle mesh's flat facets, smoothed depth; see `fit_depth`'s `noise`).
     - `solver`, `rtol`, `atol`, `max_steps`, `max_rounds`, `dtype`, `verbose`: as for
       `fit_depth` (the residuals are in units of their nominal noise, so the tolerances read
       as fractions of a standard deviation).
@@ -542,6 +548,7 @@ def fit_masks(
     if len(depths) != len(masks):
         raise ValueError(f"`depths` has {len(depths)} entries but there are {len(masks)} views; use None for a view without depth.")
     fixed = _check_fixed(fixed, init)
+    noise = _check_noise(noise)
     if dtype is None:
         dtype = jnp.result_type(float)
     dtype = jnp.dtype(dtype)
@@ -555,7 +562,7 @@ def fit_masks(
     mask_obs = []
     for i, (m, d, cam) in enumerate(zip(masks, depths, cameras)):
         if d is not None:
-            do = _observe(d, cam, 1.0)
+            do = _observe(d, cam, 1.0, noise=noise)
             if do.valid.sum() < 20:
                 raise ValueError(f"`depths[{i}]` has {int(do.valid.sum())} valid pixels; a depth view needs at least 20.")
             depth_obs.append((cam, do))

@@ -538,7 +538,7 @@ def test_mask_views(capsys, fake_masks, views, tmp_path, converged):
     out_json, overlay = tmp_path / "fit.json", tmp_path / "ov.png"
     code, out, err = _run(capsys, "fit", "--mask", m1, "--camera", c1, d2, "--camera", c2,
                           "--mask", m3, "--camera", c3, "--init", _cone_file(tmp_path),
-                          "--fix", "height", "--open",
+                          "--fix", "height", "--open", "--noise", "0.002",
                           "--json", out_json, "--overlay", overlay, "--depth-scale", "1000")
     assert code == (0 if converged else 1), err
     assert ("did not converge" in err) == (not converged)
@@ -555,7 +555,7 @@ def test_mask_views(capsys, fake_masks, views, tmp_path, converged):
     np.testing.assert_array_equal(depths[1], np.full((30, 40), 0.6, np.float32))
     init = kwargs.pop("init")
     assert isinstance(init, conefit.Cone) and float(init.height) == CONE["height"]
-    assert kwargs == {"fixed": ("height",), "capped": False, "verbose": False}
+    assert kwargs == {"fixed": ("height",), "capped": False, "noise": 0.002, "verbose": False}
 
     record = json.loads(out_json.read_text())
     assert record["height"] == pytest.approx(0.3) and record["converged"] is converged
@@ -596,7 +596,8 @@ def test_one_mask_view(capsys, fake_masks, views, tmp_path):
     ("--mask {d2} --camera {c3} --mask {m1} --camera {c1}",
      "d2.npy: float32 array; a mask .npy must be bool or integer"),
     ("--mask {m1} --camera {c1} --robust huber", "--robust applies to fits of depth images"),
-    ("--mask {m1} --camera {c1} --noise 0.001", "--noise applies to fits of depth images"),
+    ("--mask {m1} --camera {c1} --mask {m3} --camera {c1} --noise 0.001",
+     "--noise is the depth images' noise level, and these views are all --mask views"),
     ("--mask {m1} --camera {c1} --csv {tmp}/s.csv", "--csv is for depth images fitted one by"),
     ("--mask {m1} --camera {c1} --json-dir {tmp}", "--json-dir is for depth images"),
     ("--mask {m1} --camera {c1} --json {m1}", "refusing to overwrite an input"),

@@ -149,6 +149,28 @@ def test_depth_and_masks_in_one_fit(scene):
     assert_within(r.cone, 1e-3)
 
 
+def test_depth_noise_given(scene, monkeypatch):
+    """`noise` reaches the depth view's observation (its weight, 1 / noise, against the edges'),
+    and the fit of test_depth_and_masks_in_one_fit with its true noise level given is as good;
+    a bad level is a ValueError naming `noise`."""
+    from conefit import _fit_masks
+
+    cams, masks = scene
+    seen = []
+    observe = _fit_masks._observe
+    monkeypatch.setattr(_fit_masks, "_observe", lambda *a, **k: seen.append(k.get("noise")) or observe(*a, **k))
+    rng = np.random.default_rng(2)
+    depth = np.asarray(render_depth(TRUTH, cams[0]), np.float64)
+    depth = np.where(depth > 0, depth + 1e-3 * rng.standard_normal(depth.shape), 0.0)
+    r = conefit.fit_masks([None, masks[1], masks[2]], cams, depths=[depth.astype(np.float32), None, None],
+                          dtype=jnp.float32, noise=1e-3)
+    assert seen == [1e-3]
+    assert r.converged, r.message
+    assert_within(r.cone, 1e-3)
+    with pytest.raises(ValueError, match="`noise` must be None or the depth noise level"):
+        conefit.fit_masks([None, masks[1], masks[2]], cams, depths=[depth, None, None], noise=0.0)
+
+
 # ----------------------------------------------------------------------------- bad input
 
 
