@@ -211,7 +211,7 @@ def _naming(i):
 
 def _check_noises(noise, batch) -> list[float | None]:
     """`fit_depth_batch`'s `noise` as one entry per image (each checked by `_check_noise`)."""
-    if noise is None or isinstance(noise, (int, float, np.number)):
+    if noise is None or (not isinstance(noise, (str, bytes)) and np.ndim(noise) == 0):
         return [_check_noise(noise)] * batch
     try:
         if isinstance(noise, (str, bytes)):
@@ -227,7 +227,7 @@ def _check_noises(noise, batch) -> list[float | None]:
         try:
             out.append(_check_noise(n))
         except ValueError as err:
-            raise ValueError(f"`noise[{i}]`: {err}") from None
+            raise ValueError(str(err).replace("`noise`", f"`noise[{i}]`", 1)) from None
     return out
 
 

@@ -1209,9 +1209,9 @@ Fit a cone; print the fit with standard deviations.
                      help="the depth's noise level (standard deviation, metres) that the fit "
                      "is judged against (default: estimated from each image's pixel-to-pixel "
                      "differences, which miss smoothed depth and a rendered mesh's flat facets); "
-                     "fitting depth images alone it weighs no residual, only decides whether a "
-                     "fit counts as converged; beside --mask views it weighs the depth against "
-                     "the edges")
+                     "fitting depth images alone it weighs no residual but decides whether a "
+                     "fit counts as converged (and which starts are tried); beside --mask views "
+                     "it weighs the depth against the edges")
     fit.add_argument("--json", metavar="OUT.json",
                      help="write the fit as JSON: base, axis, height, radius, apex (metres), std "
                      "per field, converged, message, steps, rms (metres: depth residual; with "

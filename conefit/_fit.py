@@ -707,9 +707,12 @@ def _check_background_value(depth, valid) -> None:
 
 
 def _check_noise(noise) -> float | None:
-    """`noise` as fit_depth takes it: None, or a positive finite number of metres."""
+    """`noise` as fit_depth takes it: None, or a positive finite number of metres (a 0-d array
+    too)."""
     if noise is None:
         return None
+    if isinstance(noise, (np.ndarray, jax.Array)) and noise.ndim == 0 and np.issubdtype(noise.dtype, np.floating):
+        noise = float(noise)
     return _positive_number("noise", noise, "None or the depth noise level, a positive number of metres")
 
 
@@ -796,7 +799,10 @@ def _enclosed(valid, ray_x, ray_y, camera) -> np.ndarray:
     first = int(np.argmin(ang))
     v, ang = np.roll(v, -first, axis=0), np.roll(ang, -first)
     e = np.roll(v, -1, axis=0) - v
-    # Candidates: the invalid pixels of the valid ones' box, widened by what distortion can bend.
+    # Candidates: the invalid pixels of the valid ones' box, widened by 3 px. Where distortion
+    # bends the ideal hull's edges further out than that (a long straight edge near the image's
+    # border), some enclosed pixels are missed and stay background: information lost, as
+    # before `_enclosed`, never a background pixel taken for the cone.
     rows, cols = np.nonzero(valid.any(1))[0], np.nonzero(valid.any(0))[0]
     H, W = valid.shape
     r0, r1 = max(rows[0] - 3, 0), min(rows[-1] + 4, H)
@@ -1483,9 +1489,11 @@ def fit_depth(
       depth determines; the silhouette matters only along directions depth cannot see).
     - `noise`: the depth's noise level (standard deviation, metres) the fit is judged
       against: it is converged only where the depth residuals' rms is within 3x of it, and a
-      depth that is a plane to within 1.5x of it is taken for a disc seen alone. It does not
-      weigh the residuals: it changes the fitted cone only through those verdicts (a start
-      whose fit is refused is followed by the next one). `None` (the default)
+      depth that is a plane to within 1.5x of it is taken for a disc seen alone. It weighs no
+      residual, but it also sets the thresholds that read the image against its noise (which
+      points a start takes for the cap, and the disc's plane; which pixels of an open cone lie
+      at an occlusion), so it can change the starts, and a start whose fit is refused is
+      followed by the next one. `None` (the default)
       estimates it from the image: the spread of its pixel-to-pixel second differences,
       floored at the rounding of depths stored on a grid (a 16-bit PNG, a stereo sensor's
       disparity). Give it where the depth's errors are not independent from pixel to pixel,
@@ -1770,7 +1778,7 @@ def _verdict(finite, result, misfit, wrong, allowed_wrong, n_valid, unidentified
             # far above it at the right cone (a noise-free 64-facet mesh: 180x). A range image
             # (distance along unit rays, what many ray tracers return) passed as z: 3.5-6x with
             # 1 mm noise on bench_fit's scenes, the apex 6-10 mm off.
-            of = "" if level is None else f" ({_mm(level)}, from its pixel-to-pixel differences)"
+            of = "" if level is None else f" ({_mm(level)}, estimated from the image)"
             message = (
                 f"the depth residuals are {misfit:.1f}x the image's own noise level{of}: a wrong "
                 "local minimum, outliers (try robust='huber'), pixels that are not on the cone, "

@@ -514,7 +514,8 @@ def fit_masks(
     - `depths`: `None`, or V entries each a depth image in metres for that view (0, NaN, inf
       invalid) or `None`; every valid depth pixel is taken to be on the cone.
     - `noise`: the depth images' noise level (standard deviation, metres), which weighs their
-      residuals against the edges'; `None` (the default) takes each image's own estimate, as
+      residuals against the edges' (at least 1e-6 of the median depth, as a noise-free
+      image's estimate is floored); `None` (the default) takes each image's own estimate, as
       `fit_depth` does (which misses errors that do not change from pixel to pixel: a
       triangle mesh's flat facets, smoothed depth; see `fit_depth`'s `noise`).
     - `solver`, `rtol`, `atol`, `max_steps`, `max_rounds`, `dtype`, `verbose`: as for

@@ -196,7 +196,7 @@ def test_bad_input(scenes, make, match):
 
 @pytest.mark.parametrize("noise, match", [
     ([1e-3], r"`noise` has 1 entries for 2 images"),
-    ([1e-3, 0.0], r"`noise\[1\]`: `noise` must be None or the depth noise level"),
+    ([1e-3, 0.0], r"`noise\[1\]` must be None or the depth noise level"),
     (-1.0, r"`noise` must be None or the depth noise level"),
     ("1mm", r"`noise` must be None, a positive number of metres or a sequence of 2"),
 ])

@@ -550,6 +550,14 @@ def test_mesh_render_with_its_error_as_noise_converges(mesh_depth_hidden):
     assert err["height"] <= delta + 0.1 * fp, err
 
 
+def test_noise_as_a_0d_array():
+    """A level computed with numpy or JAX (a 0-d array) is a number like any other."""
+    for noise in (np.array(1e-3), np.float32(1e-3), jnp.asarray(1e-3)):
+        assert _fit._check_noise(noise) == pytest.approx(1e-3, rel=1e-7)
+    with pytest.raises(ValueError, match="`noise` must be None"):
+        _fit._check_noise(np.array([1e-3]))
+
+
 @pytest.mark.parametrize("noise", [0, -1e-3, math.nan, math.inf, "1mm", True, [1e-3]])
 def test_bad_noise(noise, mesh_depth_hidden):
     with pytest.raises(ValueError, match="`noise` must be None or the depth noise level"):
