@@ -33,7 +33,6 @@ import os
 import sys
 import time
 
-import jax
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
