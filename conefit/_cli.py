@@ -337,6 +337,24 @@ def _parse_fix(text: str | None) -> tuple[str, ...]:
     return tuple(dict.fromkeys(names))
 
 
+# The fitters' advice in their own keywords, and the same advice as options of `conefit fit`.
+_CLI_WORDS = (
+    ("pass `init` with `fixed=('height',)` (or 'radius')", "pass --init CONE.json with --fix height (or radius)"),
+    ("pass `init` with fixed=('height',)", "pass --init CONE.json with --fix height"),
+    ("pass `init`", "pass --init CONE.json"),
+    ("try an `init`", "try --init CONE.json"),
+    ("robust='huber'", "--robust huber"),
+    ("pass `noise`", "pass --noise SIGMA"),
+)
+
+
+def _cli_words(message: str) -> str:
+    """A fitter's message with its advice put as `conefit fit`'s options."""
+    for library, option in _CLI_WORDS:
+        message = message.replace(library, option)
+    return message
+
+
 def _fit_record(result) -> dict:
     """A FitResult as the JSON the API names (readable back by `read_cone` as a guess)."""
     record = cone_to_dict(result.cone)
@@ -344,7 +362,7 @@ def _fit_record(result) -> dict:
         name: np.asarray(getattr(result.std, name), dtype=np.float64).tolist() for name in _FIELDS
     }
     record["converged"] = bool(result.converged)
-    record["message"] = str(result.message)
+    record["message"] = _cli_words(str(result.message))
     record["steps"] = int(result.steps)
     record["rms"] = float(result.rms)
     record["unidentified"] = [str(name) for name in result.unidentified]
@@ -411,7 +429,7 @@ def _call_fitter(fitter, *args, **kwargs):
         # LinAlgError is a ValueError too, but a failure inside the fitter: a bug to show.
         raise
     except ValueError as err:
-        raise _UsageError(_one_line(err)) from err
+        raise _UsageError(_cli_words(_one_line(err))) from err
 
 
 # ---------------------------------------------------------------------- fit: the views

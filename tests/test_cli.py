@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import types
@@ -444,6 +445,22 @@ def test_fit_option_errors(capsys, fake_fit, scene, depth_png, extra, expected):
     assert code == 2 and out == ""
     assert err.startswith("conefit fit: error: ") and err.count("\n") == 1 and expected in err
     assert fake_fit.calls == []
+
+
+def test_fitter_advice_in_cli_options():
+    """The fitters' advice (`init`, robust='huber', `noise`, fixed=...) reaches the command line
+    as its options. Each phrase is looked up in the library's source, so that a reworded
+    message cannot leave its translation silently unused."""
+    import pathlib
+
+    source = "".join((pathlib.Path(conefit.__file__).parent / f).read_text()
+                     for f in ("_fit.py", "_fit_masks.py", "_batch.py"))
+    source = re.sub(r'"\s*\n\s*f?"', "", source)  # adjacent string literals, joined
+    for library, option in _cli._CLI_WORDS:
+        assert library in source, library
+        assert _cli._cli_words(f"x; {library} y") == f"x; {option} y"
+    assert _cli._cli_words("outliers (try robust='huber'), smoothed depth: pass `noise`, the depth error") == (
+        "outliers (try --robust huber), smoothed depth: pass --noise SIGMA, the depth error")
 
 
 def test_fit_background_value_is_one_line(capsys, scene, tmp_path, truth):
