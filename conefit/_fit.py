@@ -641,7 +641,8 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     # and the band leaves the enclosed ones out (a 32x32 dropout inside the object read as
     # background: a right fit refused for 900 pixels of disagreement, and its band pulled the
     # rim towards the hole).
-    enclosed = _enclosed(valid, x, y, camera)
+    hull = _valid_hull(valid, x, y, camera)
+    enclosed = _enclosed(valid, x, y, camera, hull)
     m = (valid | enclosed).astype(np.uint8)
     dist_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
     dist_in = cv2.distanceTransform(m, cv2.DIST_L2, 5)
@@ -667,7 +668,7 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     if not given:
         noise = max(_image_noise(depth, valid), _NOISE_FLOOR * (float(np.median(depth[valid])) if valid.any() else 0.0),
                     _depth_step(depth[valid]) / math.sqrt(12))
-    hull_n, hull_d = _observed_hull(valid, x, y, camera)
+    hull_n, hull_d = _observed_hull(valid, x, y, camera, hull)
     touches = valid[0].any() or valid[-1].any() or valid[:, 0].any() or valid[:, -1].any()
     z_floor = -1e30 if touches or not valid.any() else _FRONT_FLOOR * float(depth[valid].min())
     # Only an open cone can hide part of itself inside its silhouette (see `_occluding`).
@@ -761,7 +762,20 @@ def _occluding(depth, valid, noise):
 _ENCLOSED_MARGIN_PX = 0.01
 
 
-def _enclosed(valid, ray_x, ray_y, camera) -> np.ndarray:
+def _valid_hull(valid, ray_x, ray_y, camera):
+    """(rows, cols, ideal pixel positions) of the valid pixels on the edge of their set, and the
+    indices of those on its convex hull (`cv2.convexHull` of the float32 positions), None where
+    there are fewer than 3: what `_enclosed` and `_observed_hull` both start from."""
+    edge = valid & ~cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0).astype(bool)
+    vi, ui = np.nonzero(edge)
+    fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
+    pts = np.stack([fx * ray_x[vi, ui] + cx, fy * ray_y[vi, ui] + cy], axis=1)
+    if len(pts) < 3:
+        return vi, ui, pts, None
+    return vi, ui, pts, cv2.convexHull(pts.astype(np.float32), returnPoints=False).reshape(-1)
+
+
+def _enclosed(valid, ray_x, ray_y, camera, hull=None) -> np.ndarray:
     """The invalid pixels whose centres lie inside the convex hull of the valid pixels' centres,
     in ideal (undistorted) pixel coordinates: (H, W) bool.
 
@@ -776,18 +790,15 @@ def _enclosed(valid, ray_x, ray_y, camera) -> np.ndarray:
     unknown, which drops silhouette information but biases nothing.
 
     Point in convex polygon by the wedge around the vertices' centroid that holds the pixel
-    (binary search on the vertices' angles), then the side of that wedge's edge."""
+    (binary search on the vertices' angles), then the side of that wedge's edge. `hull`:
+    `_valid_hull`'s answer, if the caller has it."""
     out = np.zeros_like(valid)
-    edge = valid & ~cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0).astype(bool)
-    vi, ui = np.nonzero(edge)
-    if len(vi) < 3:
+    _, _, pts, idx = _valid_hull(valid, ray_x, ray_y, camera) if hull is None else hull
+    if idx is None or len(idx) < 3:
         return out
     fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
     ideal = lambda r, c: np.stack([fx * ray_x[r, c] + cx, fy * ray_y[r, c] + cy], axis=-1)
-    pts = ideal(vi, ui)
-    v = pts[cv2.convexHull(pts.astype(np.float32), returnPoints=False).reshape(-1)]
-    if len(v) < 3:
-        return out
+    v = pts[idx]
     e = np.roll(v, -1, axis=0) - v
     area = 0.5 * np.sum(v[:, 0] * e[:, 1] - v[:, 1] * e[:, 0])
     if not abs(area) > 1.0:  # (ideal pixels^2) a line of pixels encloses nothing
@@ -820,21 +831,18 @@ def _enclosed(valid, ray_x, ray_y, camera) -> np.ndarray:
     return out
 
 
-def _observed_hull(valid, ray_x, ray_y, camera):
+def _observed_hull(valid, ray_x, ray_y, camera, hull=None):
     """Half-planes (n, d: n.p <= d inside) of the convex hull of the valid pixels, in ideal
     pixel coordinates, `_HULL_EDGES` of them (a hull with more vertices keeps every k-th:
     an inscribed polygon, inside by a fraction of a pixel). Edges along the image border are
-    left out (padding: n = 0, d = huge): past a border the cone may go on."""
+    left out (padding: n = 0, d = huge): past a border the cone may go on. `hull`:
+    `_valid_hull`'s answer, if the caller has it."""
     H, W = valid.shape
-    edge = valid & ~cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0).astype(bool)
-    vi, ui = np.nonzero(edge)
-    fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
-    pts = np.stack([fx * ray_x[vi, ui] + cx, fy * ray_y[vi, ui] + cy], axis=1)
+    vi, ui, pts, idx = _valid_hull(valid, ray_x, ray_y, camera) if hull is None else hull
     hull_n = np.zeros((_HULL_EDGES, 2))
     hull_d = np.full(_HULL_EDGES, 1e30)
-    if len(pts) < 3:
+    if idx is None:
         return hull_n, hull_d
-    idx = cv2.convexHull(pts.astype(np.float32), returnPoints=False).reshape(-1)
     if len(idx) > _HULL_EDGES:
         idx = idx[np.linspace(0, len(idx), _HULL_EDGES, endpoint=False).astype(int)]
     if len(idx) < 3:
