@@ -211,15 +211,12 @@ def _naming(i):
 
 def _check_noises(noise, batch) -> list[float | None]:
     """`fit_depth_batch`'s `noise` as one entry per image (each checked by `_check_noise`)."""
-    if noise is None or (not isinstance(noise, (str, bytes)) and np.ndim(noise) == 0):
-        return [_check_noise(noise)] * batch
-    try:
-        if isinstance(noise, (str, bytes)):
-            raise TypeError
-        noises = list(noise)
-    except TypeError:
+    if isinstance(noise, (str, bytes)):
         raise ValueError(f"`noise` must be None, a positive number of metres or a sequence of {batch}, "
-                         f"got {noise!r}.") from None
+                         f"got {noise!r}.")
+    if noise is None or np.ndim(noise) == 0:
+        return [_check_noise(noise)] * batch
+    noises = list(noise)  # np.ndim >= 1: a sequence or an array
     if len(noises) != batch:
         raise ValueError(f"`noise` has {len(noises)} entries for {batch} images.")
     out = []

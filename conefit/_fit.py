@@ -762,14 +762,19 @@ def _occluding(depth, valid, noise):
 _ENCLOSED_MARGIN_PX = 0.01
 
 
+def _ideal_px(camera, ray_x, ray_y, rows, cols):
+    """(N, 2) ideal (undistorted) pixel positions of the pixels (rows, cols)."""
+    fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
+    return np.stack([fx * ray_x[rows, cols] + cx, fy * ray_y[rows, cols] + cy], axis=-1)
+
+
 def _valid_hull(valid, ray_x, ray_y, camera):
     """(rows, cols, ideal pixel positions) of the valid pixels on the edge of their set, and the
     indices of those on its convex hull (`cv2.convexHull` of the float32 positions), None where
     there are fewer than 3: what `_enclosed` and `_observed_hull` both start from."""
     edge = valid & ~cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0).astype(bool)
     vi, ui = np.nonzero(edge)
-    fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
-    pts = np.stack([fx * ray_x[vi, ui] + cx, fy * ray_y[vi, ui] + cy], axis=1)
+    pts = _ideal_px(camera, ray_x, ray_y, vi, ui)
     if len(pts) < 3:
         return vi, ui, pts, None
     return vi, ui, pts, cv2.convexHull(pts.astype(np.float32), returnPoints=False).reshape(-1)
@@ -796,8 +801,6 @@ def _enclosed(valid, ray_x, ray_y, camera, hull=None) -> np.ndarray:
     _, _, pts, idx = _valid_hull(valid, ray_x, ray_y, camera) if hull is None else hull
     if idx is None or len(idx) < 3:
         return out
-    fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
-    ideal = lambda r, c: np.stack([fx * ray_x[r, c] + cx, fy * ray_y[r, c] + cy], axis=-1)
     v = pts[idx]
     e = np.roll(v, -1, axis=0) - v
     area = 0.5 * np.sum(v[:, 0] * e[:, 1] - v[:, 1] * e[:, 0])
@@ -822,7 +825,7 @@ def _enclosed(valid, ray_x, ray_y, camera, hull=None) -> np.ndarray:
     if len(qi) == 0:
         return out
     qi, qu = qi + r0, qu + c0
-    q = ideal(qi, qu)
+    q = _ideal_px(camera, ray_x, ray_y, qi, qu)
     k = np.searchsorted(ang, np.arctan2(q[:, 1] - c[1], q[:, 0] - c[0]), side="right") - 1
     k = np.where(k < 0, len(v) - 1, k)
     d = q - v[k]
@@ -1774,26 +1777,20 @@ def _verdict(finite, result, misfit, wrong, allowed_wrong, n_valid, unidentified
     elif misfit > _MISFIT_LIMIT:
         ok = False
         level, given = (None, False) if noise is None else noise
+        # A range image (distance along unit rays, what many ray tracers return) passed as z:
+        # 3.5-6x with 1 mm noise on bench_fit's scenes, the apex 6-10 mm off.
+        causes = ["a wrong local minimum", "outliers (try robust='huber')", "pixels that are not on the cone",
+                  "depth that is not camera-frame z (a distance along each ray)"]
         if given:
-            message = (
-                f"the depth residuals are {misfit:.1f}x the given noise level ({_mm(level)}): a wrong "
-                "local minimum, outliers (try robust='huber'), pixels that are not on the cone, or "
-                "depth that is not camera-frame z (a distance along each ray)"
-            )
+            level_is = f"the given noise level ({_mm(level)})"
         else:
             # The estimate sees only what changes from pixel to pixel: a surface that is not
             # quite a cone (a triangle mesh's flat facets) or smoothed depth leaves residuals
-            # far above it at the right cone (a noise-free 64-facet mesh: 180x). A range image
-            # (distance along unit rays, what many ray tracers return) passed as z: 3.5-6x with
-            # 1 mm noise on bench_fit's scenes, the apex 6-10 mm off.
-            of = "" if level is None else f" ({_mm(level)}, estimated from the image)"
-            message = (
-                f"the depth residuals are {misfit:.1f}x the image's own noise level{of}: a wrong "
-                "local minimum, outliers (try robust='huber'), pixels that are not on the cone, "
-                "depth that is not camera-frame z (a distance along each ray), or depth errors that "
-                "this estimate does not see (a triangle mesh's flat facets, smoothed depth: pass "
-                "`noise`, the depth error to accept, in metres)"
-            )
+            # far above it at the right cone (a noise-free 64-facet mesh: 180x).
+            level_is = "the image's own noise level" + ("" if level is None else f" ({_mm(level)}, estimated from the image)")
+            causes.append("depth errors that this estimate does not see (a triangle mesh's flat facets, smoothed "
+                          "depth: pass `noise`, the depth error to accept, in metres)")
+        message = f"the depth residuals are {misfit:.1f}x {level_is}: " + ", ".join(causes[:-1]) + ", or " + causes[-1]
     elif wrong > allowed_wrong:
         ok = False
         message = (
