@@ -2143,15 +2143,31 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
         inv = np.where(null, 0.0, 1 / np.where(null, 1, evals))
         cov = (evecs * inv) @ evecs.T * d[:, None] * d[None, :]
     else:
-        # theta = Q t over the determined directions (columns scaled to unit information).
         A, B = sandwich
-        Q = evecs[:, ~null] * d[:, None]
-        At = Q.T @ A @ Q
-        try:
-            inv_At = np.linalg.inv(At)
-        except np.linalg.LinAlgError:
-            inv_At = np.full_like(At, np.inf)
-        cov = Q @ (inv_At @ (Q.T @ B @ Q) @ inv_At) @ Q.T
+        if not null.any():
+            # Every direction determined: A^-1 B A^-1 outright, A inverted at unit diagonal
+            # (exact algebra). Through the Fisher-scaled basis below it is the same in exact
+            # arithmetic, but that basis weighs the depth rows by 1 / var_d and the band's by
+            # 1 / var_s where A weighs both by 1: on noise-free depth (var_d floored at 1e-30,
+            # var_s ~1e-10) Q^T A Q spans 20 orders of magnitude, is singular to rounding, and
+            # the std came out NaN for a fit that is exact (tests/test_adversarial.py::
+            # test_along_the_axis, once its fitted point moved by 1e-16 m).
+            a = np.diag(A)
+            j = np.where(a > 0, 1 / np.sqrt(np.where(a > 0, a, 1)), 0.0)
+            try:
+                inv_A = j[:, None] * np.linalg.inv(A * j[:, None] * j[None, :]) * j[None, :]
+            except np.linalg.LinAlgError:
+                inv_A = np.full_like(A, np.inf)
+            cov = inv_A @ B @ inv_A
+        else:
+            # theta = Q t over the determined directions (columns scaled to unit information).
+            Q = evecs[:, ~null] * d[:, None]
+            At = Q.T @ A @ Q
+            try:
+                inv_At = np.linalg.inv(At)
+            except np.linalg.LinAlgError:
+                inv_At = np.full_like(At, np.inf)
+            cov = Q @ (inv_At @ (Q.T @ B @ Q) @ inv_At) @ Q.T
     null_dirs = [evecs[:, null] * d[:, None]] + [np.eye(len(diag))[:, ~info]]
     null_dirs = np.concatenate(null_dirs, axis=1)
     # Param -> field Jacobians (fields flattened: base 3, axis 3, height 1, radius 1).

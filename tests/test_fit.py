@@ -808,3 +808,45 @@ def test_polish_from_the_host_matches_the_jitted_loop():
     assert abs(float(host[0][-1]) - float(jitted[0][-1])) <= 1e-6 * sigma_logh
     for a, b in zip(host[1:], jitted[1:]):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6 * float(np.max(np.abs(b))))
+
+
+def test_regression_sandwich_covariance_of_a_noise_free_fit_is_finite():
+    """`_field_covariance`'s sandwich A^-1 B A^-1 where the depth's variance is floored (noise-
+    free depth: var_d = 1e-30) and the band's is not (1e-10): the Fisher-scaled basis the
+    sandwich was inverted in then spans 20 orders of magnitude, Q^T A Q was singular to
+    float64 rounding and the std NaN, which `_outcome` reads as "the image does not determine
+    base, axis, height, radius" (tests/test_adversarial.py::test_along_the_axis, an exact fit,
+    refused so once its solution moved by 1e-16 m). A small problem of that shape: three
+    parameters, the third seen by the band rows only; the reference is the same sandwich in
+    60-digit mpmath."""
+    import mpmath as mp
+
+    from conefit import _fit
+
+    rng = np.random.default_rng(3)
+    nd, nb = 400, 60
+    J = np.zeros((nd + nb, 3))
+    J[:nd, :2] = rng.normal(size=(nd, 2)) * [3.0, 0.5]
+    J[nd:] = rng.normal(size=(nb, 3)) * 5e-5  # the band, at the silhouette weight
+    var_d, var_s = 1e-30, 1e-10
+    w = np.r_[np.full(nd, 1 / var_d), np.full(nb, 1 / var_s)]
+    fisher = (J * w[:, None]).T @ J
+    A, B = J.T @ J, var_d * (J[:nd].T @ J[:nd])
+    # Param -> fields: base from the first two, height and radius from the third (any full-rank map).
+    G = np.zeros((8, 3))
+    G[0, 0], G[1, 1], G[6, 2], G[7, 2] = 1.0, 1.0, 1.0, 0.5
+    Jc = conefit.Cone.__new__(conefit.Cone)
+    for name, rows in (("base", G[0:3]), ("axis", G[3:6]), ("height", G[6]), ("radius", G[7])):
+        object.__setattr__(Jc, name, rows)
+    cone = _fit._make_cone(np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.4, 0.15)
+    std, unidentified = _fit._field_covariance(fisher, Jc, cone, (True, False, True, True), (A, B))
+    assert unidentified == ()
+    mp.mp.dps = 60
+    Am, Bm = mp.matrix(A.tolist()), mp.matrix(B.tolist())
+    inv = Am**-1
+    cov = inv * Bm * inv
+    Gm = mp.matrix(G.tolist())
+    ref = [float(mp.sqrt((Gm * cov * Gm.T)[i, i])) for i in range(8)]
+    got = np.r_[np.asarray(std.base), np.asarray(std.axis), float(std.height), float(std.radius)]
+    # float64 inversion of a 3x3 at unit diagonal (condition number ~1e2): 1e-12 relative.
+    np.testing.assert_allclose(got, ref, rtol=1e-10, atol=0)
