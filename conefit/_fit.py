@@ -390,10 +390,12 @@ def _n_real(data):
 
 @eqx.filter_jit
 def _solve(solver, model, data, theta0, max_steps, linearised=None):
-    """`_solve_scaled` on `_residuals`. `fit_depth` passes `linearised` from `_jacobian`, the
-    executable that also serves the polish and the covariance: each copy of the residual's
-    tangent graph in an executable costs XLA about 4 s to compile (2 cores), and the solve
-    then holds one (its steps') instead of two."""
+    """`_solve_scaled` on `_residuals`: `fit_depth_batch`'s solves (under `vmap`), and
+    `fit_depth`'s with a solver other than its Levenberg-Marquardt (which runs from the host
+    around `_jacobian`, `_solvers.levenberg_marquardt_on_host`). `fit_depth` passes
+    `linearised` from `_jacobian`, the executable that also serves the polish and the
+    covariance: each copy of the residual's tangent graph in an executable costs XLA about
+    4 s to compile (2 cores), and the solve then holds one (its steps') instead of two."""
     n_real = _n_real(data)
     return _solve_scaled(_residuals, solver, model, data, theta0, max_steps, n_real, linearised, data.depth_obs.dtype)
 
@@ -430,7 +432,10 @@ def _linearise(model, data, theta):
     return _jacfwd_in(lambda t: _residuals(t, (model, data)), theta, data.depth_obs.dtype)
 
 
-_jacobian = eqx.filter_jit(_linearise)
+# `jax.jit`, not `eqx.filter_jit` (every leaf of the model and the data is an array or a static
+# field): `fit_depth` calls it at every solver step from the host, and filter_jit's dispatch
+# took 0.7 ms more a call (640x480: 7.0 against 6.3 ms).
+_jacobian = jax.jit(_linearise)
 
 
 # Newton steps along log h after a solve on float32 residuals (`_polished_linearisation`), and
@@ -563,6 +568,26 @@ def _cone_jacobian(model, theta):
     dtype = theta.dtype
     f = lambda th: model.cone(th, dtype)
     return jax.jacfwd(f)(theta), f(theta)
+
+
+def _flat_fields(Jc) -> np.ndarray:
+    """A `_cone_jacobian` as one (8, parameters) matrix: base, axis, height, radius."""
+    return np.concatenate([np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1]) for x in (Jc.base, Jc.axis, Jc.height, Jc.radius)])
+
+
+def _rebased(lin, old, theta_old, new, theta_new):
+    """`_jacobian(new, data, theta_new)` from `lin = _jacobian(old, data, theta_old)`, where
+    both parameter vectors give the same cone (a round's end and the next round's start,
+    re-based on the fitted axis): the residuals are the same, and J_new = J_old A with
+    A = d theta_old / d theta_new, from the two maps' Jacobians into the cone's fields (both
+    of full column rank). The residuals' Jacobian costs 6-10 ms at 640x480; this, two small
+    compiled calls. Equal to a fresh `_jacobian` to rounding: the apex, log(r / h) and log h
+    columns are the same functions of the cone in both, and only the axis's two tangent
+    coordinates turn."""
+    J_old, r = lin
+    A = np.linalg.lstsq(_flat_fields(_cone_jacobian(old, theta_old)[0]), _flat_fields(_cone_jacobian(new, theta_new)[0]), rcond=None)[0]
+    J_new = np.asarray(J_old, np.float64) @ A
+    return jnp.asarray(J_new, jnp.asarray(J_old).dtype), r
 
 
 # ----------------------------------------------------------------------------- preparation
@@ -1558,6 +1583,7 @@ def fit_depth(
     coarse = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma, stride)
     data = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma)
     _jit_cache.before_compiling(coarse, data)
+    coarse_real = int(_n_real(coarse))
     # The base disc seen alone (see `_disc_height_bound`): the disc's start first, with the
     # height held below what would show the lateral surface (the user's, if fixed). Not below
     # _MIN_CONVERGED_PIXELS: there the noise estimate is mostly the surface's own curvature,
@@ -1616,13 +1642,24 @@ def fit_depth(
         yield from usual_attempts()
 
     def solve(solver, model, d, lin=None):
-        # The full-size rounds take their starting linearisation from `_jacobian`, which the
-        # polish and the covariance need anyway (`lin`, if the caller formed it at this start);
-        # the coarse round forms its own (see `_solve`).
+        """(theta, result, steps, cost0, cost1, lin) of a round on `d` from `model`'s start,
+        `lin` `_jacobian` at theta where the solver formed it (else None).
+
+        Levenberg-Marquardt (the default) runs from the host around `_jacobian`, the
+        executable the polish, the covariance and the rounds' starts use: a solve compiled
+        as a program of its own cost about 8 s of a first fit's compiling, once for the
+        coarse pixels and once for all of them (`_solvers.levenberg_marquardt_on_host`, the
+        same iterates). Other solvers run inside `_solve`, starting from `lin` where the
+        caller has it (`_jacobian` at this start) or from `_jacobian` on the full-size data."""
         theta0 = _initial_at(model, param_dtype)
+        if isinstance(solver, _solvers.LevenbergMarquardt):
+            lin = _jacobian(model, d, theta0) if lin is None else lin
+            linearise = lambda theta: _jacobian(model, d, theta)
+            n_real = coarse_real if d is coarse else int(_n_real(d))
+            return _solvers.levenberg_marquardt_on_host(linearise, theta0, lin, n_real, solver, max_steps)
         if lin is None and d is not coarse:
             lin = _jacobian(model, d, theta0)
-        return _solve(solver, model, d, theta0, max_steps, lin)
+        return _solve(solver, model, d, theta0, max_steps, lin) + (None,)
 
     def robust_weights_at(cone, free, d):
         """`robust`'s weights of the depth residuals of `cone` on `d` (each divided by its
@@ -1660,7 +1697,7 @@ def fit_depth(
         coarse_done = stride > 1 and weights is None
         if coarse_done:
             model = _Model(current, _tangent_basis(current.direction), free)
-            theta, _, n, cost0, cost1 = solve(solver_, model, coarse)
+            theta, _, n, cost0, cost1, _ = solve(solver_, model, coarse)
             steps += int(n)
             current = accept(model, theta, cost0, cost1) or current
         lin = None  # `_jacobian` at `current` on `full`, where the stopping test below formed it
@@ -1669,11 +1706,12 @@ def fit_depth(
             # A round after the first starts next to the minimum: undamped (see `_solvers`).
             warm = k > 0 or coarse_done
             solver_k = _solvers.with_initial_step(solver_, _WARM_STEP_SIZE) if warm else solver_
-            theta, result, n, cost0, cost1 = solve(solver_k, model, full, lin)
+            theta, result, n, cost0, cost1, lin_end = solve(solver_k, model, full, lin)
             lin = None
             steps += int(n)
             cost0, cost1 = float(cost0), float(cost1)
-            current = accept(model, theta, cost0, cost1) or current
+            accepted = accept(model, theta, cost0, cost1)
+            current = accepted or current
             if robust is not None:
                 weights = robust_weights_at(current, free, full)
                 full = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
@@ -1689,7 +1727,11 @@ def fit_depth(
                 # linearisation is the one the fit ends with (or the polish's first pass);
                 # otherwise it is the next round's start.
                 at = _Model(current, _tangent_basis(current.direction), free)
-                lin = _jacobian(at, full, _initial_at(at, param_dtype))
+                theta_at = _initial_at(at, param_dtype)
+                if accepted is not None and lin_end is not None:
+                    lin = _rebased(lin_end, model, theta, at, theta_at)
+                else:
+                    lin = _jacobian(at, full, theta_at)
                 if 0.5 * _gauss_newton_gain(*lin) * n_real <= _MIN_REDUCTION[dtype == jnp.float32] * cost1:
                     return current, weights, full, steps, result, lin
         return current, weights, full, steps, result, None

@@ -24,17 +24,20 @@ The first two come from traces of `fit_depth` on float32 depth (`verbose=True`, 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
 import lineax as lx
+import numpy as np
 import optimistix as optx
 from optimistix._misc import default_verbose
 from optimistix._solver.dogleg import DoglegDescent
 from optimistix._solver.levenberg_marquardt import DampedNewtonDescent
 from equinox.internal import ω
+from optimistix import RESULTS
 from optimistix._solver.trust_region import _TrustRegionState as _OptxState
 
 
@@ -141,3 +144,117 @@ def with_initial_step(solver, step_size):
     if isinstance(solver, (LevenbergMarquardt, Dogleg)):
         return eqx.tree_at(lambda s: s.search.initial_step_size, solver, jnp.asarray(step_size, jnp.result_type(float)))
     return solver
+
+
+# ----------------------------------------------------------------------------- on the host
+
+
+def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_steps):
+    """`LevenbergMarquardt` (this module's, with the normal equations) run from the host
+    around a compiled `linearise(theta) -> (J, residuals)`, in `fit_depth`'s scaled
+    coordinates (`_fit._solve_scaled`): the same iterates as optimistix's loop inside a jit,
+    to rounding, without an executable of their own.
+
+    Each step of the solver inside a jit evaluates one Jacobian (and the residuals with it),
+    accepted or not, and does O(columns^2) work besides, so the loop costs the same from
+    the host as inside XLA, a dispatch (~0.1 ms) a step apart; but a jitted solve is one more
+    copy of the residual's tangent graph to compile (about 6 s of XLA and 2.5 s of tracing
+    each on 2 cores, and `fit_depth` needed two, for its coarse and its full-size pixels),
+    where `linearise` is the executable the fit compiles anyway (`_fit._jacobian`: the
+    polish, the covariance and each round's start).
+
+    `theta0`: the start; `lin0`: `linearise(theta0)`; `n_real`: the number of non-padding
+    residuals; `solver`: a `LevenbergMarquardt` whose `rtol`, `atol`, `min_reduction`,
+    trust region (`initial_step_size` and the rest) and `verbose` are read.
+
+    Returns (theta, result, steps, cost at theta0, cost at theta, (J, residuals) at theta)
+    with theta in theta0's dtype and J, residuals as `linearise` returned them.
+    """
+    if not isinstance(solver, LevenbergMarquardt):
+        raise TypeError("levenberg_marquardt_on_host runs this module's LevenbergMarquardt only")
+    dtype = np.dtype(jnp.asarray(theta0).dtype)
+    search = solver.search
+    high_cutoff, low_cutoff = float(search.high_cutoff), float(search.low_cutoff)
+    high_constant, low_constant = float(search.high_constant), float(search.low_constant)
+    rtol, atol, min_reduction = float(solver.rtol), float(solver.atol), float(solver.min_reduction)
+    eps = np.finfo(jnp.result_type(float)).eps
+
+    J, r = (np.asarray(a, np.float64) for a in lin0)
+    r_dtype = np.dtype(jnp.asarray(lin0[1]).dtype)
+    theta0_h = np.asarray(theta0, np.float64)
+    rms0 = max(math.sqrt(float(r @ r) / int(n_real)), math.sqrt(np.finfo(r_dtype).tiny))
+    norms = np.linalg.norm(J, axis=0)
+    scale = rms0 / np.where(norms > 0, norms, 1)
+    col = scale / rms0  # the scaled Jacobian is J * col, the scaled residuals r / rms0
+    cost0 = float(r @ r)
+
+    # The last accepted point: phi, its unscaled residuals, and the scaled normal equations'
+    # J^T J and J^T r (formed from the unscaled J: two passes over it fewer, the same sums).
+    n = len(theta0_h)
+    y = np.zeros(n)
+    r_acc, gram, grad, loss = None, np.zeros((n, n)), np.zeros(n), 0.0
+    raw = lin0
+    y_eval = y
+    step_size = float(search.initial_step_size)
+    rejections = 0
+    first = True
+    terminate = False
+    steps = 0
+    result = RESULTS.successful
+    while not terminate and steps < max_steps:
+        if first:
+            raw_eval = lin0
+        elif np.all(np.isfinite(y_eval)):
+            raw_eval = linearise(jnp.asarray(theta0_h + scale * y_eval, dtype))
+        else:  # a singular linear system (see below): nowhere left to step
+            result = RESULTS.singular
+            break
+        r_eval = np.asarray(raw_eval[1], np.float64)
+        loss_eval = 0.5 * float(r_eval @ r_eval) / (rms0 * rms0)
+        # The trust region (optx.ClassicalTrustRegion with `_TrustRegion`'s changes); the
+        # predicted reduction 0.5 (|J dy + r|^2 - |r|^2) from the normal equations.
+        dy = y_eval - y
+        predicted = float(0.5 * dy @ gram @ dy + dy @ grad)
+        f_min_diff = loss_eval - loss
+        accept = first or f_min_diff <= low_cutoff * predicted
+        good = (not first) and f_min_diff < high_cutoff * predicted and predicted < 0
+        mul = (high_constant if good else 1.0) if accept else low_constant
+        rejections = 0 if accept else rejections + 1
+        if accept:
+            step_size = mul * step_size
+        else:
+            step_size = min(step_size * low_constant**rejections, search.rejected_step_size)
+        step_size = min(step_size, search.max_step_size)
+        solver.verbose(  # optimistix's fields, as its `verbose=True` prints them
+            num_steps=("Step", steps), accepted=("Accepted", accept), loss_this_step=("Loss on this step", loss_eval),
+            loss_last_accepted_step=("Loss on the last accepted step", loss), step_size=("Step size", step_size),
+        )
+        if accept:
+            # optimistix's Cauchy test, on the step and on the change of the scaled residuals
+            # (both sides of the latter multiplied by rms0); before the first step the last
+            # residuals are zeros.
+            y_ok = np.max(np.abs(dy) / (atol + rtol * np.abs(y_eval)), initial=0) < 1
+            change = np.abs(r_eval) if r_acc is None else np.abs(r_eval - r_acc)
+            f_ok = np.max(change / (atol * rms0 + rtol * np.abs(r_eval)), initial=0) < 1
+            terminate = bool(y_ok and f_ok)
+            J_eval = np.asarray(raw_eval[0], np.float64)
+            gram = (J_eval.T @ J_eval) * np.outer(col, col)
+            grad = (J_eval.T @ r_eval) * (col / rms0)
+            y, r_acc, loss, raw = y_eval, r_eval, loss_eval, raw_eval
+        else:
+            # `_StallStop`: a rejected step that promised less than the solver acts on.
+            terminate = -predicted <= min_reduction
+        # The damped Newton step from the last accepted point (`DampedNewtonDescent`).
+        lm = 1 / step_size if step_size > eps else np.finfo(np.float64).max
+        try:
+            chol = np.linalg.cholesky(gram + lm * np.eye(n))
+            y_eval = y - np.linalg.solve(chol.T, np.linalg.solve(chol, grad))
+        except np.linalg.LinAlgError:
+            y_eval = np.full(n, np.nan)
+        first = False
+        steps += 1
+    else:
+        if not terminate:
+            result = RESULTS.nonlinear_max_steps_reached
+    theta = jnp.asarray(theta0_h + scale * y, dtype)
+    return theta, result, steps, cost0, 2 * rms0 * rms0 * loss, raw

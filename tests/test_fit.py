@@ -564,6 +564,41 @@ def test_bad_noise(noise, mesh_depth_hidden):
         conefit.fit_depth(mesh_depth_hidden[0], HIDDEN, noise=noise)
 
 
+@pytest.mark.parametrize("free", [(True,) * 4, (False, True, True, True), (True, False, True, False)])
+def test_rebased_jacobian_is_a_fresh_one(free):
+    """`_rebased`: the Jacobian at a round's end, turned into the next round's coordinates
+    (the tangent basis re-based on the fitted axis) instead of formed again, is the one
+    `_jacobian` forms there: to float64 rounding on float64 residuals (measured 3e-13 of a
+    column's norm; allowed 1e-10), with the same residuals."""
+    import jax.numpy as jnp
+
+    from conefit import _fit
+
+    depth = depth_of(TRUTH, HIDDEN)
+    obs = _fit._observe(depth, HIDDEN, 1.0)
+    data = _fit._make_data(obs, HIDDEN, jnp.float64, None, True, 5e-5, 1.0)
+    start = perturbed(TRUTH)
+    old = _fit._Model(start, _fit._tangent_basis(start.direction), free)
+    # A step away from the start, turning the axis by about 2 degrees where it is free.
+    step = np.concatenate([[2e-3, -1e-3, 3e-3][: 3 * free[0]], [0.03, -0.02][: 2 * free[1]], [0.01][: free[2]], [0.02][: free[3]]])
+    theta = _fit._initial_at(old, jnp.float64) + jnp.asarray(step)
+    lin = _fit._jacobian(old, data, theta)
+    end = _fit._cone_of(old, theta)
+    end = _fit._make_cone(end.base, end.axis, end.height, end.radius)
+    new = _fit._Model(end, _fit._tangent_basis(end.direction), free)
+    theta_new = _fit._initial_at(new, jnp.float64)
+    J, r = (np.asarray(x) for x in _fit._rebased(lin, old, theta, new, theta_new))
+    J_ref, r_ref = (np.asarray(x) for x in _fit._jacobian(new, data, theta_new))
+    np.testing.assert_allclose(r, r_ref, rtol=0, atol=1e-12)
+    assert np.all(np.linalg.norm(J_ref, axis=0) > 0)
+    rel = np.linalg.norm(J - J_ref, axis=0) / np.linalg.norm(J_ref, axis=0)
+    assert rel.max() < 1e-10, rel
+    # Not the identity: the axis columns do turn (else the test would not see a wrong A).
+    if free[1]:
+        axis = slice(3 * free[0], 3 * free[0] + 2)
+        assert np.linalg.norm(np.asarray(lin[0]) - J_ref, axis=0)[axis].max() > 1e-3 * np.linalg.norm(J_ref, axis=0)[axis].min()
+
+
 def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
     """`_jacobian` on float32 residuals with a float64 theta (a float32 fit with x64 on) takes
     its tangents from theta cast to float32 (`_fit._jacfwd_in`, for speed). It must still

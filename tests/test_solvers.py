@@ -104,3 +104,69 @@ def test_rejection_from_an_undamped_start_drops_the_size_at_once():
     np.testing.assert_allclose(np.asarray(a.value), [0.0], rtol=0, atol=1e-8)
     np.testing.assert_allclose(np.asarray(b.value), [0.0], rtol=0, atol=1e-8)
     assert int(a.stats["num_steps"]) < int(b.stats["num_steps"]), (a.stats["num_steps"], b.stats["num_steps"])
+
+
+# ----------------------------------------------------------------------------- on the host
+
+
+def _scaled_in_jit(fn, solver, y0, max_steps):
+    """`_fit._solve_scaled` (optimistix's loop on the fitters' scaled coordinates) in a jit."""
+    from conefit import _fit
+
+    residuals = lambda t, args: fn(t, None)
+    n_real = int(np.size(fn(y0, None)))
+    run = jax.jit(lambda y: _fit._solve_scaled(residuals, solver, None, None, y, max_steps, n_real))
+    return run(y0)
+
+
+def _scaled_on_host(fn, solver, y0, max_steps):
+    from conefit import _fit
+
+    linearise = jax.jit(lambda t: _fit._jacfwd_in(lambda s: fn(s, None), t, t.dtype))
+    n_real = int(np.size(fn(y0, None)))
+    return _solvers.levenberg_marquardt_on_host(linearise, y0, linearise(y0), n_real, solver, max_steps), linearise
+
+
+_EXP = lambda y, args: jnp.exp(y) - 1
+
+
+@pytest.mark.parametrize("problem", ["float32 noise floor", "rosenbrock", "exp overshoot", "max steps"])
+@pytest.mark.parametrize("initial_step", [1.0, 1e6])
+def test_host_loop_takes_optimistix_steps(problem, initial_step):
+    """`levenberg_marquardt_on_host` (what `fit_depth` runs, around its one compiled
+    Jacobian) against the same solver in optimistix's loop inside a jit, both on
+    `_fit._solve_scaled`'s scaled coordinates: the same number of steps and result, and the
+    same point to rounding. The problems exercise accepted and rejected steps, the stall stop
+    on a float32 noise floor, the cap after a rejection from an undamped start, the Cauchy
+    test, and `max_steps`."""
+    lsolver = lx.Normal(lx.Cholesky())
+    fn, y0, tol, min_reduction, max_steps = {
+        "float32 noise floor": (noisy_float32_residuals, [3.0, -2.0, 1.0], 1e-3, 0.005, 200),
+        "rosenbrock": (rosenbrock, [-1.2, 1.0], 1e-10, 0.5 * 1e-4**2, 500),
+        "exp overshoot": (_EXP, [-3.0], 1e-10, 0.0, 200),
+        "max steps": (rosenbrock, [-1.2, 1.0], 1e-10, 0.0, 4),
+    }[problem]
+    solver = _solvers.with_initial_step(
+        _solvers.LevenbergMarquardt(tol, tol, linear_solver=lsolver, min_reduction=min_reduction), initial_step
+    )
+    y0 = jnp.asarray(y0, jnp.float64)
+    theta_j, result_j, steps_j, cost0_j, cost1_j = _scaled_in_jit(fn, solver, y0, max_steps)
+    (theta_h, result_h, steps_h, cost0_h, cost1_h, (J, r)), linearise = _scaled_on_host(fn, solver, y0, max_steps)
+    assert int(steps_h) == int(steps_j)
+    assert result_h == result_j, (result_h, result_j)
+    if problem == "max steps":
+        assert result_h != optx.RESULTS.successful
+    # Rounding: the host sums the normal equations in another order (float64, condition
+    # number of the scaled problems <= ~1e4), so the iterates agree to ~1e-12 relative.
+    np.testing.assert_allclose(np.asarray(theta_h), np.asarray(theta_j), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose([cost0_h, cost1_h], [float(cost0_j), float(cost1_j)], rtol=1e-9, atol=1e-20)
+    # The linearisation handed back is the one at the returned point (the same executable:
+    # exactly), not at a later rejected one.
+    J_ref, r_ref = linearise(theta_h)
+    np.testing.assert_array_equal(np.asarray(r), np.asarray(r_ref))
+    np.testing.assert_array_equal(np.asarray(J), np.asarray(J_ref))
+
+
+def test_host_loop_refuses_other_solvers():
+    with pytest.raises(TypeError, match="LevenbergMarquardt"):
+        _solvers.levenberg_marquardt_on_host(None, jnp.zeros(2), None, 1, _solvers.Dogleg(1e-3, 1e-3), 10)
