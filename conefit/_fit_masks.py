@@ -38,7 +38,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array
 
-from . import _jit_cache
+from . import _jit_cache, _solvers
 from ._camera import Camera
 from ._cone import Cone
 from ._fit import _disagreement as _fit_disagreement
@@ -134,10 +134,27 @@ def _residuals(theta, args):
     return jnp.concatenate(out).astype(theta.dtype)
 
 
+def _n_real(views):
+    return sum(jnp.sum(v.w > 0) for v in views.edges) + sum(2 * jnp.sum(d.w > 0) for d in views.depths)
+
+
 @eqx.filter_jit
 def _solve(solver, model, views, theta0, max_steps):
-    n_real = sum(jnp.sum(v.w > 0) for v in views.edges) + sum(2 * jnp.sum(d.w > 0) for d in views.depths)
-    return _solve_scaled(_residuals, solver, model, views, theta0, max_steps, n_real, eval_dtype=views.edges[0].px.dtype)
+    return _solve_scaled(_residuals, solver, model, views, theta0, max_steps, _n_real(views), eval_dtype=views.edges[0].px.dtype)
+
+
+def _round(solver, model, views, theta0, max_steps):
+    """(theta, result, steps, cost0, cost1) of one round. Levenberg-Marquardt (the default)
+    runs from the host around `_jacobian`, which the covariance compiles anyway
+    (`_solvers.levenberg_marquardt_on_host`: the same iterates as `_solve`, without a solve
+    program of its own to compile); other solvers run in `_solve`."""
+    if isinstance(solver, _solvers.LevenbergMarquardt):
+        linearise = lambda theta: _jacobian(model, views, theta)
+        out = _solvers.levenberg_marquardt_on_host(
+            linearise, theta0, linearise(theta0), int(_n_real(views)), solver, max_steps
+        )
+        return out[:5]
+    return _solve(solver, model, views, theta0, max_steps)
 
 
 @eqx.filter_jit
@@ -650,7 +667,7 @@ def fit_masks(
         current, vws = start, views
         for k in range(max_rounds):
             model = _Model(current, _tangent_basis(current.direction), free)
-            theta, result, n, cost0, cost1 = _solve(solver_, model, vws, _initial_at(model, param_dtype), max_steps)
+            theta, result, n, cost0, cost1 = _round(solver_, model, vws, _initial_at(model, param_dtype), max_steps)
             steps += int(n)
             cost0, cost1 = float(cost0), float(cost1)
             if np.all(np.isfinite(np.asarray(theta))) and cost1 <= cost0:

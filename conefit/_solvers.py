@@ -1,6 +1,8 @@
 """optimistix's trust-region least-squares solvers with the changes the fits need (a stall
 stop, a chosen first trust region, and, see `_TrustRegion`, a ceiling on its size and a
-faster shrink on consecutive rejections).
+faster shrink on consecutive rejections), and `levenberg_marquardt_on_host`, the same
+Levenberg-Marquardt iterates driven from the host around a compiled Jacobian (what
+`fit_depth` and `fit_masks` run: no solve program of their own to compile).
 
 The first two come from traces of `fit_depth` on float32 depth (`verbose=True`, 640x480, 1 mm noise):
 
