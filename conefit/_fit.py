@@ -384,8 +384,14 @@ def _jacfwd_in(residuals, theta, eval_dtype):
 
 def _n_real(data):
     """The number of residuals that are not padding (depth and band entries of nonzero
-    weight), as a JAX integer: inside a jit, or eagerly from the host."""
+    weight), as a JAX integer, inside a jit (`_n_real_host` from the host)."""
     return jnp.sum(data.depth_w > 0) + jnp.sum(data.band_w > 0)
+
+
+def _n_real_host(data) -> int:
+    """`_n_real` from the host, in numpy: eager jnp operations compile a kernel each on first
+    use (`_n_real`'s three, 0.3-0.5 s of a first fit)."""
+    return int(np.sum(np.asarray(data.depth_w) > 0) + np.sum(np.asarray(data.band_w) > 0))
 
 
 @eqx.filter_jit
@@ -551,7 +557,7 @@ def _polished_jacobian(model, data, theta, lin=None):
     lin = _jacobian(model, data, theta) if lin is None else lin
     if not _polishes(data, model.free):
         return (theta,) + tuple(lin)
-    n_real = _n_real(data)
+    n_real = jnp.asarray(_n_real_host(data), jnp.int32)
     state = _polish_start(theta)
     for k in range(_POLISH_STEPS + 2):
         J, r = lin if k == 0 else _jacobian(model, data, state[0])
@@ -909,7 +915,9 @@ def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, st
     fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
     px = fx * obs.ray_x[bi, bu] + cx
     py = fy * obs.ray_y[bi, bu] + cy
-    arr = lambda a: jnp.asarray(a, dtype)
+    # Through numpy: `jnp.asarray` of a JAX array of another dtype (the camera's) compiles a
+    # conversion kernel for each on first use.
+    arr = lambda a: jnp.asarray(np.asarray(a), dtype)
     return _Data(
         camera=jax.tree.map(arr, camera),
         depth_x=arr(_pad(obs.ray_x[vi, ui], n)),
@@ -1583,7 +1591,7 @@ def fit_depth(
     coarse = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma, stride)
     data = _make_data(obs, camera, dtype, None, capped, silhouette_weight, sigma)
     _jit_cache.before_compiling(coarse, data)
-    coarse_real = int(_n_real(coarse))
+    coarse_real = _n_real_host(coarse)
     # The base disc seen alone (see `_disc_height_bound`): the disc's start first, with the
     # height held below what would show the lateral surface (the user's, if fixed). Not below
     # _MIN_CONVERGED_PIXELS: there the noise estimate is mostly the surface's own curvature,
@@ -1625,7 +1633,11 @@ def fit_depth(
             base_w, u_w = _to_world(camera, base_c, u_c)
             cand = _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w, h, r)))
             model = _Model(cand, _tangent_basis(cand.direction), free)
-            res = np.asarray(_residuals_at(model, coarse, _initial_at(model, param_dtype)), np.float64)
+            # From `_jacobian` on the coarse pixels, which their round compiles anyway: a
+            # residuals-only program would be one more compile (1.2-2 s of a first fit, and
+            # most calls on images of varied objects are first calls of their padded size:
+            # 151 of bench_init's 200), for 0.6 ms a candidate less.
+            res = np.asarray(_jacobian(model, coarse, _initial_at(model, param_dtype))[1], np.float64)
             if robust is not None:
                 res = np.sort(res**2)[: int(0.9 * len(res))]
             cost = float(np.sum(res**2))
@@ -1655,7 +1667,7 @@ def fit_depth(
         if isinstance(solver, _solvers.LevenbergMarquardt):
             lin = _jacobian(model, d, theta0) if lin is None else lin
             linearise = lambda theta: _jacobian(model, d, theta)
-            n_real = coarse_real if d is coarse else int(_n_real(d))
+            n_real = coarse_real if d is coarse else _n_real_host(d)
             return _solvers.levenberg_marquardt_on_host(linearise, theta0, lin, n_real, solver, max_steps)
         if lin is None and d is not coarse:
             lin = _jacobian(model, d, theta0)
@@ -1686,7 +1698,7 @@ def fit_depth(
         current, full = start, data
         if weights is not None:
             full = _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma)
-        n_real = int(_n_real(data))
+        n_real = _n_real_host(data)
 
         def accept(model, theta, cost0, cost1):
             if np.all(np.isfinite(np.asarray(theta))) and float(cost1) <= float(cost0):
@@ -2174,7 +2186,7 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
     the axis). The correlation scaling matters: depth and silhouette carry information on
     scales many orders apart, which is no sign of an undetermined direction.
     """
-    size = float(cone.height + cone.radius)
+    size = float(cone.height) + float(cone.radius)
     diag = np.diag(fisher)
     info = diag > 0
     d = np.where(info, 1 / np.sqrt(np.where(info, diag, 1)), 0.0)
