@@ -338,7 +338,7 @@ def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
         base_w, u_w = _fit._to_world(cam, base_c, u_c)
         cand = _fit._make_cone(*(jnp.asarray(x, jnp.float64) for x in (base_w, u_w, h, r)))
         model = _fit._Model(cand, _fit._tangent_basis(cand.direction), (True, True, True, True))
-        res = np.asarray(_fit._residuals_at(model, coarse, _fit._initial_at(model, jnp.float64)), np.float64)
+        res = np.asarray(_fit._jacobian(model, coarse, _fit._initial_at(model, jnp.float64))[1], np.float64)
         cost = float(np.sum(res**2))
         if cost < best_cost:
             best, best_cost = cand, cost
@@ -605,7 +605,7 @@ def report(rows, bounds, bd, mem, lines, args, wall, have_plot):
                     ["`pixel_rays` through a jit compiled once (what it does now)", f"{1e3 * bd['rays_cached']:.1f}"],
                     ["`_make_data` (gather, pad, to device)", f"{1e3 * bd['make_data']:.1f}"],
                     ["initial candidates (`_initial_candidates`, numpy/OpenCV)", f"{1e3 * bd['candidates']:.1f}"],
-                    [f"ranking {bd['n_candidates']} candidates by the fit's cost on the coarse pixels (one residual each)", f"{1e3 * bd['ranking']:.1f}"],
+                    [f"ranking {bd['n_candidates']} candidates by the fit's cost on the coarse pixels (one coarse `_jacobian` each, for its residuals)", f"{1e3 * bd['ranking']:.1f}"],
                     [f"one residual evaluation ({bd['n_depth']} padded depth pixels for {bd['n_valid']}, "
                      f"{bd['n_band']} band for {bd['n_band_real']})", f"{1e3 * bd['residual']:.1f}"],
                     ["one Jacobian (`jax.jacfwd`, 7 columns)", f"{1e3 * bd['jacobian']:.1f}"],
