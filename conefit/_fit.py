@@ -438,10 +438,24 @@ def _linearise(model, data, theta):
     return _jacfwd_in(lambda t: _residuals(t, (model, data)), theta, data.depth_obs.dtype)
 
 
+def _linearise_normal(model, data, theta):
+    """`_linearise` and its normal equations: (J, residuals, J^T J, J^T residuals).
+
+    The host-driven solver (`_solvers.levenberg_marquardt_on_host`) needs the products at
+    every step. Formed by numpy they ran on OpenBLAS's threads, which spin for a while after
+    each call and took the 2 cores from XLA's next Jacobian: 1280x960 float64, 62 against
+    37 ms a Jacobian with OPENBLAS_NUM_THREADS=1 (a fit 2.6 -> 3.8 s). Here XLA forms them,
+    on its own threads, for 0.4 ms (640x480) to 4 ms (1280x960 float64) a call."""
+    J, r = _linearise(model, data, theta)
+    return J, r, J.T @ J, J.T @ r
+
+
 # `jax.jit`, not `eqx.filter_jit` (every leaf of the model and the data is an array or a static
 # field): `fit_depth` calls it at every solver step from the host, and filter_jit's dispatch
-# took 0.7 ms more a call (640x480: 7.0 against 6.3 ms).
-_jacobian = jax.jit(_linearise)
+# took 0.7 ms more a call (640x480: 7.0 against 6.3 ms). Returns `_linearise_normal`'s four.
+_jacobian = jax.jit(_linearise_normal)
+# J A for `_rebased`, by XLA for the reason `_linearise_normal` gives (a tiny program).
+_times = jax.jit(jnp.matmul)
 
 
 # Newton steps along log h after a solve on float32 residuals (`_polished_linearisation`), and
@@ -556,11 +570,11 @@ def _polished_jacobian(model, data, theta, lin=None):
     caller has it."""
     lin = _jacobian(model, data, theta) if lin is None else lin
     if not _polishes(data, model.free):
-        return (theta,) + tuple(lin)
+        return (theta,) + tuple(lin[:2])
     n_real = jnp.asarray(_n_real_host(data), jnp.int32)
     state = _polish_start(theta)
     for k in range(_POLISH_STEPS + 2):
-        J, r = lin if k == 0 else _jacobian(model, data, state[0])
+        J, r = (lin if k == 0 else _jacobian(model, data, state[0]))[:2]
         if k == 0:
             J0, r0 = J, r
         state = _polish_update_at(jnp.asarray(k), state, J, r, n_real)
@@ -584,16 +598,18 @@ def _flat_fields(Jc) -> np.ndarray:
 def _rebased(lin, old, theta_old, new, theta_new):
     """`_jacobian(new, data, theta_new)` from `lin = _jacobian(old, data, theta_old)`, where
     both parameter vectors give the same cone (a round's end and the next round's start,
-    re-based on the fitted axis): the residuals are the same, and J_new = J_old A with
+    re-based on the fitted axis): the residuals are the same, J_new = J_old A (and the
+    normal equations A^T J^T J A, A^T J^T r) with
     A = d theta_old / d theta_new, from the two maps' Jacobians into the cone's fields (both
     of full column rank). The residuals' Jacobian costs 6-10 ms at 640x480; this, two small
     compiled calls. Equal to a fresh `_jacobian` to rounding: the apex, log(r / h) and log h
     columns are the same functions of the cone in both, and only the axis's two tangent
     coordinates turn."""
-    J_old, r = lin
+    J_old, r, G, g = lin
     A = np.linalg.lstsq(_flat_fields(_cone_jacobian(old, theta_old)[0]), _flat_fields(_cone_jacobian(new, theta_new)[0]), rcond=None)[0]
-    J_new = np.asarray(J_old, np.float64) @ A
-    return jnp.asarray(J_new, jnp.asarray(J_old).dtype), r
+    G, g = np.asarray(G, np.float64), np.asarray(g, np.float64)
+    dtype = jnp.asarray(J_old).dtype
+    return _times(J_old, jnp.asarray(A, dtype)), r, jnp.asarray(A.T @ G @ A, dtype), jnp.asarray(A.T @ g, dtype)
 
 
 # ----------------------------------------------------------------------------- preparation
@@ -1671,7 +1687,7 @@ def fit_depth(
             return _solvers.levenberg_marquardt_on_host(linearise, theta0, lin, n_real, solver, max_steps)
         if lin is None and d is not coarse:
             lin = _jacobian(model, d, theta0)
-        return _solve(solver, model, d, theta0, max_steps, lin) + (None,)
+        return _solve(solver, model, d, theta0, max_steps, None if lin is None else lin[:2]) + (None,)
 
     def robust_weights_at(cone, free, d):
         """`robust`'s weights of the depth residuals of `cone` on `d` (each divided by its
@@ -1744,7 +1760,7 @@ def fit_depth(
                     lin = _rebased(lin_end, model, theta, at, theta_at)
                 else:
                     lin = _jacobian(at, full, theta_at)
-                if 0.5 * _gauss_newton_gain(*lin) * n_real <= _MIN_REDUCTION[dtype == jnp.float32] * cost1:
+                if 0.5 * _gauss_newton_gain(*lin[:2]) * n_real <= _MIN_REDUCTION[dtype == jnp.float32] * cost1:
                     return current, weights, full, steps, result, lin
         return current, weights, full, steps, result, None
 

@@ -165,12 +165,17 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
     where `linearise` is the executable the fit compiles anyway (`_fit._jacobian`: the
     polish, the covariance and each round's start).
 
+    `linearise(theta)` returns (J, residuals) or (J, residuals, J^T J, J^T residuals): the
+    products are best formed by XLA with the Jacobian. numpy's BLAS (OpenBLAS) runs them on
+    threads that spin for a while after each call, and on 2 cores they took the cores from
+    the next Jacobian (`_fit._linearise_normal`).
+
     `theta0`: the start; `lin0`: `linearise(theta0)`; `n_real`: the number of non-padding
     residuals; `solver`: a `LevenbergMarquardt` whose `rtol`, `atol`, `min_reduction`,
     trust region (`initial_step_size` and the rest) and `verbose` are read.
 
-    Returns (theta, result, steps, cost at theta0, cost at theta, (J, residuals) at theta)
-    with theta in theta0's dtype and J, residuals as `linearise` returned them.
+    Returns (theta, result, steps, cost at theta0, cost at theta, `linearise` at theta) with
+    theta in theta0's dtype.
     """
     if not isinstance(solver, LevenbergMarquardt):
         raise TypeError("levenberg_marquardt_on_host runs this module's LevenbergMarquardt only")
@@ -181,14 +186,25 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
     rtol, atol, min_reduction = float(solver.rtol), float(solver.atol), float(solver.min_reduction)
     eps = np.finfo(jnp.result_type(float)).eps
 
-    J, r = (np.asarray(a, np.float64) for a in lin0)
+    def normal_equations(lin):
+        """J^T J, J^T r (float64) from `lin`, or from its J and r (numpy's BLAS: see the
+        docstring) when `linearise` returns (J, r) only."""
+        if len(lin) >= 4:
+            return np.asarray(lin[2], np.float64), np.asarray(lin[3], np.float64)
+        J, r = (np.asarray(a, np.float64) for a in lin[:2])
+        return J.T @ J, J.T @ r
+
+    def sum_squares(r):
+        return float(np.einsum("i,i->", r, r))  # numpy's own loop: no BLAS threads
+
+    r = np.asarray(lin0[1], np.float64)
     r_dtype = np.dtype(jnp.asarray(lin0[1]).dtype)
     theta0_h = np.asarray(theta0, np.float64)
-    rms0 = max(math.sqrt(float(r @ r) / int(n_real)), math.sqrt(np.finfo(r_dtype).tiny))
-    norms = np.linalg.norm(J, axis=0)
+    cost0 = sum_squares(r)
+    rms0 = max(math.sqrt(cost0 / int(n_real)), math.sqrt(np.finfo(r_dtype).tiny))
+    norms = np.sqrt(np.maximum(np.diag(normal_equations(lin0)[0]), 0))
     scale = rms0 / np.where(norms > 0, norms, 1)
     col = scale / rms0  # the scaled Jacobian is J * col, the scaled residuals r / rms0
-    cost0 = float(r @ r)
 
     # The last accepted point: phi, its unscaled residuals, and the scaled normal equations'
     # J^T J and J^T r (formed from the unscaled J: two passes over it fewer, the same sums).
@@ -212,7 +228,7 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
             result = RESULTS.singular
             break
         r_eval = np.asarray(raw_eval[1], np.float64)
-        loss_eval = 0.5 * float(r_eval @ r_eval) / (rms0 * rms0)
+        loss_eval = 0.5 * sum_squares(r_eval) / (rms0 * rms0)
         # The trust region (optx.ClassicalTrustRegion with `_TrustRegion`'s changes); the
         # predicted reduction 0.5 (|J dy + r|^2 - |r|^2) from the normal equations.
         dy = y_eval - y
@@ -239,9 +255,8 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
             change = np.abs(r_eval) if r_acc is None else np.abs(r_eval - r_acc)
             f_ok = np.max(change / (atol * rms0 + rtol * np.abs(r_eval)), initial=0) < 1
             terminate = bool(y_ok and f_ok)
-            J_eval = np.asarray(raw_eval[0], np.float64)
-            gram = (J_eval.T @ J_eval) * np.outer(col, col)
-            grad = (J_eval.T @ r_eval) * (col / rms0)
+            JtJ, Jtr = normal_equations(raw_eval)
+            gram, grad = JtJ * np.outer(col, col), Jtr * (col / rms0)
             y, r_acc, loss, raw = y_eval, r_eval, loss_eval, raw_eval
         else:
             # `_StallStop`: a rejected step that promised less than the solver acts on.

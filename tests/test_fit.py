@@ -587,12 +587,18 @@ def test_rebased_jacobian_is_a_fresh_one(free):
     end = _fit._make_cone(end.base, end.axis, end.height, end.radius)
     new = _fit._Model(end, _fit._tangent_basis(end.direction), free)
     theta_new = _fit._initial_at(new, jnp.float64)
-    J, r = (np.asarray(x) for x in _fit._rebased(lin, old, theta, new, theta_new))
-    J_ref, r_ref = (np.asarray(x) for x in _fit._jacobian(new, data, theta_new))
+    J, r, G, g = (np.asarray(x) for x in _fit._rebased(lin, old, theta, new, theta_new))
+    J_ref, r_ref, G_ref, g_ref = (np.asarray(x) for x in _fit._jacobian(new, data, theta_new))
     np.testing.assert_allclose(r, r_ref, rtol=0, atol=1e-12)
     assert np.all(np.linalg.norm(J_ref, axis=0) > 0)
     rel = np.linalg.norm(J - J_ref, axis=0) / np.linalg.norm(J_ref, axis=0)
     assert rel.max() < 1e-10, rel
+    # The normal equations with it: J^T J to 1e-10 of its diagonal, J^T r to 1e-10 of
+    # |J_i| |r| (Cauchy-Schwarz's bound on each entry).
+    d = np.sqrt(np.diag(G_ref))
+    assert np.all(np.abs(G - G_ref) <= 1e-10 * np.outer(d, d)), np.abs(G - G_ref) / np.outer(d, d)
+    assert np.all(np.abs(g - g_ref) <= 1e-10 * d * np.linalg.norm(r_ref)), (g, g_ref)
+    np.testing.assert_allclose(G_ref, J_ref.T @ J_ref, rtol=0, atol=1e-12 * d.max() ** 2)
     # Not the identity: the axis columns do turn (else the test would not see a wrong A).
     if free[1]:
         axis = slice(3 * free[0], 3 * free[0] + 2)
@@ -621,7 +627,7 @@ def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
     start = perturbed(TRUTH)
     model = _fit._Model(start, _fit._tangent_basis(start.direction), (True,) * 4)
     theta = _fit._initial_at(model, jnp.float64)
-    J, r = _fit._jacobian(model, data, theta)
+    J, r = _fit._jacobian(model, data, theta)[:2]
     assert J.dtype == r.dtype == jnp.float64 and theta.dtype == jnp.float64
     J_ref = np.asarray(jax.jacfwd(lambda t: _fit._residuals(t, (model, data)))(theta))
     r_ref = _fit._residuals_at(model, data, theta)
@@ -797,12 +803,16 @@ def test_round_skipped_where_gauss_newton_promises_nothing(monkeypatch):
     """A refinement round is skipped where a Gauss-Newton step from the last one's end would
     lower the loss by less than the solver acts on (`_fit._MIN_REDUCTION`). Against the same
     fit with every such round run (the gain forced to infinity): fewer steps, and the same
-    cone to 1e-3 of each field's std. That round, when run, stops within its tolerance
-    (rtol 1e-6 of the noise-scaled parameters, about 1e-6 std) of where it started, and the
-    gain test bounds what it skips at 1e-4 std (float64). Measured on this draw: 17 steps
-    against 19, the same cone to the last digit (the extra round accepted no step).
-    Regression test for the rounds' stopping rule: it fails if the skip is removed (equal
-    steps) or skips a round that would have moved the fit."""
+    cone to 1e-2 of each field's std. The gain test bounds what it skips at 1e-4 of a
+    standard deviation in the loss's own metric (float64), but the reported std of the
+    silhouette-determined fields (base z, height) is the sandwich's, smaller than that
+    metric's, and the float64 solve stops anywhere in a slab along log h set by the rounding
+    of its normal equations: two builds of the same solver (J^T J summed by numpy or by XLA)
+    stopped 17 and 16 steps in, 5e-8 apart in log h, and the extra round then moved base z
+    by 5.6e-4 and 1.1e-3 of its std. 1e-2 std allows 10x that spread. Measured now: 16 steps
+    against 19. Regression test for the rounds' stopping rule: it fails if the skip is
+    removed (equal steps) or skips a round that would have moved the fit (by a tenth of a
+    std and more, what a skipped full round would be)."""
     rng = np.random.default_rng(11)
     depth0 = depth_of(TRUTH, HIDDEN)
     noisy = np.where(depth0 > 0, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
@@ -813,7 +823,7 @@ def test_round_skipped_where_gauss_newton_promises_nothing(monkeypatch):
     assert skipped.steps < every.steps, (skipped.steps, every.steps)
     for f in ("base", "axis", "height", "radius"):
         gap = np.abs(np.asarray(getattr(skipped.cone, f)) - np.asarray(getattr(every.cone, f)))
-        assert np.all(gap <= 1e-3 * np.asarray(getattr(every.std, f))), (f, gap)
+        assert np.all(gap <= 1e-2 * np.asarray(getattr(every.std, f))), (f, gap)
 
 
 def test_polish_from_the_host_matches_the_jitted_loop():
