@@ -158,8 +158,9 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
     to rounding, without an executable of their own.
 
     Each step of the solver inside a jit evaluates one Jacobian (and the residuals with it),
-    accepted or not, and does O(columns^2) work besides, so the loop costs the same from
-    the host as inside XLA, a dispatch (~0.1 ms) a step apart; but a jitted solve is one more
+    accepted or not, and does O(columns^2) work besides, so the loop costs about the same from
+    the host (640x480 float32: a 7 ms Jacobian and 0.9 ms of dispatch, the Cauchy test's pass
+    over the residuals and the small solve); but a jitted solve is one more
     copy of the residual's tangent graph to compile (about 6 s of XLA and 2.5 s of tracing
     each on 2 cores, and `fit_depth` needed two, for its coarse and its full-size pixels),
     where `linearise` is the executable the fit compiles anyway (`_fit._jacobian`: the
@@ -207,7 +208,7 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
     col = scale / rms0  # the scaled Jacobian is J * col, the scaled residuals r / rms0
 
     # The last accepted point: phi, its unscaled residuals, and the scaled normal equations'
-    # J^T J and J^T r (formed from the unscaled J: two passes over it fewer, the same sums).
+    # J^T J and J^T r (the unscaled ones from `linearise`, scaled here by col).
     n = len(theta0_h)
     y = np.zeros(n)
     r_acc, gram, grad, loss = None, np.zeros((n, n)), np.zeros(n), 0.0
@@ -251,10 +252,10 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
             # optimistix's Cauchy test, on the step and on the change of the scaled residuals
             # (both sides of the latter multiplied by rms0); before the first step the last
             # residuals are zeros.
-            y_ok = np.max(np.abs(dy) / (atol + rtol * np.abs(y_eval)), initial=0) < 1
-            change = np.abs(r_eval) if r_acc is None else np.abs(r_eval - r_acc)
-            f_ok = np.max(change / (atol * rms0 + rtol * np.abs(r_eval)), initial=0) < 1
-            terminate = bool(y_ok and f_ok)
+            terminate = bool(np.max(np.abs(dy) / (atol + rtol * np.abs(y_eval)), initial=0) < 1)
+            if terminate:  # the residuals' part only where the step's passes
+                change = np.abs(r_eval) if r_acc is None else np.abs(r_eval - r_acc)
+                terminate = bool(np.max(change / (atol * rms0 + rtol * np.abs(r_eval)), initial=0) < 1)
             JtJ, Jtr = normal_equations(raw_eval)
             gram, grad = JtJ * np.outer(col, col), Jtr * (col / rms0)
             y, r_acc, loss, raw = y_eval, r_eval, loss_eval, raw_eval
