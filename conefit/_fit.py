@@ -601,8 +601,8 @@ def _rebased(lin, old, theta_old, new, theta_new):
     re-based on the fitted axis): the residuals are the same, J_new = J_old A (and the
     normal equations A^T J^T J A, A^T J^T r) with
     A = d theta_old / d theta_new, from the two maps' Jacobians into the cone's fields (both
-    of full column rank). The residuals' Jacobian costs 6-10 ms at 640x480; this, two small
-    compiled calls. Equal to a fresh `_jacobian` to rounding: the apex, log(r / h) and log h
+    of full column rank). The residuals' Jacobian costs 6-10 ms at 640x480; this, three small
+    compiled calls (the two maps' Jacobians and J A). Equal to a fresh `_jacobian` to rounding: the apex, log(r / h) and log h
     columns are the same functions of the cone in both, and only the axis's two tangent
     coordinates turn."""
     J_old, r, G, g = lin
