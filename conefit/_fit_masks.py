@@ -134,8 +134,10 @@ def _residuals(theta, args):
     return jnp.concatenate(out).astype(theta.dtype)
 
 
-def _n_real(views):
-    return sum(jnp.sum(v.w > 0) for v in views.edges) + sum(2 * jnp.sum(d.w > 0) for d in views.depths)
+def _n_real(views, xp=jnp):
+    """The non-padding residuals: `xp=jnp` inside a jit, `np` from the host (where eager jnp
+    operations would compile a kernel each)."""
+    return sum(xp.sum(xp.asarray(v.w) > 0) for v in views.edges) + sum(2 * xp.sum(xp.asarray(d.w) > 0) for d in views.depths)
 
 
 @eqx.filter_jit
@@ -151,7 +153,7 @@ def _round(solver, model, views, theta0, max_steps):
     if isinstance(solver, _solvers.LevenbergMarquardt):
         linearise = lambda theta: _jacobian(model, views, theta)
         out = _solvers.levenberg_marquardt_on_host(
-            linearise, theta0, linearise(theta0), int(_n_real(views)), solver, max_steps
+            linearise, theta0, linearise(theta0), int(_n_real(views, np)), solver, max_steps
         )
         return out[:5]
     return _solve(solver, model, views, theta0, max_steps)
