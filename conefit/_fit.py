@@ -602,9 +602,9 @@ def _rebased(lin, old, theta_old, new, theta_new):
     normal equations A^T J^T J A, A^T J^T r) with
     A = d theta_old / d theta_new, from the two maps' Jacobians into the cone's fields (both
     of full column rank). The residuals' Jacobian costs 6-10 ms at 640x480; this, three small
-    compiled calls (the two maps' Jacobians and J A). Equal to a fresh `_jacobian` to rounding: the apex, log(r / h) and log h
-    columns are the same functions of the cone in both, and only the axis's two tangent
-    coordinates turn."""
+    compiled calls (the two maps' Jacobians and J A). Equal to a fresh `_jacobian` to
+    rounding: the apex, log(r / h) and log h columns are the same functions of the cone in
+    both, and only the axis's two tangent coordinates turn."""
     J_old, r, G, g = lin
     A = np.linalg.lstsq(_flat_fields(_cone_jacobian(old, theta_old)[0]), _flat_fields(_cone_jacobian(new, theta_new)[0]), rcond=None)[0]
     G, g = np.asarray(G, np.float64), np.asarray(g, np.float64)
@@ -928,9 +928,7 @@ def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, st
     bi, bu = np.nonzero(obs.band)
     bi, bu = bi[::stride], bu[::stride]
     nb = _bucket(len(bi))
-    fx, fy, cx, cy = (float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy"))
-    px = fx * obs.ray_x[bi, bu] + cx
-    py = fy * obs.ray_y[bi, bu] + cy
+    px, py = _ideal_px(camera, obs.ray_x, obs.ray_y, bi, bu).T
     # Through numpy: `jnp.asarray` of a JAX array of another dtype (the camera's) compiles a
     # conversion kernel for each on first use.
     arr = lambda a: jnp.asarray(np.asarray(a), dtype)
@@ -2241,9 +2239,7 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
     null_dirs = [evecs[:, null] * d[:, None]] + [np.eye(len(diag))[:, ~info]]
     null_dirs = np.concatenate(null_dirs, axis=1)
     # Param -> field Jacobians (fields flattened: base 3, axis 3, height 1, radius 1).
-    leaves = [np.asarray(Jc.base).reshape(3, -1), np.asarray(Jc.axis).reshape(3, -1),
-              np.asarray(Jc.height).reshape(1, -1), np.asarray(Jc.radius).reshape(1, -1)]
-    G = np.concatenate(leaves, 0)
+    G = _flat_fields(Jc)
     cov_f = G @ cov @ G.T
     std = np.sqrt(np.maximum(np.diag(cov_f), 0))
     # Null directions, mapped to the fields they move.
