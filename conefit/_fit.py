@@ -1635,6 +1635,8 @@ def fit_depth(
                 # with the radius 1.2 pixel footprints off.
                 disc_attempts.append((disc_cone(_DISC_SLIVER_HEIGHT * bound), free, None, "sliver"))
 
+    coarse_lins = {}  # `_jacobian` on `coarse` at each ranked candidate's start, by id(candidate)
+
     def usual_attempts():
         """The candidates' starts (or `init`), formed only when needed."""
         if init is not None:
@@ -1651,7 +1653,9 @@ def fit_depth(
             # residuals-only program would be one more compile (1.2-2 s of a first fit, and
             # most calls on images of varied objects are first calls of their padded size:
             # 151 of bench_init's 200), for 0.6 ms a candidate less.
-            res = np.asarray(_jacobian(model, coarse, _initial_at(model, param_dtype))[1], np.float64)
+            # Kept: the coarse round of the start that wins begins from it.
+            coarse_lins[id(cand)] = lin = _jacobian(model, coarse, _initial_at(model, param_dtype))
+            res = np.asarray(lin[1], np.float64)
             if robust is not None:
                 res = np.sort(res**2)[: int(0.9 * len(res))]
             cost = float(np.sum(res**2))
@@ -1675,17 +1679,15 @@ def fit_depth(
         executable the polish, the covariance and the rounds' starts use: a solve compiled
         as a program of its own cost about 8 s of a first fit's compiling, once for the
         coarse pixels and once for all of them (`_solvers.levenberg_marquardt_on_host`, the
-        same iterates). Other solvers run inside `_solve`, starting from `lin` where the
-        caller has it (`_jacobian` at this start) or from `_jacobian` on the full-size data."""
+        same iterates). Other solvers run inside `_solve`. Both start from `lin`, `_jacobian`
+        at this start, where the caller has it (the ranking's, the last round's end)."""
         theta0 = _initial_at(model, param_dtype)
+        lin = _jacobian(model, d, theta0) if lin is None else lin
         if isinstance(solver, _solvers.LevenbergMarquardt):
-            lin = _jacobian(model, d, theta0) if lin is None else lin
             linearise = lambda theta: _jacobian(model, d, theta)
             n_real = coarse_real if d is coarse else _n_real_host(d)
             return _solvers.levenberg_marquardt_on_host(linearise, theta0, lin, n_real, solver, max_steps)
-        if lin is None and d is not coarse:
-            lin = _jacobian(model, d, theta0)
-        return _solve(solver, model, d, theta0, max_steps, None if lin is None else lin[:2]) + (None,)
+        return _solve(solver, model, d, theta0, max_steps, lin[:2]) + (None,)
 
     def robust_weights_at(cone, free, d):
         """`robust`'s weights of the depth residuals of `cone` on `d` (each divided by its
@@ -1723,7 +1725,7 @@ def fit_depth(
         coarse_done = stride > 1 and weights is None
         if coarse_done:
             model = _Model(current, _tangent_basis(current.direction), free)
-            theta, _, n, cost0, cost1, _ = solve(solver_, model, coarse)
+            theta, _, n, cost0, cost1, _ = solve(solver_, model, coarse, coarse_lins.get(id(start)))
             steps += int(n)
             current = accept(model, theta, cost0, cost1) or current
         lin = None  # `_jacobian` at `current` on `full`, where the stopping test below formed it
