@@ -36,6 +36,12 @@ the most a fit can do is counted apart (`disc_recovered`): the base, axis and ra
 height named in `unidentified`. The report gives both the strict success rate and "success,
 or the disc recovered".
 
+Each scene is also fitted from the true cone (`oracle_fit`, `init` the truth), which parts the
+failures in two: where that fit fails the success test too, no start would pass it (the image
+does not determine the cone to the test's tolerances); where it passes and the fit from no
+guess does not, the start is to blame. The report gives the success rate over the scenes where
+the fit from the truth succeeds: the initialisation's own rate.
+
 Also reported: the `converged` flag's rate, false convergences (`converged=True` but not a
 success), `unidentified`, the fit's own standard deviations against its errors (|error| /
 std: a failure at a few std is a hard scene, one at hundreds a wrong basin), and fit times.
@@ -249,6 +255,23 @@ def problem_size(depth, camera):
 _SIZES_SEEN = set()
 
 
+def oracle_fit(noisy, camera, params):
+    """The same fit started at the true cone (`init=truth`): what the estimator gives where
+    the start is perfect. Where this fails the success test, no start would pass it: the
+    image does not determine the cone to the test's tolerances (noise, few pixels, the
+    height of a disc seen alone), and the scene measures the estimator, not the start."""
+    truth = conefit.Cone(np.asarray(params["base"], np.float32), np.asarray(params["axis"], np.float32),
+                         np.float32(params["height"]), np.float32(params["radius"]))
+    try:
+        fit = conefit.fit_depth(noisy, camera, init=truth)
+        jax.block_until_ready(fit.cone)
+    except Exception as e:  # noqa: BLE001 - recorded
+        return dict(ok=False, disc_ok=False, error=f"{type(e).__name__}: {e}")
+    err = errors(fit.cone, params)
+    return dict(ok=success(err, params), disc_ok=disc_recovered(err, params, fit.unidentified, bool(fit.converged)),
+                err=err, rms_mm=1e3 * fit.rms, converged=bool(fit.converged), steps=int(fit.steps))
+
+
 def fit_scene(seed, index, verbose=False):
     params, camera, clean, noisy, redraws = draw_scene(seed, index)
     size = problem_size(noisy, camera)
@@ -262,7 +285,7 @@ def fit_scene(seed, index, verbose=False):
     except Exception as e:  # noqa: BLE001 - recorded as a failure with its reason
         seconds = time.perf_counter() - t0
         return dict(params=params, size=size, new_size=new_size, seconds=seconds, error=f"{type(e).__name__}: {e}", ok=False,
-                    converged=False, false_conv=False)
+                    converged=False, false_conv=False, oracle=oracle_fit(noisy, camera, params))
     err = errors(fit.cone, params)
     ok = success(err, params)
     return dict(
@@ -273,6 +296,7 @@ def fit_scene(seed, index, verbose=False):
         fit=dict(apex=np.asarray(fit.cone.apex, np.float64).tolist(),
                  axis=np.asarray(fit.cone.direction, np.float64).tolist(),
                  height=float(fit.cone.height), radius=float(fit.cone.radius)),
+        oracle=oracle_fit(noisy, camera, params),
     )
 
 
@@ -416,6 +440,27 @@ def report(rows, args, argv, lines_machine, wall):
         f"scene: {n_either} of {n} ({100 * n_either / n:.1f}%).",
         "",
     ]
+    # Against the fit started at the truth (`oracle_fit`): which failures are the start's.
+    with_oracle = [r for r in rows if "oracle" in r]
+    if with_oracle:
+        o_ok = [r for r in with_oracle if r["oracle"]["ok"] or r["oracle"].get("disc_ok")]
+        got = [r for r in o_ok if r["ok"] or r.get("disc_ok")]
+        missed = [r["params"]["index"] for r in o_ok if not (r["ok"] or r.get("disc_ok"))]
+        beyond = [r["params"]["index"] for r in with_oracle if r not in o_ok]
+        lucky = [r["params"]["index"] for r in with_oracle if r not in o_ok and (r["ok"] or r.get("disc_ok"))]
+        out += [
+            f"**Against a perfect start.** Each scene is fitted a second time with `init` the true cone "
+            f"(`oracle_fit`): the estimator's answer where the start is perfect. That fit passes the success "
+            f"test, or recovers the disc on a disc-only scene, on {len(o_ok)} of {len(with_oracle)} scenes; from no "
+            f"guess the fit does so on **{len(got)} of those {len(o_ok)} ({100 * len(got) / max(len(o_ok), 1):.1f}%)**"
+            + (f" (missed: scenes {', '.join(map(str, missed))})" if missed else "")
+            + f". On the other {len(beyond)} scenes (" + ", ".join(map(str, beyond)) + ") the fit from the truth fails "
+            f"the test too: no start passes it there, because the image does not determine the cone to the test's "
+            f"tolerances (few pixels under 1 mm noise, a lateral surface seen edge-on)"
+            + (f"; the fit from no guess passed on {len(lucky)} of them ({', '.join(map(str, lucky))})" if lucky else "")
+            + ".",
+            "",
+        ]
     out += [
         table(
             ["subset", "scenes", "success", "false conv."],
@@ -458,7 +503,8 @@ def report(rows, args, argv, lines_machine, wall):
     if fails:
         out += [f"### Failures ({len(fails)}); rebuild one with `python benchmarks/bench_init.py --seed {args.seed} --scene INDEX`", ""]
         hdr = ["index", "h m", "r m", "r/h", "dist m", "cap", "elev deg", "lateral margin deg", "pixels", "apex err mm", "axis err deg",
-               "h err %", "r err %", "converged", "steps", "err/std", "disc recovered", "message"]
+               "h err %", "r err %", "converged", "steps", "err/std", "disc recovered", "from the truth: passes",
+               "depth rms mm: no guess / from the truth", "message"]
         trs = []
         for r in fails:
             p = r["params"]
@@ -470,9 +516,17 @@ def report(rows, args, argv, lines_machine, wall):
                 e = [f"{x['apex_mm']:.1f}", f"{x['axis_deg']:.2f}", f"{100 * x['height_rel']:.1f}", f"{100 * x['radius_rel']:.1f}"]
                 conv, st, ratio, msg = r["converged"], r["steps"], f"{r['std_ratio']:.0f}", r["message"]
             dsc = "-" if p["lateral_margin_deg"] >= 0 else ("yes" if r.get("disc_ok") else "no")
+            o = r.get("oracle")
+            if o is None:
+                o_pass, o_rms = "-", "-"
+            elif "error" in o:
+                o_pass, o_rms = "raised", "-"
+            else:
+                o_pass = "yes" if o["ok"] else ("disc" if o.get("disc_ok") else "no")
+                o_rms = f"{r['rms_mm']:.3f} / {o['rms_mm']:.3f}" if "rms_mm" in r else f"- / {o['rms_mm']:.3f}"
             trs.append([p["index"], f"{p['height']:.3f}", f"{p['radius']:.3f}", f"{p['ratio']:.2f}", f"{p['distance']:.2f}",
                         "visible" if p["cap_visible"] else "hidden", f"{p['elevation_deg']:.0f}", f"{p['lateral_margin_deg']:.0f}", p["pixels"], *e, conv, st,
-                        ratio, dsc, msg])
+                        ratio, dsc, o_pass, o_rms, msg])
         out += [table(hdr, trs), ""]
         out += ["Scene parameters of each failure (axis, base, eye, up in world metres; camera looks at the origin):", "", "```"]
         for r in fails:
