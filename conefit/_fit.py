@@ -19,6 +19,7 @@ Two choices carry the accuracy (measured in the prototype recorded in issue 4):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 
@@ -138,11 +139,16 @@ class _Model(eqx.Module):
         return _make_cone(base, u, h, r)
 
 
-@eqx.filter_jit
+@functools.partial(jax.jit, static_argnums=1)
 def _initial_at(model, dtype):
     """`model.initial(dtype)` from the host: one dispatch instead of a dozen eager operations
     (0.3-0.5 ms against 4-5 ms a call, and a fit makes 10-20 calls). Equal to the eager value
-    to rounding (XLA may fuse the apex's base + h u into one multiply-add)."""
+    to rounding (XLA may fuse the apex's base + h u into one multiply-add).
+
+    This and the other small programs `fit_depth` calls from the host are `jax.jit`, not
+    `eqx.filter_jit` (each leaf of a `_Model`, a `_Data` or a `Cone` is an array or a static
+    field): filter_jit's dispatch in Python cost about 1 ms a call inside a fit, some 24 calls
+    a 640x480 fit (bench_fit's scene: 223-234 -> 201-213 ms median)."""
     return model.initial(dtype)
 
 
@@ -406,18 +412,18 @@ def _solve(solver, model, data, theta0, max_steps, linearised=None):
     return _solve_scaled(_residuals, solver, model, data, theta0, max_steps, n_real, linearised, data.depth_obs.dtype)
 
 
-@eqx.filter_jit
+@jax.jit
 def _cost(model, data, theta):
     r = _residuals(theta, (model, data))
     return jnp.sum(r * r)
 
 
-@eqx.filter_jit
+@jax.jit
 def _cone_of(model, theta):
     return model.cone(theta, theta.dtype)
 
 
-@eqx.filter_jit
+@jax.jit
 def _residual_parts_at(model, data, theta):
     return _residual_parts(theta, (model, data))
 
@@ -559,8 +565,8 @@ def _polishes(data, free) -> bool:
     return data.depth_obs.dtype == jnp.float32 and free[3]
 
 
-_polish_update_at = eqx.filter_jit(_polish_update)
-_polish_keeps_at = eqx.filter_jit(_polish_keeps)
+_polish_update_at = jax.jit(_polish_update)
+_polish_keeps_at = jax.jit(_polish_keeps)
 
 
 def _polished_jacobian(model, data, theta, lin=None):
@@ -583,7 +589,7 @@ def _polished_jacobian(model, data, theta, lin=None):
     return theta, J0, r0
 
 
-@eqx.filter_jit
+@jax.jit
 def _cone_jacobian(model, theta):
     dtype = theta.dtype
     f = lambda th: model.cone(th, dtype)

@@ -159,19 +159,19 @@ def _round(solver, model, views, theta0, max_steps):
     return _solve(solver, model, views, theta0, max_steps)
 
 
-@eqx.filter_jit
+@jax.jit
 def _cost(model, views, theta):
     r = _residuals(theta, (model, views))
     return jnp.sum(r * r)
 
 
-@eqx.filter_jit
+@jax.jit
 def _residuals_at(model, views, theta):
     # Compiled: evaluated eagerly, the residuals dispatch hundreds of small operations.
     return _residuals(theta, (model, views))
 
 
-@eqx.filter_jit
+@jax.jit
 def _jacobian(model, views, theta):
     # One forward pass, in the residuals' dtype (see `_fit._jacfwd_in`).
     return _jacfwd_in(lambda t: _residuals(t, (model, views)), theta, views.edges[0].px.dtype)
