@@ -1009,7 +1009,9 @@ _MISFIT_LIMIT = 3.0
 _MIN_CONVERGED_PIXELS = 300
 _SMALL_MISFIT_LIMIT = 1e-3
 _INIT_SMOOTH_PX = 2.0
-_INIT_SAMPLES = 6000
+# The starts need only land in the right basin: 3000 samples, down from 6000 (fourteenth
+# session: the candidates 14 ms faster on a 640x480 fit; bench_init rerun on it).
+_INIT_SAMPLES = 3000
 _INIT_BASELINE_PX = 4
 # Reach of `_surface_samples` past a valid pixel: GaussianBlur's kernel radius 4 sigma = 8 px at
 # _INIT_SMOOTH_PX, the erosion's 8 px, the medianBlur's 2 px; with room to spare.
