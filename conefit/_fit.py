@@ -1797,7 +1797,12 @@ def fit_depth(
         bad = misfit > _MISFIT_LIMIT or wrong > allowed_wrong
         tried.append((bad, float(np.sum(res**2)), len(tried), (model, full, theta, J, res, free_k, bound_k, kind),
                       result, misfit, wrong))
-        if not bad:
+        # Below _MIN_CONVERGED_PIXELS the misfit test cannot tell a wrong minimum from noise
+        # (the noise estimate is the surface's curvature there), so every start is refined and
+        # the least cost kept: a small object's depth cost has minima a pixel's crossing apart
+        # (bench_init scene 91, 24 pixels: 2.0 mm rms from the first start, 0.83 mm from the
+        # truth or the fourth start). 0.1-0.4 s instead of 0.07 s for such objects.
+        if not bad and n_valid >= _MIN_CONVERGED_PIXELS:
             break
     _, _, _, (model, data, theta, J, res, free_k, disc_bound, kind), result, misfit, wrong = min(tried, key=lambda x: x[:3])
 

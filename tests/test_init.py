@@ -22,7 +22,7 @@ import conefit
 from conefit import _fit
 
 from .test_adversarial import _needle_scene, assert_bench_init_success
-from .test_fit import HIDDEN, TRUTH, VISIBLE, depth_of
+from .test_fit import HIDDEN, TRUTH, VISIBLE, depth_of, unit
 
 
 def in_camera(cone, cam):
@@ -232,3 +232,29 @@ def test_weighted_lstsq_against_lapack():
         np.testing.assert_allclose(_fit._weighted_lstsq(A, b, w), ref, rtol=1e-9, atol=1e-12)
     A = np.stack([np.ones(50), np.ones(50)], 1)
     assert np.all(np.isnan(_fit._weighted_lstsq(A, np.ones(50), np.ones(50))))
+
+
+def test_regression_small_object_keeps_the_best_of_its_starts():
+    """Regression: under 300 pixels (the small-object rule) the misfit test cannot tell a
+    wrong minimum from noise, and the first start whose fit passed it was kept. bench_init
+    scene 137's cone (122 pixels, 2.4 m away, the cap visible), with three noise draws of
+    this test's own: from no guess the fit's depth rms was 1.067x, 1.020x and 1.128x that of
+    the fit started at the true cone (draw 2: apex 8 mm off, outside bench_init's test). Every
+    start is now refined and the least cost kept: the same minimum as the fit from the
+    truth, to 0.1% of the rms (measured equal to 4 digits; distinct minima here differ by 2%
+    or more)."""
+    axis = unit((-0.64706, -0.760062, 0.060157))
+    h, r = 0.10569568183723424, 0.02854923826900106
+    f = lambda x: np.asarray(x, np.float32)
+    cam = conefit.Camera.look_at(f((0.861109, 2.155566, 0.389053)), f((0, 0, 0)), f((-0.110729, 0.789211, 0.604057)),
+                                 f(500.0), f(500.0), f(319.5), f(239.5), 640, 480)
+    cone = conefit.Cone(f(-0.5 * h * axis), f(axis), np.float32(h), np.float32(r))
+    clean = np.asarray(conefit.render_depth(cone, cam))
+    for seed in (0, 3, 5):
+        rng = np.random.default_rng(seed)
+        depth = np.where(clean > 0, clean + rng.normal(0, 1e-3, clean.shape), 0).astype(np.float32)
+        assert int((depth > 0).sum()) == 122
+        fit = conefit.fit_depth(depth, cam)
+        ref = conefit.fit_depth(depth, cam, init=cone)
+        assert not fit.converged  # the small-object rule
+        assert fit.rms <= 1.001 * ref.rms, (seed, fit.rms, ref.rms)
