@@ -384,6 +384,11 @@ def lateral_margin_deg(p):
     return math.degrees(math.atan2(rho, s) - math.atan(p["ratio"]))
 
 
+def _percent(k, n):
+    """k / n in percent, truncated (not rounded) to 2 decimals: 189 of 191 is 98.95%, not 99.0%."""
+    return f"{math.floor(10000 * k / max(n, 1)) / 100:.2f}%"
+
+
 def report(rows, args, argv, lines_machine, wall):
     for r in rows:
         r["params"]["lateral_margin_deg"] = lateral_margin_deg(r["params"])
@@ -401,6 +406,13 @@ def report(rows, args, argv, lines_machine, wall):
     disc_ok = sum(bool(r.get("disc_ok")) for r in rows)  # only ever true on disc-only scenes
     n_either = ok + disc_ok
     md = lambda xs: f"{1e3 * statistics.median(xs):.0f} ms" if xs else "n/a"
+    # Against the fit started at the truth (`oracle_fit`): which failures are the start's.
+    with_oracle = [r for r in rows if "oracle" in r]
+    o_ok = [r for r in with_oracle if r["oracle"]["ok"] or r["oracle"].get("disc_ok")]
+    got = [r for r in o_ok if r["ok"] or r.get("disc_ok")]
+    missed = [r["params"]["index"] for r in o_ok if not (r["ok"] or r.get("disc_ok"))]
+    beyond = [r["params"]["index"] for r in with_oracle if r not in o_ok]
+    lucky = [r["params"]["index"] for r in with_oracle if r not in o_ok and (r["ok"] or r.get("disc_ok"))]
     out = [f"## Initialisation: {n} random scenes, `fit_depth(depth, camera)` with no init", ""]
     out += lines_machine + ([f"- total wall time {wall / 60:.1f} min"] if math.isfinite(wall) else []) + [""]
     out += [
@@ -411,8 +423,10 @@ def report(rows, args, argv, lines_machine, wall):
         "",
         table(
             ["scenes", "redrawn (not fully in view)", "success", "success or disc recovered (disc-only scenes)",
-             "converged flag", "false convergence", "raised", "unidentified non-empty", "target"],
+             "the same, where the fit from the true cone does so", "converged flag", "false convergence", "raised",
+             "unidentified non-empty", "target"],
             [[n, redraws, f"{ok} ({100 * ok / n:.1f}%)", f"{n_either} ({100 * n_either / n:.1f}%)",
+              f"{len(got)} of {len(o_ok)} ({_percent(len(got), len(o_ok))})" if with_oracle else "n/a",
               f"{conv} ({100 * conv / n:.1f}%)", false_conv, errored, unident, ">= 99% success"]],
         ),
         "",
@@ -440,22 +454,15 @@ def report(rows, args, argv, lines_machine, wall):
         f"scene: {n_either} of {n} ({100 * n_either / n:.1f}%).",
         "",
     ]
-    # Against the fit started at the truth (`oracle_fit`): which failures are the start's.
-    with_oracle = [r for r in rows if "oracle" in r]
     if with_oracle:
-        o_ok = [r for r in with_oracle if r["oracle"]["ok"] or r["oracle"].get("disc_ok")]
-        got = [r for r in o_ok if r["ok"] or r.get("disc_ok")]
-        missed = [r["params"]["index"] for r in o_ok if not (r["ok"] or r.get("disc_ok"))]
-        beyond = [r["params"]["index"] for r in with_oracle if r not in o_ok]
-        lucky = [r["params"]["index"] for r in with_oracle if r not in o_ok and (r["ok"] or r.get("disc_ok"))]
         out += [
             f"**Against a perfect start.** Each scene is fitted a second time with `init` the true cone "
             f"(`oracle_fit`): the estimator's answer where the start is perfect. That fit passes the success "
             f"test, or recovers the disc on a disc-only scene, on {len(o_ok)} of {len(with_oracle)} scenes; from no "
-            f"guess the fit does so on **{len(got)} of those {len(o_ok)} ({100 * len(got) / max(len(o_ok), 1):.1f}%)**"
+            f"guess the fit does so on **{len(got)} of those {len(o_ok)} ({_percent(len(got), len(o_ok))})**"
             + (f" (missed: scenes {', '.join(map(str, missed))})" if missed else "")
             + f". On the other {len(beyond)} scenes (" + ", ".join(map(str, beyond)) + ") the fit from the truth fails "
-            f"the test too: no start passes it there, because the image does not determine the cone to the test's "
+            "the test too: no start passes it there, because the image does not determine the cone to the test's "
             f"tolerances (few pixels under 1 mm noise, a lateral surface seen edge-on)"
             + (f"; the fit from no guess passed on {len(lucky)} of them ({', '.join(map(str, lucky))})" if lucky else "")
             + ".",
