@@ -463,7 +463,7 @@ def report(rows, args, argv, lines_machine, wall):
             + (f" (missed: scenes {', '.join(map(str, missed))})" if missed else "")
             + f". On the other {len(beyond)} scenes (" + ", ".join(map(str, beyond)) + ") the fit from the truth fails "
             "the test too: no start passes it there, because the image does not determine the cone to the test's "
-            f"tolerances (few pixels under 1 mm noise, a lateral surface seen edge-on)"
+            "tolerances (few pixels under 1 mm noise, a lateral surface seen edge-on)"
             + (f"; the fit from no guess passed on {len(lucky)} of them ({', '.join(map(str, lucky))})" if lucky else "")
             + ".",
             "",
