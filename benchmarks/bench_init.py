@@ -460,7 +460,7 @@ def report(rows, args, argv, lines_machine, wall):
             f"(`oracle_fit`): the estimator's answer where the start is perfect. That fit passes the success "
             f"test, or recovers the disc on a disc-only scene, on {len(o_ok)} of {len(with_oracle)} scenes; from no "
             f"guess the fit does so on **{len(got)} of those {len(o_ok)} ({_percent(len(got), len(o_ok))})**"
-            + (f" (missed: scenes {', '.join(map(str, missed))})" if missed else "")
+            + (f" (missed: scene{'s' * (len(missed) > 1)} {', '.join(map(str, missed))})" if missed else "")
             + f". On the other {len(beyond)} scenes (" + ", ".join(map(str, beyond)) + ") the fit from the truth fails "
             "the test too: no start passes it there, because the image does not determine the cone to the test's "
             "tolerances (few pixels under 1 mm noise, a lateral surface seen edge-on)"
