@@ -147,8 +147,10 @@ def _initial_at(model, dtype):
 
     This and the other small programs `fit_depth` calls from the host are `jax.jit`, not
     `eqx.filter_jit` (each leaf of a `_Model`, a `_Data` or a `Cone` is an array or a static
-    field): filter_jit's dispatch in Python cost about 1 ms a call inside a fit, some 24 calls
-    a 640x480 fit (bench_fit's scene: 223-234 -> 201-213 ms median)."""
+    field): 0.02 against 0.08 ms of dispatch a call, alone. Some 24 such calls make a 640x480
+    fit: about 1.5 ms, which an A/B of whole fits (bench_fit's scene, 5 draws, alternated
+    processes) does not resolve from the machine's noise. (A profile had suggested 1 ms a
+    call; that was waiting on the Jacobian dispatched before.)"""
     return model.initial(dtype)
 
 
