@@ -2278,6 +2278,43 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
     return std_cone, tuple(unidentified)
 
 
+# `_without_lone_pixels`: a depth pixel whose leverage (its share of the information along some
+# direction, J_i (J^T J)^-1 J_i^T) exceeds this is left out of the covariance.
+_MAX_LEVERAGE = 0.5
+
+
+def _without_lone_pixels(J, nd, real_d):
+    """J with the depth and gap rows of lone pixels zeroed: pixels that alone carry more than
+    _MAX_LEVERAGE of the information along some direction. Not below _MIN_CONVERGED_PIXELS
+    pixels, where every pixel's share is large.
+
+    Such a pixel is one whose ray grazes the model at the solution, or meets the rim: its
+    depth changes as fast as the inverse square root of its distance from tangency, so its
+    linearisation holds over a move far smaller than the fit's own uncertainty, and the pixel
+    changes surface part as soon as the model moves. Counted, it "measures" what the fit does
+    not: in one of tests/test_fit_noise.py's 50 draws (cap hidden, the height set by the
+    silhouette) one rim pixel's depth derivative in log h was 0.52 against at most 5e-7 for
+    every other, and the reported std of height, radius and base z came out 22x, 57x and 98x
+    those of the other draws, while the fitted cone itself was as close as theirs. The test's
+    Cramer-Rao bound leaves such pixels out the same way (those that change surface part
+    under a small perturbation)."""
+    if int(real_d.sum()) < _MIN_CONVERGED_PIXELS:
+        return J
+    A = J.T @ J
+    a = np.diag(A)
+    j = np.where(a > 0, 1 / np.sqrt(np.where(a > 0, a, 1)), 0.0)
+    inv = j[:, None] * np.linalg.pinv(A * j[:, None] * j[None, :], hermitian=True) * j[None, :]
+    Jd = J[:nd]
+    leverage = np.einsum("ij,jk,ik->i", Jd, inv, Jd)
+    lone = real_d & (leverage > _MAX_LEVERAGE)
+    if not lone.any():
+        return J
+    J = J.copy()
+    J[:nd][lone] = 0
+    J[nd : 2 * nd][lone] = 0
+    return J
+
+
 def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid,
              planar=False, disc_bound=None, noise=None):
     """One image's (std, converged, message, rms, unidentified) from its linearisation at the
@@ -2302,6 +2339,7 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
     var_d = max(float(np.sum(res[: 2 * nd] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
     var_s = max(float(np.mean(res[2 * nd : 2 * nd + len(band_w)][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
     scale = np.concatenate([np.full(2 * nd, 1 / math.sqrt(var_d)), np.full(len(res) - 2 * nd, 1 / math.sqrt(var_s))])
+    J = _without_lone_pixels(J, nd, real_d)
     Jw = J * scale[:, None]
     fisher = Jw.T @ Jw
     A = J.T @ J

@@ -895,3 +895,25 @@ def test_regression_sandwich_covariance_of_a_noise_free_fit_is_finite():
     got = np.r_[np.asarray(std.base), np.asarray(std.axis), float(std.height), float(std.radius)]
     # float64 inversion of a 3x3 at unit diagonal (condition number ~1e2): 1e-12 relative.
     np.testing.assert_allclose(got, ref, rtol=1e-10, atol=0)
+
+
+def test_lone_pixel_left_out_of_the_covariance():
+    """`_without_lone_pixels`: a depth row that alone carries the information along a
+    direction (leverage near 1) is zeroed, with its gap row; rows whose leverage is the
+    ordinary p / n are kept; below 300 valid pixels nothing is touched (every share is large
+    there). Leverages checked against their definition, J_i (J^T J)^-1 J_i^T."""
+    rng = np.random.default_rng(0)
+    nd, p = 400, 3
+    J = np.concatenate([rng.normal(size=(nd, p)), np.zeros((nd, p)), rng.normal(size=(5, p))])
+    J[:nd, 2] *= 1e-6  # the depth barely sees the third parameter ...
+    J[17, 2] = 1.0  # ... except through one pixel
+    J[2 * nd :] *= 1e-3  # the band rows, weighted by `silhouette_weight`
+    real = np.ones(nd, bool)
+    lev = np.einsum("ij,jk,ik->i", J[:nd], np.linalg.inv(J.T @ J), J[:nd])
+    assert lev[17] > 0.9 and np.max(np.delete(lev, 17)) < 0.1
+    out = _fit._without_lone_pixels(J, nd, real)
+    assert np.all(out[17] == 0) and np.all(out[nd + 17] == 0)
+    np.testing.assert_array_equal(np.delete(out, [17, nd + 17], axis=0), np.delete(J, [17, nd + 17], axis=0))
+    small = real.copy()
+    small[299:] = False
+    assert _fit._without_lone_pixels(J, nd, small) is J

@@ -196,3 +196,18 @@ def test_float32_height_polished_to_float64(crb):
     assert f64.converged and f32.converged, (f64.message, f32.message)
     gap = abs(float(f32.cone.height) - float(f64.cone.height))
     assert gap <= 0.25 * float(f64.std.height), (gap, float(f64.std.height))
+
+
+@pytest.mark.slow
+def test_regression_no_draw_reports_an_outlier_std(noise_draws):
+    """Regression (fourteenth session): in draws 40 and 49 of the 50, one rim pixel's depth
+    derivative in log h was 0.52 (at most 5e-7 for every other pixel): its ray grazed the
+    model at the solution. Counted in the covariance, that one pixel "measured" the height,
+    and the reported std of base z, height and radius came out 98x, 22x and 57x the other
+    draws' while the fitted cones were as close as theirs (`_fit._without_lone_pixels` now
+    leaves such pixels out). Over the other draws these stds range over 0.65-1.15x their
+    median, so 2x is well clear of that and far below what the defect gave."""
+    stds = noise_draws["stds"]
+    for i in (2, 6, 7):
+        ratio = stds[:, i] / np.median(stds[:, i])
+        assert ratio.max() <= 2.0, (STD_NAMES[i], int(np.argmax(ratio)), float(ratio.max()))
