@@ -1012,7 +1012,8 @@ _MIN_CONVERGED_PIXELS = 300
 _SMALL_MISFIT_LIMIT = 1e-3
 _INIT_SMOOTH_PX = 2.0
 # The starts need only land in the right basin: 3000 samples, down from 6000 (fourteenth
-# session: the candidates 14 ms faster on a 640x480 fit; bench_init rerun on it).
+# session: the candidates of bench_fit's 640x480 scene 61-63 -> 43-44 ms; bench_init's
+# successes and failures unchanged by it).
 _INIT_SAMPLES = 3000
 _INIT_BASELINE_PX = 4
 # Reach of `_surface_samples` past a valid pixel: GaussianBlur's kernel radius 4 sigma = 8 px at
@@ -1803,7 +1804,7 @@ def fit_depth(
         # (the noise estimate is the surface's curvature there), so every start is refined and
         # the least cost kept: a small object's depth cost has minima a pixel's crossing apart
         # (bench_init scene 91, 24 pixels: 2.0 mm rms from the first start, 0.83 mm from the
-        # truth or the fourth start). 0.1-0.4 s instead of 0.07 s for such objects.
+        # truth or from a later start). 0.1-0.4 s instead of 0.07 s for such objects.
         if not bad and n_valid >= _MIN_CONVERGED_PIXELS:
             break
     _, _, _, (model, data, theta, J, res, free_k, disc_bound, kind), result, misfit, wrong = min(tried, key=lambda x: x[:3])
@@ -2204,6 +2205,13 @@ def _result_message(result) -> str:
     return "non-finite values or a singular linear system"
 
 
+def _unit_diagonal_scale(M) -> np.ndarray:
+    """1 / sqrt(diag(M)), 0 where the diagonal is not positive: M * d[:, None] * d[None, :] has a
+    unit diagonal (where it carries anything)."""
+    a = np.diag(M)
+    return np.where(a > 0, 1 / np.sqrt(np.where(a > 0, a, 1)), 0.0)
+
+
 def _field_covariance(fisher, Jc, cone, free, sandwich=None):
     """Covariance of the Cone's fields from the parameters' Fisher information, and the
     fields the data do not determine. `sandwich`: None, or (A, B) for the covariance
@@ -2220,7 +2228,7 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
     size = float(cone.height) + float(cone.radius)
     diag = np.diag(fisher)
     info = diag > 0
-    d = np.where(info, 1 / np.sqrt(np.where(info, diag, 1)), 0.0)
+    d = _unit_diagonal_scale(fisher)
     corr = fisher * d[:, None] * d[None, :]
     evals, evecs = np.linalg.eigh(corr)
     null = evals <= max(evals[-1], 1.0) * np.finfo(np.float64).eps ** 0.75
@@ -2237,8 +2245,7 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
             # var_s ~1e-10) Q^T A Q spans 20 orders of magnitude, is singular to rounding, and
             # the std came out NaN for a fit that is exact (tests/test_adversarial.py::
             # test_along_the_axis, once its fitted point moved by 1e-16 m).
-            a = np.diag(A)
-            j = np.where(a > 0, 1 / np.sqrt(np.where(a > 0, a, 1)), 0.0)
+            j = _unit_diagonal_scale(A)
             try:
                 inv_A = j[:, None] * np.linalg.inv(A * j[:, None] * j[None, :]) * j[None, :]
             except np.linalg.LinAlgError:
@@ -2301,8 +2308,7 @@ def _without_lone_pixels(J, nd, real_d):
     if int(real_d.sum()) < _MIN_CONVERGED_PIXELS:
         return J
     A = J.T @ J
-    a = np.diag(A)
-    j = np.where(a > 0, 1 / np.sqrt(np.where(a > 0, a, 1)), 0.0)
+    j = _unit_diagonal_scale(A)
     inv = j[:, None] * np.linalg.pinv(A * j[:, None] * j[None, :], hermitian=True) * j[None, :]
     Jd = J[:nd]
     leverage = np.einsum("ij,jk,ik->i", Jd, inv, Jd)
