@@ -2290,8 +2290,9 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
 _MAX_LEVERAGE = 0.5
 
 
-def _without_lone_pixels(J, nd, real_d):
-    """J with the depth and gap rows of lone pixels zeroed: pixels that alone carry more than
+def _without_lone_pixels(J, A, nd, real_d):
+    """(J, A = J^T J) with the depth and gap rows of lone pixels zeroed in J (and A formed
+    again from it; as given where there are none): pixels that alone carry more than
     _MAX_LEVERAGE of the information along some direction. Not below _MIN_CONVERGED_PIXELS
     pixels, where every pixel's share is large.
 
@@ -2306,19 +2307,18 @@ def _without_lone_pixels(J, nd, real_d):
     Cramer-Rao bound leaves such pixels out the same way (those that change surface part
     under a small perturbation)."""
     if int(real_d.sum()) < _MIN_CONVERGED_PIXELS:
-        return J
-    A = J.T @ J
+        return J, A
     j = _unit_diagonal_scale(A)
     inv = j[:, None] * np.linalg.pinv(A * j[:, None] * j[None, :], hermitian=True) * j[None, :]
     Jd = J[:nd]
     leverage = np.einsum("ij,jk,ik->i", Jd, inv, Jd)
     lone = real_d & (leverage > _MAX_LEVERAGE)
     if not lone.any():
-        return J
+        return J, A
     J = J.copy()
     J[:nd][lone] = 0
     J[nd : 2 * nd][lone] = 0
-    return J
+    return J, J.T @ J  # formed again, not A less the lone rows: they dominated it
 
 
 def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid,
@@ -2345,10 +2345,9 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
     var_d = max(float(np.sum(res[: 2 * nd] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
     var_s = max(float(np.mean(res[2 * nd : 2 * nd + len(band_w)][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
     scale = np.concatenate([np.full(2 * nd, 1 / math.sqrt(var_d)), np.full(len(res) - 2 * nd, 1 / math.sqrt(var_s))])
-    J = _without_lone_pixels(J, nd, real_d)
+    J, A = _without_lone_pixels(J, J.T @ J, nd, real_d)
     Jw = J * scale[:, None]
     fisher = Jw.T @ Jw
-    A = J.T @ J
     B = var_d * (J[:nd].T @ J[:nd])
     finite = (
         np.all(np.isfinite(fisher))

@@ -911,9 +911,12 @@ def test_lone_pixel_left_out_of_the_covariance():
     real = np.ones(nd, bool)
     lev = np.einsum("ij,jk,ik->i", J[:nd], np.linalg.inv(J.T @ J), J[:nd])
     assert lev[17] > 0.9 and np.max(np.delete(lev, 17)) < 0.1
-    out = _fit._without_lone_pixels(J, nd, real)
+    out, A = _fit._without_lone_pixels(J, J.T @ J, nd, real)
     assert np.all(out[17] == 0) and np.all(out[nd + 17] == 0)
     np.testing.assert_array_equal(np.delete(out, [17, nd + 17], axis=0), np.delete(J, [17, nd + 17], axis=0))
+    np.testing.assert_array_equal(A, out.T @ out)
     small = real.copy()
     small[299:] = False
-    assert _fit._without_lone_pixels(J, nd, small) is J
+    A0 = J.T @ J
+    out, A = _fit._without_lone_pixels(J, A0, nd, small)
+    assert out is J and A is A0
