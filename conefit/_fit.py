@@ -18,9 +18,11 @@ Two choices carry the accuracy (measured in the prototype recorded in issue 4):
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import math
+import threading
 from collections.abc import Sequence
 
 import cv2
@@ -328,7 +330,8 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, lin
     """
     eval_dtype = theta0.dtype if eval_dtype is None else eval_dtype
     f = lambda t: residuals(t, (model, data))
-    J, r0 = _jacfwd_in(f, theta0, eval_dtype) if linearised is None else linearised
+    # (`_jacobian`'s J is in the residuals' dtype.)
+    J, r0 = _jacfwd_in(f, theta0, eval_dtype) if linearised is None else (linearised[0].astype(theta0.dtype), linearised[1])
     tiny = jnp.finfo(r0.dtype).tiny
     rms0 = jnp.maximum(jnp.sqrt(jnp.sum(r0 * r0) / n_real), jnp.sqrt(tiny))
     norms = jnp.linalg.norm(J, axis=0)
@@ -382,12 +385,17 @@ def _jacfwd_in(residuals, theta, eval_dtype):
     theta to first: the Jacobian's tangents are then float32 either way, and taking them from
     a float32 theta leaves XLA one cast of J instead of a float64 copy of every piece and
     their concatenation (640x480: 9.0 -> 6.6 ms a Jacobian, to rounding the same J)."""
+    J, r = _jacfwd_eval(residuals, theta, eval_dtype)
+    return J.astype(theta.dtype), r.astype(theta.dtype)
+
+
+def _jacfwd_eval(residuals, theta, eval_dtype):
+    """`_jacfwd_in`'s (J, residuals) before the cast to theta's dtype: both in `eval_dtype`."""
     def with_value(t):
         r = residuals(t)
         return r, r
 
-    J, r = jax.jacfwd(with_value, has_aux=True)(theta.astype(eval_dtype))
-    return J.astype(theta.dtype), r.astype(theta.dtype)
+    return jax.jacfwd(with_value, has_aux=True)(theta.astype(eval_dtype))
 
 
 def _n_real(data):
@@ -447,23 +455,31 @@ def _linearise(model, data, theta):
 
 
 def _linearise_normal(model, data, theta):
-    """`_linearise` and its normal equations: (J, residuals, J^T J, J^T residuals).
+    """`_linearise` and its normal equations: (J, residuals, J^T J, J^T residuals), J in the
+    residuals' dtype and the other three in theta's.
 
     The host-driven solver (`_solvers.levenberg_marquardt_on_host`) needs the products at
     every step. Formed by numpy they ran on OpenBLAS's threads, which spin for a while after
     each call and took the 2 cores from XLA's next Jacobian: 1280x960 float64, 62 against
     37 ms a Jacobian with OPENBLAS_NUM_THREADS=1 (a fit 2.6 -> 3.8 s). Here XLA forms them,
-    on its own threads, for 0.4 ms (640x480) to 4 ms (1280x960 float64) a call."""
-    J, r = _linearise(model, data, theta)
-    return J, r, J.T @ J, J.T @ r
+    on its own threads, for 0.4 ms (640x480) to 4 ms (1280x960 float64) a call.
+
+    J itself is returned as the residuals computed it (float32 for a float32 fit under x64):
+    the solver's steps read only the products, and writing out a float64 copy of J took
+    0.9 ms of the 8.5 ms a 640x480 float32 call costs (the products are formed from J in
+    theta's dtype, the same numbers either way). Whoever reads J casts it."""
+    J_eval, r = _jacfwd_eval(lambda t: _residuals(t, (model, data)), theta, data.depth_obs.dtype)
+    J, r = J_eval.astype(theta.dtype), r.astype(theta.dtype)
+    return J_eval, r, J.T @ J, J.T @ r
 
 
 # `jax.jit`, not `eqx.filter_jit` (every leaf of the model and the data is an array or a static
 # field): `fit_depth` calls it at every solver step from the host, and filter_jit's dispatch
 # took 0.7 ms more a call (640x480: 7.0 against 6.3 ms). Returns `_linearise_normal`'s four.
 _jacobian = jax.jit(_linearise_normal)
-# J A for `_rebased`, by XLA for the reason `_linearise_normal` gives (a tiny program).
-_times = jax.jit(jnp.matmul)
+# J A for `_rebased`, by XLA for the reason `_linearise_normal` gives (a tiny program), in A's
+# dtype (J may be the residuals' float32).
+_times = jax.jit(lambda J, A: J.astype(A.dtype) @ A)
 
 
 # Newton steps along log h after a solve on float32 residuals (`_polished_linearisation`), and
@@ -536,7 +552,7 @@ def _polish_update(k, state, J, r, n_real):
     gives the first curvature), passes 2.. the Newton iterates."""
     x, x_prev, g_prev, curv, sigma_h = state
     e = jnp.zeros_like(x).at[-1].set(1)
-    j = J[:, -1]
+    j = J[:, -1].astype(r.dtype)  # `_jacobian`'s J is in the residuals' dtype
     g, gn = j @ r, j @ j
     first = k == 0
     # The Gauss-Newton std of log h in the loss's own units, at theta.
@@ -616,7 +632,7 @@ def _rebased(lin, old, theta_old, new, theta_new):
     J_old, r, G, g = lin
     A = np.linalg.lstsq(_flat_fields(_cone_jacobian(old, theta_old)[0]), _flat_fields(_cone_jacobian(new, theta_new)[0]), rcond=None)[0]
     G, g = np.asarray(G, np.float64), np.asarray(g, np.float64)
-    dtype = jnp.asarray(J_old).dtype
+    dtype = jnp.asarray(G).dtype
     return _times(J_old, jnp.asarray(A, dtype)), r, jnp.asarray(A.T @ G @ A, dtype), jnp.asarray(A.T @ g, dtype)
 
 
@@ -663,6 +679,37 @@ def _pixel_rays(camera):
     return camera.pixel_rays()
 
 
+# The last few cameras' pixel rays on the host, by intrinsics: fits of a sequence of images from
+# one camera (a sensor's stream, bench_init's and the tests' scenes) computed them, undistortion
+# included, and converted them to float64 on every call (3.5 ms of a 640x480 fit). Two entries:
+# 1280x960 rays take 20 MB.
+_RAYS_CACHE: collections.OrderedDict = collections.OrderedDict()
+_RAYS_CACHE_SIZE = 2
+_RAYS_LOCK = threading.Lock()
+
+
+def _pixel_rays_host(camera) -> tuple[np.ndarray, np.ndarray]:
+    """`camera.pixel_rays()` as read-only float64 numpy arrays (x, y), cached by the camera's
+    size, intrinsics, distortion and dtype (its pose does not enter: the rays are in the
+    camera frame)."""
+    fields = (camera.fx, camera.fy, camera.cx, camera.cy, camera.dist)
+    key = (camera.width, camera.height, str(np.asarray(camera.fx).dtype)) + tuple(np.asarray(a).tobytes() for a in fields)
+    with _RAYS_LOCK:
+        rays = _RAYS_CACHE.get(key)
+        if rays is not None:
+            _RAYS_CACHE.move_to_end(key)
+            return rays
+    x, y = _pixel_rays(camera)
+    rays = tuple(np.asarray(a, np.float64) for a in (x, y))
+    for a in rays:
+        a.setflags(write=False)
+    with _RAYS_LOCK:
+        _RAYS_CACHE[key] = rays
+        while len(_RAYS_CACHE) > _RAYS_CACHE_SIZE:
+            _RAYS_CACHE.popitem(last=False)
+    return rays
+
+
 def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: float | None = None) -> _Observation:
     """The image's valid pixels, rays, silhouette band, hull and noise level: `noise` if the
     caller gives one (checked by `_check_noise`), else the image's own (see below)."""
@@ -689,8 +736,7 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     valid = np.isfinite(depth) & (depth > 0)
     _check_background_value(depth, valid)
     depth = np.where(valid, depth, 0.0)
-    x, y = _pixel_rays(camera)
-    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    x, y = _pixel_rays_host(camera)
     # Invalid pixels inside the hull of the valid ones see the cone (`_enclosed`): they are
     # neither background nor depth. The silhouette's pixels are those of `valid | enclosed`,
     # and the band leaves the enclosed ones out (a 32x32 dropout inside the object read as
@@ -1771,7 +1817,7 @@ def fit_depth(
                     lin = _rebased(lin_end, model, theta, at, theta_at)
                 else:
                     lin = _jacobian(at, full, theta_at)
-                if 0.5 * _gauss_newton_gain(*lin[:2]) * n_real <= _MIN_REDUCTION[dtype == jnp.float32] * cost1:
+                if 0.5 * _gauss_newton_gain(*lin[2:]) * n_real <= _MIN_REDUCTION[dtype == jnp.float32] * cost1:
                     return current, weights, full, steps, result, lin
         return current, weights, full, steps, result, None
 
@@ -1825,18 +1871,20 @@ def fit_depth(
     return _fit_result(cone_out, std_cone, converged, message, steps, rms, unidentified)
 
 
-def _gauss_newton_gain(J, res) -> float:
-    """How much a Gauss-Newton step from (J, residuals) would lower the sum of squares,
-    |J d|^2 for d = argmin |res + J d|: the gradient in the model's own metric, 0 at a
-    stationary point. Columns scaled to unit norm; directions below 1e-12 of the largest
-    eigenvalue of the scaled J^T J (none seen by the data) contribute nothing."""
-    J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
-    if not (np.all(np.isfinite(J)) and np.all(np.isfinite(res))):
+def _gauss_newton_gain(JtJ, Jtr) -> float:
+    """How much a Gauss-Newton step from the normal equations (J^T J, J^T residuals) would
+    lower the sum of squares, |J d|^2 for d = argmin |res + J d|: the gradient in the model's
+    own metric, 0 at a stationary point. Columns scaled to unit norm; directions below 1e-12
+    of the largest eigenvalue of the scaled J^T J (none seen by the data) contribute nothing.
+    From `_jacobian`'s products, not J: scaling and squaring the 640x480 J on the host took
+    3 ms a fit."""
+    G, Jtr = np.asarray(JtJ, np.float64), np.asarray(Jtr, np.float64)
+    if not (np.all(np.isfinite(G)) and np.all(np.isfinite(Jtr))):
         return math.inf
-    norms = np.linalg.norm(J, axis=0)
-    Js = J / np.where(norms > 0, norms, 1)
-    lam, V = np.linalg.eigh(Js.T @ Js)
-    g = V.T @ (Js.T @ res)
+    norms = np.sqrt(np.maximum(np.diag(G), 0))
+    inv = 1 / np.where(norms > 0, norms, 1)
+    lam, V = np.linalg.eigh(G * np.outer(inv, inv))
+    g = V.T @ (Jtr * inv)
     seen = lam > 1e-12 * max(float(lam[-1]), 0.0)
     return float(np.sum(g[seen] ** 2 / lam[seen]))
 

@@ -627,8 +627,15 @@ def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
     start = perturbed(TRUTH)
     model = _fit._Model(start, _fit._tangent_basis(start.direction), (True,) * 4)
     theta = _fit._initial_at(model, jnp.float64)
-    J, r = _fit._jacobian(model, data, theta)[:2]
-    assert J.dtype == r.dtype == jnp.float64 and theta.dtype == jnp.float64
+    J, r, G, g = _fit._jacobian(model, data, theta)
+    # J as the float32 residuals computed it (`_linearise_normal`); the rest in theta's dtype.
+    assert J.dtype == jnp.float32 and r.dtype == G.dtype == g.dtype == theta.dtype == jnp.float64
+    J64 = np.asarray(J, np.float64)
+    # The products from that J in float64, to the rounding of float64 sums of 1e4 terms (1e-10
+    # of the diagonal's scale, Cauchy-Schwarz's bound on each entry).
+    d = np.sqrt(np.diag(J64.T @ J64))
+    assert np.all(np.abs(np.asarray(G) - J64.T @ J64) <= 1e-10 * np.outer(d, d))
+    assert np.all(np.abs(np.asarray(g) - J64.T @ np.asarray(r)) <= 1e-10 * d * np.linalg.norm(np.asarray(r)))
     J_ref = np.asarray(jax.jacfwd(lambda t: _fit._residuals(t, (model, data)))(theta))
     r_ref = _fit._residuals_at(model, data, theta)
     ulp = np.finfo(np.float32).eps * float(depth.max())
@@ -784,9 +791,32 @@ def test_other_solvers_agree_with_lm(solver, hidden_fit):
 # ----------------------------------------------------------------------------- 10. rounds and the polish
 
 
+def test_pixel_rays_cached_by_intrinsics():
+    """`_fit._pixel_rays_host` keeps the last cameras' rays: the same arrays for a camera of
+    the same intrinsics (another pose included: the rays are camera-frame), equal to
+    `Camera.pixel_rays` in float64 (exactly: the same program, cast), read-only, and fresh
+    rays for a camera that differs in its distortion alone or in its size."""
+    pose = camera((1.0, 0.3, 0.2), 2.0)
+    a = _fit._pixel_rays_host(HIDDEN)
+    assert _fit._pixel_rays_host(pose) is a  # same intrinsics, another pose
+    for got, ref in zip(a, HIDDEN.pixel_rays()):
+        np.testing.assert_array_equal(got, np.asarray(ref, np.float64))
+        assert got.dtype == np.float64 and not got.flags.writeable
+    distorted = conefit.Camera(F, F, (W - 1) / 2, (H - 1) / 2, W, H, R=np.asarray(HIDDEN.R), t=np.asarray(HIDDEN.t),
+                               dist=np.array([-0.15, 0.0, 0.0, 0.0, 0.0]))
+    b = _fit._pixel_rays_host(distorted)
+    assert b is not a and np.abs(b[0] - a[0]).max() > 1e-3
+    np.testing.assert_array_equal(b[0], np.asarray(distorted.pixel_rays()[0], np.float64))
+    small = camera((1.0, 0.3, 0.2), 2.0, size=(W // 2, H // 2))
+    assert _fit._pixel_rays_host(small)[0].shape == (H // 2, W // 2)
+    # Two entries: the first camera's rays were evicted by the last two.
+    assert _fit._pixel_rays_host(HIDDEN) is not a
+
+
 def test_gauss_newton_gain_against_lstsq():
-    """`_fit._gauss_newton_gain` (eigen-decomposition of the column-scaled normal matrix)
-    against LAPACK's least squares, |J d|^2 for d = lstsq(J, -r): full rank with columns
+    """`_fit._gauss_newton_gain` (eigen-decomposition of the column-scaled normal matrix,
+    from J^T J and J^T r) against LAPACK's least squares on J itself, |J d|^2 for
+    d = lstsq(J, -r): full rank with columns
     scaled over seven decades, and rank-deficient (a column repeated, scaled: the null
     direction adds nothing). 1e-8 relative: the scaled normal matrix here has a condition
     number of about 10, squared by the normal equations; infinite for non-finite input."""
@@ -795,8 +825,9 @@ def test_gauss_newton_gain_against_lstsq():
     r = rng.standard_normal(400)
     for Jk in (J, np.column_stack([J[:, :3], 5 * J[:, 2], J[:, 4:]])):
         d = np.linalg.lstsq(Jk, -r, rcond=None)[0]
-        np.testing.assert_allclose(conefit._fit._gauss_newton_gain(Jk, r), np.sum((Jk @ d) ** 2), rtol=1e-8)
-    assert conefit._fit._gauss_newton_gain(J, np.where(np.arange(400) == 7, np.nan, r)) == math.inf
+        np.testing.assert_allclose(conefit._fit._gauss_newton_gain(Jk.T @ Jk, Jk.T @ r), np.sum((Jk @ d) ** 2), rtol=1e-8)
+    r_nan = np.where(np.arange(400) == 7, np.nan, r)
+    assert conefit._fit._gauss_newton_gain(J.T @ J, J.T @ r_nan) == math.inf
 
 
 def test_round_skipped_where_gauss_newton_promises_nothing(monkeypatch):
