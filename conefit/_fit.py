@@ -983,9 +983,10 @@ def _make_data(obs, camera, dtype, weights, capped, silhouette_weight, sigma, st
     bi, bu = bi[::stride], bu[::stride]
     nb = _bucket(len(bi))
     px, py = _ideal_px(camera, obs.ray_x, obs.ray_y, bi, bu).T
-    # Through numpy: `jnp.asarray` of a JAX array of another dtype (the camera's) compiles a
-    # conversion kernel for each on first use.
-    arr = lambda a: jnp.asarray(np.asarray(a), dtype)
+    # Cast by numpy (the same rounding), then handed over: `jnp.asarray` of an array of another
+    # dtype dispatches a conversion for each (compiled on first use; 21 of them, 3 ms a call).
+    np_dtype = np.dtype(dtype)
+    arr = lambda a: jnp.asarray(np.asarray(a, np_dtype))
     return _Data(
         camera=jax.tree.map(arr, camera),
         depth_x=arr(_pad(obs.ray_x[vi, ui], n)),
