@@ -1963,10 +1963,13 @@ _RIM_SENSITIVITY = 1.0
 _MIN_RIM_PIXELS = 20
 
 
-def capped_hidden_slide(J, nd, silhouette_weight) -> bool:
+def capped_hidden_slide(J, nd, silhouette_weight, G_depth=None) -> bool:
     """Whether the depth residuals leave log h (the last parameter) to the silhouette and
-    fewer than _MIN_RIM_PIXELS band pixels respond to it."""
-    depth_info = np.linalg.norm(J[: 2 * nd, -1]) / max(np.linalg.norm(J[: 2 * nd, :-1]), 1e-300)
+    fewer than _MIN_RIM_PIXELS band pixels respond to it. `G_depth`: J^T J of the depth and
+    gap rows (J[:2 nd]), if the caller has it (the column norms are read from it)."""
+    G = J[: 2 * nd].T @ J[: 2 * nd] if G_depth is None else G_depth
+    diag = np.maximum(np.diag(G), 0)
+    depth_info = math.sqrt(diag[-1]) / max(math.sqrt(float(np.sum(diag[:-1]))), 1e-300)
     sees_rim = np.abs(J[2 * nd :, -1]) / silhouette_weight > _RIM_SENSITIVITY
     return depth_info < 1e-6 and int(sees_rim.sum()) < _MIN_RIM_PIXELS
 
@@ -2339,9 +2342,16 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
 _MAX_LEVERAGE = 0.5
 
 
-def _without_lone_pixels(J, A, nd, real_d):
-    """(J, A = J^T J) with the depth and gap rows of lone pixels zeroed in J (and A formed
-    again from it; as given where there are none): pixels that alone carry more than
+def _row_grams(J, nd):
+    """J^T J of the depth rows, of the gap rows and of the rest (band, hinges): the products
+    the covariance combines (`_outcome`), one pass over J instead of four (the whole Gram,
+    the row-scaled copy and its Gram, the depth rows' Gram: 4 ms of a 640x480 fit)."""
+    return tuple(J[rows].T @ J[rows] for rows in (slice(0, nd), slice(nd, 2 * nd), slice(2 * nd, None)))
+
+
+def _without_lone_pixels(J, grams, nd, real_d):
+    """(J, `_row_grams(J, nd)`) with the depth and gap rows of lone pixels zeroed in J (and
+    their grams formed again from it; as given where there are none): pixels that alone carry more than
     _MAX_LEVERAGE of the information along some direction. Not below _MIN_CONVERGED_PIXELS
     pixels, where every pixel's share is large.
 
@@ -2356,18 +2366,20 @@ def _without_lone_pixels(J, A, nd, real_d):
     Cramer-Rao bound leaves such pixels out the same way (those that change surface part
     under a small perturbation)."""
     if int(real_d.sum()) < _MIN_CONVERGED_PIXELS:
-        return J, A
+        return J, grams
+    A = sum(grams)
     j = _unit_diagonal_scale(A)
     inv = j[:, None] * np.linalg.pinv(A * j[:, None] * j[None, :], hermitian=True) * j[None, :]
     Jd = J[:nd]
-    leverage = np.einsum("ij,jk,ik->i", Jd, inv, Jd)
+    leverage = np.sum((Jd @ inv) * Jd, axis=1)
     lone = real_d & (leverage > _MAX_LEVERAGE)
     if not lone.any():
-        return J, A
+        return J, grams
     J = J.copy()
     J[:nd][lone] = 0
     J[nd : 2 * nd][lone] = 0
-    return J, J.T @ J  # formed again, not A less the lone rows: they dominated it
+    # Formed again, not less the lone rows: they dominated them.
+    return J, _row_grams(J[: 2 * nd], nd)[:2] + grams[2:]
 
 
 def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid,
@@ -2393,11 +2405,11 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
     p = 3 * free[0] + 2 * free[1] + free[2] + free[3]  # `_Model.size`
     var_d = max(float(np.sum(res[: 2 * nd] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
     var_s = max(float(np.mean(res[2 * nd : 2 * nd + len(band_w)][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
-    scale = np.concatenate([np.full(2 * nd, 1 / math.sqrt(var_d)), np.full(len(res) - 2 * nd, 1 / math.sqrt(var_s))])
-    J, A = _without_lone_pixels(J, J.T @ J, nd, real_d)
-    Jw = J * scale[:, None]
-    fisher = Jw.T @ Jw
-    B = var_d * (J[:nd].T @ J[:nd])
+    J, (G_d, G_g, G_s) = _without_lone_pixels(J, _row_grams(J, nd), nd, real_d)
+    A = G_d + G_g + G_s
+    # J^T J with the depth and gap rows in units of var_d, the rest in units of var_s.
+    fisher = (G_d + G_g) / var_d + G_s / var_s
+    B = var_d * G_d
     finite = (
         np.all(np.isfinite(fisher))
         and all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves((Jc, cone_out)))
@@ -2405,7 +2417,7 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
     )
     if finite:
         std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free, (A, B))
-        if free[3] and capped_hidden_slide(J, nd, silhouette_weight):
+        if free[3] and capped_hidden_slide(J, nd, silhouette_weight, G_d + G_g):
             # Where the slide along the infinite cone is seen only through the rim, and (almost)
             # no band pixel sees the rim - it lies outside the image, or behind the cone - the
             # silhouette's "information" on height is an artefact of where the model's rim

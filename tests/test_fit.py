@@ -942,12 +942,16 @@ def test_lone_pixel_left_out_of_the_covariance():
     real = np.ones(nd, bool)
     lev = np.einsum("ij,jk,ik->i", J[:nd], np.linalg.inv(J.T @ J), J[:nd])
     assert lev[17] > 0.9 and np.max(np.delete(lev, 17)) < 0.1
-    out, A = _fit._without_lone_pixels(J, J.T @ J, nd, real)
+    grams = _fit._row_grams(J, nd)
+    for G, rows in zip(grams, (slice(0, nd), slice(nd, 2 * nd), slice(2 * nd, None))):
+        np.testing.assert_allclose(G, J[rows].T @ J[rows], rtol=1e-14, atol=0)
+    out, grams_out = _fit._without_lone_pixels(J, grams, nd, real)
     assert np.all(out[17] == 0) and np.all(out[nd + 17] == 0)
     np.testing.assert_array_equal(np.delete(out, [17, nd + 17], axis=0), np.delete(J, [17, nd + 17], axis=0))
-    np.testing.assert_array_equal(A, out.T @ out)
+    # The grams of what is left, the band's untouched.
+    np.testing.assert_allclose(sum(grams_out), out.T @ out, rtol=1e-12, atol=1e-15)
+    assert grams_out[2] is grams[2]
     small = real.copy()
     small[299:] = False
-    A0 = J.T @ J
-    out, A = _fit._without_lone_pixels(J, A0, nd, small)
-    assert out is J and A is A0
+    out, grams_small = _fit._without_lone_pixels(J, grams, nd, small)
+    assert out is J and grams_small is grams
