@@ -490,6 +490,9 @@ _times = jax.jit(lambda J, A: J.astype(A.dtype) @ A)
 _POLISH_STEPS = 2
 _POLISH_MAX_SIGMA = 0.5
 _POLISH_PROBE = 0.05
+# No polish where the depth carries at least this share of the information on log h (the cap
+# in view: `_depth_sees_height`).
+_POLISH_DEPTH_SHARE = 0.5
 
 
 def _polished_linearisation(model, data, theta):
@@ -535,8 +538,28 @@ def _polished_linearisation(model, data, theta):
     J_like, r_like = (jnp.zeros(a.shape, a.dtype) for a in jax.eval_shape(lin, theta))
     carry = (_polish_start(theta), J_like, r_like, J_like, r_like)
     state, J, r, J0, r0 = jax.lax.fori_loop(0, _POLISH_STEPS + 2, body, carry)
-    keep = _polish_keeps(theta, state, r)
+    keep = _polish_keeps(theta, state, r) & ~_depth_sees_height(J0, r0, data)
     return jnp.where(keep, state[1], theta), jnp.where(keep, J, J0), jnp.where(keep, r, r0)
+
+
+def _depth_sees_height(J, r, data):
+    """Whether the depth rows carry at least _POLISH_DEPTH_SHARE of the Fisher information on
+    log h (J's last column; each block of rows in units of its own residuals' variance): the
+    cap is in view, Levenberg-Marquardt's loss resolves moves of h by its std (a loss change
+    of 1/4 and more against float32's rounding of about 1e-2), and the polish is left out
+    (three Jacobians, 27 ms of a 640x480 fit). Measured on bench_fit's scenes: a share of
+    0.997 with the cap visible, where the polish moved h by at most 0.01 of its std; 1e-14
+    with it hidden, where it moved h by up to 1.3 std."""
+    nd = data.depth_obs.shape[0]
+    nb = data.band_w.shape[0]
+    j = J[:, -1].astype(r.dtype)
+    tiny = jnp.finfo(r.dtype).tiny
+    d_real, b_real = data.depth_w > 0, data.band_w > 0
+    var_d = jnp.sum(jnp.where(d_real, r[:nd] ** 2, 0)) / jnp.maximum(jnp.sum(d_real), 1)
+    var_s = jnp.sum(jnp.where(b_real, r[2 * nd : 2 * nd + nb] ** 2, 0)) / jnp.maximum(jnp.sum(b_real), 1)
+    depth = jnp.sum(j[: 2 * nd] ** 2) / jnp.maximum(var_d, tiny)
+    rest = jnp.sum(j[2 * nd :] ** 2) / jnp.maximum(var_s, tiny)
+    return depth >= _POLISH_DEPTH_SHARE * (depth + rest)
 
 
 def _polish_start(theta):
@@ -585,6 +608,7 @@ def _polishes(data, free) -> bool:
 
 _polish_update_at = jax.jit(_polish_update)
 _polish_keeps_at = jax.jit(_polish_keeps)
+_depth_sees_height_at = jax.jit(_depth_sees_height)
 
 
 def _polished_jacobian(model, data, theta, lin=None):
@@ -593,7 +617,7 @@ def _polished_jacobian(model, data, theta, lin=None):
     (about 6 s on 2 cores, for the same arithmetic). `lin`: `_jacobian` at theta, if the
     caller has it."""
     lin = _jacobian(model, data, theta) if lin is None else lin
-    if not _polishes(data, model.free):
+    if not _polishes(data, model.free) or bool(_depth_sees_height_at(lin[0], lin[1], data)):
         return (theta,) + tuple(lin[:2])
     n_real = jnp.asarray(_n_real_host(data), jnp.int32)
     state = _polish_start(theta)

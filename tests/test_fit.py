@@ -886,6 +886,32 @@ def test_polish_from_the_host_matches_the_jitted_loop():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6 * float(np.max(np.abs(b))))
 
 
+def test_polish_left_out_where_the_depth_sees_the_height(monkeypatch):
+    """The float32 height polish runs only where the silhouette alone fixes the height
+    (`_fit._depth_sees_height`): with the cap in view the depth carries nearly all the
+    information on log h (measured share 0.997 on bench_fit's scene; 1e-14 with the cap
+    hidden), Levenberg-Marquardt's loss resolves h, and the polish's three Jacobians are left
+    out. Checked: no polish pass with the cap visible and passes with it hidden, and the
+    unpolished float32 height within 0.05 of its std of the float64 fit's (measured on
+    bench_fit's 640x480 scene over 6 draws: 0.012 at most without the polish, 0.009 with it;
+    float32 against float64 fits of the same image)."""
+    rng = np.random.default_rng(21)
+    passes = []
+    update = conefit._fit._polish_update_at
+    monkeypatch.setattr(conefit._fit, "_polish_update_at", lambda *a: passes.append(1) or update(*a))
+    for cam, polished in ((VISIBLE, False), (HIDDEN, True)):
+        depth0 = depth_of(TRUTH, cam)
+        noisy = np.where(depth0 > 0, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
+        passes.clear()
+        f32 = conefit.fit_depth(noisy.astype(np.float32), cam)
+        assert f32.converged, f32.message
+        assert bool(passes) == polished, (cam is VISIBLE, len(passes))
+        if not polished:
+            f64 = conefit.fit_depth(noisy, cam)
+            gap = abs(float(f32.cone.height) - float(f64.cone.height))
+            assert gap <= 0.05 * float(f64.std.height), (gap, float(f64.std.height))
+
+
 def test_regression_sandwich_covariance_of_a_noise_free_fit_is_finite():
     """`_field_covariance`'s sandwich A^-1 B A^-1 where the depth's variance is floored (noise-
     free depth: var_d = 1e-30) and the band's is not (1e-10): the Fisher-scaled basis the
