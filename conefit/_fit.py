@@ -773,6 +773,23 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     dist_in = cv2.distanceTransform(m, cv2.DIST_L2, 5)
     width = 3 * sigma + 2
     band = np.where(valid, dist_in <= width, dist_out <= width) & ~enclosed
+    # Nor the pixels within the band's width of where lost depth inside the hull meets invalid
+    # pixels outside it: where lost depth (an occluder masked out) crosses the silhouette's
+    # edge, the valid pixels' hull closes the gap with a chord, inside the cone's curved edge
+    # by its sagitta, and the invalid pixels past the chord may be the cone's as well as
+    # background. Read as background, they pulled the fitted rim in: bench_fit's 640x480
+    # cap-hidden scene, noise-free, with a 10, 20 or 40 pixel wide bar across: height 0.05,
+    # 0.19 and 0.78 mm short (the sagitta grows as the bar's width squared), 4x its std at
+    # 20 px with 1 mm noise (bench_unseen), reported converged. The valid pixels there go
+    # too, or the band's inner half alone would pull the rim out (0.13 pixel footprints on
+    # tests/test_fit.py's scene with a 5 px bar). Dropouts inside the object do not meet the
+    # outside's invalid pixels, and leave the band as it was.
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    crossing = enclosed.any() and enclosed & cv2.dilate((~valid & ~enclosed).astype(np.uint8), cross).astype(bool)
+    if np.any(crossing):
+        r = int(math.ceil(width))
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        band &= ~cv2.dilate(crossing.astype(np.uint8), disc).astype(bool)
     # Where the object reaches the image border its silhouette is not seen: the pixels there
     # say nothing about where the cone ends, so they are left out of the band.
     border = np.zeros_like(valid)

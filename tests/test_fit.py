@@ -436,6 +436,42 @@ def test_lost_depth_inside_the_object_is_not_background(occluder):
     assert err["height"] <= 0.1 * fp and err["radius"] <= 0.1 * fp, (err, fp)
 
 
+@pytest.mark.parametrize("bar", ["vertical", "horizontal"])
+def test_regression_occluder_across_the_edge_biases_no_height(bar):
+    """Regression (fifteenth session): lost depth that crosses the silhouette's edge (an
+    occluder masked out) leaves the valid pixels' hull a chord there, inside the cone's
+    curved edge; the invalid pixels past it were read as background by the band and pulled
+    the fitted rim in. On the noise-free cap-hidden scene with a 12-pixel bar across, a
+    quarter of the object from its middle: height 0.26 (vertical) and 0.15 (horizontal)
+    pixel footprints short, over the issue's 0.1 (bench_fit's 640x480 scene: 0.78 mm short
+    for a 40 px bar; with 1 mm noise and a 20 px bar 4x the height's std, converged). The
+    band now leaves out the pixels within its width of where the lost depth meets the
+    outside (`_fit._observe`); measured after: 0.010 and 0.044 footprints. Tolerance: that of
+    test_noise_free_cap_hidden (0.1 footprint for height and radius, pixel quantisation of
+    the rim), and the depth-determined fields as there. And lost depth wholly inside the
+    object (a hole: no crossing) leaves the band as it is without the hole."""
+    depth = depth_of(TRUTH, HIDDEN).copy()
+    vi, ui = np.nonzero(depth > 0)
+    if bar == "vertical":
+        c = int(ui.min() + 0.25 * (ui.max() - ui.min()))
+        depth[:, c - 6 : c + 6] = 0
+    else:
+        c = int(vi.min() + 0.75 * (vi.max() - vi.min()))
+        depth[c - 6 : c + 6, :] = 0
+    fit = conefit.fit_depth(depth, HIDDEN)
+    assert fit.converged, fit.message
+    err = errors(fit.cone)
+    check_depth_determined(err)
+    fp = footprint(TRUTH, HIDDEN)
+    assert err["height"] <= 0.1 * fp and err["radius"] <= 0.1 * fp, (err["height"] / fp, err["radius"] / fp)
+    clean = depth_of(TRUTH, HIDDEN)
+    hole = clean.copy()
+    cv, cu = int(np.median(vi)), int(np.median(ui))
+    hole[cv - 4 : cv + 4, cu - 4 : cu + 4] = 0
+    band, band_hole = (_fit._observe(d, HIDDEN, 1.0).band for d in (clean, hole))
+    np.testing.assert_array_equal(band_hole, band)
+
+
 def test_enclosed_against_opencv_point_polygon_test():
     """`_enclosed` against OpenCV's pointPolygonTest on the hull of the valid pixels' ideal
     positions (no distortion: ideal = pixel coordinates; with distortion, the ideal positions
