@@ -784,12 +784,13 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     # too, or the band's inner half alone would pull the rim out (0.13 pixel footprints on
     # tests/test_fit.py's scene with a 5 px bar). Dropouts inside the object do not meet the
     # outside's invalid pixels, and leave the band as it was.
-    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-    crossing = enclosed.any() and enclosed & cv2.dilate((~valid & ~enclosed).astype(np.uint8), cross).astype(bool)
-    if np.any(crossing):
-        r = int(math.ceil(width))
-        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        band &= ~cv2.dilate(crossing.astype(np.uint8), disc).astype(bool)
+    if enclosed.any():
+        cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+        crossing = enclosed & cv2.dilate((~valid & ~enclosed).astype(np.uint8), cross).astype(bool)
+        if crossing.any():
+            r = int(math.ceil(width))
+            disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+            band &= ~cv2.dilate(crossing.astype(np.uint8), disc).astype(bool)
     # Where the object reaches the image border its silhouette is not seen: the pixels there
     # say nothing about where the cone ends, so they are left out of the band.
     border = np.zeros_like(valid)
