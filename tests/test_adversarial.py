@@ -134,12 +134,14 @@ def test_thirty_percent_outliers(robust):
 def test_two_cones():
     """Two cones in one image (2678 pixels between them): no single cone explains it. (The
     background between them lies inside the hull of their pixels and is taken as lost depth,
-    `_fit._enclosed`, so the band holds 2259 pixels, not the 2875 of both silhouettes' edges.)"""
+    `_fit._enclosed`, so the band holds 1353 pixels, not the 2875 of both silhouettes' edges:
+    2259 until the fifteenth session, which also leaves out the band's pixels near where that
+    lost depth meets the background outside the hull.)"""
     cam = camera((1.0, 0.3, 0.8), 1.6)
     other = conefit.Cone(np.array([0.0, 0.45, 0.0]), np.array([0.0, 0.0, 1.0]), 0.3, 0.1)
     d1, d2 = depth_of(TRUTH, cam), depth_of(other, cam)
     depth = np.where((d1 > 0) & ((d2 == 0) | (d1 < d2)), d1, d2)
-    assert buckets(depth, cam) == (2678, 2259)
+    assert buckets(depth, cam) == (2678, 1353)
     outcome = fit_or_refusal(depth, cam)
     assert_honest(outcome)
     assert isinstance(outcome, str) or not outcome.converged
