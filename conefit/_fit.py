@@ -2005,12 +2005,11 @@ _RIM_SENSITIVITY = 1.0
 _MIN_RIM_PIXELS = 20
 
 
-def capped_hidden_slide(J, nd, silhouette_weight, G_depth=None) -> bool:
+def capped_hidden_slide(J, nd, silhouette_weight, G_depth) -> bool:
     """Whether the depth residuals leave log h (the last parameter) to the silhouette and
     fewer than _MIN_RIM_PIXELS band pixels respond to it. `G_depth`: J^T J of the depth and
-    gap rows (J[:2 nd]), if the caller has it (the column norms are read from it)."""
-    G = J[: 2 * nd].T @ J[: 2 * nd] if G_depth is None else G_depth
-    diag = np.maximum(np.diag(G), 0)
+    gap rows (J[:2 nd]), whose diagonal holds their columns' squared norms."""
+    diag = np.maximum(np.diag(G_depth), 0)
     depth_info = math.sqrt(diag[-1]) / max(math.sqrt(float(np.sum(diag[:-1]))), 1e-300)
     sees_rim = np.abs(J[2 * nd :, -1]) / silhouette_weight > _RIM_SENSITIVITY
     return depth_info < 1e-6 and int(sees_rim.sum()) < _MIN_RIM_PIXELS
