@@ -779,8 +779,8 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     # by its sagitta, and the invalid pixels past the chord may be the cone's as well as
     # background. Read as background, they pulled the fitted rim in: bench_fit's 640x480
     # cap-hidden scene, noise-free, with a 10, 20 or 40 pixel wide bar across: height 0.05,
-    # 0.19 and 0.78 mm short (the sagitta grows as the bar's width squared), 4x its std at
-    # 20 px with 1 mm noise (bench_unseen), reported converged. The valid pixels there go
+    # 0.19 and 0.78 mm short (the sagitta grows as the bar's width squared), 3.6 and 5.2x its
+    # std at 20 px in two draws of 1 mm noise (one bench_unseen's), reported converged. The valid pixels there go
     # too, or the band's inner half alone would pull the rim out (0.13 pixel footprints on
     # tests/test_fit.py's scene with a 5 px bar). Dropouts inside the object do not meet the
     # outside's invalid pixels, and leave the band as it was.
