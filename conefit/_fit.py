@@ -772,6 +772,7 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     dist_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
     dist_in = cv2.distanceTransform(m, cv2.DIST_L2, 5)
     width = 3 * sigma + 2
+    b = int(math.ceil(width))  # the band's reach, whole pixels
     band = np.where(valid, dist_in <= width, dist_out <= width) & ~enclosed
     # Nor the pixels within the band's width of where lost depth inside the hull meets invalid
     # pixels outside it: where lost depth (an occluder masked out) crosses the silhouette's
@@ -780,21 +781,19 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     # background. Read as background, they pulled the fitted rim in: bench_fit's 640x480
     # cap-hidden scene, noise-free, with a 10, 20 or 40 pixel wide bar across: height 0.05,
     # 0.19 and 0.78 mm short (the sagitta grows as the bar's width squared), 3.6 and 5.2x its
-    # std at 20 px in two draws of 1 mm noise (one bench_unseen's), reported converged. The valid pixels there go
-    # too, or the band's inner half alone would pull the rim out (0.13 pixel footprints on
-    # tests/test_fit.py's scene with a 5 px bar). Dropouts inside the object do not meet the
-    # outside's invalid pixels, and leave the band as it was.
+    # std at 20 px in two draws of 1 mm noise (one bench_unseen's), reported converged. The
+    # valid pixels there go too, or the band's inner half alone would pull the rim out (0.13
+    # pixel footprints on tests/test_fit.py's scene with a 5 px bar). Dropouts inside the
+    # object do not meet the outside's invalid pixels, and leave the band as it was.
     if enclosed.any():
         cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
         crossing = enclosed & cv2.dilate((~valid & ~enclosed).astype(np.uint8), cross).astype(bool)
         if crossing.any():
-            r = int(math.ceil(width))
-            disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+            disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * b + 1, 2 * b + 1))
             band &= ~cv2.dilate(crossing.astype(np.uint8), disc).astype(bool)
     # Where the object reaches the image border its silhouette is not seen: the pixels there
     # say nothing about where the cone ends, so they are left out of the band.
     border = np.zeros_like(valid)
-    b = int(math.ceil(width))
     border[:b] = border[-b:] = True
     border[:, :b] = border[:, -b:] = True
     near_cut = cv2.dilate((valid & border).astype(np.uint8), np.ones((2 * b + 1, 2 * b + 1), np.uint8)).astype(bool)
