@@ -11,7 +11,6 @@ import time
 import jax
 import numpy as np
 
-
 # The scene: a pinhole camera at the origin of the world frame (R = I, t = 0, so camera and
 # world frames coincide), f = 500 px, and a cone about 1 m in front of it whose axis is tilted
 # up (image y is down) and away from the camera, so that both the lateral surface and the

@@ -32,12 +32,10 @@ from __future__ import annotations
 
 import jax
 
-
 jax.config.update("jax_enable_x64", True)
 
 import os  # noqa: E402
 import tempfile  # noqa: E402
-
 
 if "CONEFIT_BENCH_CACHE" not in os.environ:
     os.environ["CONEFIT_BENCH_CACHE"] = tempfile.mkdtemp(prefix="bench_batch_cache_")
@@ -46,7 +44,6 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import math  # noqa: E402
 import resource  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
@@ -58,12 +55,10 @@ import numpy as np  # noqa: E402
 
 import conefit  # noqa: E402
 
-
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from bench_fit import AXES, BASE, HEIGHT, NOISE, RADIUS, camera, unit  # noqa: E402
 from bench_init import machine_lines, replace_section, table  # noqa: E402
-
 
 RES = "640x480"
 
@@ -79,8 +74,12 @@ def images(count, seed):
     for k in range(count):
         rng = np.random.default_rng([seed, k])
         du = np.radians(3.0) * rng.normal(size=2)
-        cone = conefit.Cone(jnp.asarray(BASE + rng.normal(0, 0.01, 3)), jnp.asarray(unit(u0 + du[0] * e1 + du[1] * e2)),
-                            jnp.asarray(HEIGHT), jnp.asarray(RADIUS))
+        cone = conefit.Cone(
+            jnp.asarray(BASE + rng.normal(0, 0.01, 3)),
+            jnp.asarray(unit(u0 + du[0] * e1 + du[1] * e2)),
+            jnp.asarray(HEIGHT),
+            jnp.asarray(RADIUS),
+        )
         clean = np.asarray(render(cone, cam))
         noisy = np.where(clean > 0, clean + rng.normal(0, NOISE, clean.shape), 0.0)
         depths.append(noisy.astype(np.float32))
@@ -105,7 +104,10 @@ def timed(fn, repeats):
 
 
 def apex_errors(fit_cones, cones):
-    return [float(np.linalg.norm(np.asarray(f.apex) - np.asarray(c.apex))) for f, c in zip(fit_cones, cones)]
+    return [
+        float(np.linalg.norm(np.asarray(f.apex) - np.asarray(c.apex)))
+        for f, c in zip(fit_cones, cones)
+    ]
 
 
 def run_batches(sizes, loop, repeats, seed, with_loop=True):
@@ -117,8 +119,14 @@ def run_batches(sizes, loop, repeats, seed, with_loop=True):
         runs = timed(lambda: [conefit.fit_depth(d, cam).cone for d in depths[:loop]], repeats)
         med_w = statistics.median(r[0] for r in runs)
         med_c = statistics.median(r[1] for r in runs)
-        rows["loop"] = dict(images=loop, wall=med_w, cpu=med_c, converged=sum(f.converged for f in fits),
-                            apex=max(apex_errors([f.cone for f in fits], cones)), steps=[f.steps for f in fits])
+        rows["loop"] = dict(
+            images=loop,
+            wall=med_w,
+            cpu=med_c,
+            converged=sum(f.converged for f in fits),
+            apex=max(apex_errors([f.cone for f in fits], cones)),
+            steps=[f.steps for f in fits],
+        )
         print(f"  loop of {loop}: {med_w:.2f} s wall, {med_c:.2f} s cpu", flush=True)
         del t0
     for b in sizes:
@@ -129,11 +137,24 @@ def run_batches(sizes, loop, repeats, seed, with_loop=True):
         runs = timed(lambda: conefit.fit_depth_batch(depths[:b], cam).cone, repeats)
         med_w = statistics.median(r[0] for r in runs)
         med_c = statistics.median(r[1] for r in runs)
-        fit_cones = [conefit.Cone(fit.cone.base[k], fit.cone.axis[k], fit.cone.height[k], fit.cone.radius[k]) for k in range(b)]
-        rows[f"batch {b}"] = dict(images=b, wall=med_w, cpu=med_c, first=w1 - w0, converged=sum(fit.converged),
-                                  apex=max(apex_errors(fit_cones, cones[:b])), steps=list(fit.steps),
-                                  devices=len(jax.devices()))
-        print(f"  batch {b}: first call {w1 - w0:.1f} s, then {med_w:.2f} s wall, {med_c:.2f} s cpu", flush=True)
+        fit_cones = [
+            conefit.Cone(fit.cone.base[k], fit.cone.axis[k], fit.cone.height[k], fit.cone.radius[k])
+            for k in range(b)
+        ]
+        rows[f"batch {b}"] = dict(
+            images=b,
+            wall=med_w,
+            cpu=med_c,
+            first=w1 - w0,
+            converged=sum(fit.converged),
+            apex=max(apex_errors(fit_cones, cones[:b])),
+            steps=list(fit.steps),
+            devices=len(jax.devices()),
+        )
+        print(
+            f"  batch {b}: first call {w1 - w0:.1f} s, then {med_w:.2f} s wall, {med_c:.2f} s cpu",
+            flush=True,
+        )
     return rows
 
 
@@ -147,20 +168,34 @@ def probe_memory(b, seed):
 
 
 def child(args, env=None):
-    out = subprocess.run([sys.executable, os.path.abspath(__file__), *args], capture_output=True, text=True,
-                         env=env, check=True)
+    out = subprocess.run(
+        [sys.executable, os.path.abspath(__file__), *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=True,
+    )
     return out.stdout
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 8, 64])
-    ap.add_argument("--loop", type=int, default=8, help="images fitted one by one with fit_depth (the baseline)")
+    ap.add_argument(
+        "--loop", type=int, default=8, help="images fitted one by one with fit_depth (the baseline)"
+    )
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--devices", type=int, default=2, help="host devices of the multi-device child run (0: none)")
+    ap.add_argument(
+        "--devices",
+        type=int,
+        default=2,
+        help="host devices of the multi-device child run (0: none)",
+    )
     ap.add_argument("--sizes-devices", type=int, nargs="*", default=[8])
-    ap.add_argument("--memory-batch", type=int, default=64, help="batch size of the peak-memory child (0: none)")
+    ap.add_argument(
+        "--memory-batch", type=int, default=64, help="batch size of the peak-memory child (0: none)"
+    )
     ap.add_argument("--results", default=os.path.join(HERE, "RESULTS_batch.md"))
     ap.add_argument("--child-json", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--probe-memory", type=int, default=0, help=argparse.SUPPRESS)
@@ -168,51 +203,113 @@ def main():
     if args.probe_memory:
         return probe_memory(args.probe_memory, args.seed)
     if args.child_json:
-        print("JSON", json.dumps(run_batches(args.sizes, 0, args.repeats, args.seed, with_loop=False)))
+        print(
+            "JSON", json.dumps(run_batches(args.sizes, 0, args.repeats, args.seed, with_loop=False))
+        )
         return None
 
     header = machine_lines(sys.argv)
     print("\n".join(header), flush=True)
     rows = run_batches(args.sizes, args.loop, args.repeats, args.seed)
     if args.devices > 1 and args.sizes_devices:
-        env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
-                                          f" --xla_force_host_platform_device_count={args.devices}").strip())
-        out = child(["--child-json", "--sizes", *map(str, args.sizes_devices), "--repeats", str(args.repeats),
-                     "--seed", str(args.seed)], env)
+        env = dict(
+            os.environ,
+            XLA_FLAGS=(
+                os.environ.get("XLA_FLAGS", "")
+                + f" --xla_force_host_platform_device_count={args.devices}"
+            ).strip(),
+        )
+        out = child(
+            [
+                "--child-json",
+                "--sizes",
+                *map(str, args.sizes_devices),
+                "--repeats",
+                str(args.repeats),
+                "--seed",
+                str(args.seed),
+            ],
+            env,
+        )
         for name, row in json.loads(out.splitlines()[-1][5:]).items():
             rows[f"{name}, {args.devices} host devices"] = row
             print(f"  {name} on {args.devices} host devices: {row['wall']:.2f} s wall", flush=True)
     memory = None
     if args.memory_batch:
-        line = [l for l in child(["--probe-memory", str(args.memory_batch), "--seed", str(args.seed)]).splitlines()
-                if l.startswith("MAXRSS_KB")][-1]
+        line = [
+            l
+            for l in child(
+                ["--probe-memory", str(args.memory_batch), "--seed", str(args.seed)]
+            ).splitlines()
+            if l.startswith("MAXRSS_KB")
+        ][-1]
         memory = [int(x) / 1024 for x in line.split()[1:]]
         print(f"  peak memory, batch of {args.memory_batch}: {memory[0]:.0f} MiB", flush=True)
 
     loop = rows.get("loop")
     body = []
     for name, r in rows.items():
-        speed = f"{loop['wall'] / loop['images'] / (r['wall'] / r['images']):.2f}x" if loop else "n/a"
-        speed_c = f"{loop['cpu'] / loop['images'] / (r['cpu'] / r['images']):.2f}x" if loop else "n/a"
-        body.append((name, r["images"], f"{r['wall']:.2f}", f"{r['images'] / r['wall']:.2f}", speed,
-                     f"{r['cpu']:.2f}", f"{r['images'] / r['cpu']:.2f}", speed_c,
-                     f"{r['first']:.0f}" if "first" in r else "-", f"{r['converged']}/{r['images']}",
-                     f"{1e3 * r['apex']:.2f}", f"{min(r['steps'])}-{max(r['steps'])}"))
-    text = "\n".join([
-        "## `fit_depth_batch` against a loop of `fit_depth` (`benchmarks/bench_batch.py`)", "",
-        *header, "",
-        f"{RES} float32 depth, 1 mm noise, each image's cone moved slightly (see the script's docstring); "
-        f"median of {args.repeats} timed runs after warm-up. \"vs loop\": seconds per image of the loop over "
-        "those of the row (above 1: faster than the loop). \"first call\": the batch's first call, "
-        "compilation included.", "",
-        table(("run", "images", "wall s", "images/s", "vs loop (wall)", "cpu s", "images/cpu-s", "vs loop (cpu)",
-               "first call s", "converged", "max apex error mm", "steps"), body),
-        "",
-        (f"Peak memory of a process fitting one batch of {args.memory_batch} {RES} float32 images (its "
-         f"programs loaded from the compilation cache the run above filled, so the compiler's own peak "
-         f"is not in it): {memory[0]:.0f} MiB (VmHWM; ru_maxrss {memory[1]:.0f} MiB, which Linux "
-         "carries over from the parent)." if memory else ""),
-    ])
+        speed = (
+            f"{loop['wall'] / loop['images'] / (r['wall'] / r['images']):.2f}x" if loop else "n/a"
+        )
+        speed_c = (
+            f"{loop['cpu'] / loop['images'] / (r['cpu'] / r['images']):.2f}x" if loop else "n/a"
+        )
+        body.append(
+            (
+                name,
+                r["images"],
+                f"{r['wall']:.2f}",
+                f"{r['images'] / r['wall']:.2f}",
+                speed,
+                f"{r['cpu']:.2f}",
+                f"{r['images'] / r['cpu']:.2f}",
+                speed_c,
+                f"{r['first']:.0f}" if "first" in r else "-",
+                f"{r['converged']}/{r['images']}",
+                f"{1e3 * r['apex']:.2f}",
+                f"{min(r['steps'])}-{max(r['steps'])}",
+            )
+        )
+    text = "\n".join(
+        [
+            "## `fit_depth_batch` against a loop of `fit_depth` (`benchmarks/bench_batch.py`)",
+            "",
+            *header,
+            "",
+            f"{RES} float32 depth, 1 mm noise, each image's cone moved slightly (see the script's docstring); "
+            f'median of {args.repeats} timed runs after warm-up. "vs loop": seconds per image of the loop over '
+            'those of the row (above 1: faster than the loop). "first call": the batch\'s first call, '
+            "compilation included.",
+            "",
+            table(
+                (
+                    "run",
+                    "images",
+                    "wall s",
+                    "images/s",
+                    "vs loop (wall)",
+                    "cpu s",
+                    "images/cpu-s",
+                    "vs loop (cpu)",
+                    "first call s",
+                    "converged",
+                    "max apex error mm",
+                    "steps",
+                ),
+                body,
+            ),
+            "",
+            (
+                f"Peak memory of a process fitting one batch of {args.memory_batch} {RES} float32 images (its "
+                f"programs loaded from the compilation cache the run above filled, so the compiler's own peak "
+                f"is not in it): {memory[0]:.0f} MiB (VmHWM; ru_maxrss {memory[1]:.0f} MiB, which Linux "
+                "carries over from the parent)."
+                if memory
+                else ""
+            ),
+        ]
+    )
     if not os.path.exists(args.results):
         with open(args.results, "w") as f:
             f.write("# Batch-fitting benchmarks\n")

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import jax
 
-
 jax.config.update("jax_enable_x64", True)
 
 import argparse  # noqa: E402
@@ -31,7 +30,9 @@ from jax._src import monitoring  # noqa: E402
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkout", default=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    ap.add_argument(
+        "--checkout", default=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    )
     ap.add_argument("--draws", type=int, default=5)
     args = ap.parse_args(argv)
     sys.path.insert(0, os.path.join(args.checkout, "benchmarks"))
@@ -48,7 +49,9 @@ def main(argv=None):
     monitoring.register_event_duration_secs_listener(listener)
     cone, cam = bf.truth("hidden"), bf.camera("640x480")
     depths = bf.noisy_depths(cone, cam, args.draws + 1, 0)[1]
-    print(f"conefit from {os.path.dirname(conefit.__file__)}; load average {os.getloadavg()[0]:.2f}")
+    print(
+        f"conefit from {os.path.dirname(conefit.__file__)}; load average {os.getloadavg()[0]:.2f}"
+    )
     for dtype in (np.float32, np.float64):
         compiles.clear()
         t0 = time.perf_counter()
@@ -61,9 +64,12 @@ def main(argv=None):
             fit = conefit.fit_depth(d.astype(dtype), cam)
             times.append(time.perf_counter() - t0)
             steps.append(fit.steps)
-        print(f"{dtype.__name__}: first fit {first:.1f} s, XLA compile {sum(compiles.values()):.1f} s "
-              f"({', '.join(f'{k} {v:.1f}' for k, v in top)}); fit median {1e3 * statistics.median(times):.0f} ms, "
-              f"min {1e3 * min(times):.0f} ms, steps {steps}", flush=True)
+        print(
+            f"{dtype.__name__}: first fit {first:.1f} s, XLA compile {sum(compiles.values()):.1f} s "
+            f"({', '.join(f'{k} {v:.1f}' for k, v in top)}); fit median {1e3 * statistics.median(times):.0f} ms, "
+            f"min {1e3 * min(times):.0f} ms, steps {steps}",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import jax
 
-
 jax.config.update("jax_enable_x64", True)
 
 import argparse  # noqa: E402
@@ -64,17 +63,19 @@ import scipy.optimize  # noqa: E402
 
 import conefit  # noqa: E402
 
-
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from bench_init import machine_lines, replace_section, table  # noqa: E402
-
 
 NOISE = 1e-3
 BASE = np.array([0.0, 0.12, 1.0])
 HEIGHT, RADIUS = 0.4, 0.15
 AXES = {"hidden": np.array([0.2, -0.9, -0.4]), "visible": np.array([0.2, -0.9, 0.4])}
-RESOLUTIONS = {"320x240": (320, 240, 250.0), "640x480": (640, 480, 500.0), "1280x960": (1280, 960, 1000.0)}
+RESOLUTIONS = {
+    "320x240": (320, 240, 250.0),
+    "640x480": (640, 480, 500.0),
+    "1280x960": (1280, 960, 1000.0),
+}
 
 
 def unit(v):
@@ -83,12 +84,16 @@ def unit(v):
 
 
 def truth(cap):
-    return conefit.Cone(jnp.asarray(BASE), jnp.asarray(unit(AXES[cap])), jnp.asarray(HEIGHT), jnp.asarray(RADIUS))
+    return conefit.Cone(
+        jnp.asarray(BASE), jnp.asarray(unit(AXES[cap])), jnp.asarray(HEIGHT), jnp.asarray(RADIUS)
+    )
 
 
 def camera(res):
     W, H, f = RESOLUTIONS[res]
-    return conefit.Camera(jnp.float64(f), jnp.float64(f), jnp.float64((W - 1) / 2), jnp.float64((H - 1) / 2), W, H)
+    return conefit.Camera(
+        jnp.float64(f), jnp.float64(f), jnp.float64((W - 1) / 2), jnp.float64((H - 1) / 2), W, H
+    )
 
 
 def noisy_depths(cone, cam, draws, seed):
@@ -155,8 +160,13 @@ def crb(cone, cam, eps=1e-4):
     idx = np.nonzero(seen)[0]
     C[np.ix_(idx, idx)] = np.linalg.inv(F[np.ix_(idx, idx)])
     out = dict(
-        apex=math.sqrt(np.trace(C[0:3, 0:3])), axis=math.sqrt(np.trace(C[3:5, 3:5])), alpha=math.sqrt(C[5, 5]),
-        height=None, radius=None, pixels=int(keep.sum()), hits=int((p0 > 0).sum()),
+        apex=math.sqrt(np.trace(C[0:3, 0:3])),
+        axis=math.sqrt(np.trace(C[3:5, 3:5])),
+        alpha=math.sqrt(C[5, 5]),
+        height=None,
+        radius=None,
+        pixels=int(keep.sum()),
+        hits=int((p0 > 0).sum()),
     )
     if seen[6]:
         g = np.zeros(7)
@@ -212,8 +222,13 @@ def run_config(name, depths, cam, cone, bound, footprint, **kw):
         messages.add(fit.message)
     med = statistics.median(times)
     row = dict(
-        config=name, compile_s=first - med, time_ms=1e3 * med, time_min_ms=1e3 * min(times),
-        steps=statistics.median(steps), converged=f"{conv}/{len(times)}", draws=len(times),
+        config=name,
+        compile_s=first - med,
+        time_ms=1e3 * med,
+        time_min_ms=1e3 * min(times),
+        steps=statistics.median(steps),
+        converged=f"{conv}/{len(times)}",
+        draws=len(times),
         messages="; ".join(sorted(messages)),
     )
     row["ms_per_step"] = row["time_ms"] / max(row["steps"], 1)
@@ -224,8 +239,11 @@ def run_config(name, depths, cam, cone, bound, footprint, **kw):
         row[f"{p}_rms"] = rms([e[p] for e in errs])
         row[f"{p}_ratio"] = row[f"{p}_rms"] / bound[p] if bound[p] else float("nan")
         row[f"{p}_px"] = row[f"{p}_rms"] / footprint
-    print(f"  {name}: compile {row['compile_s']:.1f} s, fit {row['time_ms']:.0f} ms, steps {row['steps']}, "
-          f"apex {row['apex_ratio']:.2f}x CRB, h {row['height_px']:.3f} px, {row['converged']} converged", flush=True)
+    print(
+        f"  {name}: compile {row['compile_s']:.1f} s, fit {row['time_ms']:.0f} ms, steps {row['steps']}, "
+        f"apex {row['apex_ratio']:.2f}x CRB, h {row['height_px']:.3f} px, {row['converged']} converged",
+        flush=True,
+    )
     return row
 
 
@@ -241,7 +259,9 @@ def scipy_cone_fit(points, apex0, axis0, alpha0, loss="linear"):
     residual rho cos(alpha) - s sin(alpha) (the orthogonal distance to the nappe), with
     s = (V - p) . u the distance below the apex along the axis and rho the distance from it."""
     axis0 = unit(axis0)
-    x0 = np.concatenate([apex0, [math.acos(np.clip(axis0[2], -1, 1)), math.atan2(axis0[1], axis0[0]), alpha0]])
+    x0 = np.concatenate(
+        [apex0, [math.acos(np.clip(axis0[2], -1, 1)), math.atan2(axis0[1], axis0[0]), alpha0]]
+    )
 
     def parts(x):
         V, th, ph, al = x[:3], x[3], x[4], x[5]
@@ -267,8 +287,18 @@ def scipy_cone_fit(points, apex0, axis0, alpha0, loss="linear"):
         dal = -rho * s + a * c
         return np.column_stack([dV, du @ u_th, du @ u_ph, dal])
 
-    sol = scipy.optimize.least_squares(fun, x0, jac=jac, method="trf", loss=loss, f_scale=3 * NOISE,
-                                       x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10)
+    sol = scipy.optimize.least_squares(
+        fun,
+        x0,
+        jac=jac,
+        method="trf",
+        loss=loss,
+        f_scale=3 * NOISE,
+        x_scale="jac",
+        xtol=1e-10,
+        ftol=1e-10,
+        gtol=1e-10,
+    )
     return sol.x[:3], _axis_from_angles(sol.x[3], sol.x[4]), sol.x[5], sol.nfev
 
 
@@ -299,19 +329,35 @@ def run_scipy(name, depths, cam, cone, bound, start, loss="linear", seed=0):
             a0 = math.atan(float(start_cone.radius) / float(start_cone.height))
         V, u, al, nfev = scipy_cone_fit(pts, V0, u0, a0, loss=loss)
         times.append(time.perf_counter() - t0)
-        errs.append(dict(apex=float(np.linalg.norm(V - np.asarray(cone.apex))),
-                         axis=math.acos(float(np.clip(u @ u_true, -1, 1))), alpha=al - alpha_true))
+        errs.append(
+            dict(
+                apex=float(np.linalg.norm(V - np.asarray(cone.apex))),
+                axis=math.acos(float(np.clip(u @ u_true, -1, 1))),
+                alpha=al - alpha_true,
+            )
+        )
         nfevs.append(nfev)
     med = statistics.median(times)
-    row = dict(config=name, compile_s=0.0, time_ms=1e3 * med, time_min_ms=1e3 * min(times), steps=statistics.median(nfevs),
-               converged="-", draws=len(times), messages=f"{len(pts)} points")
+    row = dict(
+        config=name,
+        compile_s=0.0,
+        time_ms=1e3 * med,
+        time_min_ms=1e3 * min(times),
+        steps=statistics.median(nfevs),
+        converged="-",
+        draws=len(times),
+        messages=f"{len(pts)} points",
+    )
     row["ms_per_step"] = row["time_ms"] / row["steps"]
     for p in ("apex", "axis", "alpha"):
         row[f"{p}_rms"] = rms([e[p] for e in errs])
         row[f"{p}_ratio"] = row[f"{p}_rms"] / bound[p]
     for p in ("height", "radius"):
         row[f"{p}_rms"] = row[f"{p}_ratio"] = row[f"{p}_px"] = float("nan")
-    print(f"  {name}: fit {row['time_ms']:.0f} ms, {row['steps']} evaluations, apex {row['apex_ratio']:.2f}x CRB", flush=True)
+    print(
+        f"  {name}: fit {row['time_ms']:.0f} ms, {row['steps']} evaluations, apex {row['apex_ratio']:.2f}x CRB",
+        flush=True,
+    )
     return row
 
 
@@ -338,14 +384,26 @@ def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
         base_w, u_w = _fit._to_world(cam, base_c, u_c)
         cand = _fit._make_cone(*(jnp.asarray(x, jnp.float64) for x in (base_w, u_w, h, r)))
         model = _fit._Model(cand, _fit._tangent_basis(cand.direction), (True, True, True, True))
-        res = np.asarray(_fit._jacobian(model, coarse, _fit._initial_at(model, jnp.float64))[1], np.float64)
+        res = np.asarray(
+            _fit._jacobian(model, coarse, _fit._initial_at(model, jnp.float64))[1], np.float64
+        )
         cost = float(np.sum(res**2))
         if cost < best_cost:
             best, best_cost = cand, cost
     t4 = time.perf_counter()
     if _timings is not None:
-        _timings.append(dict(observe=t1 - t0, make_data=t2 - t1, candidates=t3 - t2, ranking=t4 - t3,
-                             n_candidates=len(cands), obs=obs, data=data, start=best))
+        _timings.append(
+            dict(
+                observe=t1 - t0,
+                make_data=t2 - t1,
+                candidates=t3 - t2,
+                ranking=t4 - t3,
+                n_candidates=len(cands),
+                obs=obs,
+                data=data,
+                start=best,
+            )
+        )
     return best
 
 
@@ -378,11 +436,25 @@ def breakdown(depth, cam, repeats=5):
     t_fit = tm(lambda: jax.block_until_ready(conefit.fit_depth(d, cam).cone))
     fit_from = conefit.fit_depth(d, cam, init=start)
     t_from = tm(lambda: jax.block_until_ready(conefit.fit_depth(d, cam, init=start).cone))
-    return dict(observe=med("observe"), make_data=med("make_data"), candidates=med("candidates"),
-                ranking=med("ranking"), rays_cached=t_rays_cached, rays_fresh=t_rays_fresh, n_candidates=tims[0]["n_candidates"], residual=t_res, jacobian=t_jac,
-                fit=t_fit, steps=fit.steps, fit_from_start=t_from, steps_from_start=fit_from.steps,
-                n_depth=len(data.depth_obs), n_band=len(data.band_obs), n_valid=int(obs.valid.sum()),
-                n_band_real=int(obs.band.sum()))
+    return dict(
+        observe=med("observe"),
+        make_data=med("make_data"),
+        candidates=med("candidates"),
+        ranking=med("ranking"),
+        rays_cached=t_rays_cached,
+        rays_fresh=t_rays_fresh,
+        n_candidates=tims[0]["n_candidates"],
+        residual=t_res,
+        jacobian=t_jac,
+        fit=t_fit,
+        steps=fit.steps,
+        fit_from_start=t_from,
+        steps_from_start=fit_from.steps,
+        n_depth=len(data.depth_obs),
+        n_band=len(data.band_obs),
+        n_valid=int(obs.valid.sum()),
+        n_band_real=int(obs.band.sum()),
+    )
 
 
 def _t(f):
@@ -411,8 +483,12 @@ def probe_memory(res, cap):
 
 def measure_memory(res, cap):
     arg = res if res in RESOLUTIONS else "none"
-    out = subprocess.run([sys.executable, os.path.abspath(__file__), "--probe-memory", arg, "--cap", cap],
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, os.path.abspath(__file__), "--probe-memory", arg, "--cap", cap],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     line = [l for l in out.stdout.splitlines() if l.startswith("MAXRSS_KB")][-1]
     return int(line.split()[1]) / 1024
 
@@ -421,19 +497,38 @@ def measure_memory(res, cap):
 
 
 def fmt(x, spec=".2f"):
-    return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
+    return (
+        "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
+    )
 
 
 def rows_table(rows, cap):
-    hdr = ["configuration", "compile s", "fit ms (median)", "min ms", "steps", "ms/step", "apex/CRB", "axis/CRB",
-           "opening/CRB"]
+    hdr = [
+        "configuration",
+        "compile s",
+        "fit ms (median)",
+        "min ms",
+        "steps",
+        "ms/step",
+        "apex/CRB",
+        "axis/CRB",
+        "opening/CRB",
+    ]
     hdr += ["height/CRB", "radius/CRB"] if cap == "visible" else []
     hdr += ["height err px", "radius err px", "converged"]
     out = []
     for r in rows:
-        line = [r["config"], fmt(r["compile_s"], ".1f"), fmt(r["time_ms"], ".0f"), fmt(r["time_min_ms"], ".0f"),
-                fmt(r["steps"], ".0f"), fmt(r["ms_per_step"], ".1f"), fmt(r["apex_ratio"]), fmt(r["axis_ratio"]),
-                fmt(r["alpha_ratio"])]
+        line = [
+            r["config"],
+            fmt(r["compile_s"], ".1f"),
+            fmt(r["time_ms"], ".0f"),
+            fmt(r["time_min_ms"], ".0f"),
+            fmt(r["steps"], ".0f"),
+            fmt(r["ms_per_step"], ".1f"),
+            fmt(r["apex_ratio"]),
+            fmt(r["axis_ratio"]),
+            fmt(r["alpha_ratio"]),
+        ]
         line += [fmt(r["height_ratio"]), fmt(r["radius_ratio"])] if cap == "visible" else []
         line += [fmt(r["height_px"], ".3f"), fmt(r["radius_px"], ".3f"), r["converged"]]
         out.append(line)
@@ -441,7 +536,17 @@ def rows_table(rows, cap):
 
 
 def pareto(rows, png, csv_path):
-    keys = ["config", "time_ms", "apex_ratio", "axis_ratio", "alpha_ratio", "height_px", "radius_px", "compile_s", "steps"]
+    keys = [
+        "config",
+        "time_ms",
+        "apex_ratio",
+        "axis_ratio",
+        "alpha_ratio",
+        "height_px",
+        "radius_px",
+        "compile_s",
+        "steps",
+    ]
     with open(csv_path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(keys)
@@ -459,12 +564,26 @@ def pareto(rows, png, csv_path):
     cmap = plt.get_cmap("tab20")
     for k, r in enumerate(rows):
         sc = r["config"].startswith("scipy")
-        style = dict(marker="s" if sc else "o", color=cmap(k % 20), s=45, label=f"{k + 1}: {r['config']}")
+        style = dict(
+            marker="s" if sc else "o", color=cmap(k % 20), s=45, label=f"{k + 1}: {r['config']}"
+        )
         ax.scatter(r["time_ms"], r["apex_ratio"], **style)
-        ax.annotate(str(k + 1), (r["time_ms"], r["apex_ratio"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.annotate(
+            str(k + 1),
+            (r["time_ms"], r["apex_ratio"]),
+            fontsize=7,
+            xytext=(3, 3),
+            textcoords="offset points",
+        )
         if math.isfinite(r["height_px"]):
             ax2.scatter(r["time_ms"], r["height_px"], **style)
-            ax2.annotate(str(k + 1), (r["time_ms"], r["height_px"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+            ax2.annotate(
+                str(k + 1),
+                (r["time_ms"], r["height_px"]),
+                fontsize=7,
+                xytext=(3, 3),
+                textcoords="offset points",
+            )
     for a in (ax, ax2):
         a.set_xscale("log")
         a.set_yscale("log")
@@ -485,18 +604,44 @@ def pareto(rows, png, csv_path):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog="See the module docstring for the scene, the bound and the baseline.")
-    ap.add_argument("--draws", type=int, default=20, help="noise draws per configuration up to 640x480 (default 20)")
-    ap.add_argument("--draws-large", type=int, default=6, help="noise draws at 1280x960 (default 6)")
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="See the module docstring for the scene, the bound and the baseline.",
+    )
+    ap.add_argument(
+        "--draws",
+        type=int,
+        default=20,
+        help="noise draws per configuration up to 640x480 (default 20)",
+    )
+    ap.add_argument(
+        "--draws-large", type=int, default=6, help="noise draws at 1280x960 (default 6)"
+    )
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--cap", choices=("hidden", "visible"), default="hidden", help="scene: cap hidden (default) or visible")
-    ap.add_argument("--only", nargs="*", help="run only these configuration names (for quick checks)")
+    ap.add_argument(
+        "--cap",
+        choices=("hidden", "visible"),
+        default="hidden",
+        help="scene: cap hidden (default) or visible",
+    )
+    ap.add_argument(
+        "--only", nargs="*", help="run only these configuration names (for quick checks)"
+    )
     ap.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
-    ap.add_argument("--results", default=None, help="markdown file to write the section into (e.g. benchmarks/RESULTS_fit.md)")
-    ap.add_argument("--plot", default=os.path.join(HERE, "pareto.png"), help="Pareto plot path (CSV beside it)")
-    ap.add_argument("--from-raw", default=None,
-                    help="rebuild the report (plot, memory probes) from the raw JSON a run leaves in the temp dir")
+    ap.add_argument(
+        "--results",
+        default=None,
+        help="markdown file to write the section into (e.g. benchmarks/RESULTS_fit.md)",
+    )
+    ap.add_argument(
+        "--plot", default=os.path.join(HERE, "pareto.png"), help="Pareto plot path (CSV beside it)"
+    )
+    ap.add_argument(
+        "--from-raw",
+        default=None,
+        help="rebuild the report (plot, memory probes) from the raw JSON a run leaves in the temp dir",
+    )
     ap.add_argument("--probe-memory", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.probe_memory:
@@ -510,10 +655,15 @@ def main(argv=None):
 
         raw = json.load(open(args.from_raw))
         rows, bounds, bd = raw["rows"], raw["bounds"], raw["breakdown"]
-        lines = raw["lines"] + [f"- report (and memory probes) completed with `python {' '.join(argv_s)}`, "
-                                f"load average then {'%.2f %.2f %.2f' % os.getloadavg()}"]
-        mem = raw.get("memory") or ({} if args.no_memory else
-                                    {res: measure_memory(res, args.cap) for res in ("none", "640x480", "1280x960")})
+        lines = raw["lines"] + [
+            f"- report (and memory probes) completed with `python {' '.join(argv_s)}`, "
+            f"load average then {'%.2f %.2f %.2f' % os.getloadavg()}"
+        ]
+        mem = raw.get("memory") or (
+            {}
+            if args.no_memory
+            else {res: measure_memory(res, args.cap) for res in ("none", "640x480", "1280x960")}
+        )
         have_plot = pareto(rows, args.plot, os.path.splitext(args.plot)[0] + ".csv")
         text = report(rows, bounds, bd, mem, lines, args, raw.get("wall", float("nan")), have_plot)
         print(text)
@@ -531,22 +681,33 @@ def main(argv=None):
         bounds[res] = bound
         footprint = float(np.asarray(cam.world_to_camera(cone.base))[2]) / float(cam.fx)
         bound["footprint"] = footprint
-        print(f"{res}: {bound['hits']} cone pixels, {bound['pixels']} stable; CRB apex {1e3 * bound['apex']:.4f} mm, "
-              f"axis {math.degrees(bound['axis']):.5f} deg, opening {math.degrees(bound['alpha']):.5f} deg; "
-              f"footprint {1e3 * footprint:.2f} mm", flush=True)
+        print(
+            f"{res}: {bound['hits']} cone pixels, {bound['pixels']} stable; CRB apex {1e3 * bound['apex']:.4f} mm, "
+            f"axis {math.degrees(bound['axis']):.5f} deg, opening {math.degrees(bound['alpha']):.5f} deg; "
+            f"footprint {1e3 * footprint:.2f} mm",
+            flush=True,
+        )
         configs = [(f"{res} float32 lm", np.float32, {}), (f"{res} float64 lm", np.float64, {})]
         if res == "640x480":
-            configs += [("640x480 float32 gauss-newton", np.float32, dict(solver="gauss-newton")),
-                        ("640x480 float32 dogleg", np.float32, dict(solver="dogleg")),
-                        ("640x480 float32 tol 1e-2", np.float32, dict(rtol=1e-2, atol=1e-2)),
-                        ("640x480 float32 tol 1e-5", np.float32, dict(rtol=1e-5, atol=1e-5))]
+            configs += [
+                ("640x480 float32 gauss-newton", np.float32, dict(solver="gauss-newton")),
+                ("640x480 float32 dogleg", np.float32, dict(solver="dogleg")),
+                ("640x480 float32 tol 1e-2", np.float32, dict(rtol=1e-2, atol=1e-2)),
+                ("640x480 float32 tol 1e-5", np.float32, dict(rtol=1e-5, atol=1e-5)),
+            ]
         for name, dt, kw in configs:
             if want(name):
-                rows.append(run_config(name, [d.astype(dt) for d in depths], cam, cone, bound, footprint, **kw))
+                rows.append(
+                    run_config(
+                        name, [d.astype(dt) for d in depths], cam, cone, bound, footprint, **kw
+                    )
+                )
         if res == "640x480":
-            for name, start, loss in [("scipy point fit, perturbed start", "perturbed", "linear"),
-                                      ("scipy point fit, conefit init", "init", "linear"),
-                                      ("scipy point fit soft_l1, perturbed start", "perturbed", "soft_l1")]:
+            for name, start, loss in [
+                ("scipy point fit, perturbed start", "perturbed", "linear"),
+                ("scipy point fit, conefit init", "init", "linear"),
+                ("scipy point fit soft_l1, perturbed start", "perturbed", "soft_l1"),
+            ]:
                 if want(name):
                     rows.append(run_scipy(name, depths, cam, cone, bound, start, loss, args.seed))
             if want("breakdown"):
@@ -558,8 +719,17 @@ def main(argv=None):
 
     raw = os.path.join(tempfile.gettempdir(), "bench_fit_raw.json")
     with open(raw, "w") as f:  # before the memory probes: a failure there loses nothing
-        json.dump(dict(rows=rows, bounds=bounds, breakdown=bd, lines=lines, wall=time.perf_counter() - t_start), f,
-                  default=str)
+        json.dump(
+            dict(
+                rows=rows,
+                bounds=bounds,
+                breakdown=bd,
+                lines=lines,
+                wall=time.perf_counter() - t_start,
+            ),
+            f,
+            default=str,
+        )
     mem = {}
     if not args.no_memory:
         for res in ("none", "640x480", "1280x960"):
@@ -580,62 +750,144 @@ def main(argv=None):
 def report(rows, bounds, bd, mem, lines, args, wall, have_plot):
     cap = args.cap
     out = [f"## Fit speed and accuracy (cap {cap}), `benchmarks/bench_fit.py`", ""]
-    out += lines + [f"- total wall time {wall / 60:.1f} min; draws {args.draws} (1280x960: {args.draws_large}), seed {args.seed}", ""]
-    out += ["Scene: base (0, 0.12, 1.0) m, height 0.4 m, radius 0.15 m, axis "
-            f"{tuple(AXES[cap].tolist())} (normalised), camera at the origin, same field of view at every resolution, "
-            "1 mm noise. Fit time: median wall time of `fit_depth(depth, camera)` from no guess, after a first "
-            "(compiling) call on the same data. Compile = first call - median. Errors: RMS over the draws, divided "
-            "by the Cramer-Rao bound from the depth Jacobian (stable pixels only); height and radius also in pixel "
-            "footprints (z_base / f) at each resolution.", ""]
-    bl = [[res, b["hits"], b["pixels"], f"{1e3 * b['apex']:.4f}", f"{math.degrees(b['axis']):.5f}",
-           f"{math.degrees(b['alpha']):.5f}", fmt(b["height"] and 1e3 * b["height"], ".4f"),
-           f"{1e3 * b['footprint']:.3f}"] for res, b in bounds.items()]
-    out += [table(["resolution", "cone pixels", "stable pixels", "CRB apex mm", "CRB axis deg", "CRB opening deg",
-                   "CRB height mm", "footprint mm/px"], bl), ""]
+    out += lines + [
+        f"- total wall time {wall / 60:.1f} min; draws {args.draws} (1280x960: {args.draws_large}), seed {args.seed}",
+        "",
+    ]
+    out += [
+        "Scene: base (0, 0.12, 1.0) m, height 0.4 m, radius 0.15 m, axis "
+        f"{tuple(AXES[cap].tolist())} (normalised), camera at the origin, same field of view at every resolution, "
+        "1 mm noise. Fit time: median wall time of `fit_depth(depth, camera)` from no guess, after a first "
+        "(compiling) call on the same data. Compile = first call - median. Errors: RMS over the draws, divided "
+        "by the Cramer-Rao bound from the depth Jacobian (stable pixels only); height and radius also in pixel "
+        "footprints (z_base / f) at each resolution.",
+        "",
+    ]
+    bl = [
+        [
+            res,
+            b["hits"],
+            b["pixels"],
+            f"{1e3 * b['apex']:.4f}",
+            f"{math.degrees(b['axis']):.5f}",
+            f"{math.degrees(b['alpha']):.5f}",
+            fmt(b["height"] and 1e3 * b["height"], ".4f"),
+            f"{1e3 * b['footprint']:.3f}",
+        ]
+        for res, b in bounds.items()
+    ]
+    out += [
+        table(
+            [
+                "resolution",
+                "cone pixels",
+                "stable pixels",
+                "CRB apex mm",
+                "CRB axis deg",
+                "CRB opening deg",
+                "CRB height mm",
+                "footprint mm/px",
+            ],
+            bl,
+        ),
+        "",
+    ]
     out += [rows_table(rows, cap), ""]
     if cap == "hidden":
-        out += ["With the cap hidden the depth Jacobian has no height column on stable pixels: height and radius are "
-                "fixed by the silhouette alone, so they are given in pixel footprints (target: <= 0.25 px).", ""]
+        out += [
+            "With the cap hidden the depth Jacobian has no height column on stable pixels: height and radius are "
+            "fixed by the silhouette alone, so they are given in pixel footprints (target: <= 0.25 px).",
+            "",
+        ]
     if bd:
-        out += ["### Where a 640x480 float32 fit's time goes (first draw; medians of 5)", "",
-                table(["piece", "ms"], [
-                    ["`_observe` (validity, distance transforms for the silhouette band, pixel rays)", f"{1e3 * bd['observe']:.1f}"],
-                    ["`pixel_rays` through a fresh `jax.jit(lambda ...)` each call (what `_observe` did up to 133e9e3: "
-                     "retraced and recompiled on every fit)", f"{1e3 * bd['rays_fresh']:.1f}"],
-                    ["`pixel_rays` through a jit compiled once (what it does now)", f"{1e3 * bd['rays_cached']:.1f}"],
+        out += [
+            "### Where a 640x480 float32 fit's time goes (first draw; medians of 5)",
+            "",
+            table(
+                ["piece", "ms"],
+                [
+                    [
+                        "`_observe` (validity, distance transforms for the silhouette band, pixel rays)",
+                        f"{1e3 * bd['observe']:.1f}",
+                    ],
+                    [
+                        "`pixel_rays` through a fresh `jax.jit(lambda ...)` each call (what `_observe` did up to 133e9e3: "
+                        "retraced and recompiled on every fit)",
+                        f"{1e3 * bd['rays_fresh']:.1f}",
+                    ],
+                    [
+                        "`pixel_rays` through a jit compiled once (what it does now)",
+                        f"{1e3 * bd['rays_cached']:.1f}",
+                    ],
                     ["`_make_data` (gather, pad, to device)", f"{1e3 * bd['make_data']:.1f}"],
-                    ["initial candidates (`_initial_candidates`, numpy/OpenCV)", f"{1e3 * bd['candidates']:.1f}"],
-                    [f"ranking {bd['n_candidates']} candidates by the fit's cost on the coarse pixels (one coarse `_jacobian` each, for its residuals)", f"{1e3 * bd['ranking']:.1f}"],
-                    [f"one residual evaluation ({bd['n_depth']} padded depth pixels for {bd['n_valid']}, "
-                     f"{bd['n_band']} band for {bd['n_band_real']})", f"{1e3 * bd['residual']:.1f}"],
+                    [
+                        "initial candidates (`_initial_candidates`, numpy/OpenCV)",
+                        f"{1e3 * bd['candidates']:.1f}",
+                    ],
+                    [
+                        f"ranking {bd['n_candidates']} candidates by the fit's cost on the coarse pixels (one coarse `_jacobian` each, for its residuals)",
+                        f"{1e3 * bd['ranking']:.1f}",
+                    ],
+                    [
+                        f"one residual evaluation ({bd['n_depth']} padded depth pixels for {bd['n_valid']}, "
+                        f"{bd['n_band']} band for {bd['n_band_real']})",
+                        f"{1e3 * bd['residual']:.1f}",
+                    ],
                     ["one Jacobian (`jax.jacfwd`, 7 columns)", f"{1e3 * bd['jacobian']:.1f}"],
-                    [f"whole `fit_depth` ({bd['steps']} solver steps over all rounds)", f"{1e3 * bd['fit']:.1f}"],
-                    [f"`fit_depth` from that start as `init` ({bd['steps_from_start']} steps): solve + covariance",
-                     f"{1e3 * bd['fit_from_start']:.1f}"],
-                ]), ""]
+                    [
+                        f"whole `fit_depth` ({bd['steps']} solver steps over all rounds)",
+                        f"{1e3 * bd['fit']:.1f}",
+                    ],
+                    [
+                        f"`fit_depth` from that start as `init` ({bd['steps_from_start']} steps): solve + covariance",
+                        f"{1e3 * bd['fit_from_start']:.1f}",
+                    ],
+                ],
+            ),
+            "",
+        ]
     if mem:
-        out += [table(["process", "peak RSS MiB"], [["python + jax + conefit imported, scene built, no fit", f"{mem['none']:.0f}"],
-                                                     ["one 640x480 float32 fit (compile included)", f"{mem['640x480']:.0f}"],
-                                                     ["one 1280x960 float32 fit (compile included)", f"{mem['1280x960']:.0f}"]]),
-                "", "Peak memory: `VmHWM` (peak resident set) from `/proc/self/status` at the end of a separate process "
-                "(not `ru_maxrss`, which Linux carries over from the forking parent).", ""]
+        out += [
+            table(
+                ["process", "peak RSS MiB"],
+                [
+                    ["python + jax + conefit imported, scene built, no fit", f"{mem['none']:.0f}"],
+                    ["one 640x480 float32 fit (compile included)", f"{mem['640x480']:.0f}"],
+                    ["one 1280x960 float32 fit (compile included)", f"{mem['1280x960']:.0f}"],
+                ],
+            ),
+            "",
+            "Peak memory: `VmHWM` (peak resident set) from `/proc/self/status` at the end of a separate process "
+            "(not `ru_maxrss`, which Linux carries over from the forking parent).",
+            "",
+        ]
     if have_plot:
-        out += ["Pareto plot: `benchmarks/pareto.png` (time against apex error / CRB), data in `benchmarks/pareto.csv`.", ""]
+        out += [
+            "Pareto plot: `benchmarks/pareto.png` (time against apex error / CRB), data in `benchmarks/pareto.csv`.",
+            "",
+        ]
     base = next((r for r in rows if r["config"] == "640x480 float32 lm"), None)
     if base:
         t_ok = base["time_ms"] <= 50
         c_ok = base["compile_s"] <= 10
-        out += ["### Targets", "",
-                f"- 640x480 float32 fit from no guess <= 50 ms after compile: **{'met' if t_ok else 'not met'}** "
-                f"({base['time_ms']:.0f} ms median, {base['time_min_ms']:.0f} ms best, {base['steps']:.0f} steps).",
-                f"- compile <= 10 s: **{'met' if c_ok else 'not met'}** ({base['compile_s']:.1f} s).",
-                f"- depth-determined parameters within 1.5x CRB (640x480): apex {base['apex_ratio']:.2f}x, axis "
-                f"{base['axis_ratio']:.2f}x, opening {base['alpha_ratio']:.2f}x "
-                f"(**{'met' if max(base['apex_ratio'], base['axis_ratio'], base['alpha_ratio']) <= 1.5 else 'not met'}**, "
-                f"{base['draws']} draws).", ""]
+        out += [
+            "### Targets",
+            "",
+            f"- 640x480 float32 fit from no guess <= 50 ms after compile: **{'met' if t_ok else 'not met'}** "
+            f"({base['time_ms']:.0f} ms median, {base['time_min_ms']:.0f} ms best, {base['steps']:.0f} steps).",
+            f"- compile <= 10 s: **{'met' if c_ok else 'not met'}** ({base['compile_s']:.1f} s).",
+            f"- depth-determined parameters within 1.5x CRB (640x480): apex {base['apex_ratio']:.2f}x, axis "
+            f"{base['axis_ratio']:.2f}x, opening {base['alpha_ratio']:.2f}x "
+            f"(**{'met' if max(base['apex_ratio'], base['axis_ratio'], base['alpha_ratio']) <= 1.5 else 'not met'}**, "
+            f"{base['draws']} draws).",
+            "",
+        ]
         if cap == "hidden":
-            out += [f"- height within 0.25 px footprint (640x480): {base['height_px']:.3f} px "
-                    f"(**{'met' if base['height_px'] <= 0.25 else 'not met'}**).", ""]
+            out += [
+                f"- height within 0.25 px footprint (640x480): {base['height_px']:.3f} px "
+                f"(**{'met' if base['height_px'] <= 0.25 else 'not met'}**).",
+                "",
+            ]
     return "\n".join(out)
 
 

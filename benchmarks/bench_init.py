@@ -79,7 +79,6 @@ import numpy as np
 
 import conefit
 
-
 W, H, FOCAL = 640, 480, 500.0
 NOISE = 1e-3
 MARGIN_PX = 2
@@ -102,7 +101,15 @@ def _perp_pair(u):
 def make_camera(eye, target, up, width=W, height=H, focal=FOCAL, dtype=np.float32):
     c = lambda x: np.asarray(x, dtype)
     return conefit.Camera.look_at(
-        c(eye), c(target), c(up), c(focal), c(focal), c((width - 1) / 2), c((height - 1) / 2), width, height
+        c(eye),
+        c(target),
+        c(up),
+        c(focal),
+        c(focal),
+        c((width - 1) / 2),
+        c((height - 1) / 2),
+        width,
+        height,
     )
 
 
@@ -122,7 +129,9 @@ def in_view(camera, base, axis, h, r, margin=MARGIN_PX):
     u = f * pc[:, 0] / pc[:, 2] + cx
     v = f * pc[:, 1] / pc[:, 2] + cy
     return bool(
-        u.min() >= margin and v.min() >= margin and u.max() <= camera.width - 1 - margin
+        u.min() >= margin
+        and v.min() >= margin
+        and u.max() <= camera.width - 1 - margin
         and v.max() <= camera.height - 1 - margin
     )
 
@@ -160,11 +169,15 @@ def draw_scene(seed, index, width=W, height=H, focal=FOCAL):
         if not in_view(camera, base, axis, h, r):
             redraws += 1
             continue
-        cone = conefit.Cone(base.astype(np.float32), axis.astype(np.float32), np.float32(h), np.float32(r))
+        cone = conefit.Cone(
+            base.astype(np.float32), axis.astype(np.float32), np.float32(h), np.float32(r)
+        )
         clean = np.asarray(_render(cone, camera))
         hit = clean > 0
         border = np.zeros_like(hit)
-        border[:MARGIN_PX], border[-MARGIN_PX:], border[:, :MARGIN_PX], border[:, -MARGIN_PX:] = (True,) * 4
+        border[:MARGIN_PX], border[-MARGIN_PX:], border[:, :MARGIN_PX], border[:, -MARGIN_PX:] = (
+            True,
+        ) * 4
         if not hit.any() or (hit & border).any():
             redraws += 1
             continue
@@ -175,9 +188,20 @@ def draw_scene(seed, index, width=W, height=H, focal=FOCAL):
         elevation = math.degrees(math.asin(np.clip(_unit(eye - base) @ axis, -1, 1)))
         cam_apex = float(np.linalg.norm(eye - apex))
         params = dict(
-            index=index, height=h, radius=r, ratio=ratio, axis=axis.tolist(), base=base.tolist(),
-            distance=distance, cam_apex=cam_apex, cap_visible=cap_visible, elevation_deg=elevation,
-            eye=eye.tolist(), up=up.tolist(), pixels=int(hit.sum()), redraws=redraws,
+            index=index,
+            height=h,
+            radius=r,
+            ratio=ratio,
+            axis=axis.tolist(),
+            base=base.tolist(),
+            distance=distance,
+            cam_apex=cam_apex,
+            cap_visible=cap_visible,
+            elevation_deg=elevation,
+            eye=eye.tolist(),
+            up=up.tolist(),
+            pixels=int(hit.sum()),
+            redraws=redraws,
         )
         return params, camera, clean, noisy, redraws
 
@@ -205,7 +229,9 @@ def errors(fit_cone, params):
 def success(err, params):
     apex_tol_mm = max(5.0, 10.0 * params["cam_apex"])  # 1% of the distance, in mm
     return (
-        err["apex_mm"] < apex_tol_mm and err["axis_deg"] < 1.0 and err["height_rel"] < 0.05
+        err["apex_mm"] < apex_tol_mm
+        and err["axis_deg"] < 1.0
+        and err["height_rel"] < 0.05
         and err["radius_rel"] < 0.05
     )
 
@@ -219,8 +245,11 @@ def disc_recovered(err, params, fit_unidentified, converged):
         return False
     cam_base = float(np.linalg.norm(np.asarray(params["eye"]) - np.asarray(params["base"])))
     return (
-        err["base_mm"] < max(5.0, 10.0 * cam_base) and err["axis_deg"] < 1.0 and err["radius_rel"] < 0.05
-        and "height" in fit_unidentified and not converged
+        err["base_mm"] < max(5.0, 10.0 * cam_base)
+        and err["axis_deg"] < 1.0
+        and err["radius_rel"] < 0.05
+        and "height" in fit_unidentified
+        and not converged
     )
 
 
@@ -233,7 +262,11 @@ def std_ratio(fit, params):
         # The apex std is not a field; the base std and the height std bound it loosely.
         e_h = abs(float(fit.cone.height) - params["height"]) / max(float(std.height), 1e-30)
         e_r = abs(float(fit.cone.radius) - params["radius"]) / max(float(std.radius), 1e-30)
-        e_b = float(np.linalg.norm(np.asarray(fit.cone.base) - (apex - params["height"] * np.asarray(params["axis"]))))
+        e_b = float(
+            np.linalg.norm(
+                np.asarray(fit.cone.base) - (apex - params["height"] * np.asarray(params["axis"]))
+            )
+        )
         e_b /= max(float(np.linalg.norm(np.asarray(std.base))), 1e-30)
         return max(e_h, e_r, e_b)
     except Exception:  # noqa: BLE001 - a diagnostic only
@@ -260,16 +293,26 @@ def oracle_fit(noisy, camera, params):
     the start is perfect. Where this fails the success test, no start would pass it: the
     image does not determine the cone to the test's tolerances (noise, few pixels, the
     height of a disc seen alone), and the scene measures the estimator, not the start."""
-    truth = conefit.Cone(np.asarray(params["base"], np.float32), np.asarray(params["axis"], np.float32),
-                         np.float32(params["height"]), np.float32(params["radius"]))
+    truth = conefit.Cone(
+        np.asarray(params["base"], np.float32),
+        np.asarray(params["axis"], np.float32),
+        np.float32(params["height"]),
+        np.float32(params["radius"]),
+    )
     try:
         fit = conefit.fit_depth(noisy, camera, init=truth)
         jax.block_until_ready(fit.cone)
     except Exception as e:  # noqa: BLE001 - recorded
         return dict(ok=False, disc_ok=False, error=f"{type(e).__name__}: {e}")
     err = errors(fit.cone, params)
-    return dict(ok=success(err, params), disc_ok=disc_recovered(err, params, fit.unidentified, bool(fit.converged)),
-                err=err, rms_mm=1e3 * fit.rms, converged=bool(fit.converged), steps=int(fit.steps))
+    return dict(
+        ok=success(err, params),
+        disc_ok=disc_recovered(err, params, fit.unidentified, bool(fit.converged)),
+        err=err,
+        rms_mm=1e3 * fit.rms,
+        converged=bool(fit.converged),
+        steps=int(fit.steps),
+    )
 
 
 def fit_scene(seed, index, verbose=False):
@@ -284,18 +327,40 @@ def fit_scene(seed, index, verbose=False):
         seconds = time.perf_counter() - t0
     except Exception as e:  # noqa: BLE001 - recorded as a failure with its reason
         seconds = time.perf_counter() - t0
-        return dict(params=params, size=size, new_size=new_size, seconds=seconds, error=f"{type(e).__name__}: {e}", ok=False,
-                    converged=False, false_conv=False, oracle=oracle_fit(noisy, camera, params))
+        return dict(
+            params=params,
+            size=size,
+            new_size=new_size,
+            seconds=seconds,
+            error=f"{type(e).__name__}: {e}",
+            ok=False,
+            converged=False,
+            false_conv=False,
+            oracle=oracle_fit(noisy, camera, params),
+        )
     err = errors(fit.cone, params)
     ok = success(err, params)
     return dict(
-        params=params, size=size, new_size=new_size, seconds=seconds, err=err, ok=ok, converged=bool(fit.converged),
-        false_conv=bool(fit.converged) and not ok, message=fit.message, steps=int(fit.steps),
-        rms_mm=1e3 * fit.rms, unidentified=list(fit.unidentified), std_ratio=std_ratio(fit, params),
+        params=params,
+        size=size,
+        new_size=new_size,
+        seconds=seconds,
+        err=err,
+        ok=ok,
+        converged=bool(fit.converged),
+        false_conv=bool(fit.converged) and not ok,
+        message=fit.message,
+        steps=int(fit.steps),
+        rms_mm=1e3 * fit.rms,
+        unidentified=list(fit.unidentified),
+        std_ratio=std_ratio(fit, params),
         disc_ok=disc_recovered(err, params, fit.unidentified, bool(fit.converged)),
-        fit=dict(apex=np.asarray(fit.cone.apex, np.float64).tolist(),
-                 axis=np.asarray(fit.cone.direction, np.float64).tolist(),
-                 height=float(fit.cone.height), radius=float(fit.cone.radius)),
+        fit=dict(
+            apex=np.asarray(fit.cone.apex, np.float64).tolist(),
+            axis=np.asarray(fit.cone.direction, np.float64).tolist(),
+            height=float(fit.cone.height),
+            radius=float(fit.cone.radius),
+        ),
         oracle=oracle_fit(noisy, camera, params),
     )
 
@@ -316,7 +381,9 @@ def machine_lines(argv):
     load = "%.2f %.2f %.2f" % os.getloadavg()
     try:
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        git = lambda *a: subprocess.run(["git", "-C", root, *a], capture_output=True, text=True).stdout.strip()
+        git = lambda *a: subprocess.run(
+            ["git", "-C", root, *a], capture_output=True, text=True
+        ).stdout.strip()
         commit = git("rev-parse", "--short", "HEAD")
         if git("status", "--porcelain", "conefit"):
             import hashlib
@@ -326,7 +393,11 @@ def machine_lines(argv):
         here = os.path.dirname(os.path.abspath(conefit.__file__))
         if not here.startswith(root + os.sep):
             stamp = os.path.join(os.path.dirname(here), "COMMIT")
-            commit = open(stamp).read().strip() if os.path.exists(stamp) else f"unknown, imported from {here}"
+            commit = (
+                open(stamp).read().strip()
+                if os.path.exists(stamp)
+                else f"unknown, imported from {here}"
+            )
     except OSError:
         commit = "unknown"
     return [
@@ -362,7 +433,7 @@ def replace_section(path, name, text):
     old = open(path).read() if os.path.exists(path) else "# Fitting benchmarks\n"
     block = f"{start}\n{text.rstrip()}\n{end}"
     if start in old and end in old:
-        new = old[: old.index(start)] + block + old[old.index(end) + len(end):]
+        new = old[: old.index(start)] + block + old[old.index(end) + len(end) :]
     else:
         new = old.rstrip() + "\n\n" + block + "\n"
     tmp = path + ".tmp"
@@ -412,9 +483,15 @@ def report(rows, args, argv, lines_machine, wall):
     got = [r for r in o_ok if r["ok"] or r.get("disc_ok")]
     missed = [r["params"]["index"] for r in o_ok if not (r["ok"] or r.get("disc_ok"))]
     beyond = [r["params"]["index"] for r in with_oracle if r not in o_ok]
-    lucky = [r["params"]["index"] for r in with_oracle if r not in o_ok and (r["ok"] or r.get("disc_ok"))]
+    lucky = [
+        r["params"]["index"] for r in with_oracle if r not in o_ok and (r["ok"] or r.get("disc_ok"))
+    ]
     out = [f"## Initialisation: {n} random scenes, `fit_depth(depth, camera)` with no init", ""]
-    out += lines_machine + ([f"- total wall time {wall / 60:.1f} min"] if math.isfinite(wall) else []) + [""]
+    out += (
+        lines_machine
+        + ([f"- total wall time {wall / 60:.1f} min"] if math.isfinite(wall) else [])
+        + [""]
+    )
     out += [
         "Scenes and the success test: see the docstring of `benchmarks/bench_init.py` (h 0.1-0.6 m, "
         "r/h 0.05-3 log-uniform, random axis, camera 0.6-3 m away, cap visible/hidden 50/50, 640x480 f=500, "
@@ -422,22 +499,50 @@ def report(rows, args, argv, lines_machine, wall):
         "< 1 deg, height and radius within 5%.",
         "",
         table(
-            ["scenes", "redrawn (not fully in view)", "success", "success or disc recovered (disc-only scenes)",
-             "the same, where the fit from the true cone does so", "converged flag", "false convergence", "raised",
-             "unidentified non-empty", "target"],
-            [[n, redraws, f"{ok} ({100 * ok / n:.1f}%)", f"{n_either} ({100 * n_either / n:.1f}%)",
-              f"{len(got)} of {len(o_ok)} ({_percent(len(got), len(o_ok))})" if with_oracle else "n/a",
-              f"{conv} ({100 * conv / n:.1f}%)", false_conv, errored, unident, ">= 99% success"]],
+            [
+                "scenes",
+                "redrawn (not fully in view)",
+                "success",
+                "success or disc recovered (disc-only scenes)",
+                "the same, where the fit from the true cone does so",
+                "converged flag",
+                "false convergence",
+                "raised",
+                "unidentified non-empty",
+                "target",
+            ],
+            [
+                [
+                    n,
+                    redraws,
+                    f"{ok} ({100 * ok / n:.1f}%)",
+                    f"{n_either} ({100 * n_either / n:.1f}%)",
+                    f"{len(got)} of {len(o_ok)} ({_percent(len(got), len(o_ok))})"
+                    if with_oracle
+                    else "n/a",
+                    f"{conv} ({100 * conv / n:.1f}%)",
+                    false_conv,
+                    errored,
+                    unident,
+                    ">= 99% success",
+                ]
+            ],
         ),
         "",
     ]
+
     # Breakdown.
     def group(name, pred):
         sel = [r for r in rows if pred(r["params"])]
         if not sel:
             return [name, 0, "-", "-"]
         k = sum(r["ok"] for r in sel)
-        return [name, len(sel), f"{k} ({100 * k / len(sel):.0f}%)", sum(r["false_conv"] for r in sel)]
+        return [
+            name,
+            len(sel),
+            f"{k} ({100 * k / len(sel):.0f}%)",
+            sum(r["false_conv"] for r in sel),
+        ]
 
     disc = [r for r in rows if r["params"]["lateral_margin_deg"] < 0]
     ident = [r for r in rows if r["params"]["lateral_margin_deg"] >= 0]
@@ -460,11 +565,21 @@ def report(rows, args, argv, lines_machine, wall):
             f"(`oracle_fit`): the estimator's answer where the start is perfect. That fit passes the success "
             f"test, or recovers the disc on a disc-only scene, on {len(o_ok)} of {len(with_oracle)} scenes; from no "
             f"guess the fit does so on **{len(got)} of those {len(o_ok)} ({_percent(len(got), len(o_ok))})**"
-            + (f" (missed: scene{'s' * (len(missed) > 1)} {', '.join(map(str, missed))})" if missed else "")
-            + f". On the other {len(beyond)} scenes (" + ", ".join(map(str, beyond)) + ") the fit from the truth fails "
+            + (
+                f" (missed: scene{'s' * (len(missed) > 1)} {', '.join(map(str, missed))})"
+                if missed
+                else ""
+            )
+            + f". On the other {len(beyond)} scenes ("
+            + ", ".join(map(str, beyond))
+            + ") the fit from the truth fails "
             "the test too: no start passes it there, because the image does not determine the cone to the test's "
             "tolerances (few pixels under 1 mm noise, a lateral surface seen edge-on)"
-            + (f"; the fit from no guess passed on {len(lucky)} of them ({', '.join(map(str, lucky))})" if lucky else "")
+            + (
+                f"; the fit from no guess passed on {len(lucky)} of them ({', '.join(map(str, lucky))})"
+                if lucky
+                else ""
+            )
             + ".",
             "",
         ]
@@ -479,10 +594,19 @@ def report(rows, args, argv, lines_machine, wall):
                 group("r/h >= 1 (flat)", lambda p: p["ratio"] >= 1),
                 group("< 2000 pixels", lambda p: p["pixels"] < 2000),
                 group(">= 2000 pixels", lambda p: p["pixels"] >= 2000),
-                group("elevation within 10 deg of the base plane (cap edge-on)", lambda p: abs(p["elevation_deg"]) < 10),
+                group(
+                    "elevation within 10 deg of the base plane (cap edge-on)",
+                    lambda p: abs(p["elevation_deg"]) < 10,
+                ),
                 group("disc only (lateral surface hidden)", lambda p: p["lateral_margin_deg"] < 0),
-                group("cap visible, lateral surface in view", lambda p: p["cap_visible"] and p["lateral_margin_deg"] >= 0),
-                group("lateral surface in view by < 1 deg (seen edge-on past the cap)", lambda p: 0 <= p["lateral_margin_deg"] < 1),
+                group(
+                    "cap visible, lateral surface in view",
+                    lambda p: p["cap_visible"] and p["lateral_margin_deg"] >= 0,
+                ),
+                group(
+                    "lateral surface in view by < 1 deg (seen edge-on past the cap)",
+                    lambda p: 0 <= p["lateral_margin_deg"] < 1,
+                ),
                 group("< 300 pixels (fit_depth's small-object rule)", lambda p: p["pixels"] < 300),
                 group(
                     "lateral surface in view by >= 1 deg, >= 300 pixels",
@@ -494,24 +618,58 @@ def report(rows, args, argv, lines_machine, wall):
         table(
             ["fit time", "calls", "median", "min", "max"],
             [
-                ["warm (problem size compiled before)", len(warm), md(warm),
-                 md([min(warm)]) if warm else "n/a", md([max(warm)]) if warm else "n/a"],
-                ["first call of a problem size in its process (compile, or a load from the persistent cache)", len(cold), md(cold),
-                 md([min(cold)]) if cold else "n/a", md([max(cold)]) if cold else "n/a"],
+                [
+                    "warm (problem size compiled before)",
+                    len(warm),
+                    md(warm),
+                    md([min(warm)]) if warm else "n/a",
+                    md([max(warm)]) if warm else "n/a",
+                ],
+                [
+                    "first call of a problem size in its process (compile, or a load from the persistent cache)",
+                    len(cold),
+                    md(cold),
+                    md([min(cold)]) if cold else "n/a",
+                    md([max(cold)]) if cold else "n/a",
+                ],
             ],
         ),
         "",
         f"Solver steps (all rounds): median {statistics.median(steps):.0f}, max {max(steps)}; "
         f"{len(seen)} distinct padded problem sizes (each compiles once per process; the persistent cache, when "
-        f"given, serves later processes)." if steps else "",
+        f"given, serves later processes)."
+        if steps
+        else "",
         "",
     ]
     fails = [r for r in rows if not r["ok"]]
     if fails:
-        out += [f"### Failures ({len(fails)}); rebuild one with `python benchmarks/bench_init.py --seed {args.seed} --scene INDEX`", ""]
-        hdr = ["index", "h m", "r m", "r/h", "dist m", "cap", "elev deg", "lateral margin deg", "pixels", "apex err mm", "axis err deg",
-               "h err %", "r err %", "converged", "steps", "err/std", "disc recovered", "from the truth: passes",
-               "depth rms mm: no guess / from the truth", "message"]
+        out += [
+            f"### Failures ({len(fails)}); rebuild one with `python benchmarks/bench_init.py --seed {args.seed} --scene INDEX`",
+            "",
+        ]
+        hdr = [
+            "index",
+            "h m",
+            "r m",
+            "r/h",
+            "dist m",
+            "cap",
+            "elev deg",
+            "lateral margin deg",
+            "pixels",
+            "apex err mm",
+            "axis err deg",
+            "h err %",
+            "r err %",
+            "converged",
+            "steps",
+            "err/std",
+            "disc recovered",
+            "from the truth: passes",
+            "depth rms mm: no guess / from the truth",
+            "message",
+        ]
         trs = []
         for r in fails:
             p = r["params"]
@@ -520,8 +678,18 @@ def report(rows, args, argv, lines_machine, wall):
                 conv, st, ratio, msg = "raised", "-", "-", r["error"][:80]
             else:
                 x = r["err"]
-                e = [f"{x['apex_mm']:.1f}", f"{x['axis_deg']:.2f}", f"{100 * x['height_rel']:.1f}", f"{100 * x['radius_rel']:.1f}"]
-                conv, st, ratio, msg = r["converged"], r["steps"], f"{r['std_ratio']:.0f}", r["message"]
+                e = [
+                    f"{x['apex_mm']:.1f}",
+                    f"{x['axis_deg']:.2f}",
+                    f"{100 * x['height_rel']:.1f}",
+                    f"{100 * x['radius_rel']:.1f}",
+                ]
+                conv, st, ratio, msg = (
+                    r["converged"],
+                    r["steps"],
+                    f"{r['std_ratio']:.0f}",
+                    r["message"],
+                )
             dsc = "-" if p["lateral_margin_deg"] >= 0 else ("yes" if r.get("disc_ok") else "no")
             o = r.get("oracle")
             if o is None:
@@ -530,15 +698,48 @@ def report(rows, args, argv, lines_machine, wall):
                 o_pass, o_rms = "raised", "-"
             else:
                 o_pass = "yes" if o["ok"] else ("disc" if o.get("disc_ok") else "no")
-                o_rms = f"{r['rms_mm']:.3f} / {o['rms_mm']:.3f}" if "rms_mm" in r else f"- / {o['rms_mm']:.3f}"
-            trs.append([p["index"], f"{p['height']:.3f}", f"{p['radius']:.3f}", f"{p['ratio']:.2f}", f"{p['distance']:.2f}",
-                        "visible" if p["cap_visible"] else "hidden", f"{p['elevation_deg']:.0f}", f"{p['lateral_margin_deg']:.0f}", p["pixels"], *e, conv, st,
-                        ratio, dsc, o_pass, o_rms, msg])
+                o_rms = (
+                    f"{r['rms_mm']:.3f} / {o['rms_mm']:.3f}"
+                    if "rms_mm" in r
+                    else f"- / {o['rms_mm']:.3f}"
+                )
+            trs.append(
+                [
+                    p["index"],
+                    f"{p['height']:.3f}",
+                    f"{p['radius']:.3f}",
+                    f"{p['ratio']:.2f}",
+                    f"{p['distance']:.2f}",
+                    "visible" if p["cap_visible"] else "hidden",
+                    f"{p['elevation_deg']:.0f}",
+                    f"{p['lateral_margin_deg']:.0f}",
+                    p["pixels"],
+                    *e,
+                    conv,
+                    st,
+                    ratio,
+                    dsc,
+                    o_pass,
+                    o_rms,
+                    msg,
+                ]
+            )
         out += [table(hdr, trs), ""]
-        out += ["Scene parameters of each failure (axis, base, eye, up in world metres; camera looks at the origin):", "", "```"]
+        out += [
+            "Scene parameters of each failure (axis, base, eye, up in world metres; camera looks at the origin):",
+            "",
+            "```",
+        ]
         for r in fails:
             p = r["params"]
-            out.append(json.dumps({k: (np.round(v, 6).tolist() if isinstance(v, list) else v) for k, v in p.items()}))
+            out.append(
+                json.dumps(
+                    {
+                        k: (np.round(v, 6).tolist() if isinstance(v, list) else v)
+                        for k, v in p.items()
+                    }
+                )
+            )
         out += ["```", ""]
     return "\n".join(out)
 
@@ -563,28 +764,60 @@ def _load_jsonl(path):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog="See the module docstring for the scenes and the success test.")
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="See the module docstring for the scenes and the success test.",
+    )
     ap.add_argument("--n", type=int, default=200, help="number of scenes (default 200)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the scene generator (default 0)")
     ap.add_argument("--only", type=int, nargs="*", default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--scene", type=int, nargs="*", help="fit only these scene indices, verbosely, and print them")
-    ap.add_argument("--results", default=None, help="markdown file to write the section into (e.g. benchmarks/RESULTS_fit.md)")
-    ap.add_argument("--jsonl", default=None, help="write one JSON line per scene here as it finishes")
-    ap.add_argument("--chunk", type=int, default=25,
-                    help="fit this many scenes per child process (default 25; 0: all in this process). Every new "
-                         "padded problem size leaves a compiled executable and its memory mappings behind; one "
-                         "process hit vm.max_map_count (LLVM 'Unable to allocate section memory') after ~50 scenes")
-    ap.add_argument("--resume", nargs="*", default=(),
-                    help="--jsonl files of earlier runs: their scenes are kept, not fitted again")
+    ap.add_argument(
+        "--scene",
+        type=int,
+        nargs="*",
+        help="fit only these scene indices, verbosely, and print them",
+    )
+    ap.add_argument(
+        "--results",
+        default=None,
+        help="markdown file to write the section into (e.g. benchmarks/RESULTS_fit.md)",
+    )
+    ap.add_argument(
+        "--jsonl", default=None, help="write one JSON line per scene here as it finishes"
+    )
+    ap.add_argument(
+        "--chunk",
+        type=int,
+        default=25,
+        help="fit this many scenes per child process (default 25; 0: all in this process). Every new "
+        "padded problem size leaves a compiled executable and its memory mappings behind; one "
+        "process hit vm.max_map_count (LLVM 'Unable to allocate section memory') after ~50 scenes",
+    )
+    ap.add_argument(
+        "--resume",
+        nargs="*",
+        default=(),
+        help="--jsonl files of earlier runs: their scenes are kept, not fitted again",
+    )
     ap.add_argument("--start", type=int, default=0, help="first scene index (default 0)")
-    ap.add_argument("--reverse", action="store_true",
-                    help="fit the scenes from the last to the first (a second process can then share the work: "
-                         "merge both --jsonl files with --from-jsonl A B)")
-    ap.add_argument("--from-jsonl", default=None, nargs="+",
-                    help="rebuild the report from a --jsonl file of an earlier (possibly interrupted) run, fitting nothing")
-    ap.add_argument("--cache", default=None,
-                    help="JAX persistent compilation cache directory (speeds up reruns; compile times then drop)")
+    ap.add_argument(
+        "--reverse",
+        action="store_true",
+        help="fit the scenes from the last to the first (a second process can then share the work: "
+        "merge both --jsonl files with --from-jsonl A B)",
+    )
+    ap.add_argument(
+        "--from-jsonl",
+        default=None,
+        nargs="+",
+        help="rebuild the report from a --jsonl file of an earlier (possibly interrupted) run, fitting nothing",
+    )
+    ap.add_argument(
+        "--cache",
+        default=None,
+        help="JAX persistent compilation cache directory (speeds up reruns; compile times then drop)",
+    )
     args = ap.parse_args(argv)
     if args.cache:
         jax.config.update("jax_compilation_cache_dir", args.cache)
@@ -599,17 +832,28 @@ def main(argv=None):
         return
 
     if args.from_jsonl:
-        headers = [json.loads(l) for path in args.from_jsonl for l in open(path) if '"header"' in l[:12]]
+        headers = [
+            json.loads(l) for path in args.from_jsonl for l in open(path) if '"header"' in l[:12]
+        ]
         by_index = {}
         for path in args.from_jsonl:
             for r in _load_jsonl(path):
                 by_index.setdefault(r["params"]["index"], r)
         rows = [by_index[i] for i in sorted(by_index)]
         if headers:  # the machine lines of the run that fitted the scenes
-            lines_machine = headers[0]["header"] + [f"- report rebuilt with `python {' '.join(argv_s)}`"] + [
-                f"- also: {h['header'][2][2:]}" for h in headers[1:] if h["header"][2] != headers[0]["header"][2]]
+            lines_machine = (
+                headers[0]["header"]
+                + [f"- report rebuilt with `python {' '.join(argv_s)}`"]
+                + [
+                    f"- also: {h['header'][2][2:]}"
+                    for h in headers[1:]
+                    if h["header"][2] != headers[0]["header"][2]
+                ]
+            )
         else:
-            lines_machine.append(f"- report rebuilt from `{args.from_jsonl}`; the lines above describe the rebuild, not the run")
+            lines_machine.append(
+                f"- report rebuilt from `{args.from_jsonl}`; the lines above describe the rebuild, not the run"
+            )
         args.n = len(rows)
         text = report(rows, args, argv_s, lines_machine, float("nan"))
         print(text)
@@ -647,8 +891,18 @@ def main(argv=None):
         while pending:
             part = pending[: args.chunk]
             with tempfile.NamedTemporaryFile("r", suffix=".jsonl", delete=False) as tmp:
-                cmd = [sys.executable, os.path.abspath(__file__), "--seed", str(args.seed), "--chunk", "0",
-                       "--jsonl", tmp.name, "--only", *map(str, part)]
+                cmd = [
+                    sys.executable,
+                    os.path.abspath(__file__),
+                    "--seed",
+                    str(args.seed),
+                    "--chunk",
+                    "0",
+                    "--jsonl",
+                    tmp.name,
+                    "--only",
+                    *map(str, part),
+                ]
                 if args.cache:
                     cmd += ["--cache", args.cache]
                 subprocess.run(cmd, check=False)
@@ -692,7 +946,9 @@ def main(argv=None):
     if args.only is not None:
         return
     if done and args.resume:
-        lines_machine.append(f"- scenes resumed from {', '.join(args.resume)}: their header lines are in the JSONL")
+        lines_machine.append(
+            f"- scenes resumed from {', '.join(args.resume)}: their header lines are in the JSONL"
+        )
     text = report(rows, args, argv_s, lines_machine, wall)
     print(text)
     if args.results:

@@ -28,14 +28,10 @@ import sys
 
 import jax
 
-
 jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
-import conefit  # noqa: E402
-
 from _common import (  # noqa: E402
     AXIS,
     BASE,
@@ -52,10 +48,14 @@ from _common import (  # noqa: E402
 )
 from numpy_reference import textbook_intersect  # noqa: E402
 
+import conefit  # noqa: E402
+
 
 def make_cone(base, dtype):
     return conefit.Cone(
-        jnp.asarray(base, dtype), jnp.asarray(AXIS, dtype), jnp.asarray(HEIGHT, dtype),
+        jnp.asarray(base, dtype),
+        jnp.asarray(AXIS, dtype),
+        jnp.asarray(HEIGHT, dtype),
         jnp.asarray(RADIUS, dtype),
     )
 
@@ -76,8 +76,12 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
-    parser.add_argument("--repeats", type=int, default=20, help="timed calls per row (median and best reported)")
-    parser.add_argument("--far", type=float, default=300.0, help="far-camera distance in cone sizes (h + r)")
+    parser.add_argument(
+        "--repeats", type=int, default=20, help="timed calls per row (median and best reported)"
+    )
+    parser.add_argument(
+        "--far", type=float, default=300.0, help="far-camera distance in cone sizes (h + r)"
+    )
     args = parser.parse_args(argv)
     W, H, n = args.width, args.height, args.width * args.height
 
@@ -93,8 +97,12 @@ def main(argv=None):
         f_hit, c_hit = timed_compile(lambda c, o, d: conefit.intersect(c, o, d), cone, oj, dj)
         f_t, c_t = timed_compile(lambda c, o, d: conefit.intersect(c, o, d).t, cone, oj, dj)
         camera = conefit.Camera(
-            jnp.asarray(FOCAL, dtype), jnp.asarray(FOCAL, dtype), jnp.asarray((W - 1) / 2, dtype),
-            jnp.asarray((H - 1) / 2, dtype), W, H,
+            jnp.asarray(FOCAL, dtype),
+            jnp.asarray(FOCAL, dtype),
+            jnp.asarray((W - 1) / 2, dtype),
+            jnp.asarray((H - 1) / 2, dtype),
+            W,
+            H,
         )
         f_r, c_r = timed_compile(lambda c, cam: conefit.render_depth(c, cam), cone, camera)
 
@@ -104,7 +112,9 @@ def main(argv=None):
             ("conefit.render_depth", f_r, (cone, camera), c_r),
         ):
             med, rate, best = summary(run_times(fn, *fargs, repeats=args.repeats), n)
-            rows.append([label, name, f"{ct:.2f}", f"{med * 1e3:.2f}", fmt_rate(rate), fmt_rate(best)])
+            rows.append(
+                [label, name, f"{ct:.2f}", f"{med * 1e3:.2f}", fmt_rate(rate), fmt_rate(best)]
+            )
             rows[-1].append(label)  # placeholder for the ratio, filled below
         depth[("intersect", name)] = np.asarray(f_t(cone, oj, dj))
         depth[("render", name)] = np.asarray(f_r(cone, camera)).reshape(-1)
@@ -112,7 +122,17 @@ def main(argv=None):
         np_fn = lambda: textbook_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d)  # noqa: E731
         med, rate, best = summary(run_times(np_fn, repeats=max(3, args.repeats // 4), warmup=1), n)
         numpy_rate[name] = rate
-        rows.append(["numpy textbook (numpy_reference.py)", name, "-", f"{med * 1e3:.2f}", fmt_rate(rate), fmt_rate(best), None])
+        rows.append(
+            [
+                "numpy textbook (numpy_reference.py)",
+                name,
+                "-",
+                f"{med * 1e3:.2f}",
+                fmt_rate(rate),
+                fmt_rate(best),
+                None,
+            ]
+        )
         depth[("numpy", name)] = np_fn()
 
     # Ratio column: rays/s at the median over the numpy path of the same dtype.
@@ -161,15 +181,36 @@ def main(argv=None):
     far_hit = int(np.sum(np.isfinite(far_ref)))
 
     out = [f"## bench_intersect: {W}x{H} rays ({n} rays), cone ~1 m away, {n_hit} rays hit", ""]
-    out += machine_lines() + [f"- repeats: {args.repeats} (numpy: {max(3, args.repeats // 4)}), after 2 warm-up calls", ""]
-    out.append(table(
-        ("path", "dtype", "compile s", "median ms", "rays/s (median)", "rays/s (best)", "vs numpy same dtype"),
-        rows,
-    ))
-    out += ["", "Depth error against conefit.intersect float64, |z - z64| / z64 over rays both hit:", ""]
+    out += machine_lines() + [
+        f"- repeats: {args.repeats} (numpy: {max(3, args.repeats // 4)}), after 2 warm-up calls",
+        "",
+    ]
+    out.append(
+        table(
+            (
+                "path",
+                "dtype",
+                "compile s",
+                "median ms",
+                "rays/s (median)",
+                "rays/s (best)",
+                "vs numpy same dtype",
+            ),
+            rows,
+        )
+    )
+    out += [
+        "",
+        "Depth error against conefit.intersect float64, |z - z64| / z64 over rays both hit:",
+        "",
+    ]
     out.append(table(("path", "max rel", "RMS rel", "hit/miss differs"), acc))
-    out += ["", f"Far camera: the cone {args.far:g} sizes ({dist:.1f} m) away, f = {FOCAL * scale:.0f} px, "
-            f"{far_hit} rays hit; |z - z64| / (h + r) against conefit float64:", ""]
+    out += [
+        "",
+        f"Far camera: the cone {args.far:g} sizes ({dist:.1f} m) away, f = {FOCAL * scale:.0f} px, "
+        f"{far_hit} rays hit; |z - z64| / (h + r) against conefit float64:",
+        "",
+    ]
     out.append(table(("path", "max / size", "RMS / size", "hit/miss differs"), far_rows))
 
     f32 = {r[0]: r for r in rows if r[1] == "float32"}

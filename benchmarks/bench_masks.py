@@ -47,7 +47,6 @@ from bench_init import replace_section  # noqa: E402
 
 import conefit  # noqa: E402
 
-
 render_mask = jax.jit(conefit.render_mask)
 
 
@@ -72,12 +71,25 @@ def draw_scene(seed, i, *, views=3, size=(640, 480), f=500.0):
         for k in range(views):
             az = az0 + 2 * math.pi * k / views + math.radians(rng.uniform(-20, 20))
             el = math.radians(rng.uniform(-60, 60))
-            eye = D * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+            eye = D * np.array(
+                [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
+            )
             fwd = -eye / np.linalg.norm(eye)
             up = random_rotation_about(fwd, rng)
             w, hh = size
-            cams.append(conefit.Camera.look_at(eye=eye, target=np.zeros(3), up=up, fx=f, fy=f,
-                                               cx=(w - 1) / 2, cy=(hh - 1) / 2, width=w, height=hh))
+            cams.append(
+                conefit.Camera.look_at(
+                    eye=eye,
+                    target=np.zeros(3),
+                    up=up,
+                    fx=f,
+                    fy=f,
+                    cx=(w - 1) / 2,
+                    cy=(hh - 1) / 2,
+                    width=w,
+                    height=hh,
+                )
+            )
         if all(in_view(cone, c) for c in cams):
             return cone, cams, D, redraws
         redraws += 1
@@ -90,7 +102,9 @@ def rim_points(cone, n=720):
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(u, e1)
     a = np.linspace(0, 2 * math.pi, n, endpoint=False)
-    return np.asarray(cone.base) + float(cone.radius) * (np.outer(np.cos(a), e1) + np.outer(np.sin(a), e2))
+    return np.asarray(cone.base) + float(cone.radius) * (
+        np.outer(np.cos(a), e1) + np.outer(np.sin(a), e2)
+    )
 
 
 def in_view(cone, cam, margin=2):
@@ -100,8 +114,14 @@ def in_view(cone, cam, margin=2):
     if np.any(Xc[:, 2] <= 0.05):
         return False
     uv = np.asarray(cam.project(jnp.asarray(pts)))
-    return bool(np.all((uv[:, 0] >= margin) & (uv[:, 0] <= cam.width - 1 - margin)
-                       & (uv[:, 1] >= margin) & (uv[:, 1] <= cam.height - 1 - margin)))
+    return bool(
+        np.all(
+            (uv[:, 0] >= margin)
+            & (uv[:, 0] <= cam.width - 1 - margin)
+            & (uv[:, 1] >= margin)
+            & (uv[:, 1] <= cam.height - 1 - margin)
+        )
+    )
 
 
 def apex_inside_rim(cone, cam):
@@ -131,7 +151,13 @@ def errors(fit, truth):
 
 def success(e, D, fit=None, truth=None):
     tol = max(3e-3, 2e-3 * D)
-    if e["apex"] < tol and e["base"] < tol and e["axis"] < 0.5 and e["height"] < 0.02 and e["radius"] < 0.02:
+    if (
+        e["apex"] < tol
+        and e["base"] < tol
+        and e["axis"] < 0.5
+        and e["height"] < 0.02
+        and e["radius"] < 0.02
+    ):
         return True
     # Small, thin or distant cones: the masks' resolution does not reach the fixed thresholds;
     # a fit within 5 of its own standard deviations on every field is in the right basin.
@@ -146,7 +172,9 @@ def within_std(res, truth):
     zs = []
     for name in ("base", "axis", "height", "radius"):
         f = np.atleast_1d(np.asarray(getattr(res.cone, name), np.float64))
-        t = np.atleast_1d(np.asarray(truth.direction if name == "axis" else getattr(truth, name), np.float64))
+        t = np.atleast_1d(
+            np.asarray(truth.direction if name == "axis" else getattr(truth, name), np.float64)
+        )
         s = np.atleast_1d(np.asarray(getattr(res.std, name), np.float64))
         if not np.all(np.isfinite(s)) or np.any(s <= 0):
             return None
@@ -162,7 +190,11 @@ def run_scenes(args):
     rows = []
     for i in range(args.first, args.first + args.scenes):
         truth, cams, D, redraws = draw_scene(args.seed, i)
-        masks = flip([np.asarray(render_mask(truth, c)) for c in cams], args.flip, np.random.default_rng([args.seed, i, 1]))
+        masks = flip(
+            [np.asarray(render_mask(truth, c)) for c in cams],
+            args.flip,
+            np.random.default_rng([args.seed, i, 1]),
+        )
         t0 = time.perf_counter()
         try:
             res = conefit.fit_masks(masks, cams, dtype=jnp.float32)
@@ -173,12 +205,33 @@ def run_scenes(args):
         dt = time.perf_counter() - t0
         hidden = all(apex_inside_rim(truth, c) for c in cams)
         if hidden:  # nothing shows the apex: the right answer is "not determined"
-            ok = e is not None and (ok or (not conv and bool({"axis", "height"} & set(res.unidentified))))
-        rows.append(dict(i=i, ok=ok, hidden=hidden, converged=conv, e=e, time=dt, D=D, rh=float(truth.radius / truth.height),
-                         h=float(truth.height), msg=msg))
+            ok = e is not None and (
+                ok or (not conv and bool({"axis", "height"} & set(res.unidentified)))
+            )
+        rows.append(
+            dict(
+                i=i,
+                ok=ok,
+                hidden=hidden,
+                converged=conv,
+                e=e,
+                time=dt,
+                D=D,
+                rh=float(truth.radius / truth.height),
+                h=float(truth.height),
+                msg=msg,
+            )
+        )
         flag = ("ok " if ok else "BAD") + ("(apex hidden in every view)" if hidden else "")
-        es = "" if e is None else f"apex {e['apex'] * 1e3:7.3f} mm axis {e['axis']:7.3f} deg h {e['height']:.2%} r {e['radius']:.2%}"
-        print(f"scene {i:3d} {flag} conv={conv!s:5} {dt:6.1f} s D={D:.2f} r/h={rows[-1]['rh']:.2f} {es} {msg[:60]}", flush=True)
+        es = (
+            ""
+            if e is None
+            else f"apex {e['apex'] * 1e3:7.3f} mm axis {e['axis']:7.3f} deg h {e['height']:.2%} r {e['radius']:.2%}"
+        )
+        print(
+            f"scene {i:3d} {flag} conv={conv!s:5} {dt:6.1f} s D={D:.2f} r/h={rows[-1]['rh']:.2f} {es} {msg[:60]}",
+            flush=True,
+        )
     n = len(rows)
     n_ok = sum(r["ok"] for r in rows)
     hidden = [r for r in rows if r["hidden"]]
@@ -206,11 +259,16 @@ def run_scenes(args):
     ]
     bad = [r for r in rows if not r["ok"]]
     if bad:
-        lines += ["| scene | D (m) | r/h | h (m) | converged | apex err (mm) | axis err (deg) | message |", "|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "| scene | D (m) | r/h | h (m) | converged | apex err (mm) | axis err (deg) | message |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for r in bad:
             e = r["e"] or {}
-            lines.append(f"| {r['i']} | {r['D']:.2f} | {r['rh']:.2f} | {r['h']:.2f} | {r['converged']} | "
-                         f"{e.get('apex', float('nan')) * 1e3:.2f} | {e.get('axis', float('nan')):.2f} | {r['msg'][:70]} |")
+            lines.append(
+                f"| {r['i']} | {r['D']:.2f} | {r['rh']:.2f} | {r['h']:.2f} | {r['converged']} | "
+                f"{e.get('apex', float('nan')) * 1e3:.2f} | {e.get('axis', float('nan')):.2f} | {r['msg'][:70]} |"
+            )
         lines.append("")
     return lines
 
@@ -223,8 +281,19 @@ def the_scene(views, size, f):
         a = 2 * math.pi * k / views
         eye = target + 1.2 * np.array([0.9 * math.cos(a), 0.9 * math.sin(a), 0.45])
         w, h = size
-        cams.append(conefit.Camera.look_at(eye=eye, target=target, up=[0, 0, 1], fx=f, fy=f,
-                                           cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h))
+        cams.append(
+            conefit.Camera.look_at(
+                eye=eye,
+                target=target,
+                up=[0, 0, 1],
+                fx=f,
+                fy=f,
+                cx=(w - 1) / 2,
+                cy=(h - 1) / 2,
+                width=w,
+                height=h,
+            )
+        )
     return truth, cams
 
 
@@ -242,7 +311,10 @@ def run_table(args):
         "| views | resolution | f (px) | edge points | fit (s) | first call (s) | steps | apex err (mm) | axis err (deg) | height err (mm) | radius err (mm) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    configs = [(v, (640, 480), 500.0) for v in (1, 2, 3, 4, 6)] + [(3, (320, 240), 250.0), (3, (1280, 960), 1000.0)]
+    configs = [(v, (640, 480), 500.0) for v in (1, 2, 3, 4, 6)] + [
+        (3, (320, 240), 250.0),
+        (3, (1280, 960), 1000.0),
+    ]
     for views, size, f in configs:
         truth, cams = the_scene(views, size, f)
         masks = [np.asarray(render_mask(truth, c)) for c in cams]
@@ -252,7 +324,10 @@ def run_table(args):
             perp = np.cross(u, [1.0, 0, 0])
             perp /= np.linalg.norm(perp)
             tilted = math.cos(math.radians(5)) * u + math.sin(math.radians(5)) * perp
-            kw.update(init=conefit.Cone(np.asarray(truth.base) + [0.02, 0, 0], tilted, 0.4, 0.17), fixed=("height",))
+            kw.update(
+                init=conefit.Cone(np.asarray(truth.base) + [0.02, 0, 0], tilted, 0.4, 0.17),
+                fixed=("height",),
+            )
         t0 = time.perf_counter()
         res = conefit.fit_masks(masks, cams, **kw)
         first = time.perf_counter() - t0
@@ -274,7 +349,9 @@ def run_table(args):
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--scenes", type=int, default=0)
     p.add_argument("--first", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
@@ -282,21 +359,34 @@ def main():
     p.add_argument("--scene", type=int, default=None, help="fit one scene and print it")
     p.add_argument("--table", action="store_true")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "RESULTS.md"),
-                   help="markdown file whose bench_masks sections are replaced (default benchmarks/RESULTS.md)")
+    p.add_argument(
+        "--out",
+        default=os.path.join(os.path.dirname(__file__), "RESULTS.md"),
+        help="markdown file whose bench_masks sections are replaced (default benchmarks/RESULTS.md)",
+    )
     args = p.parse_args()
     if args.scene is not None:
         args.first, args.scenes = args.scene, 1
         run_scenes(args)
         return
-    header = [f"- written by `python benchmarks/bench_masks.py {' '.join(sys.argv[1:])}` on "
-              f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"] + machine_lines() + [""]
+    header = (
+        [
+            f"- written by `python benchmarks/bench_masks.py {' '.join(sys.argv[1:])}` on "
+            f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
+        ]
+        + machine_lines()
+        + [""]
+    )
     if args.table:
         lines = run_table(args)
-        replace_section(args.out, "bench_masks_table", "\n".join(lines[:1] + [""] + header + lines[1:]))
+        replace_section(
+            args.out, "bench_masks_table", "\n".join(lines[:1] + [""] + header + lines[1:])
+        )
     if args.scenes:
         lines = run_scenes(args)
-        replace_section(args.out, "bench_masks_scenes", "\n".join(lines[:1] + [""] + header + lines[1:]))
+        replace_section(
+            args.out, "bench_masks_scenes", "\n".join(lines[:1] + [""] + header + lines[1:])
+        )
     print(f"wrote {args.out}")
 
 

@@ -39,10 +39,10 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
 
-import conefit  # noqa: E402
 import bench_fit  # noqa: E402
 import bench_init  # noqa: E402
 
+import conefit  # noqa: E402
 
 FACETS = (20, 64, 256, 1024)
 NOISE = 1e-3
@@ -56,8 +56,9 @@ def open3d_depth(cone, cam, facets, rays=None):
     except (ImportError, OSError):
         return None
     base, axis = np.asarray(cone.base, np.float64), bench_fit.unit(cone.axis)
-    mesh = o3d.geometry.TriangleMesh.create_cone(radius=float(cone.radius), height=float(cone.height),
-                                                 resolution=facets, split=1)
+    mesh = o3d.geometry.TriangleMesh.create_cone(
+        radius=float(cone.radius), height=float(cone.height), resolution=facets, split=1
+    )
     # Open3D's cone: base disc about the origin in the z = 0 plane, apex at (0, 0, height).
     z = np.array([0.0, 0.0, 1.0])
     v, c = np.cross(z, axis), float(z @ axis)
@@ -65,14 +66,21 @@ def open3d_depth(cone, cam, facets, rays=None):
     rot = np.diag([1.0, -1.0, -1.0]) if 1 + c < 1e-12 else np.eye(3) + vx + vx @ vx / (1 + c)
     vertices = np.asarray(mesh.vertices) @ rot.T + base
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.triangles).astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(vertices.astype(np.float32)),
+        o3d.core.Tensor(np.asarray(mesh.triangles).astype(np.uint32)),
+    )
     if rays is not None:
         hit = scene.cast_rays(rays)["t_hit"].numpy()  # directions with camera z = 1: z-depth
         return np.where(np.isfinite(hit), hit, 0.0), f"Open3D {o3d.__version__} RaycastingScene"
     R, t = np.asarray(cam.R, np.float64), np.asarray(cam.t, np.float64)
-    u, w = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64))
-    d_cam = np.stack([(u - float(cam.cx)) / float(cam.fx), (w - float(cam.cy)) / float(cam.fy), np.ones_like(u)], -1)
+    u, w = np.meshgrid(
+        np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64)
+    )
+    d_cam = np.stack(
+        [(u - float(cam.cx)) / float(cam.fx), (w - float(cam.cy)) / float(cam.fy), np.ones_like(u)],
+        -1,
+    )
     d = d_cam @ R  # R^T d_cam: camera z = 1 along each ray, so t_hit is z-depth
     o = np.broadcast_to(-R.T @ t, d.shape)
     rays = np.concatenate([o, d], -1).reshape(-1, 6).astype(np.float32)
@@ -88,19 +96,34 @@ def open3d_pinhole_rows(cam):
         import open3d as o3d
     except (ImportError, OSError):
         return None
-    K = np.array([[float(cam.fx), 0, float(cam.cx)], [0, float(cam.fy), float(cam.cy)], [0, 0, 1.0]])
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(o3d.core.Tensor(K), o3d.core.Tensor(np.eye(4)),
-                                                              cam.width, cam.height)
+    K = np.array(
+        [[float(cam.fx), 0, float(cam.cx)], [0, float(cam.fy), float(cam.cy)], [0, 0, 1.0]]
+    )
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        o3d.core.Tensor(K), o3d.core.Tensor(np.eye(4)), cam.width, cam.height
+    )
     rows = []
     for cap in ("hidden", "visible"):
         truth = bench_fit.truth(cap)
         depth = open3d_depth(truth, cam, 1024, rays)[0]
         for label, shift in (("K as given", 0.0), ("cx - 0.5, cy - 0.5", 0.5)):
-            c = conefit.Camera(cam.fx, cam.fy, float(cam.cx) - shift, float(cam.cy) - shift, cam.width, cam.height)
+            c = conefit.Camera(
+                cam.fx, cam.fy, float(cam.cx) - shift, float(cam.cy) - shift, cam.width, cam.height
+            )
             fit = conefit.fit_depth(depth.astype(np.float32), c)
             apex, axis, dh, dr = errors(fit, truth)
-            rows.append((cap, label, "yes" if fit.converged else "no", f"{apex:.3f}", f"{axis:.4f}", f"{dh:+.3f}",
-                         f"{dr:+.3f}", f"{1e3 * fit.rms:.4f}"))
+            rows.append(
+                (
+                    cap,
+                    label,
+                    "yes" if fit.converged else "no",
+                    f"{apex:.3f}",
+                    f"{axis:.4f}",
+                    f"{dh:+.3f}",
+                    f"{dr:+.3f}",
+                    f"{1e3 * fit.rms:.4f}",
+                )
+            )
             print(" | ".join(rows[-1]), flush=True)
     return rows
 
@@ -108,23 +131,43 @@ def open3d_pinhole_rows(cam):
 def numpy_depth(cone, cam, facets):
     from tests.helpers import mesh_depth
 
-    depth = mesh_depth(np.asarray(cone.base), np.asarray(cone.axis), float(cone.height), float(cone.radius),
-                       float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy), cam.width, cam.height,
-                       np.asarray(cam.R), np.asarray(cam.t), facets)
+    depth = mesh_depth(
+        np.asarray(cone.base),
+        np.asarray(cone.axis),
+        float(cone.height),
+        float(cone.radius),
+        float(cam.fx),
+        float(cam.fy),
+        float(cam.cx),
+        float(cam.cy),
+        cam.width,
+        cam.height,
+        np.asarray(cam.R),
+        np.asarray(cam.t),
+        facets,
+    )
     return depth, "numpy ray-triangle tests (tests/helpers.py `mesh_depth`)"
 
 
 def errors(fit, truth):
     c = fit.cone
-    axis = math.degrees(math.acos(min(1.0, abs(float(bench_fit.unit(c.axis) @ bench_fit.unit(truth.axis))))))
-    return (1e3 * float(np.linalg.norm(np.asarray(c.apex) - np.asarray(truth.apex))), axis,
-            1e3 * (float(c.height) - float(truth.height)), 1e3 * (float(c.radius) - float(truth.radius)))
+    axis = math.degrees(
+        math.acos(min(1.0, abs(float(bench_fit.unit(c.axis) @ bench_fit.unit(truth.axis)))))
+    )
+    return (
+        1e3 * float(np.linalg.norm(np.asarray(c.apex) - np.asarray(truth.apex))),
+        axis,
+        1e3 * (float(c.height) - float(truth.height)),
+        1e3 * (float(c.radius) - float(truth.radius)),
+    )
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--results", help="markdown file to write the section into")
-    parser.add_argument("--numpy", action="store_true", help="render with numpy even if Open3D is importable")
+    parser.add_argument(
+        "--numpy", action="store_true", help="render with numpy even if Open3D is importable"
+    )
     args = parser.parse_args(argv)
     t_start = time.time()
     cam = bench_fit.camera("640x480")
@@ -137,34 +180,97 @@ def main(argv=None):
             renderers.add(renderer)
             delta = float(truth.radius) * (1 - math.cos(math.pi / facets))
             hit = clean > 0
-            noisy = np.where(hit, clean + np.random.default_rng([5, facets]).normal(0, NOISE, clean.shape), 0.0)
-            for label, depth, noise in (("none", clean, None), ("none", clean, delta), ("1 mm", noisy, None)):
+            noisy = np.where(
+                hit, clean + np.random.default_rng([5, facets]).normal(0, NOISE, clean.shape), 0.0
+            )
+            for label, depth, noise in (
+                ("none", clean, None),
+                ("none", clean, delta),
+                ("1 mm", noisy, None),
+            ):
                 fit = conefit.fit_depth(depth.astype(np.float32), cam, noise=noise)
                 apex, axis, dh, dr = errors(fit, truth)
                 given = "estimated" if noise is None else f"{1e3 * noise:.3g} mm (delta)"
                 msg = fit.message if len(fit.message) < 70 else fit.message[:67] + "..."
-                rows.append((cap, facets, f"{1e3 * delta:.3g}", int(hit.sum()), label, given,
-                             "yes" if fit.converged else "no", f"{apex:.3f}", f"{axis:.4f}", f"{dh:+.3f}",
-                             f"{dr:+.3f}", f"{1e3 * fit.rms:.3f}", msg))
+                rows.append(
+                    (
+                        cap,
+                        facets,
+                        f"{1e3 * delta:.3g}",
+                        int(hit.sum()),
+                        label,
+                        given,
+                        "yes" if fit.converged else "no",
+                        f"{apex:.3f}",
+                        f"{axis:.4f}",
+                        f"{dh:+.3f}",
+                        f"{dr:+.3f}",
+                        f"{1e3 * fit.rms:.3f}",
+                        msg,
+                    )
+                )
                 print(" | ".join(str(x) for x in rows[-1]), flush=True)
     pinhole = None if args.numpy else open3d_pinhole_rows(cam)
     wall = time.time() - t_start
-    lines = ["## Depth from another renderer: the cone as a triangle mesh (`benchmarks/bench_mesh.py`)", ""]
+    lines = [
+        "## Depth from another renderer: the cone as a triangle mesh (`benchmarks/bench_mesh.py`)",
+        "",
+    ]
     command = ["benchmarks/bench_mesh.py"] + (argv if argv is not None else sys.argv[1:])
-    lines += bench_init.machine_lines(command) + [f"- renderer: {', '.join(sorted(renderers))}",
-                                               f"- wall time {wall / 60:.1f} min", ""]
-    lines += ["Scenes, meshes and noise: the docstring of `benchmarks/bench_mesh.py`. delta = r (1 - cos(pi / N)), the "
-              "facets' largest departure from the cone; `noise` is what the fit is judged against (estimated: "
-              "from the image's second differences). Errors against the true cone, mm (axis: degrees).", ""]
-    lines.append(bench_init.table(
-        ("cap", "facets N", "delta mm", "pixels", "depth noise", "`noise`", "converged", "apex err",
-         "axis err deg", "h err", "r err", "rms mm", "message"), rows))
+    lines += bench_init.machine_lines(command) + [
+        f"- renderer: {', '.join(sorted(renderers))}",
+        f"- wall time {wall / 60:.1f} min",
+        "",
+    ]
+    lines += [
+        "Scenes, meshes and noise: the docstring of `benchmarks/bench_mesh.py`. delta = r (1 - cos(pi / N)), the "
+        "facets' largest departure from the cone; `noise` is what the fit is judged against (estimated: "
+        "from the image's second differences). Errors against the true cone, mm (axis: degrees).",
+        "",
+    ]
+    lines.append(
+        bench_init.table(
+            (
+                "cap",
+                "facets N",
+                "delta mm",
+                "pixels",
+                "depth noise",
+                "`noise`",
+                "converged",
+                "apex err",
+                "axis err deg",
+                "h err",
+                "r err",
+                "rms mm",
+                "message",
+            ),
+            rows,
+        )
+    )
     if pinhole:
-        lines += ["", "Pixel centres: the 1024-facet meshes, noise-free, through the rays of Open3D's own "
-                  "`RaycastingScene.create_rays_pinhole(K, I, 640, 480)`, which centres pixel u at u + 0.5 "
-                  "(OpenCV and conefit: at u), fitted with that K and with cx, cy - 0.5:", ""]
-        lines.append(bench_init.table(("cap", "camera given to fit_depth", "converged", "apex err", "axis err deg",
-                                       "h err", "r err", "rms mm"), pinhole))
+        lines += [
+            "",
+            "Pixel centres: the 1024-facet meshes, noise-free, through the rays of Open3D's own "
+            "`RaycastingScene.create_rays_pinhole(K, I, 640, 480)`, which centres pixel u at u + 0.5 "
+            "(OpenCV and conefit: at u), fitted with that K and with cx, cy - 0.5:",
+            "",
+        ]
+        lines.append(
+            bench_init.table(
+                (
+                    "cap",
+                    "camera given to fit_depth",
+                    "converged",
+                    "apex err",
+                    "axis err deg",
+                    "h err",
+                    "r err",
+                    "rms mm",
+                ),
+                pinhole,
+            )
+        )
     text = "\n".join(lines)
     print(text)
     if args.results:

@@ -30,15 +30,11 @@ import time
 
 import jax
 
-
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
 import cv2  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
-import conefit  # noqa: E402
-
 from _common import (  # noqa: E402
     AXIS,
     BASE,
@@ -56,16 +52,24 @@ from _common import (  # noqa: E402
 )
 from numpy_reference import textbook_intersect  # noqa: E402
 
+import conefit  # noqa: E402
+
 
 def make_scene(W, H, dtype):
     f = FOCAL * W / 640  # the same field of view at every resolution
     cone = conefit.Cone(
-        jnp.asarray(BASE, dtype), jnp.asarray(AXIS, dtype), jnp.asarray(HEIGHT, dtype),
+        jnp.asarray(BASE, dtype),
+        jnp.asarray(AXIS, dtype),
+        jnp.asarray(HEIGHT, dtype),
         jnp.asarray(RADIUS, dtype),
     )
     camera = conefit.Camera(
-        jnp.asarray(f, dtype), jnp.asarray(f, dtype), jnp.asarray((W - 1) / 2, dtype),
-        jnp.asarray((H - 1) / 2, dtype), W, H,
+        jnp.asarray(f, dtype),
+        jnp.asarray(f, dtype),
+        jnp.asarray((W - 1) / 2, dtype),
+        jnp.asarray((H - 1) / 2, dtype),
+        W,
+        H,
     )
     return cone, camera, f
 
@@ -78,7 +82,9 @@ def depth_errors(z, z_ref):
     e = z[both].astype(np.float64) - z_ref[both]
     rel = e / z_ref[both]
     return (
-        float(np.sqrt(np.mean(e * e))), float(np.abs(e).max()), float(np.sqrt(np.mean(rel * rel))),
+        float(np.sqrt(np.mean(e * e))),
+        float(np.abs(e).max()),
+        float(np.sqrt(np.mean(rel * rel))),
         int(np.sum(hit != hit_ref)),
     )
 
@@ -111,21 +117,37 @@ def open3d_rows(directions, z_ref, repeats):
         scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
         z = scene.cast_rays(rays_t)["t_hit"].numpy()  # builds the BVH
         setup = time.perf_counter() - t0
-        times = run_times(lambda: scene.cast_rays(rays_t)["t_hit"].numpy(), repeats=repeats, warmup=1)
+        times = run_times(
+            lambda: scene.cast_rays(rays_t)["t_hit"].numpy(), repeats=repeats, warmup=1
+        )
         med, rate, best = summary(times, rays.shape[0])
         rms, mx, rel, flips = depth_errors(z, z_ref)
-        rows.append(dict(
-            label=f"Open3D cast_rays, resolution {resolution}, split {split} "
-                  f"({np.asarray(mesh.triangles).shape[0]} triangles)",
-            dtype="float32", setup=setup, med=med, rate=rate, best=best, rms=rms, max=mx, rel=rel,
-            flips=flips,
-        ))
-    return rows, f"Open3D {o3d.__version__} (its own thread pool; all {len(__import__('os').sched_getaffinity(0))} cores)."
+        rows.append(
+            dict(
+                label=f"Open3D cast_rays, resolution {resolution}, split {split} "
+                f"({np.asarray(mesh.triangles).shape[0]} triangles)",
+                dtype="float32",
+                setup=setup,
+                med=med,
+                rate=rate,
+                best=best,
+                rms=rms,
+                max=mx,
+                rel=rel,
+                flips=flips,
+            )
+        )
+    return (
+        rows,
+        f"Open3D {o3d.__version__} (its own thread pool; all {len(__import__('os').sched_getaffinity(0))} cores).",
+    )
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--repeats", type=int, default=20, help="timed calls per row (median and best reported)")
+    parser.add_argument(
+        "--repeats", type=int, default=20, help="timed calls per row (median and best reported)"
+    )
     parser.add_argument("--no-open3d", action="store_true", help="skip the Open3D rows")
     args = parser.parse_args(argv)
 
@@ -138,12 +160,26 @@ def main(argv=None):
             cone, camera, f = make_scene(W, H, dtype)
             fns = [("render_depth", conefit.render_depth)]
             if W == 640:
-                fns += [("render_mask", conefit.render_mask), ("render_soft_mask", conefit.render_soft_mask)]
+                fns += [
+                    ("render_mask", conefit.render_mask),
+                    ("render_soft_mask", conefit.render_soft_mask),
+                ]
             for label, fn in fns:
                 compiled, ct = timed_compile(fn, cone, camera)
-                med, rate, best = summary(run_times(compiled, cone, camera, repeats=args.repeats), n)
-                rows.append(dict(label=f"conefit.{label} {W}x{H}", dtype=name, setup=ct, med=med,
-                                 rate=rate, best=best, n=n))
+                med, rate, best = summary(
+                    run_times(compiled, cone, camera, repeats=args.repeats), n
+                )
+                rows.append(
+                    dict(
+                        label=f"conefit.{label} {W}x{H}",
+                        dtype=name,
+                        setup=ct,
+                        med=med,
+                        rate=rate,
+                        best=best,
+                        n=n,
+                    )
+                )
                 if label == "render_depth":
                     depth[name] = np.asarray(compiled(cone, camera), np.float64).reshape(-1)
                     rows[-1]["depth"] = depth[name]
@@ -153,29 +189,60 @@ def main(argv=None):
         np_fn = lambda: textbook_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d)  # noqa: E731
         med, rate, best = summary(run_times(np_fn, repeats=max(3, args.repeats // 4), warmup=1), n)
         numpy_rate[W] = rate
-        rows.append(dict(label=f"numpy textbook {W}x{H}", dtype="float32", setup=None, med=med,
-                         rate=rate, best=best, n=n, depth=np_fn()))
+        rows.append(
+            dict(
+                label=f"numpy textbook {W}x{H}",
+                dtype="float32",
+                setup=None,
+                med=med,
+                rate=rate,
+                best=best,
+                n=n,
+                depth=np_fn(),
+            )
+        )
         if W == 640:
             # The soft mask as numpy + OpenCV code would make it: the textbook hard mask, its
             # signed distance from two distance transforms, a sigmoid (sigma = 1 px).
             def np_soft():
-                hit = np.isfinite(textbook_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d)).reshape(H, W).astype(np.uint8)
-                sd = cv2.distanceTransform(1 - hit, cv2.DIST_L2, 5) - cv2.distanceTransform(hit, cv2.DIST_L2, 5)
+                hit = (
+                    np.isfinite(textbook_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d))
+                    .reshape(H, W)
+                    .astype(np.uint8)
+                )
+                sd = cv2.distanceTransform(1 - hit, cv2.DIST_L2, 5) - cv2.distanceTransform(
+                    hit, cv2.DIST_L2, 5
+                )
                 return 1 / (1 + np.exp(np.clip(sd, -80, 80).astype(np.float32)))
 
-            med, rate, best = summary(run_times(np_soft, repeats=max(3, args.repeats // 4), warmup=1), n)
+            med, rate, best = summary(
+                run_times(np_soft, repeats=max(3, args.repeats // 4), warmup=1), n
+            )
             soft_rate = rate
-            rows.append(dict(label="numpy+OpenCV soft mask 640x480", dtype="float32", setup=None, med=med,
-                             rate=rate, best=best, n=n))
+            rows.append(
+                dict(
+                    label="numpy+OpenCV soft mask 640x480",
+                    dtype="float32",
+                    setup=None,
+                    med=med,
+                    rate=rate,
+                    best=best,
+                    n=n,
+                )
+            )
         ref[W] = depth["float64"]
         for row in rows:
             if "depth" in row and row.get("n") == n:
-                row["rms"], row["max"], row["rel"], row["flips"] = depth_errors(row.pop("depth"), ref[W])
+                row["rms"], row["max"], row["rel"], row["flips"] = depth_errors(
+                    row.pop("depth"), ref[W]
+                )
 
     o3d_rows, note = ([], "Open3D skipped (--no-open3d).")
     if not args.no_open3d:
         _, _, f = make_scene(640, 480, np.float32)
-        o3d_rows, note = open3d_rows(pixel_directions(640, 480, f, np.float32), ref[640], args.repeats)
+        o3d_rows, note = open3d_rows(
+            pixel_directions(640, 480, f, np.float32), ref[640], args.repeats
+        )
 
     def fmt(row):
         err = "-" if "rms" not in row else f"{row['rms']:.2e}"
@@ -183,36 +250,83 @@ def main(argv=None):
         flips = "-" if "flips" not in row else str(row["flips"])
         n = row.get("n", 640 * 480)
         ratio = row["rate"] / numpy_rate[{320 * 240: 320, 640 * 480: 640, 1280 * 960: 1280}[n]]
-        return [row["label"], row["dtype"], "-" if row["setup"] is None else f"{row['setup']:.2f}",
-                f"{row['med'] * 1e3:.2f}", fmt_rate(row["rate"]), fmt_rate(row["best"]), f"{ratio:.1f}x",
-                err, mx, flips]
+        return [
+            row["label"],
+            row["dtype"],
+            "-" if row["setup"] is None else f"{row['setup']:.2f}",
+            f"{row['med'] * 1e3:.2f}",
+            fmt_rate(row["rate"]),
+            fmt_rate(row["best"]),
+            f"{ratio:.1f}x",
+            err,
+            mx,
+            flips,
+        ]
 
-    out = ["## bench_render: cone ~1 m away, f = 500 px at 640x480 (same field of view at 1280x960)", ""]
-    out += machine_lines() + [f"- repeats: {args.repeats} (numpy: {max(3, args.repeats // 4)}) after warm-up; {note}", ""]
-    out.append(table(
-        ("path", "dtype", "compile / setup s", "median ms", "rays/s (median)", "rays/s (best)",
-         "vs numpy f32 same size", "depth RMS m", "depth max m", "hit/miss differs"),
-        [fmt(r) for r in rows + o3d_rows],
-    ))
-    out += ["", "Depth errors are against conefit.render_depth float64 at the same size, on pixels both hit.", ""]
+    out = [
+        "## bench_render: cone ~1 m away, f = 500 px at 640x480 (same field of view at 1280x960)",
+        "",
+    ]
+    out += machine_lines() + [
+        f"- repeats: {args.repeats} (numpy: {max(3, args.repeats // 4)}) after warm-up; {note}",
+        "",
+    ]
+    out.append(
+        table(
+            (
+                "path",
+                "dtype",
+                "compile / setup s",
+                "median ms",
+                "rays/s (median)",
+                "rays/s (best)",
+                "vs numpy f32 same size",
+                "depth RMS m",
+                "depth max m",
+                "hit/miss differs",
+            ),
+            [fmt(r) for r in rows + o3d_rows],
+        )
+    )
+    out += [
+        "",
+        "Depth errors are against conefit.render_depth float64 at the same size, on pixels both hit.",
+        "",
+    ]
 
-    r32 = next(r for r in rows if r["label"] == "conefit.render_depth 640x480" and r["dtype"] == "float32")
+    r32 = next(
+        r for r in rows if r["label"] == "conefit.render_depth 640x480" and r["dtype"] == "float32"
+    )
     ratio = r32["rate"] / numpy_rate[640]
     out.append("Targets:")
-    out.append(f"- render_depth float32 640x480 >= 8x numpy float32: {ratio:.1f}x -> {'met' if ratio >= 8 else 'NOT met'}")
-    s32 = next(r for r in rows if r["label"] == "conefit.render_soft_mask 640x480" and r["dtype"] == "float32")
+    out.append(
+        f"- render_depth float32 640x480 >= 8x numpy float32: {ratio:.1f}x -> {'met' if ratio >= 8 else 'NOT met'}"
+    )
+    s32 = next(
+        r
+        for r in rows
+        if r["label"] == "conefit.render_soft_mask 640x480" and r["dtype"] == "float32"
+    )
     sratio = s32["rate"] / soft_rate
-    out.append(f"- render_soft_mask float32 640x480 >= 8x the numpy+OpenCV soft mask (hard mask, distance "
-               f"transforms, sigmoid): {sratio:.1f}x -> {'met' if sratio >= 8 else 'NOT met'}")
+    out.append(
+        f"- render_soft_mask float32 640x480 >= 8x the numpy+OpenCV soft mask (hard mask, distance "
+        f"transforms, sigmoid): {sratio:.1f}x -> {'met' if sratio >= 8 else 'NOT met'}"
+    )
     if o3d_rows:
-        best1024 = max((r for r in o3d_rows if "resolution 1024" in r["label"]), key=lambda r: r["rate"])
+        best1024 = max(
+            (r for r in o3d_rows if "resolution 1024" in r["label"]), key=lambda r: r["rate"]
+        )
         r4096 = next(r for r in o3d_rows if "resolution 4096" in r["label"])
         faster = r32["rate"] > best1024["rate"]
-        out.append(f"- render_depth float32 rays/s > Open3D's best at 1024 segments ({fmt_rate(best1024['rate'])}): "
-                   f"{fmt_rate(r32['rate'])} -> {'met' if faster else 'NOT met'} ({r32['rate'] / best1024['rate']:.2f}x)")
+        out.append(
+            f"- render_depth float32 rays/s > Open3D's best at 1024 segments ({fmt_rate(best1024['rate'])}): "
+            f"{fmt_rate(r32['rate'])} -> {'met' if faster else 'NOT met'} ({r32['rate'] / best1024['rate']:.2f}x)"
+        )
         better = r32["rms"] < r4096["rms"]
-        out.append(f"- render_depth float32 depth RMS < Open3D at 4096 segments ({r4096['rms']:.2e} m): "
-                   f"{r32['rms']:.2e} m -> {'met' if better else 'NOT met'}")
+        out.append(
+            f"- render_depth float32 depth RMS < Open3D at 4096 segments ({r4096['rms']:.2e} m): "
+            f"{r32['rms']:.2e} m -> {'met' if better else 'NOT met'}"
+        )
     print("\n".join(out))
     return 0
 

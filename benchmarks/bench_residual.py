@@ -34,12 +34,12 @@ jax.config.update("jax_enable_x64", True)
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-import conefit  # noqa: E402
-from conefit import _fit  # noqa: E402
-
 import bench_fit as bf  # noqa: E402
 from bench_init import machine_lines, replace_section, table  # noqa: E402
 from numpy_reference import textbook_intersect  # noqa: E402
+
+import conefit  # noqa: E402
+from conefit import _fit  # noqa: E402
 
 
 def timed(f, repeats):
@@ -65,8 +65,12 @@ def main(argv=None):
     rot = np.deg2rad(0.5)
     axis = np.asarray(truth.axis, np.float64)
     axis = axis + np.cross(axis, [1.0, 0.0, 0.0]) * np.tan(rot)
-    cone = conefit.Cone(jnp.asarray(np.asarray(truth.base) + 1e-3), jnp.asarray(axis / np.linalg.norm(axis)),
-                        truth.height, truth.radius)
+    cone = conefit.Cone(
+        jnp.asarray(np.asarray(truth.base) + 1e-3),
+        jnp.asarray(axis / np.linalg.norm(axis)),
+        truth.height,
+        truth.radius,
+    )
 
     # conefit: the fit's own residual function and Jacobian, compiled, data on the device.
     obs = _fit._observe(depth, cam, 1.0)
@@ -88,21 +92,31 @@ def main(argv=None):
     z_obs = depth[vi, ui]
     bi, bj = np.nonzero(band)
     r0, r1, c0, c1 = bi.min(), bi.max() + 1, bj.min(), bj.max() + 1
-    crop_dirs = np.stack([rx[r0:r1, c0:c1].ravel(), ry[r0:r1, c0:c1].ravel(),
-                          np.ones((r1 - r0) * (c1 - c0), np.float32)], 1)
+    crop_dirs = np.stack(
+        [
+            rx[r0:r1, c0:c1].ravel(),
+            ry[r0:r1, c0:c1].ravel(),
+            np.ones((r1 - r0) * (c1 - c0), np.float32),
+        ],
+        1,
+    )
     band_obs = valid[bi, bj].astype(np.float32)
     origin = np.zeros((1, 3), np.float32)
 
     def world_to_camera(c):
         R, t = np.asarray(cam.R, np.float64), np.asarray(cam.t, np.float64)
-        return (R @ np.asarray(c.base, np.float64) + t).astype(np.float32), (R @ np.asarray(c.axis, np.float64)).astype(np.float32)
+        return (R @ np.asarray(c.base, np.float64) + t).astype(np.float32), (
+            R @ np.asarray(c.axis, np.float64)
+        ).astype(np.float32)
 
     def np_residuals(c):
         base_c, axis_c = world_to_camera(c)
         h, r = float(c.height), float(c.radius)
         t = textbook_intersect(base_c, axis_c, h, r, origin, dirs_valid)
         r_depth = np.where(np.isfinite(t), t - z_obs, 0.0).astype(np.float32)
-        hit = np.isfinite(textbook_intersect(base_c, axis_c, h, r, origin, crop_dirs)).reshape(r1 - r0, c1 - c0)
+        hit = np.isfinite(textbook_intersect(base_c, axis_c, h, r, origin, crop_dirs)).reshape(
+            r1 - r0, c1 - c0
+        )
         m = hit.astype(np.uint8)
         sd = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5) - cv2.distanceTransform(m, cv2.DIST_L2, 5)
         soft = 1 / (1 + np.exp(sd[bi - r0, bj - c0]))
@@ -134,17 +148,47 @@ def main(argv=None):
     m_nres, b_nres = timed(np_res, n_rep)
     m_njac, b_njac = timed(np_jac, n_rep)
     nd, nb = int(valid.sum()), int(band.sum())
-    rows.append(["conefit residuals (`_residuals_at`, float32)", f"{1e3 * m_res:.2f}", f"{1e3 * b_res:.2f}", f"{m_nres / m_res:.1f}x"])
-    rows.append(["conefit residuals + Jacobian (`_jacobian`, jacfwd, 7 columns)", f"{1e3 * m_jac:.2f}", f"{1e3 * b_jac:.2f}", f"{m_njac / m_jac:.1f}x"])
-    rows.append(["numpy + OpenCV residuals (float32)", f"{1e3 * m_nres:.2f}", f"{1e3 * b_nres:.2f}", "1.0x"])
-    rows.append(["numpy + OpenCV residuals + forward-difference Jacobian (8 evaluations)", f"{1e3 * m_njac:.2f}", f"{1e3 * b_njac:.2f}", "1.0x"])
+    rows.append(
+        [
+            "conefit residuals (`_residuals_at`, float32)",
+            f"{1e3 * m_res:.2f}",
+            f"{1e3 * b_res:.2f}",
+            f"{m_nres / m_res:.1f}x",
+        ]
+    )
+    rows.append(
+        [
+            "conefit residuals + Jacobian (`_jacobian`, jacfwd, 7 columns)",
+            f"{1e3 * m_jac:.2f}",
+            f"{1e3 * b_jac:.2f}",
+            f"{m_njac / m_jac:.1f}x",
+        ]
+    )
+    rows.append(
+        ["numpy + OpenCV residuals (float32)", f"{1e3 * m_nres:.2f}", f"{1e3 * b_nres:.2f}", "1.0x"]
+    )
+    rows.append(
+        [
+            "numpy + OpenCV residuals + forward-difference Jacobian (8 evaluations)",
+            f"{1e3 * m_njac:.2f}",
+            f"{1e3 * b_njac:.2f}",
+            "1.0x",
+        ]
+    )
     text = "\n".join(
-        ["## The fit's residual evaluation against numpy + OpenCV (`benchmarks/bench_residual.py`)", ""]
+        [
+            "## The fit's residual evaluation against numpy + OpenCV (`benchmarks/bench_residual.py`)",
+            "",
+        ]
         + lines
-        + ["", f"640x480 float32, {nd} valid pixels ({len(data.depth_obs)} padded), {nb} band pixels "
-           f"({len(data.band_obs)} padded), band crop {r1 - r0}x{c1 - c0}; conefit compile (residuals and Jacobian) "
-           f"{compile_s:.1f} s; medians of {args.repeats} calls (numpy: {n_rep}) after one warm-up. "
-           "\"vs numpy\": the numpy row's median over this row's.", ""]
+        + [
+            "",
+            f"640x480 float32, {nd} valid pixels ({len(data.depth_obs)} padded), {nb} band pixels "
+            f"({len(data.band_obs)} padded), band crop {r1 - r0}x{c1 - c0}; conefit compile (residuals and Jacobian) "
+            f"{compile_s:.1f} s; medians of {args.repeats} calls (numpy: {n_rep}) after one warm-up. "
+            "\"vs numpy\": the numpy row's median over this row's.",
+            "",
+        ]
         + [table(["evaluation", "median ms", "best ms", "vs numpy"], rows)]
     )
     print(text)

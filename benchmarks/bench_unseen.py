@@ -52,10 +52,10 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import conefit  # noqa: E402
 import bench_fit  # noqa: E402
 import bench_init  # noqa: E402
 
+import conefit  # noqa: E402
 
 SIZES = [(1280, 720), (848, 480), (320, 240), (640, 480), (1024, 768)]
 BORDER_PX = 3
@@ -70,8 +70,15 @@ def draw_camera_scene(index, seed=7):
     aspect = rng.uniform(0.98, 1.02)
     cx = (W - 1) / 2 + rng.uniform(-0.06, 0.06) * W
     cy = (H - 1) / 2 + rng.uniform(-0.06, 0.06) * H
-    dist = np.array([rng.uniform(-0.15, 0.1), rng.uniform(-0.05, 0.05), rng.uniform(-1e-3, 1e-3),
-                     rng.uniform(-1e-3, 1e-3), 0.0])
+    dist = np.array(
+        [
+            rng.uniform(-0.15, 0.1),
+            rng.uniform(-0.05, 0.05),
+            rng.uniform(-1e-3, 1e-3),
+            rng.uniform(-1e-3, 1e-3),
+            0.0,
+        ]
+    )
     redraws = 0
     while True:
         h = rng.uniform(0.1, 0.6)
@@ -92,7 +99,9 @@ def draw_camera_scene(index, seed=7):
             redraws += 1
             continue
         c = lambda x: np.asarray(x, np.float32)
-        camera = conefit.Camera.look_at(c(eye), c(target), c(up), c(f), c(f * aspect), c(cx), c(cy), W, H, dist=c(dist))
+        camera = conefit.Camera.look_at(
+            c(eye), c(target), c(up), c(f), c(f * aspect), c(cx), c(cy), W, H, dist=c(dist)
+        )
         cone = conefit.Cone(c(base), c(axis), np.float32(h), np.float32(r))
         clean = np.asarray(_render(cone, camera))
         hit = clean > 0
@@ -100,14 +109,30 @@ def draw_camera_scene(index, seed=7):
         border[:BORDER_PX] = border[-BORDER_PX:] = True
         border[:, :BORDER_PX] = border[:, -BORDER_PX:] = True
         apex = base + h * axis
-        params = dict(index=index, height=h, radius=r, ratio=ratio, axis=axis.tolist(), base=base.tolist(),
-                      distance=distance, cam_apex=float(np.linalg.norm(eye - apex)), cap_visible=cap_visible,
-                      eye=eye.tolist(), pixels=int(hit.sum()), width=W, height_px=H, f=f, dist=dist.tolist(),
-                      redraws=redraws)
+        params = dict(
+            index=index,
+            height=h,
+            radius=r,
+            ratio=ratio,
+            axis=axis.tolist(),
+            base=base.tolist(),
+            distance=distance,
+            cam_apex=float(np.linalg.norm(eye - apex)),
+            cap_visible=cap_visible,
+            eye=eye.tolist(),
+            pixels=int(hit.sum()),
+            width=W,
+            height_px=H,
+            f=f,
+            dist=dist.tolist(),
+            redraws=redraws,
+        )
         if hit.sum() < 300 or (hit & border).any() or bench_init.lateral_margin_deg(params) < 1.0:
             redraws += 1
             continue
-        noisy = np.where(hit, clean + rng.normal(0, bench_init.NOISE, clean.shape), 0).astype(np.float32)
+        noisy = np.where(hit, clean + rng.normal(0, bench_init.NOISE, clean.shape), 0).astype(
+            np.float32
+        )
         return params, camera, noisy
 
 
@@ -118,9 +143,13 @@ def variant_depth(index, params, camera, noisy, variant):
         return noisy, {}
     rng = np.random.default_rng([99, index])
     if variant == "open":
-        cone = conefit.Cone(*(np.asarray(params[k], np.float32) for k in ("base", "axis", "height", "radius")))
+        cone = conefit.Cone(
+            *(np.asarray(params[k], np.float32) for k in ("base", "axis", "height", "radius"))
+        )
         clean = np.asarray(_render(cone, camera, capped=False))
-        return np.where(clean > 0, clean + rng.normal(0, bench_init.NOISE, clean.shape), 0).astype(np.float32), {"capped": False}
+        return np.where(clean > 0, clean + rng.normal(0, bench_init.NOISE, clean.shape), 0).astype(
+            np.float32
+        ), {"capped": False}
     depth = noisy.copy()
     vi, ui = np.nonzero(depth > 0)
     pick = rng.choice(len(vi), int(0.05 * len(vi)), replace=False)
@@ -136,12 +165,26 @@ def fit_camera_scene(index, variant="closed"):
     try:
         fit = conefit.fit_depth(noisy, camera, **options)
     except Exception as e:  # noqa: BLE001 - recorded as a failure with its reason
-        return dict(params=params, ok=False, converged=False, error=f"{type(e).__name__}: {e}",
-                    seconds=time.perf_counter() - t0, variant=variant)
+        return dict(
+            params=params,
+            ok=False,
+            converged=False,
+            error=f"{type(e).__name__}: {e}",
+            seconds=time.perf_counter() - t0,
+            variant=variant,
+        )
     err = bench_init.errors(fit.cone, params)
     ok = bench_init.success(err, params)
-    return dict(params=params, ok=ok, converged=bool(fit.converged), err=err, message=fit.message,
-                unidentified=list(fit.unidentified), seconds=time.perf_counter() - t0, variant=variant)
+    return dict(
+        params=params,
+        ok=ok,
+        converged=bool(fit.converged),
+        err=err,
+        message=fit.message,
+        unidentified=list(fit.unidentified),
+        seconds=time.perf_counter() - t0,
+        variant=variant,
+    )
 
 
 def sensor_cases(clean, rng):
@@ -183,14 +226,31 @@ def run_sensor_cases():
             for robust in (None, "huber"):
                 t0 = time.perf_counter()
                 fit = conefit.fit_depth(depth.astype(np.float32), camera, robust=robust)
-                rows.append(dict(
-                    cap=cap, case=name, robust=robust, converged=bool(fit.converged), message=fit.message,
-                    apex_mm=1e3 * float(np.linalg.norm(np.asarray(fit.cone.apex) - np.asarray(cone.apex))),
-                    axis_deg=math.degrees(math.acos(min(1.0, float(np.asarray(fit.cone.direction) @ np.asarray(cone.direction))))),
-                    height_mm=1e3 * (float(fit.cone.height) - float(cone.height)),
-                    radius_mm=1e3 * (float(fit.cone.radius) - float(cone.radius)),
-                    std_height_mm=1e3 * float(fit.std.height), seconds=time.perf_counter() - t0,
-                ))
+                rows.append(
+                    dict(
+                        cap=cap,
+                        case=name,
+                        robust=robust,
+                        converged=bool(fit.converged),
+                        message=fit.message,
+                        apex_mm=1e3
+                        * float(np.linalg.norm(np.asarray(fit.cone.apex) - np.asarray(cone.apex))),
+                        axis_deg=math.degrees(
+                            math.acos(
+                                min(
+                                    1.0,
+                                    float(
+                                        np.asarray(fit.cone.direction) @ np.asarray(cone.direction)
+                                    ),
+                                )
+                            )
+                        ),
+                        height_mm=1e3 * (float(fit.cone.height) - float(cone.height)),
+                        radius_mm=1e3 * (float(fit.cone.radius) - float(cone.radius)),
+                        std_height_mm=1e3 * float(fit.std.height),
+                        seconds=time.perf_counter() - t0,
+                    )
+                )
                 print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -198,14 +258,23 @@ def run_sensor_cases():
 def report(cam_rows, sensor_rows, argv, wall):
     lines = ["## Scenes, cameras and inputs bench_init does not draw (`bench_unseen.py`)", ""]
     lines += bench_init.machine_lines(argv) + [f"- wall time {wall / 60:.1f} min", ""]
-    lines += ["What is drawn and how success is judged: the docstring of `benchmarks/bench_unseen.py`.", ""]
-    titles = {"closed": "Other cameras", "open": "Other cameras, open cones (`capped=False`)",
-              "outliers": "Other cameras, 5% outliers, `robust=\"huber\"`"}
+    lines += [
+        "What is drawn and how success is judged: the docstring of `benchmarks/bench_unseen.py`.",
+        "",
+    ]
+    titles = {
+        "closed": "Other cameras",
+        "open": "Other cameras, open cones (`capped=False`)",
+        "outliers": 'Other cameras, 5% outliers, `robust="huber"`',
+    }
     for variant in ("closed", "open", "outliers"):
         rows = [r for r in cam_rows if r.get("variant", "closed") == variant]
         if rows:
             lines += _camera_table(titles[variant], rows)
-    lines += ["The seconds include compiling each new problem size (most scenes have their own).", ""]
+    lines += [
+        "The seconds include compiling each new problem size (most scenes have their own).",
+        "",
+    ]
     lines += _sensor_table(sensor_rows)
     return "\n".join(lines) + "\n"
 
@@ -214,42 +283,72 @@ def _camera_table(title, cam_rows):
     ok = sum(r["ok"] for r in cam_rows)
     conv = sum(r["converged"] for r in cam_rows)
     false_conv = sum(r["converged"] and not r["ok"] for r in cam_rows)
-    lines = [f"### {title}: {len(cam_rows)} scenes; success {ok}, converged flag {conv}, false convergence {false_conv}", ""]
-    lines += ["| scene | camera | f px | k1 | cap | r/h | pixels | apex err mm | axis err deg | h err % | r err % | success | converged | s | message |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"### {title}: {len(cam_rows)} scenes; success {ok}, converged flag {conv}, false convergence {false_conv}",
+        "",
+    ]
+    lines += [
+        "| scene | camera | f px | k1 | cap | r/h | pixels | apex err mm | axis err deg | h err % | r err % | success | converged | s | message |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in cam_rows:
         p = r["params"]
         e = r.get("err")
-        cells = [str(p["index"]), f"{p['width']}x{p['height_px']}", f"{p['f']:.0f}", f"{p['dist'][0]:+.3f}",
-                 "visible" if p["cap_visible"] else "hidden", f"{p['ratio']:.3f}", str(p["pixels"])]
+        cells = [
+            str(p["index"]),
+            f"{p['width']}x{p['height_px']}",
+            f"{p['f']:.0f}",
+            f"{p['dist'][0]:+.3f}",
+            "visible" if p["cap_visible"] else "hidden",
+            f"{p['ratio']:.3f}",
+            str(p["pixels"]),
+        ]
         if e is None:
             cells += ["-"] * 4
         else:
-            cells += [f"{e['apex_mm']:.3f}", f"{e['axis_deg']:.3f}", f"{100 * e['height_rel']:.2f}", f"{100 * e['radius_rel']:.2f}"]
+            cells += [
+                f"{e['apex_mm']:.3f}",
+                f"{e['axis_deg']:.3f}",
+                f"{100 * e['height_rel']:.2f}",
+                f"{100 * e['radius_rel']:.2f}",
+            ]
         msg = r.get("message", r.get("error", ""))
-        cells += ["yes" if r["ok"] else "**no**", "yes" if r["converged"] else "no", f"{r['seconds']:.1f}",
-                  msg if len(msg) < 90 else msg[:87] + "..."]
+        cells += [
+            "yes" if r["ok"] else "**no**",
+            "yes" if r["converged"] else "no",
+            f"{r['seconds']:.1f}",
+            msg if len(msg) < 90 else msg[:87] + "...",
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return lines + [""]
 
 
 def _sensor_table(sensor_rows):
-    lines = ["### Sensor-like depth, bench_fit's 640x480 scenes", "",
-              "| cap | depth | robust | converged | apex err mm | axis err deg | h err mm | h std mm | r err mm | message |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "### Sensor-like depth, bench_fit's 640x480 scenes",
+        "",
+        "| cap | depth | robust | converged | apex err mm | axis err deg | h err mm | h std mm | r err mm | message |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in sensor_rows:
         msg = r["message"] if len(r["message"]) < 90 else r["message"][:87] + "..."
-        lines.append(f"| {r['cap']} | {r['case']} | {r['robust']} | {'yes' if r['converged'] else 'no'} | "
-                     f"{r['apex_mm']:.3f} | {r['axis_deg']:.3f} | {r['height_mm']:+.3f} | {r['std_height_mm']:.3f} | "
-                     f"{r['radius_mm']:+.3f} | {msg} |")
+        lines.append(
+            f"| {r['cap']} | {r['case']} | {r['robust']} | {'yes' if r['converged'] else 'no'} | "
+            f"{r['apex_mm']:.3f} | {r['axis_deg']:.3f} | {r['height_mm']:+.3f} | {r['std_height_mm']:.3f} | "
+            f"{r['radius_mm']:+.3f} | {msg} |"
+        )
     return lines
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--n", type=int, default=24, help="camera scenes (default 24)")
-    parser.add_argument("--n-variants", type=int, default=12,
-                        help="of those, how many are also fitted open and with outliers (default 12)")
+    parser.add_argument(
+        "--n-variants",
+        type=int,
+        default=12,
+        help="of those, how many are also fitted open and with outliers (default 12)",
+    )
     parser.add_argument("--results", help="markdown file to write the section into")
     parser.add_argument("--cache", help="JAX persistent compilation cache directory")
     args = parser.parse_args(argv)
@@ -261,18 +360,44 @@ def main(argv=None):
     for i in range(args.n):
         cam_rows.append(fit_camera_scene(i))
         r = cam_rows[-1]
-        print(json.dumps(dict(index=i, ok=r["ok"], converged=r["converged"], seconds=round(r["seconds"], 1),
-                              err=r.get("err"), message=r.get("message", r.get("error")))), flush=True)
+        print(
+            json.dumps(
+                dict(
+                    index=i,
+                    ok=r["ok"],
+                    converged=r["converged"],
+                    seconds=round(r["seconds"], 1),
+                    err=r.get("err"),
+                    message=r.get("message", r.get("error")),
+                )
+            ),
+            flush=True,
+        )
     for variant in ("open", "outliers"):
         for i in range(min(args.n_variants, args.n)):
             cam_rows.append(fit_camera_scene(i, variant))
             r = cam_rows[-1]
-            print(json.dumps(dict(index=i, variant=variant, ok=r["ok"], converged=r["converged"],
-                                  seconds=round(r["seconds"], 1), err=r.get("err"),
-                                  message=r.get("message", r.get("error")))), flush=True)
+            print(
+                json.dumps(
+                    dict(
+                        index=i,
+                        variant=variant,
+                        ok=r["ok"],
+                        converged=r["converged"],
+                        seconds=round(r["seconds"], 1),
+                        err=r.get("err"),
+                        message=r.get("message", r.get("error")),
+                    )
+                ),
+                flush=True,
+            )
     sensor_rows = run_sensor_cases()
-    text = report(cam_rows, sensor_rows, ["benchmarks/bench_unseen.py"] + (argv if argv is not None else sys.argv[1:]),
-                  time.perf_counter() - t0)
+    text = report(
+        cam_rows,
+        sensor_rows,
+        ["benchmarks/bench_unseen.py"] + (argv if argv is not None else sys.argv[1:]),
+        time.perf_counter() - t0,
+    )
     print(text)
     if args.results:
         bench_init.replace_section(args.results, "bench_unseen", text)

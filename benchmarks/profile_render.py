@@ -31,11 +31,21 @@ import time
 
 import jax
 
-
 jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import (
+    AXIS,
+    BASE,
+    FOCAL,
+    HEIGHT,
+    RADIUS,
+    machine_lines,
+    pixel_directions,
+    run_times,
+    table,
+)  # noqa: E402
 
 import conefit  # noqa: E402
 from conefit._camera import _undistort  # noqa: E402
@@ -54,17 +64,23 @@ from conefit._intersect import (  # noqa: E402
 )
 from conefit._render import _N_DIRECTIONS, _camera_frame, _hits_along, _silhouette, _support  # noqa: E402
 
-from _common import AXIS, BASE, FOCAL, HEIGHT, RADIUS, machine_lines, pixel_directions, run_times, table  # noqa: E402
-
-
 W, H = 640, 480
 
 
 def scene(dtype):
-    cone = conefit.Cone(jnp.asarray(BASE, dtype), jnp.asarray(AXIS, dtype), jnp.asarray(HEIGHT, dtype), jnp.asarray(RADIUS, dtype))
+    cone = conefit.Cone(
+        jnp.asarray(BASE, dtype),
+        jnp.asarray(AXIS, dtype),
+        jnp.asarray(HEIGHT, dtype),
+        jnp.asarray(RADIUS, dtype),
+    )
     camera = conefit.Camera(
-        jnp.asarray(FOCAL, dtype), jnp.asarray(FOCAL, dtype), jnp.asarray((W - 1) / 2, dtype),
-        jnp.asarray((H - 1) / 2, dtype), W, H,
+        jnp.asarray(FOCAL, dtype),
+        jnp.asarray(FOCAL, dtype),
+        jnp.asarray((W - 1) / 2, dtype),
+        jnp.asarray((H - 1) / 2, dtype),
+        W,
+        H,
     )
     return cone, camera
 
@@ -138,7 +154,9 @@ def _unpack(cone, o, d, packed):
     e = _normalise(radial, (0.0, 0.0, 0.0))
     n_lat = _add(_scale(frame["cos"], e), _scale(frame["sin"], u))
     n_lat = tuple(jnp.where(_dot(radial, radial) == 0, ui, ni) for ui, ni in zip(u, n_lat))
-    normal = tuple(jnp.where(part == LATERAL, ni, jnp.where(part == CAP, -ui, 0)) for ni, ui in zip(n_lat, u))
+    normal = tuple(
+        jnp.where(part == LATERAL, ni, jnp.where(part == CAP, -ui, 0)) for ni, ui in zip(n_lat, u)
+    )
     return t, jnp.stack(normal, axis=-1), part
 
 
@@ -148,7 +166,9 @@ def experiment_cond_materialised(cone, o, d):
     normal is stacked to (N, 3). Traceable inside an outer jit."""
     frame = _cone_frame(cone.base, cone.axis, cone.height, cone.radius)
     out = _intersect_soa(frame, _split(o), _split(d), True)
-    t, n, part = jax.lax.cond(cone.height > 0, lambda a: a, lambda a: jax.tree.map(jnp.zeros_like, a), out)
+    t, n, part = jax.lax.cond(
+        cone.height > 0, lambda a: a, lambda a: jax.tree.map(jnp.zeros_like, a), out
+    )
     return t, jnp.stack(n, axis=-1), part
 
 
@@ -181,7 +201,9 @@ def experiment_soft_mask(unroll):
             return jnp.where(better, f, best), jnp.where(better, k, arg)
 
         init = (jnp.full(px.shape, -jnp.inf, dtype), jnp.zeros(px.shape, jnp.int32))
-        _, arg = jax.lax.fori_loop(0, normals.shape[0], body, jax.lax.stop_gradient(init), unroll=unroll)
+        _, arg = jax.lax.fori_loop(
+            0, normals.shape[0], body, jax.lax.stop_gradient(init), unroll=unroll
+        )
         n_sel = jnp.concatenate([sampled, tangents])[arg]
         return n_sel[..., 0] * px + n_sel[..., 1] * py - _support(sil, n_sel)
 
@@ -219,17 +241,41 @@ def section_render(repeats):
         ref = np.asarray(jax.jit(conefit.render_depth)(cone, camera))
         for label, fn in (
             ("conefit.render_depth (library)", conefit.render_depth),
-            ("EXPERIMENT: pixel grid with cond, no implicit correction", experiment_render_cond_only),
+            (
+                "EXPERIMENT: pixel grid with cond, no implicit correction",
+                experiment_render_cond_only,
+            ),
             ("EXPERIMENT: pixel grid inline (no undistort)", experiment_render_inline_grid),
         ):
             f = jax.jit(fn)
             same = np.array_equal(np.asarray(f(cone, camera)), ref)
             med, best = ms(f, cone, camera, repeats=repeats)
             flops, nbytes = cost(fn, cone, camera)
-            rows.append([label, np.dtype(dtype).name, f"{med:.2f}", f"{best:.2f}", f"{W * H / best / 1e3:.0f} M",
-                         f"{flops:.0f}", f"{nbytes:.0f}", "yes" if same else "NO"])
-    return table(("path", "dtype", "median ms", "best ms", "rays/s (best)", "XLA flops/px", "XLA bytes/px",
-                  "bit-identical"), rows)
+            rows.append(
+                [
+                    label,
+                    np.dtype(dtype).name,
+                    f"{med:.2f}",
+                    f"{best:.2f}",
+                    f"{W * H / best / 1e3:.0f} M",
+                    f"{flops:.0f}",
+                    f"{nbytes:.0f}",
+                    "yes" if same else "NO",
+                ]
+            )
+    return table(
+        (
+            "path",
+            "dtype",
+            "median ms",
+            "best ms",
+            "rays/s (best)",
+            "XLA flops/px",
+            "XLA bytes/px",
+            "bit-identical",
+        ),
+        rows,
+    )
 
 
 def section_intersect(repeats):
@@ -241,21 +287,50 @@ def section_intersect(repeats):
     ref = jax.jit(conefit.intersect)(cone, o, d)
     for label, fn, jit in (
         ("conefit.intersect -> Hit (t, normal (N, 3), part)", conefit.intersect, True),
-        ("conefit.intersect(...).t only (XLA drops the rest)", lambda c, o, d: conefit.intersect(c, o, d).t, True),
+        (
+            "conefit.intersect(...).t only (XLA drops the rest)",
+            lambda c, o, d: conefit.intersect(c, o, d).t,
+            True,
+        ),
         ("EXPERIMENT: (t, part) only", experiment_t_part, True),
         ("EXPERIMENT: t, normal as 3 arrays, part (no stack)", experiment_unstacked, True),
-        ("EXPERIMENT: parts materialised by a run-time cond, then stacked", experiment_cond_materialised, True),
+        (
+            "EXPERIMENT: parts materialised by a run-time cond, then stacked",
+            experiment_cond_materialised,
+            True,
+        ),
         ("EXPERIMENT: two executables (packed t, then normal)", experiment_two_executables, False),
     ):
         f = jax.jit(fn) if jit else fn
         out = f(cone, o, d)
-        t = out.t if isinstance(out, conefit.Hit) else (out if not isinstance(out, tuple) else out[0])
+        t = (
+            out.t
+            if isinstance(out, conefit.Hit)
+            else (out if not isinstance(out, tuple) else out[0])
+        )
         same_t = np.array_equal(np.asarray(t), np.asarray(ref.t))
         med, best = ms(f, cone, o, d, repeats=repeats)
-        rows.append([label, f"{med:.2f}", f"{best:.2f}", f"{W * H / best / 1e3:.1f} M", "yes" if same_t else "NO"])
+        rows.append(
+            [
+                label,
+                f"{med:.2f}",
+                f"{best:.2f}",
+                f"{W * H / best / 1e3:.1f} M",
+                "yes" if same_t else "NO",
+            ]
+        )
     hit2 = experiment_two_executables(cone, o, d)
     dn = float(np.abs(np.asarray(hit2[1]) - np.asarray(ref.normal)).max())
-    return table(("path (float32, 640x480 rays as (N, 3))", "median ms", "best ms", "rays/s (best)", "t bit-identical"), rows), dn
+    return table(
+        (
+            "path (float32, 640x480 rays as (N, 3))",
+            "median ms",
+            "best ms",
+            "rays/s (best)",
+            "t bit-identical",
+        ),
+        rows,
+    ), dn
 
 
 def section_soft(repeats):
@@ -266,7 +341,10 @@ def section_soft(repeats):
         for label, fn in (
             ("conefit.render_soft_mask (library, unroll 1)", conefit.render_soft_mask),
             ("EXPERIMENT: search loop unroll=8", experiment_soft_mask(8)),
-            ("EXPERIMENT: search loop fully unrolled (258)", experiment_soft_mask(_N_DIRECTIONS + 2)),
+            (
+                "EXPERIMENT: search loop fully unrolled (258)",
+                experiment_soft_mask(_N_DIRECTIONS + 2),
+            ),
         ):
             t0 = time.perf_counter()
             # A fresh wrapper, so the library's row compiles anew instead of hitting jit's cache.
@@ -274,8 +352,19 @@ def section_soft(repeats):
             ct = time.perf_counter() - t0
             same = np.array_equal(np.asarray(f(cone, camera)), ref)
             med, best = ms(f, cone, camera, repeats=max(5, repeats // 3))
-            rows.append([label, np.dtype(dtype).name, f"{ct:.2f}", f"{med:.2f}", f"{best:.2f}", "yes" if same else "NO"])
-    return table(("path (640x480)", "dtype", "compile s", "median ms", "best ms", "bit-identical"), rows)
+            rows.append(
+                [
+                    label,
+                    np.dtype(dtype).name,
+                    f"{ct:.2f}",
+                    f"{med:.2f}",
+                    f"{best:.2f}",
+                    "yes" if same else "NO",
+                ]
+            )
+    return table(
+        ("path (640x480)", "dtype", "compile s", "median ms", "best ms", "bit-identical"), rows
+    )
 
 
 def single(repeats):
@@ -306,8 +395,25 @@ def section_threads(repeats):
             rows.append([label, "failed: " + res.stderr.strip().splitlines()[-1][:80], "", "", ""])
             continue
         r = json.loads(res.stdout.strip().splitlines()[-1])
-        rows.append([label, f"{r['library'][0]:.2f}", f"{r['library'][1]:.2f}", f"{r['inline'][0]:.2f}", f"{r['inline'][1]:.2f}"])
-    return table(("variant", "render_depth median ms", "best ms", "inline-grid experiment median ms", "best ms"), rows)
+        rows.append(
+            [
+                label,
+                f"{r['library'][0]:.2f}",
+                f"{r['library'][1]:.2f}",
+                f"{r['inline'][0]:.2f}",
+                f"{r['inline'][1]:.2f}",
+            ]
+        )
+    return table(
+        (
+            "variant",
+            "render_depth median ms",
+            "best ms",
+            "inline-grid experiment median ms",
+            "best ms",
+        ),
+        rows,
+    )
 
 
 def main(argv=None):
@@ -319,13 +425,29 @@ def main(argv=None):
         single(args.repeats)
         return 0
     out = ["## profile_render: experiments on the render and intersect paths (640x480)", ""]
-    out += machine_lines() + [f"- repeats: {args.repeats} after 2 warm-up calls", "", "### 1. render_depth and its pixel grid", ""]
+    out += machine_lines() + [
+        f"- repeats: {args.repeats} after 2 warm-up calls",
+        "",
+        "### 1. render_depth and its pixel grid",
+        "",
+    ]
     out.append(section_render(args.repeats))
     tab, dn = section_intersect(args.repeats)
-    out += ["", "### 2. intersect: the cost of the (N, 3) normal", "", tab, "",
-            f"Two-executable normals differ from the library's by at most {dn:.1e} (float32; from the rounded hit point).", ""]
+    out += [
+        "",
+        "### 2. intersect: the cost of the (N, 3) normal",
+        "",
+        tab,
+        "",
+        f"Two-executable normals differ from the library's by at most {dn:.1e} (float32; from the rounded hit point).",
+        "",
+    ]
     out += ["### 3. render_soft_mask: the search loop", "", section_soft(args.repeats), ""]
-    out += ["### 4. threads and XLA flags (float32 render_depth, subprocesses)", "", section_threads(args.repeats)]
+    out += [
+        "### 4. threads and XLA flags (float32 render_depth, subprocesses)",
+        "",
+        section_threads(args.repeats),
+    ]
     print("\n".join(out))
     return 0
 

@@ -41,7 +41,6 @@ import sys
 import tempfile
 import time
 
-
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "RESULTS.md")
 # bench_init's children share their compilations through JAX's persistent cache (each of its
@@ -57,11 +56,35 @@ def steps(quick: bool):
     return [
         ("intersect", ["bench_intersect.py", "--repeats", "5" if quick else "30"], "stdout"),
         ("render", ["bench_render.py", "--repeats", "5" if quick else "20"], "stdout"),
-        ("residual", ["bench_residual.py", "--repeats", "10" if quick else "30", "--results", r], "file"),
-        ("fit", ["bench_fit.py", "--draws", "5" if quick else "20", "--draws-large", "2" if quick else "6",
-                 "--results", r], "file"),
-        ("batch", ["bench_batch.py", "--results", r] + (["--repeats", "1", "--sizes", "1", "8", "64"] if quick else []), "file"),
-        ("masks_table", ["bench_masks.py", "--table", "--repeats", "1" if quick else "3", "--out", r], "file"),
+        (
+            "residual",
+            ["bench_residual.py", "--repeats", "10" if quick else "30", "--results", r],
+            "file",
+        ),
+        (
+            "fit",
+            [
+                "bench_fit.py",
+                "--draws",
+                "5" if quick else "20",
+                "--draws-large",
+                "2" if quick else "6",
+                "--results",
+                r,
+            ],
+            "file",
+        ),
+        (
+            "batch",
+            ["bench_batch.py", "--results", r]
+            + (["--repeats", "1", "--sizes", "1", "8", "64"] if quick else []),
+            "file",
+        ),
+        (
+            "masks_table",
+            ["bench_masks.py", "--table", "--repeats", "1" if quick else "3", "--out", r],
+            "file",
+        ),
         ("masks_scenes", ["bench_masks.py", "--scenes", "200", "--out", r], "file"),
         ("init", ["bench_init.py", "--n", "200", "--results", r, "--cache", CACHE], "file"),
         ("unseen", ["bench_unseen.py", "--results", r], "file"),
@@ -70,8 +93,12 @@ def steps(quick: bool):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="fewer repeats and draws; skip the 200-scene runs")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--quick", action="store_true", help="fewer repeats and draws; skip the 200-scene runs"
+    )
     ap.add_argument("--only", nargs="+", metavar="STEP", help="run only these steps")
     args = ap.parse_args(argv)
     from bench_init import replace_section
@@ -90,8 +117,13 @@ def main(argv=None):
     for name, cmd, sink in plan:
         t0 = time.perf_counter()
         print(f"== {name}: python benchmarks/{' '.join(cmd)}", flush=True)
-        proc = subprocess.run([sys.executable, os.path.join(HERE, cmd[0])] + cmd[1:], env=env,
-                              cwd=os.path.dirname(HERE), stdout=subprocess.PIPE, text=True)
+        proc = subprocess.run(
+            [sys.executable, os.path.join(HERE, cmd[0])] + cmd[1:],
+            env=env,
+            cwd=os.path.dirname(HERE),
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         dt = time.perf_counter() - t0
         if proc.returncode != 0:
             failed.append(name)
@@ -99,8 +131,11 @@ def main(argv=None):
             print(f"== {name}: FAILED (exit {proc.returncode}) after {dt:.0f} s", flush=True)
             continue
         if sink == "stdout":
-            replace_section(RESULTS, f"run_all_{name}",
-                            f"### `{name}`: `python benchmarks/{' '.join(cmd)}`\n\n{proc.stdout.strip()}")
+            replace_section(
+                RESULTS,
+                f"run_all_{name}",
+                f"### `{name}`: `python benchmarks/{' '.join(cmd)}`\n\n{proc.stdout.strip()}",
+            )
         print(f"== {name}: done in {dt:.0f} s", flush=True)
     if failed:
         print(f"failed steps: {failed}")

@@ -5,14 +5,13 @@ import importlib.metadata
 from ._batch import fit_depth_batch as fit_depth_batch
 from ._camera import Camera as Camera
 from ._cone import Cone as Cone
-from ._fit import FitResult as FitResult, fit_depth as fit_depth
+from ._fit import FitResult as FitResult
+from ._fit import fit_depth as fit_depth
 from ._fit_masks import fit_masks as fit_masks
-from ._intersect import Hit as Hit, intersect as intersect
-from ._render import (
-    render_depth as render_depth,
-    render_mask as render_mask,
-    render_soft_mask as render_soft_mask,
-)
-
+from ._intersect import Hit as Hit
+from ._intersect import intersect as intersect
+from ._render import render_depth as render_depth
+from ._render import render_mask as render_mask
+from ._render import render_soft_mask as render_soft_mask
 
 __version__ = importlib.metadata.version("conefit")

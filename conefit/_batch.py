@@ -56,24 +56,23 @@ from ._fit import (
     _disagreement,
     _disc_seen_alone,
     _distinct_starts,
-    fit_depth,
     _initial_candidates,
     _make_cone,
     _make_data,
     _make_solver,
     _misfit,
+    _Model,
+    _observe,
     _outcome,
     _planar_ambiguous,
     _polished_linearisation,
-    _Model,
-    _observe,
     _positive_number,
     _residuals,
     _solve,
     _tangent_basis,
     _to_world,
+    fit_depth,
 )
-
 
 _AXIS = "batch"
 _SPEC = PartitionSpec(_AXIS)
@@ -105,7 +104,9 @@ def _over_batch(fn, mesh, sequential):
     fail, "Incompatible linear operator structures".)
     """
     sharding = NamedSharding(mesh, _SPEC)
-    constrain = lambda tree: jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding), tree)
+    constrain = lambda tree: jax.tree.map(
+        lambda x: jax.lax.with_sharding_constraint(x, sharding), tree
+    )
     one = lambda args: fn(*args)
 
     def run(*args):
@@ -137,7 +138,9 @@ def _solve_all(solver, mesh, sequential, free, max_steps, cones, data):
 
     def one(cone, d):
         model = _model(cone, free)
-        theta, result, steps, cost0, cost1 = _solve(solver, model, d, model.initial(cone.height.dtype), max_steps)
+        theta, result, steps, cost0, cost1 = _solve(
+            solver, model, d, model.initial(cone.height.dtype), max_steps
+        )
         return _next_cone(model, theta), jnp.all(jnp.isfinite(theta)), result, steps, cost0, cost1
 
     return _over_batch(one, mesh, sequential)(cones, data)
@@ -188,8 +191,19 @@ def _stack_cones(cones, dtype) -> Cone:
 def _pad_data(data, n, nb):
     """`_make_data`'s output padded (zero weight, as `_make_data` pads) to n depth and nb band
     entries, as numpy arrays."""
-    grow = lambda a, m: np.concatenate([np.asarray(a), np.zeros(m - a.shape[0], np.asarray(a).dtype)])
-    where = lambda d: (d.depth_x, d.depth_y, d.depth_obs, d.depth_w, d.band_px, d.band_py, d.band_obs, d.band_w)
+    grow = lambda a, m: np.concatenate(
+        [np.asarray(a), np.zeros(m - a.shape[0], np.asarray(a).dtype)]
+    )
+    where = lambda d: (
+        d.depth_x,
+        d.depth_y,
+        d.depth_obs,
+        d.depth_w,
+        d.band_px,
+        d.band_py,
+        d.band_obs,
+        d.band_w,
+    )
     sizes = (n,) * 4 + (nb,) * 4
     data = eqx.tree_at(where, data, tuple(grow(a, m) for a, m in zip(where(data), sizes)))
     return jax.tree.map(np.asarray, data)
@@ -212,8 +226,10 @@ def _naming(i):
 def _check_noises(noise, batch) -> list[float | None]:
     """`fit_depth_batch`'s `noise` as one entry per image (each checked by `_check_noise`)."""
     if isinstance(noise, (str, bytes)):
-        raise ValueError(f"`noise` must be None, a positive number of metres or a sequence of {batch}, "
-                         f"got {noise!r}.")
+        raise ValueError(
+            f"`noise` must be None, a positive number of metres or a sequence of {batch}, "
+            f"got {noise!r}."
+        )
     if noise is None or np.ndim(noise) == 0:
         return [_check_noise(noise)] * batch
     noises = list(noise)  # np.ndim >= 1: a sequence or an array
@@ -231,7 +247,9 @@ def _check_noises(noise, batch) -> list[float | None]:
 def _check_cameras(camera_or_cameras, batch, height, width) -> list[Camera]:
     if isinstance(camera_or_cameras, Camera):
         cameras = [camera_or_cameras] * batch
-    elif isinstance(camera_or_cameras, Sequence) and all(isinstance(c, Camera) for c in camera_or_cameras):
+    elif isinstance(camera_or_cameras, Sequence) and all(
+        isinstance(c, Camera) for c in camera_or_cameras
+    ):
         cameras = list(camera_or_cameras)
         if len(cameras) != batch:
             raise ValueError(
@@ -264,9 +282,17 @@ def _check_init(init, batch, dtype):
         np.all(fields[2] > 0) and np.all(fields[3] > 0) and np.all(np.any(fields[1] != 0, axis=-1))
     ):
         raise ValueError("`init` must have finite fields, a non-zero axis and height, radius > 0.")
-    if fields[0].shape == (3,) and all(f.shape == () for f in fields[2:]) and fields[1].shape == (3,):
+    if (
+        fields[0].shape == (3,)
+        and all(f.shape == () for f in fields[2:])
+        and fields[1].shape == (3,)
+    ):
         return [fields] * batch
-    if fields[0].shape == (batch, 3) and fields[1].shape == (batch, 3) and all(f.shape == (batch,) for f in fields[2:]):
+    if (
+        fields[0].shape == (batch, 3)
+        and fields[1].shape == (batch, 3)
+        and all(f.shape == (batch,) for f in fields[2:])
+    ):
         return [tuple(f[i] for f in fields) for i in range(batch)]
     raise ValueError(
         f"`init` must be one Cone (base (3,)) or one per image (base ({batch}, 3)), got base of shape "
@@ -284,10 +310,14 @@ def _merged(batch, alone, rest, sub, sharding, n_devices) -> FitResult:
             r, j = where[i]
             x = np.asarray(getattr(tree_of(r), name))
             return x if j is None else x[j]
+
         return np.stack([one(i) for i in range(batch)])
 
     def static(name):
-        return tuple(getattr(r, name) if j is None else getattr(r, name)[j] for r, j in (where[i] for i in range(batch)))
+        return tuple(
+            getattr(r, name) if j is None else getattr(r, name)[j]
+            for r, j in (where[i] for i in range(batch))
+        )
 
     cone = _make_cone(*(field(lambda r: r.cone, f) for f in FIELDS))
     if batch % n_devices == 0:
@@ -295,7 +325,10 @@ def _merged(batch, alone, rest, sub, sharding, n_devices) -> FitResult:
     return FitResult(
         cone=jax.tree.map(jnp.asarray, cone),
         std=jax.tree.map(jnp.asarray, _make_cone(*(field(lambda r: r.std, f) for f in FIELDS))),
-        converged=static("converged"), message=static("message"), steps=static("steps"), rms=static("rms"),
+        converged=static("converged"),
+        message=static("message"),
+        steps=static("steps"),
+        rms=static("rms"),
         unidentified=static("unidentified"),
     )
 
@@ -361,7 +394,9 @@ def fit_depth_batch(
     """
     depths = np.asarray(depths)
     if depths.ndim != 3 or depths.shape[0] == 0:
-        raise ValueError(f"`depths` must be a 3-D (batch, height, width) stack of images, got shape {depths.shape}.")
+        raise ValueError(
+            f"`depths` must be a 3-D (batch, height, width) stack of images, got shape {depths.shape}."
+        )
     if not np.issubdtype(depths.dtype, np.floating):
         raise ValueError(f"`depths` must hold floats in metres, got dtype {depths.dtype}.")
     batch, height, width = depths.shape
@@ -369,7 +404,9 @@ def fit_depth_batch(
     _check_arguments(cameras[0], None, capped, max_steps, max_rounds)  # `init` is checked below
     fixed = _check_fixed(fixed, init)
     sigma = _positive_number("sigma", sigma, "a positive number of pixels")
-    silhouette_weight = _positive_number("silhouette_weight", silhouette_weight, "positive (metres)")
+    silhouette_weight = _positive_number(
+        "silhouette_weight", silhouette_weight, "positive (metres)"
+    )
     max_steps = int(max_steps)
     if dtype is None:
         dtype = depths.dtype if depths.dtype in (np.float32, np.float64) else jnp.result_type(float)
@@ -378,7 +415,9 @@ def fit_depth_batch(
         dtype = jnp.dtype(jnp.float32)
     param_dtype = np.dtype(jnp.result_type(float))
     tol = 1e-6 if dtype == jnp.float64 else 1e-3
-    solver_ = _make_solver(solver, tol if rtol is None else rtol, tol if atol is None else atol, False, dtype)
+    solver_ = _make_solver(
+        solver, tol if rtol is None else rtol, tol if atol is None else atol, False, dtype
+    )
     inits = _check_init(init, batch, param_dtype)
     devices = list(jax.devices() if devices is None else devices)
     if not devices:
@@ -404,22 +443,55 @@ def fit_depth_batch(
         # `fit_depth` fits a disc seen alone with its height held (see `_fit._disc_start`),
         # another set of parameters than the batch's: those images go through `fit_depth`
         # one by one, and the rest through the batch.
-        options = dict(fixed=fixed, capped=capped, solver=solver, rtol=rtol, atol=atol, max_steps=max_steps,
-                       max_rounds=max_rounds, sigma=sigma, silhouette_weight=silhouette_weight, dtype=dtype)
+        options = dict(
+            fixed=fixed,
+            capped=capped,
+            solver=solver,
+            rtol=rtol,
+            atol=atol,
+            max_steps=max_steps,
+            max_rounds=max_rounds,
+            sigma=sigma,
+            silhouette_weight=silhouette_weight,
+            dtype=dtype,
+        )
         cone_at = lambda fields: _make_cone(*(jnp.asarray(x) for x in fields))
-        alone = {i: fit_depth(depths[i], cameras[i], init=None if inits is None else cone_at(inits[i]),
-                              noise=noises[i], **options)
-                 for i in discs}
+        alone = {
+            i: fit_depth(
+                depths[i],
+                cameras[i],
+                init=None if inits is None else cone_at(inits[i]),
+                noise=noises[i],
+                **options,
+            )
+            for i in discs
+        }
         rest = [i for i in range(batch) if i not in alone]
         sub = None
         if rest:
-            sub_init = None if inits is None else cone_at(np.stack(f) for f in zip(*(inits[i] for i in rest)))
-            sub = fit_depth_batch(depths[rest], [cameras[i] for i in rest], init=sub_init, devices=devices,
-                                  noise=[noises[i] for i in rest], **options)
+            sub_init = (
+                None
+                if inits is None
+                else cone_at(np.stack(f) for f in zip(*(inits[i] for i in rest)))
+            )
+            sub = fit_depth_batch(
+                depths[rest],
+                [cameras[i] for i in rest],
+                init=sub_init,
+                devices=devices,
+                noise=[noises[i] for i in rest],
+                **options,
+            )
         return _merged(batch, alone, rest, sub, sharding, len(devices))
     strides = [max(1, n // _COARSE_PIXELS) for n in n_valid]
-    coarse = [_make_data(o, c, dtype, None, capped, silhouette_weight, sigma, k) for o, c, k in zip(obs, cameras, strides)]
-    full = [_make_data(o, c, dtype, None, capped, silhouette_weight, sigma) for o, c in zip(obs, cameras)]
+    coarse = [
+        _make_data(o, c, dtype, None, capped, silhouette_weight, sigma, k)
+        for o, c, k in zip(obs, cameras, strides)
+    ]
+    full = [
+        _make_data(o, c, dtype, None, capped, silhouette_weight, sigma)
+        for o, c in zip(obs, cameras)
+    ]
     padded = -(-batch // len(devices)) * len(devices)
     rows = list(range(batch)) + [batch - 1] * (padded - batch)  # image behind each batch row
 
@@ -442,30 +514,56 @@ def fit_depth_batch(
                 base_w, u_w = _to_world(cameras[i], base_c, u_c)
                 cs.append(tuple(np.asarray(x, param_dtype) for x in (base_w, u_w, h, r)))
             if not cs:
-                raise ValueError(f"`depths[{i}]`: no starting cone could be derived from the image; pass `init`.")
+                raise ValueError(
+                    f"`depths[{i}]`: no starting cone could be derived from the image; pass `init`."
+                )
             cands.append(cs)
         k_max = max(_MAX_CANDIDATES, max(len(c) for c in cands))
         grid = [[cands[i][min(k, len(cands[i]) - 1)] for k in range(k_max)] for i in rows]
-        grid_cones = _make_cone(*(np.stack([np.stack([c[f] for c in row]) for row in grid]) for f in range(4)))
-        costs = np.asarray(_rank_all(mesh, free, jax.device_put(grid_cones, sharding), coarse_b), np.float64)
+        grid_cones = _make_cone(
+            *(np.stack([np.stack([c[f] for c in row]) for row in grid]) for f in range(4))
+        )
+        costs = np.asarray(
+            _rank_all(mesh, free, jax.device_put(grid_cones, sharding), coarse_b), np.float64
+        )
         starts = []
         for i in range(batch):
-            ranked = [(float(costs[i, k]), k) for k in range(len(cands[i])) if math.isfinite(float(costs[i, k]))]
+            ranked = [
+                (float(costs[i, k]), k)
+                for k in range(len(cands[i]))
+                if math.isfinite(float(costs[i, k]))
+            ]
             if not ranked:
-                raise ValueError(f"`depths[{i}]`: no starting cone could be derived from the image; pass `init`.")
-            starts.append(list(_distinct_starts([cands[i][k] for _, k in sorted(ranked)], _MAX_STARTS)))
+                raise ValueError(
+                    f"`depths[{i}]`: no starting cone could be derived from the image; pass `init`."
+                )
+            starts.append(
+                list(_distinct_starts([cands[i][k] for _, k in sorted(ranked)], _MAX_STARTS))
+            )
     else:
         starts = [[c] for c in inits]
 
     # ------------------------------------------------------------------ rounds, all images at once
     def solve(cones, data, warm=False):
         solver_k = _solvers.with_initial_step(solver_, _WARM_STEP_SIZE) if warm else solver_
-        out = _solve_all(solver_k, mesh, sequential, free, max_steps, jax.device_put(_stack_cones([cones[i] for i in rows], param_dtype), sharding), data)
+        out = _solve_all(
+            solver_k,
+            mesh,
+            sequential,
+            free,
+            max_steps,
+            jax.device_put(_stack_cones([cones[i] for i in rows], param_dtype), sharding),
+            data,
+        )
         nxt, finite, result, steps, cost0, cost1 = out
         nxt = _cone_arrays(nxt, param_dtype)
         return (
             [tuple(f[i] for f in nxt) for i in range(batch)],
-            np.asarray(finite), result, np.asarray(steps), np.asarray(cost0, np.float64), np.asarray(cost1, np.float64),
+            np.asarray(finite),
+            result,
+            np.asarray(steps),
+            np.asarray(cost0, np.float64),
+            np.asarray(cost1, np.float64),
         )
 
     progress = 1e-10 if dtype == jnp.float64 else 1e-5
@@ -512,15 +610,39 @@ def fit_depth_batch(
         # next-ranked start gets its chance.
         # (`_linearise_all` rather than a residual-only function: one compilation less, for
         # the price of a Jacobian, about one solver step.)
-        last = list(current), _linearise_all(mesh, free, jax.device_put(_stack_cones([current[i] for i in rows], param_dtype), sharding), full_b)
+        last = (
+            list(current),
+            _linearise_all(
+                mesh,
+                free,
+                jax.device_put(_stack_cones([current[i] for i in rows], param_dtype), sharding),
+                full_b,
+            ),
+        )
         res = np.asarray(last[1][1], np.float64)
         depth_w = np.asarray(full_b.depth_w, np.float64)
         for i in active:
             misfit = _misfit(res[i, : n_valid[i]], depth_w[i, : n_valid[i]], obs[i].noise)
             cone_i = _make_cone(*(np.asarray(x) for x in current[i]))
-            wrong = _disagreement(cone_i, cameras[i], obs[i].valid, capped, (obs[i].dist_out, obs[i].dist_in)) if np.all(np.isfinite(res[i])) else 0
+            wrong = (
+                _disagreement(
+                    cone_i, cameras[i], obs[i].valid, capped, (obs[i].dist_out, obs[i].dist_in)
+                )
+                if np.all(np.isfinite(res[i]))
+                else 0
+            )
             bad = misfit > _MISFIT_LIMIT or wrong > _allowed_wrong(n_valid[i])
-            tried[i].append((bad, float(np.sum(res[i] ** 2)), len(tried[i]), current[i], results[i], misfit, wrong))
+            tried[i].append(
+                (
+                    bad,
+                    float(np.sum(res[i] ** 2)),
+                    len(tried[i]),
+                    current[i],
+                    results[i],
+                    misfit,
+                    wrong,
+                )
+            )
             if not bad:
                 done[i] = True
     best = [min(t, key=lambda x: x[:3]) for t in tried]
@@ -541,9 +663,24 @@ def fit_depth_batch(
     for i in range(batch):
         pick = lambda tree: jax.tree.map(lambda x: x[i], tree)
         outcomes.append(
-            _outcome(J_all[i], res_all[i], pick(Jc_np), pick(cone_np), depth_w_all[i], band_w_all[i], nd,
-                     free, silhouette_weight, best[i][4], best[i][5], best[i][6], n_valid[i],
-                     _planar_ambiguous(obs[i], pick(cone_np), cameras[i]), None, (obs[i].noise, obs[i].noise_given))
+            _outcome(
+                J_all[i],
+                res_all[i],
+                pick(Jc_np),
+                pick(cone_np),
+                depth_w_all[i],
+                band_w_all[i],
+                nd,
+                free,
+                silhouette_weight,
+                best[i][4],
+                best[i][5],
+                best[i][6],
+                n_valid[i],
+                _planar_ambiguous(obs[i], pick(cone_np), cameras[i]),
+                None,
+                (obs[i].noise, obs[i].noise_given),
+            )
         )
     std = _make_cone(*(np.stack([np.asarray(getattr(o[0], f)) for o in outcomes]) for f in FIELDS))
     cone = cone_all if padded == batch else jax.tree.map(lambda x: x[:batch], cone_all)

@@ -13,7 +13,6 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._cone import _float_dtype, _is_concrete
 
-
 # OpenCV's (k1, k2, p1, p2, k3, k4, k5, k6) model; `dist` is stored padded to this length.
 _NUM_DIST = 8
 _SUPPORTED_DIST = (0, 4, 5, _NUM_DIST)
@@ -65,8 +64,8 @@ class Camera(eqx.Module):
     width: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
     R: Float[Array, "3 3"]
-    t: Float[Array, "3"]
-    dist: Float[Array, "8"]
+    t: Float[Array, 3]
+    dist: Float[Array, 8]
 
     def __init__(
         self,
@@ -243,7 +242,7 @@ class Camera(eqx.Module):
         )
 
     @property
-    def center(self) -> Float[Array, "3"]:
+    def center(self) -> Float[Array, 3]:
         """The camera centre in world coordinates, `-R^T t`, metres."""
         return -self.R.T @ self.t
 

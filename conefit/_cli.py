@@ -61,7 +61,6 @@ from ._io import (
     write_mask,
 )
 
-
 _FIELDS = ("base", "axis", "height", "radius")
 
 _EPILOG = """\
@@ -121,7 +120,7 @@ def _enable_compilation_cache() -> str | None:
 
 
 def _count(n: int, noun: str) -> str:
-    """"1 image", "3 images"."""
+    """ "1 image", "3 images"."""
     return f"{n} {noun}{'s' * (n != 1)}"
 
 
@@ -339,7 +338,10 @@ def _parse_fix(text: str | None) -> tuple[str, ...]:
 
 # The fitters' advice in their own keywords, and the same advice as options of `conefit fit`.
 _CLI_WORDS = (
-    ("pass `init` with `fixed=('height',)` (or 'radius')", "pass --init CONE.json with --fix height (or radius)"),
+    (
+        "pass `init` with `fixed=('height',)` (or 'radius')",
+        "pass --init CONE.json with --fix height (or radius)",
+    ),
     ("pass `init` with fixed=('height',)", "pass --init CONE.json with --fix height"),
     ("pass `init`", "pass --init CONE.json"),
     ("try an `init`", "try --init CONE.json"),
@@ -389,8 +391,12 @@ def _fit_summary(record: dict, rms_unit: str = "m") -> list[str]:
     ]
     lines.append(f"{'apex':<7}{_format_value(record['apex'])} m")
     lines.append(
-        (f"rms {record['rms'] * 1e3:.3f} mm" if rms_unit == "m" else
-         f"rms {record['rms']:.3f} px (edge distance)") + f", {record['steps']} steps, "
+        (
+            f"rms {record['rms'] * 1e3:.3f} mm"
+            if rms_unit == "m"
+            else f"rms {record['rms']:.3f} px (edge distance)"
+        )
+        + f", {record['steps']} steps, "
         f"converged: {'yes' if record['converged'] else 'no'} ({record['message']})"
     )
     if record["unidentified"]:
@@ -524,8 +530,10 @@ def _cmd_fit(args) -> int:
         _positive("--noise", args.noise)
     views, any_pattern = _expand_patterns(args.views)
     if not views:
-        raise _UsageError("nothing to fit: give depth images (DEPTH ...) or --mask MASK views, "
-                          "each with its --camera")
+        raise _UsageError(
+            "nothing to fit: give depth images (DEPTH ...) or --mask MASK views, "
+            "each with its --camera"
+        )
     cameras = list(args.camera)
     if any(kind == "mask" for kind, _ in views):
         return _fit_views(args, views, cameras, scale, fixed)
@@ -538,8 +546,10 @@ def _cmd_fit(args) -> int:
             f"{_count(len(paths), 'depth image')} but {len(cameras)} --camera: give one "
             "--camera for all of them, or one per image in command-line order"
         )
-    many = len(paths) > 1 or any_pattern or any(
-        value is not None for value in (args.json_dir, args.overlay_dir, args.csv)
+    many = (
+        len(paths) > 1
+        or any_pattern
+        or any(value is not None for value in (args.json_dir, args.overlay_dir, args.csv))
     )
     if many:
         return _fit_many(args, paths, cameras, scale, fixed)
@@ -550,8 +560,7 @@ def _cmd_fit(args) -> int:
 
 
 def _fit_one(args, path: str, camera_path: str, scale: float, fixed) -> int:
-    _check_outputs({"--json": args.json, "--overlay": args.overlay},
-                   [path, camera_path, args.init])
+    _check_outputs({"--json": args.json, "--overlay": args.overlay}, [path, camera_path, args.init])
     fit_depth = _load_fit_depth()
     if fit_depth is None:
         print("conefit fit: not available in this build", file=sys.stderr)
@@ -560,8 +569,15 @@ def _fit_one(args, path: str, camera_path: str, scale: float, fixed) -> int:
     depth = read_depth(path, depth_scale=scale, expected_shape=(camera.height, camera.width))
     init = None if args.init is None else read_cone(args.init)
     result = _call_fitter(
-        fit_depth, depth, camera, init=init, fixed=fixed, capped=not args.open,
-        robust=args.robust, noise=args.noise, verbose=args.verbose,
+        fit_depth,
+        depth,
+        camera,
+        init=init,
+        fixed=fixed,
+        capped=not args.open,
+        robust=args.robust,
+        noise=args.noise,
+        verbose=args.verbose,
     )
 
     record = _fit_record(result)
@@ -586,10 +602,26 @@ def _fit_one(args, path: str, camera_path: str, scale: float, fixed) -> int:
 
 _CSV_COLUMNS = (
     "file",
-    "base_x", "base_y", "base_z", "axis_x", "axis_y", "axis_z", "height", "radius",
-    "std_base_x", "std_base_y", "std_base_z", "std_axis_x", "std_axis_y", "std_axis_z",
-    "std_height", "std_radius",
-    "rms", "steps", "converged", "message",
+    "base_x",
+    "base_y",
+    "base_z",
+    "axis_x",
+    "axis_y",
+    "axis_z",
+    "height",
+    "radius",
+    "std_base_x",
+    "std_base_y",
+    "std_base_z",
+    "std_axis_x",
+    "std_axis_y",
+    "std_axis_z",
+    "std_height",
+    "std_radius",
+    "rms",
+    "steps",
+    "converged",
+    "message",
 )
 
 
@@ -633,8 +665,10 @@ def _per_image_outputs(option: str, directory: str | None, paths: Sequence[str],
         name = os.path.splitext(os.path.basename(path))[0] + suffix
         target = os.path.join(directory, name)
         if name in writer_of and writer_of[name] != path:
-            raise _UsageError(f"{option}: {writer_of[name]} and {path} would both write "
-                              f"{target}; rename one or fit them in separate runs")
+            raise _UsageError(
+                f"{option}: {writer_of[name]} and {path} would both write "
+                f"{target}; rename one or fit them in separate runs"
+            )
         if name in writer_of:
             raise _UsageError(f"{path} is given twice")
         writer_of[name] = path
@@ -760,12 +794,17 @@ def _fit_batch(fit_depth_batch, fit_one, group, size: int, fit_options, progress
     pad = size - len(group)
     try:
         result = _call_fitter(
-            fit_depth_batch, np.stack(depths + depths[-1:] * pad),
-            cameras + cameras[-1:] * pad, **fit_options,
+            fit_depth_batch,
+            np.stack(depths + depths[-1:] * pad),
+            cameras + cameras[-1:] * pad,
+            **fit_options,
         )
     except _UsageError as err:
-        progress.write(f"conefit fit: warning: fitting {_count(len(group), 'image')} together "
-                       f"failed ({err}); fitting them one by one", sys.stderr)
+        progress.write(
+            f"conefit fit: warning: fitting {_count(len(group), 'image')} together "
+            f"failed ({err}); fitting them one by one",
+            sys.stderr,
+        )
         return [_fit_or_error(fit_one, depth, camera) for _, camera, depth in group]
     return [_batch_member(result, i) for i in range(len(group))]
 
@@ -775,8 +814,12 @@ def _batch_member(result, i: int):
     fields as tuples), in the shape of one image's FitResult."""
     member = lambda tree: jax.tree.map(lambda x: x[i], tree)
     return types.SimpleNamespace(
-        cone=member(result.cone), std=member(result.std), converged=result.converged[i],
-        message=result.message[i], steps=result.steps[i], rms=result.rms[i],
+        cone=member(result.cone),
+        std=member(result.std),
+        converged=result.converged[i],
+        message=result.message[i],
+        steps=result.steps[i],
+        rms=result.rms[i],
         unidentified=result.unidentified[i],
     )
 
@@ -793,8 +836,9 @@ def _record_outcome(path, outcome, camera, depth, jsons, overlays, counts, progr
         if path in jsons:
             writers.append((jsons[path], lambda p: write_json(p, record)))
         if path in overlays:
-            writers.append((overlays[path],
-                            lambda p: _write_overlay(p, depth, camera, outcome.cone)))
+            writers.append(
+                (overlays[path], lambda p: _write_overlay(p, depth, camera, outcome.cone))
+            )
         _write_all(writers)
     except (InputError, _UsageError) as err:
         own = isinstance(err, InputError) and err.path == path
@@ -823,8 +867,10 @@ def _fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fi
     `fit_depth_batch` where this build has it, else one by one with `fit_depth`); one JSON
     (and overlay) each, one CSV row each; an image that cannot be read or fitted is recorded
     in its row and the run goes on."""
-    for option, value, instead in (("--json", args.json, "--json-dir DIR"),
-                                   ("--overlay", args.overlay, "--overlay-dir DIR")):
+    for option, value, instead in (
+        ("--json", args.json, "--json-dir DIR"),
+        ("--overlay", args.overlay, "--overlay-dir DIR"),
+    ):
         if value is not None:
             raise _UsageError(
                 f"{option} writes one image's fit; for several images or a pattern use "
@@ -835,11 +881,14 @@ def _fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fi
     inputs = [*paths, *camera_paths, args.init]
     for option, directory in (("--json-dir", args.json_dir), ("--overlay-dir", args.overlay_dir)):
         if directory is not None and not os.path.isdir(os.path.dirname(os.path.abspath(directory))):
-            raise InputError(directory, f"cannot create {option}: its parent directory does "
-                             "not exist")
+            raise InputError(
+                directory, f"cannot create {option}: its parent directory does not exist"
+            )
     outputs = [("--csv", args.csv)]
-    for option, directory, targets in (("--json-dir", args.json_dir, jsons),
-                                       ("--overlay-dir", args.overlay_dir, overlays)):
+    for option, directory, targets in (
+        ("--json-dir", args.json_dir, jsons),
+        ("--overlay-dir", args.overlay_dir, overlays),
+    ):
         # A directory still to be made holds no file yet, so nothing in it can clash.
         if directory is not None and os.path.isdir(directory):
             outputs += [(f"{option} ({path})", target) for path, target in targets.items()]
@@ -854,36 +903,43 @@ def _fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fi
     _make_directory("--overlay-dir", args.overlay_dir)
 
     fit_depth_batch = _load_fit_depth_batch()
-    batched = (fit_depth_batch is not None and args.batch_size > 1 and args.robust is None
-               and not args.verbose)
+    batched = (
+        fit_depth_batch is not None
+        and args.batch_size > 1
+        and args.robust is None
+        and not args.verbose
+    )
     size = min(args.batch_size, len(paths)) if batched else 1
     fit_options = dict(init=init, fixed=fixed, capped=not args.open, noise=args.noise)
 
     def fit_one(depth, camera):
-        return _call_fitter(fit_depth, depth, camera, **fit_options, robust=args.robust,
-                            verbose=args.verbose)
+        return _call_fitter(
+            fit_depth, depth, camera, **fit_options, robust=args.robust, verbose=args.verbose
+        )
 
     rows, counts = [], {"converged": 0, "not converged": 0, "failed": 0}
     progress = _Progress(len(paths), sys.stderr, enabled=not args.quiet and _isatty(sys.stderr))
     try:
         for first in range(0, len(paths), size):
-            chunk = list(zip(paths[first:first + size], camera_paths[first:first + size]))
+            chunk = list(zip(paths[first : first + size], camera_paths[first : first + size]))
             # Read the chunk; fit each run of images of one size together.
             outcomes: list[object] = [None] * len(chunk)
             images = []
             for k, (path, camera_path) in enumerate(chunk):
                 camera = cameras[camera_path]
                 try:
-                    depth = read_depth(path, depth_scale=scale,
-                                       expected_shape=(camera.height, camera.width))
+                    depth = read_depth(
+                        path, depth_scale=scale, expected_shape=(camera.height, camera.width)
+                    )
                 except InputError as err:
                     outcomes[k] = err
                 else:
                     images.append((k, camera, depth))
             for group in _same_size_runs(images):
                 if batched:
-                    fitted = _fit_batch(fit_depth_batch, fit_one, group, size, fit_options,
-                                        progress)
+                    fitted = _fit_batch(
+                        fit_depth_batch, fit_one, group, size, fit_options, progress
+                    )
                 else:
                     fitted = [_fit_or_error(fit_one, depth, camera) for _, camera, depth in group]
                 for (k, _, _), outcome in zip(group, fitted):
@@ -891,15 +947,28 @@ def _fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fi
             read = {k: (camera, depth) for k, camera, depth in images}
             for k, (path, _) in enumerate(chunk):
                 camera, depth = read.get(k, (None, None))
-                rows.append(_record_outcome(path, outcomes[k], camera, depth, jsons,
-                                            overlays, counts, progress, args.quiet))
+                rows.append(
+                    _record_outcome(
+                        path,
+                        outcomes[k],
+                        camera,
+                        depth,
+                        jsons,
+                        overlays,
+                        counts,
+                        progress,
+                        args.quiet,
+                    )
+                )
             progress.advance(len(chunk))
     except KeyboardInterrupt:
         # The summary still tells what was done; the images not fitted say so in their rows.
         progress.close()
         if args.csv is not None:
-            rows += [_csv_row(path, None, "interrupted before this image was fitted")
-                     for path in paths[len(rows):]]
+            rows += [
+                _csv_row(path, None, "interrupted before this image was fitted")
+                for path in paths[len(rows) :]
+            ]
             _write_all([(args.csv, lambda p: _write_csv(p, rows))])
         raise
     finally:
@@ -908,8 +977,10 @@ def _fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fi
         _write_all([(args.csv, lambda p: _write_csv(p, rows))])
     if not args.quiet:
         note = f"; summary -> {args.csv}" if args.csv is not None else ""
-        print(f"{_count(len(paths), 'image')}: {counts['converged']} converged, "
-              f"{counts['not converged']} did not converge, {counts['failed']} failed{note}")
+        print(
+            f"{_count(len(paths), 'image')}: {counts['converged']} converged, "
+            f"{counts['not converged']} did not converge, {counts['failed']} failed{note}"
+        )
     return 0 if counts["converged"] == len(paths) else 1
 
 
@@ -929,17 +1000,23 @@ def _view_overlays(overlay: str | None, count: int) -> list[str | None]:
 def _fit_views(args, views, camera_paths: Sequence[str], scale, fixed) -> int:
     """One fit of one cone to every view (masks, and depth images beside them) with
     `conefit.fit_masks`; one JSON, and one overlay per view."""
-    for option, value in (("--json-dir", args.json_dir), ("--overlay-dir", args.overlay_dir),
-                          ("--csv", args.csv)):
+    for option, value in (
+        ("--json-dir", args.json_dir),
+        ("--overlay-dir", args.overlay_dir),
+        ("--csv", args.csv),
+    ):
         if value is not None:
-            raise _UsageError(f"{option} is for depth images fitted one by one; views with "
-                              "--mask make one fit: use --json and --overlay")
+            raise _UsageError(
+                f"{option} is for depth images fitted one by one; views with "
+                "--mask make one fit: use --json and --overlay"
+            )
     if args.robust is not None:
         raise _UsageError("--robust applies to fits of depth images alone, not with --mask")
     masks = sum(kind == "mask" for kind, _ in views)
     if args.noise is not None and masks == len(views):
-        raise _UsageError("--noise is the depth images' noise level, and these views are all "
-                          "--mask views")
+        raise _UsageError(
+            "--noise is the depth images' noise level, and these views are all --mask views"
+        )
     if len(camera_paths) != len(views):
         depths = len(views) - masks
         kinds = f"{masks} --mask" + (f" and {_count(depths, 'depth image')}" if depths else "")
@@ -976,8 +1053,14 @@ def _fit_views(args, views, camera_paths: Sequence[str], scale, fixed) -> int:
     init = None if args.init is None else read_cone(args.init)
     try:
         result = _call_fitter(
-            fit_masks, mask_images, cameras, init=init, fixed=fixed, capped=not args.open,
-            depths=depth_images if masks < len(views) else None, noise=args.noise,
+            fit_masks,
+            mask_images,
+            cameras,
+            init=init,
+            fixed=fixed,
+            capped=not args.open,
+            depths=depth_images if masks < len(views) else None,
+            noise=args.noise,
             verbose=args.verbose,
         )
     except _UsageError as err:
@@ -991,13 +1074,21 @@ def _fit_views(args, views, camera_paths: Sequence[str], scale, fixed) -> int:
         writers.append((args.json, lambda p: write_json(p, record)))
     for path, mask, depth, camera in zip(overlays, mask_images, depth_images, cameras):
         if path is not None:
-            writers.append((path, lambda p, m=mask, d=depth, c=camera:
-                            _write_overlay(p, d, c, result.cone, mask=m)))
+            writers.append(
+                (
+                    path,
+                    lambda p, m=mask, d=depth, c=camera: _write_overlay(
+                        p, d, c, result.cone, mask=m
+                    ),
+                )
+            )
     _write_all(writers)
     if not args.quiet:
         depths = len(views) - masks
-        print(f"{_count(len(views), 'view')}: {_count(masks, 'mask')}, "
-              f"{_count(depths, 'depth image')}")
+        print(
+            f"{_count(len(views), 'view')}: {_count(masks, 'mask')}, "
+            f"{_count(depths, 'depth image')}"
+        )
         print("\n".join(_fit_summary(record, rms_unit="px")))
     if not record["converged"]:
         print(f"conefit fit: did not converge: {record['message']}", file=sys.stderr)
@@ -1026,9 +1117,9 @@ def _write_overlay(path, depth, camera, cone, *, mask=None) -> None:
         if np.any(valid):
             lo, hi = depth[valid].min(), depth[valid].max()
             spread = hi - lo if hi > lo else 1.0
-            grey[valid] = np.clip(
-                np.rint((depth[valid] - lo) / spread * 255), 0, 255
-            ).astype(np.uint8)
+            grey[valid] = np.clip(np.rint((depth[valid] - lo) / spread * 255), 0, 255).astype(
+                np.uint8
+            )
         image = cv2.applyColorMap(grey, cv2.COLORMAP_TURBO)
         image[~valid] = 0
 
@@ -1060,8 +1151,15 @@ def _write_overlay(path, depth, camera, cone, *, mask=None) -> None:
 def _demo_scene():
     """The built-in scene: a 160x120 camera 0.85 m from a cone standing on the floor."""
     camera = conefit.Camera.look_at(
-        eye=[0.4, -0.6, 0.5], target=[0.0, 0.0, 0.12], up=[0.0, 0.0, 1.0],
-        fx=160.0, fy=160.0, cx=79.5, cy=59.5, width=160, height=120,
+        eye=[0.4, -0.6, 0.5],
+        target=[0.0, 0.0, 0.12],
+        up=[0.0, 0.0, 1.0],
+        fx=160.0,
+        fy=160.0,
+        cx=79.5,
+        cy=59.5,
+        width=160,
+        height=120,
     )
     cone = conefit.Cone(base=[0.02, -0.01, 0.0], axis=[0.1, 0.05, 1.0], height=0.3, radius=0.1)
     return camera, cone
@@ -1082,9 +1180,11 @@ def _grid_note(cone, camera) -> str | None:
     if not z > 0:
         return None
     footprint = z / float(camera.fx)
-    return (f"(± is the spread the depth noise leaves. The cap is hidden: height, radius and the base "
-            f"along the axis come from the silhouette, and where the pixel grid cuts the rim adds a "
-            f"fixed error of up to ~0.1 px, {0.1 * footprint * 1e3:.2g} mm here, that ± does not include.)")
+    return (
+        f"(± is the spread the depth noise leaves. The cap is hidden: height, radius and the base "
+        f"along the axis come from the silhouette, and where the pixel grid cuts the rim adds a "
+        f"fixed error of up to ~0.1 px, {0.1 * footprint * 1e3:.2g} mm here, that ± does not include.)"
+    )
 
 
 def _cmd_demo(args) -> int:
@@ -1111,7 +1211,9 @@ def _cmd_demo(args) -> int:
         print(f"{'':<7}{'truth':<{width}}fit ± one standard deviation")
         for name in (*_FIELDS, "apex"):
             std = f" ± {_format_value(record['std'][name])}" if name in record["std"] else ""
-            print(f"{name:<7}{_format_value(true[name]):<{width}}{_format_value(record[name])}{std}")
+            print(
+                f"{name:<7}{_format_value(true[name]):<{width}}{_format_value(record[name])}{std}"
+            )
         print(_fit_summary(record)[-1])
         note = _grid_note(result.cone, camera)
         if note is not None:
@@ -1158,27 +1260,59 @@ def _parser() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser]:
         epilog=_EPILOG,
         formatter_class=formatter,
     )
-    render.add_argument("--camera", required=True, metavar="CAM",
-                        help="calibration: OpenCV YAML/JSON or plain JSON {fx, fy, cx, cy, width, "
-                        "height} (focal lengths and principal point in pixels, size in pixels)")
-    render.add_argument("--cone", required=True, metavar="CONE.json",
-                        help='cone as JSON {"base": [x, y, z], "axis": [x, y, z], "height": h, '
-                        '"radius": r}, world frame, metres')
-    render.add_argument("--depth", required=True, metavar="OUT",
-                        help="depth output; format by extension: .png 16-bit integer units "
-                        "(see --depth-scale), .tif/.tiff/.exr float32 metres, .npy float32 metres")
-    render.add_argument("--mask", metavar="OUT_MASK.png",
-                        help="silhouette output: 8-bit PNG, 255 inside, 0 outside (.npy: bool)")
-    render.add_argument("--depth-scale", type=float, default=1000.0, metavar="S",
-                        help="PNG depth units per metre: stored value = depth in metres * S "
-                        "(default 1000: millimetres); must fit 16 bits (<= 65535)")
-    render.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
-                        help="standard deviation of Gaussian noise added to each valid depth, "
-                        "metres (default 0)")
-    render.add_argument("--seed", type=int, default=0, metavar="N",
-                        help="seed of the noise's random generator, integer >= 0 (default 0)")
-    render.add_argument("--open", action="store_true",
-                        help="render the cone without its base disc (default: capped)")
+    render.add_argument(
+        "--camera",
+        required=True,
+        metavar="CAM",
+        help="calibration: OpenCV YAML/JSON or plain JSON {fx, fy, cx, cy, width, "
+        "height} (focal lengths and principal point in pixels, size in pixels)",
+    )
+    render.add_argument(
+        "--cone",
+        required=True,
+        metavar="CONE.json",
+        help='cone as JSON {"base": [x, y, z], "axis": [x, y, z], "height": h, '
+        '"radius": r}, world frame, metres',
+    )
+    render.add_argument(
+        "--depth",
+        required=True,
+        metavar="OUT",
+        help="depth output; format by extension: .png 16-bit integer units "
+        "(see --depth-scale), .tif/.tiff/.exr float32 metres, .npy float32 metres",
+    )
+    render.add_argument(
+        "--mask",
+        metavar="OUT_MASK.png",
+        help="silhouette output: 8-bit PNG, 255 inside, 0 outside (.npy: bool)",
+    )
+    render.add_argument(
+        "--depth-scale",
+        type=float,
+        default=1000.0,
+        metavar="S",
+        help="PNG depth units per metre: stored value = depth in metres * S "
+        "(default 1000: millimetres); must fit 16 bits (<= 65535)",
+    )
+    render.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="standard deviation of Gaussian noise added to each valid depth, metres (default 0)",
+    )
+    render.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        metavar="N",
+        help="seed of the noise's random generator, integer >= 0 (default 0)",
+    )
+    render.add_argument(
+        "--open",
+        action="store_true",
+        help="render the cone without its base disc (default: capped)",
+    )
     render.add_argument("--quiet", action="store_true", help="print no summary")
     render.set_defaults(handler=_cmd_render)
 
@@ -1200,59 +1334,109 @@ Fit a cone; print the fit with standard deviations.
         epilog=_EPILOG_FIT,
         formatter_class=formatter,
     )
-    fit.add_argument("depth", nargs="*", metavar="DEPTH",
-                     help="depth image: 16-bit PNG (see --depth-scale), float32 TIFF/EXR in "
-                     "metres, or .npy; 0, NaN and inf are invalid pixels. Several, or a glob "
-                     "pattern (*, ?, [...], ** across directories)")
-    fit.add_argument("--mask", action="append", metavar="MASK",
-                     help="a silhouette view: 8-bit PNG (or .npy), non-zero inside; repeat for "
-                     "more views, each followed by its --camera")
-    fit.add_argument("--camera", action="append", required=True, metavar="CAM",
-                     help="calibration (pixels), as for render: one for all depth images, or "
-                     "one per view (DEPTH or --mask) in command-line order")
-    fit.add_argument("--depth-scale", type=float, default=1000.0, metavar="S",
-                     help="PNG and integer depth units per metre (default 1000: millimetres)")
-    fit.add_argument("--fix", metavar="FIELDS",
-                     help="comma-separated cone fields held at --init's values: "
-                     "base, axis, height, radius (needs --init)")
-    fit.add_argument("--init", metavar="CONE.json",
-                     help="initial guess, cone JSON in metres (a previous fit's --json works); "
-                     "default: found from the images")
-    fit.add_argument("--robust", choices=("huber", "cauchy"),
-                     help="robust loss against outlying depths, for depth images alone "
-                     "(default: least squares)")
-    fit.add_argument("--open", action="store_true",
-                     help="the cone has no base disc (default: capped)")
-    fit.add_argument("--noise", type=float, metavar="SIGMA",
-                     help="the depth's noise level (standard deviation, metres) that the fit "
-                     "is judged against (default: estimated from each image's pixel-to-pixel "
-                     "differences, which miss smoothed depth and a rendered mesh's flat facets); "
-                     "fitting depth images alone it weighs no residual but decides whether a "
-                     "fit counts as converged (and which starts are tried); beside --mask views "
-                     "it weighs the depth against the edges")
-    fit.add_argument("--json", metavar="OUT.json",
-                     help="write the fit as JSON: base, axis, height, radius, apex (metres), std "
-                     "per field, converged, message, steps, rms (metres: depth residual; with "
-                     "--mask: pixels, edge distance), unidentified")
-    fit.add_argument("--overlay", metavar="OUT.png",
-                     help="write a PNG of the colour-mapped depth (grey mask for a mask view) "
-                     "with the fitted silhouette and axis drawn on it; with several views, one "
-                     "per view: OUT-view0.png, OUT-view1.png, ... in command-line order")
-    fit.add_argument("--json-dir", metavar="DIR",
-                     help="many images: write each image's fit JSON to DIR/<name>.json "
-                     "(DIR is created if missing)")
-    fit.add_argument("--overlay-dir", metavar="DIR",
-                     help="many images: write each image's overlay to DIR/<name>-overlay.png")
-    fit.add_argument("--csv", metavar="OUT.csv",
-                     help="many images: a summary, one row per image: file, base_x..radius, "
-                     "std_base_x..std_radius, rms, steps, converged, message (why it failed)")
-    fit.add_argument("--batch-size", type=int, default=8, metavar="N",
-                     help="many images: fit up to N consecutive images of one size together "
-                     "in one compiled call (default 8; 1: one by one). --robust and --verbose "
-                     "fit one by one")
+    fit.add_argument(
+        "depth",
+        nargs="*",
+        metavar="DEPTH",
+        help="depth image: 16-bit PNG (see --depth-scale), float32 TIFF/EXR in "
+        "metres, or .npy; 0, NaN and inf are invalid pixels. Several, or a glob "
+        "pattern (*, ?, [...], ** across directories)",
+    )
+    fit.add_argument(
+        "--mask",
+        action="append",
+        metavar="MASK",
+        help="a silhouette view: 8-bit PNG (or .npy), non-zero inside; repeat for "
+        "more views, each followed by its --camera",
+    )
+    fit.add_argument(
+        "--camera",
+        action="append",
+        required=True,
+        metavar="CAM",
+        help="calibration (pixels), as for render: one for all depth images, or "
+        "one per view (DEPTH or --mask) in command-line order",
+    )
+    fit.add_argument(
+        "--depth-scale",
+        type=float,
+        default=1000.0,
+        metavar="S",
+        help="PNG and integer depth units per metre (default 1000: millimetres)",
+    )
+    fit.add_argument(
+        "--fix",
+        metavar="FIELDS",
+        help="comma-separated cone fields held at --init's values: "
+        "base, axis, height, radius (needs --init)",
+    )
+    fit.add_argument(
+        "--init",
+        metavar="CONE.json",
+        help="initial guess, cone JSON in metres (a previous fit's --json works); "
+        "default: found from the images",
+    )
+    fit.add_argument(
+        "--robust",
+        choices=("huber", "cauchy"),
+        help="robust loss against outlying depths, for depth images alone (default: least squares)",
+    )
+    fit.add_argument(
+        "--open", action="store_true", help="the cone has no base disc (default: capped)"
+    )
+    fit.add_argument(
+        "--noise",
+        type=float,
+        metavar="SIGMA",
+        help="the depth's noise level (standard deviation, metres) that the fit "
+        "is judged against (default: estimated from each image's pixel-to-pixel "
+        "differences, which miss smoothed depth and a rendered mesh's flat facets); "
+        "fitting depth images alone it weighs no residual but decides whether a "
+        "fit counts as converged (and which starts are tried); beside --mask views "
+        "it weighs the depth against the edges",
+    )
+    fit.add_argument(
+        "--json",
+        metavar="OUT.json",
+        help="write the fit as JSON: base, axis, height, radius, apex (metres), std "
+        "per field, converged, message, steps, rms (metres: depth residual; with "
+        "--mask: pixels, edge distance), unidentified",
+    )
+    fit.add_argument(
+        "--overlay",
+        metavar="OUT.png",
+        help="write a PNG of the colour-mapped depth (grey mask for a mask view) "
+        "with the fitted silhouette and axis drawn on it; with several views, one "
+        "per view: OUT-view0.png, OUT-view1.png, ... in command-line order",
+    )
+    fit.add_argument(
+        "--json-dir",
+        metavar="DIR",
+        help="many images: write each image's fit JSON to DIR/<name>.json "
+        "(DIR is created if missing)",
+    )
+    fit.add_argument(
+        "--overlay-dir",
+        metavar="DIR",
+        help="many images: write each image's overlay to DIR/<name>-overlay.png",
+    )
+    fit.add_argument(
+        "--csv",
+        metavar="OUT.csv",
+        help="many images: a summary, one row per image: file, base_x..radius, "
+        "std_base_x..std_radius, rms, steps, converged, message (why it failed)",
+    )
+    fit.add_argument(
+        "--batch-size",
+        type=int,
+        default=8,
+        metavar="N",
+        help="many images: fit up to N consecutive images of one size together "
+        "in one compiled call (default 8; 1: one by one). --robust and --verbose "
+        "fit one by one",
+    )
     fit.add_argument("--verbose", action="store_true", help="print the solver's progress")
-    fit.add_argument("--quiet", action="store_true",
-                     help="print no summary and no progress bar")
+    fit.add_argument("--quiet", action="store_true", help="print no summary and no progress bar")
     fit.set_defaults(handler=_cmd_fit)
 
     demo = commands.add_parser(
@@ -1263,12 +1447,26 @@ Fit a cone; print the fit with standard deviations.
         epilog=_EPILOG,
         formatter_class=formatter,
     )
-    demo.add_argument("--noise", type=float, default=0.002, metavar="SIGMA",
-                      help="depth noise standard deviation, metres (default 0.002)")
-    demo.add_argument("--seed", type=int, default=0, metavar="N",
-                      help="seed of the noise, integer >= 0 (default 0)")
-    demo.add_argument("--overlay", default="conefit-demo.png", metavar="OUT.png",
-                      help="overlay PNG to write (default conefit-demo.png)")
+    demo.add_argument(
+        "--noise",
+        type=float,
+        default=0.002,
+        metavar="SIGMA",
+        help="depth noise standard deviation, metres (default 0.002)",
+    )
+    demo.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        metavar="N",
+        help="seed of the noise, integer >= 0 (default 0)",
+    )
+    demo.add_argument(
+        "--overlay",
+        default="conefit-demo.png",
+        metavar="OUT.png",
+        help="overlay PNG to write (default conefit-demo.png)",
+    )
     demo.add_argument("--quiet", action="store_true", help="print no comparison")
     demo.set_defaults(handler=_cmd_demo)
     return parser, fit
@@ -1289,17 +1487,24 @@ def _parse_args(parser, fit_parser, argv: list[str]) -> argparse.Namespace:
     # Extras are positionals after the first run, unknown options, and a `--` with what
     # follows it (all positionals).
     cut = extras.index("--") if "--" in extras else len(extras)
-    unknown = [e for e in extras[:cut] if e.startswith("-") and e != "-"
-               and not _NEGATIVE_NUMBER.match(e) and " " not in e]
+    unknown = [
+        e
+        for e in extras[:cut]
+        if e.startswith("-") and e != "-" and not _NEGATIVE_NUMBER.match(e) and " " not in e
+    ]
     if unknown:
         fit_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
-    positionals = list(args.depth) + extras[:cut] + extras[cut + 1:]
-    args.views = _views_in_order(fit_parser, argv[argv.index("fit") + 1:])
-    in_order = ([path for kind, path in args.views if kind == "depth"],
-                [path for kind, path in args.views if kind == "mask"])
+    positionals = list(args.depth) + extras[:cut] + extras[cut + 1 :]
+    args.views = _views_in_order(fit_parser, argv[argv.index("fit") + 1 :])
+    in_order = (
+        [path for kind, path in args.views if kind == "depth"],
+        [path for kind, path in args.views if kind == "mask"],
+    )
     if in_order != (positionals, list(args.mask or [])):
-        raise RuntimeError(f"conefit fit: the views in order {args.views} disagree with "
-                           f"argparse's {positionals}, {args.mask}")
+        raise RuntimeError(
+            f"conefit fit: the views in order {args.views} disagree with "
+            f"argparse's {positionals}, {args.mask}"
+        )
     return args
 
 

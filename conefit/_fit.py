@@ -39,7 +39,6 @@ from ._camera import Camera
 from ._cone import Cone
 from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette, render_mask
 
-
 FIELDS = ("base", "axis", "height", "radius")
 
 
@@ -80,7 +79,9 @@ class FitResult(eqx.Module):
 @jax.jit
 def _tangent_basis(u):
     """Two unit vectors orthogonal to the unit vector `u` and to each other."""
-    helper = jnp.where(jnp.abs(u[0]) < 0.9, jnp.array([1.0, 0, 0], u.dtype), jnp.array([0, 1.0, 0], u.dtype))
+    helper = jnp.where(
+        jnp.abs(u[0]) < 0.9, jnp.array([1.0, 0, 0], u.dtype), jnp.array([0, 1.0, 0], u.dtype)
+    )
     e1 = jnp.cross(u, helper)
     e1 = e1 / jnp.linalg.norm(e1)
     return jnp.stack([e1, jnp.cross(u, e1)], axis=1)  # (3, 2)
@@ -244,7 +245,12 @@ def _hull_hinge(sil, data, dtype):
     # rim point of a disc cut by the border 6 px "outside" at the truth shrank the fitted
     # disc by two pixel footprints, tests/test_adversarial.py).
     W, H = data.camera.width, data.camera.height
-    beyond = (points[:, 0] < -0.5) | (points[:, 0] > W - 0.5) | (points[:, 1] < -0.5) | (points[:, 1] > H - 0.5)
+    beyond = (
+        (points[:, 0] < -0.5)
+        | (points[:, 0] > W - 0.5)
+        | (points[:, 1] < -0.5)
+        | (points[:, 1] > H - 0.5)
+    )
     outside = jnp.where(beyond & (data.touches > 0), 0, outside)
     return jnp.where(sil["in_front"], jnp.maximum(outside - _HINGE_MARGIN_PX, 0), 0)
 
@@ -263,7 +269,9 @@ def _residual_parts(theta, args):
     soft = jax.nn.sigmoid(-sd / data.sigma)
     # A cone reaching behind the camera has no closed-form silhouette: no silhouette residual
     # (and no gradient) until the depth residuals bring it back in front.
-    r_sil = jnp.where(sil["in_front"], soft - data.band_obs, 0) * data.band_w * data.silhouette_weight
+    r_sil = (
+        jnp.where(sil["in_front"], soft - data.band_obs, 0) * data.band_w * data.silhouette_weight
+    )
     r_hinge = _hull_hinge(sil, data, dtype) * _HINGE_WEIGHT
     r_front = _front_hinge(frame, data)
     # The solver works in the parameters' dtype (see `_solve`).
@@ -312,7 +320,9 @@ def _make_solver(solver, rtol, atol, verbose, residual_dtype=jnp.float64):
 _MIN_REDUCTION = {True: 0.5 * 0.1**2, False: 0.5 * 1e-4**2}
 
 
-def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, linearised=None, eval_dtype=None):
+def _solve_scaled(
+    residuals, solver, model, data, theta0, max_steps, n_real, linearised=None, eval_dtype=None
+):
     """Least squares on `residuals(theta, (model, data))` from theta0, in scaled coordinates
     (to be called inside a jit; the fitters share it with their own residual functions).
 
@@ -331,7 +341,11 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, lin
     eval_dtype = theta0.dtype if eval_dtype is None else eval_dtype
     f = lambda t: residuals(t, (model, data))
     # (`_jacobian`'s J is in the residuals' dtype.)
-    J, r0 = _jacfwd_in(f, theta0, eval_dtype) if linearised is None else (linearised[0].astype(theta0.dtype), linearised[1])
+    J, r0 = (
+        _jacfwd_in(f, theta0, eval_dtype)
+        if linearised is None
+        else (linearised[0].astype(theta0.dtype), linearised[1])
+    )
     tiny = jnp.finfo(r0.dtype).tiny
     rms0 = jnp.maximum(jnp.sqrt(jnp.sum(r0 * r0) / n_real), jnp.sqrt(tiny))
     norms = jnp.linalg.norm(J, axis=0)
@@ -358,13 +372,19 @@ def _solve_scaled(residuals, solver, model, data, theta0, max_steps, n_real, lin
         # The solver's first step linearises at phi = 0, where (J, r) are known already: one
         # Jacobian fewer per solve (6.6 ms at 640x480 float32). A `cond` runs one branch
         # (under `vmap`, as in `fit_depth_batch`, both, with the same result).
-        at = lambda p: _jacfwd_in(lambda t: residuals(t, (model, data)), theta0 + scale * p, eval_dtype)
+        at = lambda p: _jacfwd_in(
+            lambda t: residuals(t, (model, data)), theta0 + scale * p, eval_dtype
+        )
         J, r = jax.lax.cond(jnp.all(phi == 0), lambda p: (J0, r0), at, phi)
         return r / rms0, (J * (scale / rms0)) @ dphi
 
     sol = optx.least_squares(
-        scaled, solver, jnp.zeros_like(theta0), args=(model, data, theta0, scale, rms0, J, r0),
-        max_steps=max_steps, throw=False,
+        scaled,
+        solver,
+        jnp.zeros_like(theta0),
+        args=(model, data, theta0, scale, rms0, J, r0),
+        max_steps=max_steps,
+        throw=False,
     )
     theta = theta0 + scale * sol.value
     # A Gauss-Newton-type solver's state holds the (scaled) residuals at its last accepted
@@ -391,6 +411,7 @@ def _jacfwd_in(residuals, theta, eval_dtype):
 
 def _jacfwd_eval(residuals, theta, eval_dtype):
     """`_jacfwd_in`'s (J, residuals) before the cast to theta's dtype: both in `eval_dtype`."""
+
     def with_value(t):
         r = residuals(t)
         return r, r
@@ -419,7 +440,9 @@ def _solve(solver, model, data, theta0, max_steps, linearised=None):
     covariance: each copy of the residual's tangent graph in an executable costs XLA about
     4 s to compile (2 cores), and the solve then holds one (its steps') instead of two."""
     n_real = _n_real(data)
-    return _solve_scaled(_residuals, solver, model, data, theta0, max_steps, n_real, linearised, data.depth_obs.dtype)
+    return _solve_scaled(
+        _residuals, solver, model, data, theta0, max_steps, n_real, linearised, data.depth_obs.dtype
+    )
 
 
 @jax.jit
@@ -556,7 +579,9 @@ def _depth_sees_height(J, r, data):
     tiny = jnp.finfo(r.dtype).tiny
     d_real, b_real = data.depth_w > 0, data.band_w > 0
     var_d = jnp.sum(jnp.where(d_real, r[:nd] ** 2, 0)) / jnp.maximum(jnp.sum(d_real), 1)
-    var_s = jnp.sum(jnp.where(b_real, r[2 * nd : 2 * nd + nb] ** 2, 0)) / jnp.maximum(jnp.sum(b_real), 1)
+    var_s = jnp.sum(jnp.where(b_real, r[2 * nd : 2 * nd + nb] ** 2, 0)) / jnp.maximum(
+        jnp.sum(b_real), 1
+    )
     depth = jnp.sum(j[: 2 * nd] ** 2) / jnp.maximum(var_d, tiny)
     rest = jnp.sum(j[2 * nd :] ** 2) / jnp.maximum(var_s, tiny)
     return depth >= _POLISH_DEPTH_SHARE * (depth + rest)
@@ -640,7 +665,12 @@ def _cone_jacobian(model, theta):
 
 def _flat_fields(Jc) -> np.ndarray:
     """A `_cone_jacobian` as one (8, parameters) matrix: base, axis, height, radius."""
-    return np.concatenate([np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1]) for x in (Jc.base, Jc.axis, Jc.height, Jc.radius)])
+    return np.concatenate(
+        [
+            np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1])
+            for x in (Jc.base, Jc.axis, Jc.height, Jc.radius)
+        ]
+    )
 
 
 def _rebased(lin, old, theta_old, new, theta_new):
@@ -654,10 +684,19 @@ def _rebased(lin, old, theta_old, new, theta_new):
     rounding: the apex, log(r / h) and log h columns are the same functions of the cone in
     both, and only the axis's two tangent coordinates turn."""
     J_old, r, G, g = lin
-    A = np.linalg.lstsq(_flat_fields(_cone_jacobian(old, theta_old)[0]), _flat_fields(_cone_jacobian(new, theta_new)[0]), rcond=None)[0]
+    A = np.linalg.lstsq(
+        _flat_fields(_cone_jacobian(old, theta_old)[0]),
+        _flat_fields(_cone_jacobian(new, theta_new)[0]),
+        rcond=None,
+    )[0]
     G, g = np.asarray(G, np.float64), np.asarray(g, np.float64)
     dtype = jnp.asarray(G).dtype
-    return _times(J_old, jnp.asarray(A, dtype)), r, jnp.asarray(A.T @ G @ A, dtype), jnp.asarray(A.T @ g, dtype)
+    return (
+        _times(J_old, jnp.asarray(A, dtype)),
+        r,
+        jnp.asarray(A.T @ G @ A, dtype),
+        jnp.asarray(A.T @ g, dtype),
+    )
 
 
 # ----------------------------------------------------------------------------- preparation
@@ -691,8 +730,12 @@ class _Observation:
     hull_d: np.ndarray
     z_floor: float  # see `_front_hinge`; -inf where the object touches the image border
     touches: bool  # whether the object touches the image border
-    occluding: np.ndarray  # (H, W) bool: within _OCCLUSION_PX of a depth jump inside the object (open cones)
-    dist_out: np.ndarray  # (H, W) float32: L2 distance transforms of ~valid and of valid (`_disagreement`)
+    occluding: (
+        np.ndarray
+    )  # (H, W) bool: within _OCCLUSION_PX of a depth jump inside the object (open cones)
+    dist_out: (
+        np.ndarray
+    )  # (H, W) float32: L2 distance transforms of ~valid and of valid (`_disagreement`)
     dist_in: np.ndarray
     planar: tuple | None = None  # `_plane_tests`, once asked
     noise_given: bool = False  # whether `noise` is the caller's, not the image's estimate
@@ -717,7 +760,9 @@ def _pixel_rays_host(camera) -> tuple[np.ndarray, np.ndarray]:
     size, intrinsics, distortion and dtype (its pose does not enter: the rays are in the
     camera frame)."""
     fields = (camera.fx, camera.fy, camera.cx, camera.cy, camera.dist)
-    key = (camera.width, camera.height, str(np.asarray(camera.fx).dtype)) + tuple(np.asarray(a).tobytes() for a in fields)
+    key = (camera.width, camera.height, str(np.asarray(camera.fx).dtype)) + tuple(
+        np.asarray(a).tobytes() for a in fields
+    )
     with _RAYS_LOCK:
         rays = _RAYS_CACHE.get(key)
         if rays is not None:
@@ -734,7 +779,9 @@ def _pixel_rays_host(camera) -> tuple[np.ndarray, np.ndarray]:
     return rays
 
 
-def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: float | None = None) -> _Observation:
+def _observe(
+    depth, camera: Camera, sigma: float, capped: bool = True, noise: float | None = None
+) -> _Observation:
     """The image's valid pixels, rays, silhouette band, hull and noise level: `noise` if the
     caller gives one (checked by `_check_noise`), else the image's own (see below)."""
     depth = np.asarray(depth)
@@ -796,7 +843,9 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     border = np.zeros_like(valid)
     border[:b] = border[-b:] = True
     border[:, :b] = border[:, -b:] = True
-    near_cut = cv2.dilate((valid & border).astype(np.uint8), np.ones((2 * b + 1, 2 * b + 1), np.uint8)).astype(bool)
+    near_cut = cv2.dilate(
+        (valid & border).astype(np.uint8), np.ones((2 * b + 1, 2 * b + 1), np.uint8)
+    ).astype(bool)
     band &= ~near_cut
     # Floored at _NOISE_FLOOR of the depth: a plane rendered in float64 has second differences
     # of 1e-15 m, and the fit of a disc to it, pulled by its silhouette, depth residuals of
@@ -808,15 +857,32 @@ def _observe(depth, camera: Camera, sigma: float, capped: bool = True, noise: fl
     # estimated noise of 4e-8 m and its residuals "7999x the noise level".
     given = noise is not None
     if not given:
-        noise = max(_image_noise(depth, valid), _NOISE_FLOOR * (float(np.median(depth[valid])) if valid.any() else 0.0),
-                    _depth_step(depth[valid]) / math.sqrt(12))
+        noise = max(
+            _image_noise(depth, valid),
+            _NOISE_FLOOR * (float(np.median(depth[valid])) if valid.any() else 0.0),
+            _depth_step(depth[valid]) / math.sqrt(12),
+        )
     hull_n, hull_d = _observed_hull(valid, x, y, camera, hull)
     touches = valid[0].any() or valid[-1].any() or valid[:, 0].any() or valid[:, -1].any()
     z_floor = -1e30 if touches or not valid.any() else _FRONT_FLOOR * float(depth[valid].min())
     # Only an open cone can hide part of itself inside its silhouette (see `_occluding`).
     occluding = np.zeros_like(valid) if capped else _occluding(depth, valid, noise)
-    return _Observation(valid, depth, x, y, band, noise, hull_n, hull_d, z_floor, bool(touches), occluding, dist_out, dist_in,
-                        noise_given=given)
+    return _Observation(
+        valid,
+        depth,
+        x,
+        y,
+        band,
+        noise,
+        hull_n,
+        hull_d,
+        z_floor,
+        bool(touches),
+        occluding,
+        dist_out,
+        dist_in,
+        noise_given=given,
+    )
 
 
 # `_check_background_value`: one depth value on at least this share of the valid pixels, and
@@ -854,9 +920,15 @@ def _check_noise(noise) -> float | None:
     too)."""
     if noise is None:
         return None
-    if isinstance(noise, (np.ndarray, jax.Array)) and noise.ndim == 0 and np.issubdtype(noise.dtype, np.floating):
+    if (
+        isinstance(noise, (np.ndarray, jax.Array))
+        and noise.ndim == 0
+        and np.issubdtype(noise.dtype, np.floating)
+    ):
         noise = float(noise)
-    return _positive_number("noise", noise, "None or the depth noise level, a positive number of metres")
+    return _positive_number(
+        "noise", noise, "None or the depth noise level, a positive number of metres"
+    )
 
 
 # The least depth noise level `_observe` assumes, relative to the depth (1 nm at 1 m): far
@@ -914,7 +986,9 @@ def _valid_hull(valid, ray_x, ray_y, camera):
     """(rows, cols, ideal pixel positions) of the valid pixels on the edge of their set, and the
     indices of those on its convex hull (`cv2.convexHull` of the float32 positions), None where
     there are fewer than 3: what `_enclosed` and `_observed_hull` both start from."""
-    edge = valid & ~cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0).astype(bool)
+    edge = valid & ~cv2.erode(
+        valid.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0
+    ).astype(bool)
     vi, ui = np.nonzero(edge)
     pts = _ideal_px(camera, ray_x, ray_y, vi, ui)
     if len(pts) < 3:
@@ -971,7 +1045,9 @@ def _enclosed(valid, ray_x, ray_y, camera, hull=None) -> np.ndarray:
     k = np.searchsorted(ang, np.arctan2(q[:, 1] - c[1], q[:, 0] - c[0]), side="right") - 1
     k = np.where(k < 0, len(v) - 1, k)
     d = q - v[k]
-    inside = (e[k, 0] * d[:, 1] - e[k, 1] * d[:, 0]) >= _ENCLOSED_MARGIN_PX * np.linalg.norm(e[k], axis=1)
+    inside = (e[k, 0] * d[:, 1] - e[k, 1] * d[:, 0]) >= _ENCLOSED_MARGIN_PX * np.linalg.norm(
+        e[k], axis=1
+    )
     out[qi[inside], qu[inside]] = True
     return out
 
@@ -1123,7 +1199,10 @@ def _surface_samples(obs: _Observation, rng):
     rows, cols = np.nonzero(obs.valid.any(1))[0], np.nonzero(obs.valid.any(0))[0]
     H, W = obs.valid.shape
     m = _INIT_CROP_MARGIN
-    crop = np.s_[max(rows[0] - m, 0) : min(rows[-1] + m + 1, H), max(cols[0] - m, 0) : min(cols[-1] + m + 1, W)]
+    crop = np.s_[
+        max(rows[0] - m, 0) : min(rows[-1] + m + 1, H),
+        max(cols[0] - m, 0) : min(cols[-1] + m + 1, W),
+    ]
     valid, depth, ray_x, ray_y = obs.valid[crop], obs.depth[crop], obs.ray_x[crop], obs.ray_y[crop]
     z = depth.astype(np.float32)
     zm = cv2.medianBlur(z, 5).astype(np.float64)
@@ -1203,7 +1282,9 @@ def _cone_from_apex(V, points_all, size):
     its height the points' axial reach."""
     u = _axis_from_generatrices(points_all, V)
     g = points_all - V
-    cos_a = float(np.clip(np.median(-(g @ u) / np.maximum(np.linalg.norm(g, axis=1), 1e-12)), 1e-3, 1 - 1e-6))
+    cos_a = float(
+        np.clip(np.median(-(g @ u) / np.maximum(np.linalg.norm(g, axis=1), 1e-12)), 1e-3, 1 - 1e-6)
+    )
     h = max(float(np.percentile(-(g @ u), 99.5)), 1e-3 * size)
     return V - h * u, u, h, h * math.tan(math.acos(cos_a))
 
@@ -1339,10 +1420,14 @@ def _cone_from_widths(points, u, size):
         # The axis's depth behind each point seen near the middle (|s| < 0.8), put back on
         # the section's circle; NaN rows (no such point) are left out of the line fit below.
         near = np.abs(s) < 0.8
-        behind = np.where(near, d[order] + rho_b[:, None] * np.sqrt(np.maximum(1 - s**2, 0)), np.inf)
+        behind = np.where(
+            near, d[order] + rho_b[:, None] * np.sqrt(np.maximum(1 - s**2, 0)), np.inf
+        )
         behind.sort(axis=1)
         count, rows = near.sum(1), np.arange(nb)
-        mid_rank = behind[rows, np.maximum(count - 1, 0) // 2] + behind[rows, count // 2 - (count == 0)]
+        mid_rank = (
+            behind[rows, np.maximum(count - 1, 0) // 2] + behind[rows, count // 2 - (count == 0)]
+        )
         d_b = np.where(count > 0, 0.5 * mid_rank, np.nan)  # the median of each row's finite ones
         zb = np.median(zeta[order], axis=1)
         a0, slope = _robust_lstsq(np.stack([np.ones_like(zb), -zb], 1), rho_b, size)
@@ -1350,7 +1435,9 @@ def _cone_from_widths(points, u, size):
         if not (slope > 1e-3) or ok.sum() < 3:
             return None
         # The axis line: (mid, axis_d) = c0 + c1 zeta in the (e_w, e_d) plane.
-        c0, c1 = np.linalg.lstsq(np.stack([np.ones(ok.sum()), zb[ok]], 1), np.stack([mid_b, d_b], 1)[ok], rcond=None)[0]
+        c0, c1 = np.linalg.lstsq(
+            np.stack([np.ones(ok.sum()), zb[ok]], 1), np.stack([mid_b, d_b], 1)[ok], rcond=None
+        )[0]
         if it == _WIDTH_ITERATIONS - 1:
             break
         u_new = u + c1[0] * e_w + c1[1] * e_d
@@ -1513,8 +1600,10 @@ def _distinct_starts(ranked, n, fields=lambda c: c):
         u = u / np.linalg.norm(u)
         apex = b + h * u
         if not any(
-            u @ u2 > math.cos(math.radians(2)) and np.linalg.norm(apex - a2) < 0.02 * max(h, h2)
-            and abs(h / h2 - 1) < 0.05 and abs(r / r2 - 1) < 0.05
+            u @ u2 > math.cos(math.radians(2))
+            and np.linalg.norm(apex - a2) < 0.02 * max(h, h2)
+            and abs(h / h2 - 1) < 0.05
+            and abs(r / r2 - 1) < 0.05
             for u2, a2, h2, r2 in picked
         ):
             picked.append((u, apex, float(h), float(r)))
@@ -1562,7 +1651,11 @@ def _check_arguments(camera, init, capped, max_steps, max_rounds) -> None:
     if not isinstance(capped, (bool, np.bool_)):
         raise ValueError(f"`capped` must be True or False, got {capped!r}.")
     for name, value in (("max_steps", max_steps), ("max_rounds", max_rounds)):
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < 1:
+        if (
+            isinstance(value, (bool, np.bool_))
+            or not isinstance(value, (int, np.integer))
+            or value < 1
+        ):
             raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")
 
 
@@ -1680,7 +1773,9 @@ def fit_depth(
     if robust not in (None, "huber", "cauchy"):
         raise ValueError(f"`robust` must be None, 'huber' or 'cauchy', got {robust!r}.")
     sigma = _positive_number("sigma", sigma, "a positive number of pixels")
-    silhouette_weight = _positive_number("silhouette_weight", silhouette_weight, "positive (metres)")
+    silhouette_weight = _positive_number(
+        "silhouette_weight", silhouette_weight, "positive (metres)"
+    )
     if dtype is None:
         dt = getattr(depth, "dtype", None)
         dtype = dt if dt in (np.float32, np.float64) else jnp.result_type(float)
@@ -1689,7 +1784,9 @@ def fit_depth(
         dtype = jnp.dtype(jnp.float32)
     param_dtype = jnp.result_type(float)
     tol = 1e-6 if dtype == jnp.float64 else 1e-3
-    solver_ = _make_solver(solver, tol if rtol is None else rtol, tol if atol is None else atol, verbose, dtype)
+    solver_ = _make_solver(
+        solver, tol if rtol is None else rtol, tol if atol is None else atol, verbose, dtype
+    )
 
     obs = _observe(depth, camera, sigma, capped, _check_noise(noise))
     n_valid = int(obs.valid.sum())
@@ -1697,7 +1794,12 @@ def fit_depth(
         raise ValueError(f"`depth` has {n_valid} valid pixels; a cone fit needs at least 20.")
 
     rng = np.random.default_rng(0)
-    free = (("base" not in fixed), ("axis" not in fixed), ("radius" not in fixed), ("height" not in fixed))
+    free = (
+        ("base" not in fixed),
+        ("axis" not in fixed),
+        ("radius" not in fixed),
+        ("height" not in fixed),
+    )
     # Coarse to fine: rank the starts and take the first round on about _COARSE_PIXELS
     # pixels, then refine on all of them (the first round from a rough start takes most steps).
     stride = max(1, n_valid // _COARSE_PIXELS)
@@ -1719,7 +1821,9 @@ def fit_depth(
             u_c = np.asarray(camera.R, np.float64) @ np.asarray(init.direction, np.float64)
         bound = _disc_height_bound(base_c, u_c, r0)
         base_w, u_w = _to_world(camera, base_c, u_c)
-        disc_cone = lambda h: _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w, h, r0)))
+        disc_cone = lambda h: _make_cone(
+            *(jnp.asarray(x, param_dtype) for x in (base_w, u_w, h, r0))
+        )
         if "height" in fixed:
             disc_attempts = [(disc_cone(float(init.height)), free, None, "disc")]
         else:
@@ -1761,9 +1865,15 @@ def fit_depth(
             if math.isfinite(cost):
                 ranked.append((cost, len(ranked), cand))
         if not ranked:
-            raise ValueError("`depth`: no starting cone could be derived from the image; pass `init`.")
+            raise ValueError(
+                "`depth`: no starting cone could be derived from the image; pass `init`."
+            )
         ranked = [c for _, _, c in sorted(ranked, key=lambda x: x[:2])]
-        starts = list(_distinct_starts(ranked, _MAX_STARTS, lambda c: (c.base, c.direction, c.height, c.radius)))
+        starts = list(
+            _distinct_starts(
+                ranked, _MAX_STARTS, lambda c: (c.base, c.direction, c.height, c.radius)
+            )
+        )
         yield from ((start, free, None, "usual") for start in starts)
 
     def attempts():
@@ -1785,7 +1895,9 @@ def fit_depth(
         if isinstance(solver, _solvers.LevenbergMarquardt):
             linearise = lambda theta: _jacobian(model, d, theta)
             n_real = coarse_real if d is coarse else _n_real_host(d)
-            return _solvers.levenberg_marquardt_on_host(linearise, theta0, lin, n_real, solver, max_steps)
+            return _solvers.levenberg_marquardt_on_host(
+                linearise, theta0, lin, n_real, solver, max_steps
+            )
         return _solve(solver, model, d, theta0, max_steps, lin[:2]) + (None,)
 
     def robust_weights_at(cone, free, d):
@@ -1793,7 +1905,9 @@ def fit_depth(
         weight in `d`: the depth misfit itself)."""
         at = _Model(cone, _tangent_basis(cone.direction), free)
         res = np.asarray(_residuals_at(at, d, _initial_at(at, param_dtype)))
-        return _robust_weights(robust, res[:n_valid] / np.maximum(np.asarray(d.depth_w)[:n_valid], 1e-300))
+        return _robust_weights(
+            robust, res[:n_valid] / np.maximum(np.asarray(d.depth_w)[:n_valid], 1e-300)
+        )
 
     def refine(start, free, weights=None):
         """Coarse round, then rounds on every pixel: re-linearise the axis and re-scale the
@@ -1859,7 +1973,10 @@ def fit_depth(
                     lin = _rebased(lin_end, model, theta, at, theta_at)
                 else:
                     lin = _jacobian(at, full, theta_at)
-                if 0.5 * _gauss_newton_gain(*lin[2:]) * n_real <= _MIN_REDUCTION[dtype == jnp.float32] * cost1:
+                if (
+                    0.5 * _gauss_newton_gain(*lin[2:]) * n_real
+                    <= _MIN_REDUCTION[dtype == jnp.float32] * cost1
+                ):
                     return current, weights, full, steps, result, lin
         return current, weights, full, steps, result, None
 
@@ -1884,10 +2001,23 @@ def fit_depth(
         current = _cone_of(model, theta)
         # The weights the residuals were formed with (robust ones, and 0 on `_occluding` pixels).
         misfit = _misfit(res[:n_valid], np.asarray(full.depth_w, np.float64)[:n_valid], obs.noise)
-        wrong = _disagreement(current, camera, obs.valid, capped, (obs.dist_out, obs.dist_in)) if np.all(np.isfinite(res)) else 0
+        wrong = (
+            _disagreement(current, camera, obs.valid, capped, (obs.dist_out, obs.dist_in))
+            if np.all(np.isfinite(res))
+            else 0
+        )
         bad = misfit > _MISFIT_LIMIT or wrong > allowed_wrong
-        tried.append((bad, float(np.sum(res**2)), len(tried), (model, full, theta, J, res, free_k, bound_k, kind),
-                      result, misfit, wrong))
+        tried.append(
+            (
+                bad,
+                float(np.sum(res**2)),
+                len(tried),
+                (model, full, theta, J, res, free_k, bound_k, kind),
+                result,
+                misfit,
+                wrong,
+            )
+        )
         # Below _MIN_CONVERGED_PIXELS the misfit test cannot tell a wrong minimum from noise
         # (the noise estimate is the surface's curvature there), so every start is refined and
         # the least cost kept: a small object's depth cost has minima a pixel's crossing apart
@@ -1895,7 +2025,9 @@ def fit_depth(
         # truth or from a later start). 0.1-0.4 s instead of 0.07 s for such objects.
         if not bad and n_valid >= _MIN_CONVERGED_PIXELS:
             break
-    _, _, _, (model, data, theta, J, res, free_k, disc_bound, kind), result, misfit, wrong = min(tried, key=lambda x: x[:3])
+    _, _, _, (model, data, theta, J, res, free_k, disc_bound, kind), result, misfit, wrong = min(
+        tried, key=lambda x: x[:3]
+    )
 
     # Covariance and verdict at the solution.
     nd = len(data.depth_obs)
@@ -1903,11 +2035,27 @@ def fit_depth(
     if disc_bound is not None:
         # The bound at the fitted disc, for the message.
         R, t = np.asarray(camera.R, np.float64), np.asarray(camera.t, np.float64)
-        disc_bound = _disc_height_bound(R @ np.asarray(cone_out.base, np.float64) + t,
-                                        R @ np.asarray(cone_out.direction, np.float64), float(cone_out.radius))
+        disc_bound = _disc_height_bound(
+            R @ np.asarray(cone_out.base, np.float64) + t,
+            R @ np.asarray(cone_out.direction, np.float64),
+            float(cone_out.radius),
+        )
     std_cone, converged, message, rms, unidentified = _outcome(
-        J, res, Jc, cone_out, np.asarray(data.depth_w, np.float64), np.asarray(data.band_w) > 0, nd, free_k,
-        silhouette_weight, result, misfit, wrong, n_valid, kind == "usual" and _planar_ambiguous(obs, cone_out, camera), disc_bound,
+        J,
+        res,
+        Jc,
+        cone_out,
+        np.asarray(data.depth_w, np.float64),
+        np.asarray(data.band_w) > 0,
+        nd,
+        free_k,
+        silhouette_weight,
+        result,
+        misfit,
+        wrong,
+        n_valid,
+        kind == "usual" and _planar_ambiguous(obs, cone_out, camera),
+        disc_bound,
         (obs.noise, obs.noise_given),
     )
     return _fit_result(cone_out, std_cone, converged, message, steps, rms, unidentified)
@@ -1934,8 +2082,15 @@ def _gauss_newton_gain(JtJ, Jtr) -> float:
 def _fit_result(cone, std, converged, message, steps, rms, unidentified) -> FitResult:
     """A single-image FitResult (`fit_depth`, `fit_masks`), its cone rebuilt from its fields."""
     return FitResult(
-        cone=_make_cone(*(jnp.asarray(x) for x in (cone.base, cone.axis, cone.height, cone.radius))),
-        std=std, converged=converged, message=message, steps=steps, rms=rms, unidentified=unidentified,
+        cone=_make_cone(
+            *(jnp.asarray(x) for x in (cone.base, cone.axis, cone.height, cone.radius))
+        ),
+        std=std,
+        converged=converged,
+        message=message,
+        steps=steps,
+        rms=rms,
+        unidentified=unidentified,
     )
 
 
@@ -1955,18 +2110,31 @@ def _verdict(finite, result, misfit, wrong, allowed_wrong, n_valid, unidentified
         level, given = (None, False) if noise is None else noise
         # A range image (distance along unit rays, what many ray tracers return) passed as z:
         # 3.5-6x with 1 mm noise on bench_fit's scenes, the apex 6-10 mm off.
-        causes = ["a wrong local minimum", "outliers (try robust='huber')", "pixels that are not on the cone",
-                  "depth that is not camera-frame z (a distance along each ray)"]
+        causes = [
+            "a wrong local minimum",
+            "outliers (try robust='huber')",
+            "pixels that are not on the cone",
+            "depth that is not camera-frame z (a distance along each ray)",
+        ]
         if given:
             level_is = f"the given noise level ({_mm(level)})"
         else:
             # The estimate sees only what changes from pixel to pixel: a surface that is not
             # quite a cone (a triangle mesh's flat facets) or smoothed depth leaves residuals
             # far above it at the right cone (a noise-free 64-facet mesh: 180x).
-            level_is = "the image's own noise level" + ("" if level is None else f" ({_mm(level)}, estimated from the image)")
-            causes.append("depth errors that this estimate does not see (a triangle mesh's flat facets, smoothed "
-                          "depth: pass `noise`, the depth error to accept, in metres)")
-        message = f"the depth residuals are {misfit:.1f}x {level_is}: " + ", ".join(causes[:-1]) + ", or " + causes[-1]
+            level_is = "the image's own noise level" + (
+                "" if level is None else f" ({_mm(level)}, estimated from the image)"
+            )
+            causes.append(
+                "depth errors that this estimate does not see (a triangle mesh's flat facets, smoothed "
+                "depth: pass `noise`, the depth error to accept, in metres)"
+            )
+        message = (
+            f"the depth residuals are {misfit:.1f}x {level_is}: "
+            + ", ".join(causes[:-1])
+            + ", or "
+            + causes[-1]
+        )
     elif wrong > allowed_wrong:
         ok = False
         message = (
@@ -2043,7 +2211,10 @@ def _disagreement(cone, camera, mask, capped, distances=None) -> int:
     fit = np.asarray(_render_mask_jit(cone, camera, capped=capped))
     if distances is None:
         m = mask.astype(np.uint8)
-        distances = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5), cv2.distanceTransform(m, cv2.DIST_L2, 5)
+        distances = (
+            cv2.distanceTransform(1 - m, cv2.DIST_L2, 5),
+            cv2.distanceTransform(m, cv2.DIST_L2, 5),
+        )
     # Of `mask`'s outside and inside; `_observe` has them of the valid pixels and the invalid
     # ones they enclose (`_enclosed`), which count neither way.
     d_out, d_in = distances
@@ -2360,7 +2531,12 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
     std = np.sqrt(np.maximum(np.diag(cov_f), 0))
     # Null directions, mapped to the fields they move.
     null_move = np.abs(G @ null_dirs)
-    slices = {"base": slice(0, 3), "axis": slice(3, 6), "height": slice(6, 7), "radius": slice(7, 8)}
+    slices = {
+        "base": slice(0, 3),
+        "axis": slice(3, 6),
+        "height": slice(6, 7),
+        "radius": slice(7, 8),
+    }
     limits = {"base": 0.25 * size, "axis": 0.25, "height": 0.25 * size, "radius": 0.25 * size}
     unidentified = []
     for name, sl in slices.items():
@@ -2371,8 +2547,10 @@ def _field_covariance(fisher, Jc, cone, free, sandwich=None):
     for name in unidentified:
         std_fields[name] = np.full_like(std_fields[name], np.inf)
     std_cone = _make_cone(
-        jnp.asarray(std_fields["base"]), jnp.asarray(std_fields["axis"]),
-        jnp.asarray(std_fields["height"][0]), jnp.asarray(std_fields["radius"][0]),
+        jnp.asarray(std_fields["base"]),
+        jnp.asarray(std_fields["axis"]),
+        jnp.asarray(std_fields["height"][0]),
+        jnp.asarray(std_fields["radius"][0]),
     )
     return std_cone, tuple(unidentified)
 
@@ -2386,7 +2564,9 @@ def _row_grams(J, nd):
     """J^T J of the depth rows, of the gap rows and of the rest (band, hinges): the products
     the covariance combines (`_outcome`), one pass over J instead of four (the whole Gram,
     the row-scaled copy and its Gram, the depth rows' Gram: 4 ms of a 640x480 fit)."""
-    return tuple(J[rows].T @ J[rows] for rows in (slice(0, nd), slice(nd, 2 * nd), slice(2 * nd, None)))
+    return tuple(
+        J[rows].T @ J[rows] for rows in (slice(0, nd), slice(nd, 2 * nd), slice(2 * nd, None))
+    )
 
 
 def _without_lone_pixels(J, grams, nd, real_d):
@@ -2422,8 +2602,24 @@ def _without_lone_pixels(J, grams, nd, real_d):
     return J, _row_grams(J[: 2 * nd], nd)[:2] + grams[2:]
 
 
-def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight, result, misfit, wrong, n_valid,
-             planar=False, disc_bound=None, noise=None):
+def _outcome(
+    J,
+    res,
+    Jc,
+    cone_out,
+    depth_w,
+    band_w,
+    nd,
+    free,
+    silhouette_weight,
+    result,
+    misfit,
+    wrong,
+    n_valid,
+    planar=False,
+    disc_bound=None,
+    noise=None,
+):
     """One image's (std, converged, message, rms, unidentified) from its linearisation at the
     solution, for `fit_depth` and `fit_depth_batch`: the covariance, and the verdict.
     `planar`: `_planar` of the image's observation, where the fit took it for a cone (axis and
@@ -2444,7 +2640,10 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
     rms = float(np.sqrt(np.mean(r_depth**2)))
     p = 3 * free[0] + 2 * free[1] + free[2] + free[3]  # `_Model.size`
     var_d = max(float(np.sum(res[: 2 * nd] ** 2)) / max(real_d.sum() - p, 1), 1e-30)
-    var_s = max(float(np.mean(res[2 * nd : 2 * nd + len(band_w)][band_w] ** 2)) if band_w.any() else 1.0, 1e-30)
+    var_s = max(
+        float(np.mean(res[2 * nd : 2 * nd + len(band_w)][band_w] ** 2)) if band_w.any() else 1.0,
+        1e-30,
+    )
     J, (G_d, G_g, G_s) = _without_lone_pixels(J, _row_grams(J, nd), nd, real_d)
     A = G_d + G_g + G_s
     # J^T J with the depth and gap rows in units of var_d, the rest in units of var_s.
@@ -2462,11 +2661,17 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
             # no band pixel sees the rim - it lies outside the image, or behind the cone - the
             # silhouette's "information" on height is an artefact of where the model's rim
             # happens to graze a few pixels. Base, height and radius are then not determined.
-            slid = {f for f, is_free in zip(("base", "radius", "height"), (free[0], free[2], True)) if is_free}
+            slid = {
+                f
+                for f, is_free in zip(("base", "radius", "height"), (free[0], free[2], True))
+                if is_free
+            }
             unidentified = tuple(sorted(set(unidentified) | slid, key=FIELDS.index))
             std_cone = _inf_fields(std_cone, unidentified)
     else:
-        unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
+        unidentified = tuple(
+            f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free
+        )
         std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
     flat = tuple(f for f, is_free in zip(("axis", "height"), (free[1], free[3])) if is_free)
     disc = planar and finite and bool(flat) and n_valid >= _MIN_CONVERGED_PIXELS
@@ -2479,10 +2684,14 @@ def _outcome(J, res, Jc, cone_out, depth_w, band_w, nd, free, silhouette_weight,
     if disc_bound is not None:
         unidentified = tuple(sorted(set(unidentified) | {"height"}, key=FIELDS.index))
         std_cone = _inf_fields(std_cone, unidentified)
-    ok, message = _verdict(finite, result, misfit, wrong, _allowed_wrong(n_valid), n_valid, unidentified, noise)
+    ok, message = _verdict(
+        finite, result, misfit, wrong, _allowed_wrong(n_valid), n_valid, unidentified, noise
+    )
     if disc and ok:
-        message = ("the depth is a plane to within its noise (a disc seen alone): the image does not determine "
-                   + ", ".join(unidentified))
+        message = (
+            "the depth is a plane to within its noise (a disc seen alone): the image does not determine "
+            + ", ".join(unidentified)
+        )
     if disc_bound is not None and ok:
         message = _disc_message(unidentified, disc_bound)
     converged = ok and not unidentified and math.isfinite(rms)

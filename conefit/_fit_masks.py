@@ -41,32 +41,31 @@ from jaxtyping import Array
 from . import _jit_cache, _solvers
 from ._camera import Camera
 from ._cone import Cone
-from ._fit import _disagreement as _fit_disagreement
 from ._fit import (
     _APEX_SEEN_PX,
-    _apex_outside_rim,
-    _cone_jacobian,
-    _initial_at,
-    _jacfwd_in,
-    _solve_scaled,
-    _inf_fields,
     FIELDS,
     FitResult,
-    _fit_result,
+    _apex_outside_rim,
     _bucket,
     _check_fixed,
     _check_noise,
+    _cone_jacobian,
     _field_covariance,
+    _fit_result,
+    _inf_fields,
+    _initial_at,
+    _jacfwd_in,
     _make_cone,
     _make_solver,
     _Model,
     _observe,
     _pad,
     _result_message,
+    _solve_scaled,
     _tangent_basis,
 )
+from ._fit import _disagreement as _fit_disagreement
 from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette
-
 
 # Nominal standard deviation of a binary mask's edge point along the edge normal: the
 # uniform [-1/2, 1/2] pixel quantisation of the midpoint between two pixel centres.
@@ -137,12 +136,23 @@ def _residuals(theta, args):
 def _n_real(views, xp=jnp):
     """The non-padding residuals: `xp=jnp` inside a jit, `np` from the host (where eager jnp
     operations would compile a kernel each)."""
-    return sum(xp.sum(xp.asarray(v.w) > 0) for v in views.edges) + sum(2 * xp.sum(xp.asarray(d.w) > 0) for d in views.depths)
+    return sum(xp.sum(xp.asarray(v.w) > 0) for v in views.edges) + sum(
+        2 * xp.sum(xp.asarray(d.w) > 0) for d in views.depths
+    )
 
 
 @eqx.filter_jit
 def _solve(solver, model, views, theta0, max_steps):
-    return _solve_scaled(_residuals, solver, model, views, theta0, max_steps, _n_real(views), eval_dtype=views.edges[0].px.dtype)
+    return _solve_scaled(
+        _residuals,
+        solver,
+        model,
+        views,
+        theta0,
+        max_steps,
+        _n_real(views),
+        eval_dtype=views.edges[0].px.dtype,
+    )
 
 
 def _round(solver, model, views, theta0, max_steps):
@@ -209,7 +219,9 @@ def _clean_mask(mask: np.ndarray) -> tuple[np.ndarray, int]:
     keep = 1 + int(np.argmax(areas))
     out = labels == keep
     dropped = int(areas.sum() - areas[keep - 1])
-    nb, blabels, bstats, _ = cv2.connectedComponentsWithStats((~out).astype(np.uint8), connectivity=4)
+    nb, blabels, bstats, _ = cv2.connectedComponentsWithStats(
+        (~out).astype(np.uint8), connectivity=4
+    )
     h, w = out.shape
     for k in range(1, nb):
         x, y, bw, bh = bstats[k, :4]
@@ -251,7 +263,9 @@ def _observe_mask(mask, camera: Camera, name: str) -> _MaskObs:
             f"{camera.width}x{camera.height} (width x height)."
         )
     if not (mask.dtype == np.bool_ or np.issubdtype(mask.dtype, np.integer)):
-        raise ValueError(f"`{name}` must be a bool (or integer, non-zero inside) mask, got dtype {mask.dtype}.")
+        raise ValueError(
+            f"`{name}` must be a bool (or integer, non-zero inside) mask, got dtype {mask.dtype}."
+        )
     mask = mask != 0
     if not mask.any():
         raise ValueError(f"`{name}` is empty: no pixel is inside the silhouette.")
@@ -262,10 +276,19 @@ def _observe_mask(mask, camera: Camera, name: str) -> _MaskObs:
         )
     u, v = _edge_points(clean)
     if len(u) < 12:
-        raise ValueError(f"`{name}` has {int(clean.sum())} pixels inside: too small a silhouette to fit.")
+        raise ValueError(
+            f"`{name}` has {int(clean.sum())} pixels inside: too small a silhouette to fit."
+        )
     n = _bucket(len(u))
     pu, pv = _ideal_pixels(camera, jnp.asarray(_pad(u, n)), jnp.asarray(_pad(v, n)))
-    return _MaskObs(clean, u, v, np.asarray(pu, np.float64)[: len(u)], np.asarray(pv, np.float64)[: len(u)], dropped)
+    return _MaskObs(
+        clean,
+        u,
+        v,
+        np.asarray(pu, np.float64)[: len(u)],
+        np.asarray(pv, np.float64)[: len(u)],
+        dropped,
+    )
 
 
 def _edge_views(obs: list[_MaskObs], cameras, dtype, weights=None) -> tuple[_EdgeView, ...]:
@@ -280,12 +303,14 @@ def _edge_views(obs: list[_MaskObs], cameras, dtype, weights=None) -> tuple[_Edg
         n = _bucket(max(len(obs[k].px) for k in members))
         w = [np.ones(len(obs[k].px)) if weights is None else weights[k] for k in members]
         cams = [jax.tree.map(arr, cameras[k]) for k in members]
-        out.append(_EdgeView(
-            camera=jax.tree.map(lambda *xs: jnp.stack(xs), *cams),
-            px=arr(np.stack([_pad(obs[k].px, n) for k in members])),
-            py=arr(np.stack([_pad(obs[k].py, n) for k in members])),
-            w=arr(np.stack([_pad(wk / _EDGE_SIGMA, n) for wk in w])),
-        ))
+        out.append(
+            _EdgeView(
+                camera=jax.tree.map(lambda *xs: jnp.stack(xs), *cams),
+                px=arr(np.stack([_pad(obs[k].px, n) for k in members])),
+                py=arr(np.stack([_pad(obs[k].py, n) for k in members])),
+                w=arr(np.stack([_pad(wk / _EDGE_SIGMA, n) for wk in w])),
+            )
+        )
     return tuple(out), [m for members in groups.values() for m in members]
 
 
@@ -297,8 +322,10 @@ def _depth_view(obs, camera, dtype) -> _DepthView:
     arr = lambda a: jnp.asarray(a, dtype)
     return _DepthView(
         camera=jax.tree.map(arr, camera),
-        x=arr(_pad(obs.ray_x[vi, ui], n)), y=arr(_pad(obs.ray_y[vi, ui], n)),
-        obs=arr(_pad(obs.depth[vi, ui], n)), w=arr(_pad(np.full(len(vi), 1 / noise), n)),
+        x=arr(_pad(obs.ray_x[vi, ui], n)),
+        y=arr(_pad(obs.ray_y[vi, ui], n)),
+        obs=arr(_pad(obs.depth[vi, ui], n)),
+        w=arr(_pad(np.full(len(vi), 1 / noise), n)),
     )
 
 
@@ -362,7 +389,9 @@ def _carve(cameras, masks, lo, hi, n):
         iv = np.rint(uv[:, 1]).astype(np.int64)
         inside_img = (iu >= 0) & (iu < cam.width) & (iv >= 0) & (iv < cam.height)
         outside = _touches_borders(m) > 0
-        ok = np.where(inside_img, m[np.clip(iv, 0, cam.height - 1), np.clip(iu, 0, cam.width - 1)], outside)
+        ok = np.where(
+            inside_img, m[np.clip(iv, 0, cam.height - 1), np.clip(iu, 0, cam.width - 1)], outside
+        )
         keep &= ok & (z > 0)
     return X[keep], (hi - lo) / (n - 1)
 
@@ -556,7 +585,9 @@ def fit_masks(
         cameras = [cameras]
     cameras = list(cameras)
     if len(masks) != len(cameras):
-        raise ValueError(f"`masks` has {len(masks)} views but `cameras` has {len(cameras)}; give one camera a view.")
+        raise ValueError(
+            f"`masks` has {len(masks)} views but `cameras` has {len(cameras)}; give one camera a view."
+        )
     if not masks:
         raise ValueError("`masks` is empty: give at least one view.")
     for i, cam in enumerate(cameras):
@@ -566,7 +597,9 @@ def fit_masks(
         depths = [None] * len(masks)
     depths = list(depths)
     if len(depths) != len(masks):
-        raise ValueError(f"`depths` has {len(depths)} entries but there are {len(masks)} views; use None for a view without depth.")
+        raise ValueError(
+            f"`depths` has {len(depths)} entries but there are {len(masks)} views; use None for a view without depth."
+        )
     fixed = _check_fixed(fixed, init)
     noise = _check_noise(noise)
     if dtype is None:
@@ -576,7 +609,9 @@ def fit_masks(
         dtype = jnp.dtype(jnp.float32)
     param_dtype = jnp.result_type(float)
     tol = 1e-6 if dtype == jnp.float64 else 1e-3
-    solver_ = _make_solver(solver, tol if rtol is None else rtol, tol if atol is None else atol, verbose)
+    solver_ = _make_solver(
+        solver, tol if rtol is None else rtol, tol if atol is None else atol, verbose
+    )
 
     depth_obs = []
     mask_obs = []
@@ -584,7 +619,9 @@ def fit_masks(
         if d is not None:
             do = _observe(d, cam, 1.0, noise=noise)
             if do.valid.sum() < 20:
-                raise ValueError(f"`depths[{i}]` has {int(do.valid.sum())} valid pixels; a depth view needs at least 20.")
+                raise ValueError(
+                    f"`depths[{i}]` has {int(do.valid.sum())} valid pixels; a depth view needs at least 20."
+                )
             depth_obs.append((cam, do))
             if m is None:
                 m = do.valid
@@ -597,9 +634,16 @@ def fit_masks(
             name = f"masks[{i}]"
         mask_obs.append(_observe_mask(m, cam, name))
 
-    free = (("base" not in fixed), ("axis" not in fixed), ("radius" not in fixed), ("height" not in fixed))
+    free = (
+        ("base" not in fixed),
+        ("axis" not in fixed),
+        ("radius" not in fixed),
+        ("height" not in fixed),
+    )
     n_views = len(mask_obs)
-    single_scale_free = n_views == 1 and not depth_obs and not (set(fixed) & {"base", "height", "radius"})
+    single_scale_free = (
+        n_views == 1 and not depth_obs and not (set(fixed) & {"base", "height", "radius"})
+    )
 
     def views_for(weights):
         edges, _ = _edge_views(mask_obs, cameras, dtype, weights)
@@ -637,15 +681,21 @@ def fit_masks(
                 cands += _hull_candidates(P)
         ranked = []
         for base_w, u_w, h, r in cands:
-            if not all(np.all(np.isfinite(x)) for x in (base_w, u_w, h, r)) or not (h > 0 and r > 0):
+            if not all(np.all(np.isfinite(x)) for x in (base_w, u_w, h, r)) or not (
+                h > 0 and r > 0
+            ):
                 continue
-            cand = _make_cone(*(jnp.asarray(x, param_dtype) for x in (base_w, u_w / np.linalg.norm(u_w), h, r)))
+            cand = _make_cone(
+                *(jnp.asarray(x, param_dtype) for x in (base_w, u_w / np.linalg.norm(u_w), h, r))
+            )
             model = _Model(cand, _tangent_basis(cand.direction), free)
             cost = float(_cost(model, views, _initial_at(model, param_dtype)))
             if math.isfinite(cost):
                 ranked.append((cost, len(ranked), cand))
         if not ranked:
-            raise ValueError("`masks`: no starting cone could be derived from the views; pass `init`.")
+            raise ValueError(
+                "`masks`: no starting cone could be derived from the views; pass `init`."
+            )
         starts = [c for _, _, c in sorted(ranked, key=lambda x: x[:2])][:_MAX_STARTS]
     else:
         starts = [jax.tree.map(lambda x: jnp.asarray(x, param_dtype), init)]
@@ -669,7 +719,9 @@ def fit_masks(
         current, vws = start, views
         for k in range(max_rounds):
             model = _Model(current, _tangent_basis(current.direction), free)
-            theta, result, n, cost0, cost1 = _round(solver_, model, vws, _initial_at(model, param_dtype), max_steps)
+            theta, result, n, cost0, cost1 = _round(
+                solver_, model, vws, _initial_at(model, param_dtype), max_steps
+            )
             steps += int(n)
             cost0, cost1 = float(cost0), float(cost1)
             if np.all(np.isfinite(np.asarray(theta))) and cost1 <= cost0:
@@ -679,7 +731,9 @@ def fit_masks(
             # segmentation errors and flipped pixels next to the edge lose their pull.
             per_view = edge_residuals(current)
             new_w = [_tukey(r, _EDGE_SIGMA) for r in per_view]
-            changed = weights is None or any(np.max(np.abs(a - b)) > 1e-3 for a, b in zip(new_w, weights))
+            changed = weights is None or any(
+                np.max(np.abs(a - b)) > 1e-3 for a, b in zip(new_w, weights)
+            )
             weights = new_w
             vws = views_for(weights)
             if k >= 1 and not changed and not (cost0 - cost1 > progress * cost0):
@@ -696,7 +750,9 @@ def fit_masks(
         J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
         p = model.size
         ne = sum(v.px.size for v in vws.edges)
-        blocks = [(slice(0, ne), np.concatenate([np.asarray(v.w).reshape(-1) > 0 for v in vws.edges]))]
+        blocks = [
+            (slice(0, ne), np.concatenate([np.asarray(v.w).reshape(-1) > 0 for v in vws.edges]))
+        ]
         i = ne
         for d in vws.depths:
             nd = len(d.x)
@@ -717,7 +773,9 @@ def fit_masks(
         if finite:
             std_cone, unidentified = _field_covariance(fisher, Jc, cone_out, free)
         else:
-            unidentified = tuple(f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free)
+            unidentified = tuple(
+                f for f, is_free in zip(("base", "axis", "radius", "height"), free) if is_free
+            )
             std_cone = jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone_out)
         return cone_out, std_cone, tuple(sorted(unidentified, key=FIELDS.index)), finite
 
@@ -731,9 +789,12 @@ def fit_masks(
         res = np.concatenate(edge_residuals(current))
         misfit = 1.4826 * float(np.median(np.abs(res)))
         cone_out, std_cone, unidentified, finite = assess(current, weights)
-        if finite and not depth_obs and free[3] and max(
-            float(_apex_outside_rim(current, cam)) for cam in cameras
-        ) <= _APEX_SEEN_PX:
+        if (
+            finite
+            and not depth_obs
+            and free[3]
+            and max(float(_apex_outside_rim(current, cam)) for cam in cameras) <= _APEX_SEEN_PX
+        ):
             # The apex hides in the rim's image in every view: the masks are ellipses, which
             # fix the rim (base, radius, the axis up to its sign) and say nothing of the apex.
             # The local covariance cannot see this (a region of apexes fits, not a line).
@@ -747,12 +808,39 @@ def fit_masks(
             misfit = max(misfit, math.inf)
         bad = misfit > _MISFIT_LIMIT_PX or not finite
         cost = float(np.sum(res**2))
-        tried.append(((bad, bool(unidentified) and not single_scale_free, cost), current, weights, result, n,
-                      misfit, cone_out, std_cone, unidentified, finite, apex_hidden, res))
+        tried.append(
+            (
+                (bad, bool(unidentified) and not single_scale_free, cost),
+                current,
+                weights,
+                result,
+                n,
+                misfit,
+                cone_out,
+                std_cone,
+                unidentified,
+                finite,
+                apex_hidden,
+                res,
+            )
+        )
         if not bad and (not unidentified or single_scale_free):
             break
     best = min(tried, key=lambda x: x[0])
-    _, current, weights, result, _, misfit, cone_out, std_cone, unidentified, finite, apex_hidden, res = best
+    (
+        _,
+        current,
+        weights,
+        result,
+        _,
+        misfit,
+        cone_out,
+        std_cone,
+        unidentified,
+        finite,
+        apex_hidden,
+        res,
+    ) = best
     steps = sum(t[4] for t in tried)
     edge_rms = float(np.sqrt(np.mean(res**2)))
 

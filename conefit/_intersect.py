@@ -28,7 +28,6 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._cone import Cone, _float_dtype
 
-
 MISS, LATERAL, CAP = 0, 1, 2
 
 

@@ -28,14 +28,12 @@ import zlib
 from collections.abc import Iterable, Iterator, Mapping
 from typing import IO, Any
 
-
 # OpenCV reads this when its EXR codec is first used; it must be set before that, and setting
 # it before the import is the documented way. `setdefault` leaves a user's explicit choice alone.
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-
 
 __all__ = [
     "InputError",
@@ -209,8 +207,11 @@ def _npy_header(path, data: bytes) -> tuple[tuple[int, ...], np.dtype, int]:
         version = np.lib.format.read_magic(stream)
         # Versions 2.0 and 3.0 differ only in the header's length field and text encoding,
         # which agree for every numeric dtype.
-        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else (
-            np.lib.format.read_array_header_2_0 if version in ((2, 0), (3, 0)) else None)
+        read = (
+            np.lib.format.read_array_header_1_0
+            if version == (1, 0)
+            else (np.lib.format.read_array_header_2_0 if version in ((2, 0), (3, 0)) else None)
+        )
         if read is None:
             raise ValueError(f"unsupported .npy format version {version}")
         shape, _, dtype = read(stream)
@@ -226,29 +227,33 @@ def _load_npy(path, data: bytes) -> np.ndarray:
     if dtype.hasobject:
         # Unpickling runs arbitrary code; an object array has no business in a depth file.
         raise InputError(
-            path, "holds Python objects (needs pickle), which conefit does not load; "
-            "save a numeric array"
+            path,
+            "holds Python objects (needs pickle), which conefit does not load; "
+            "save a numeric array",
         )
     count = math.prod(shape)
     if count > _MAX_PIXELS:
         raise InputError(
-            path, f"its header declares an array of shape {shape} ({count} elements), more "
-            f"than the {_MAX_PIXELS} conefit reads"
+            path,
+            f"its header declares an array of shape {shape} ({count} elements), more "
+            f"than the {_MAX_PIXELS} conefit reads",
         )
     needed, present = count * dtype.itemsize, len(data) - offset
     if present < needed:
         # Checked here because NumPy allocates the whole declared array before it reads.
         raise InputError(
-            path, f"truncated .npy file: its header declares {dtype} of shape {shape} "
-            f"({needed} bytes) but {present} bytes follow"
+            path,
+            f"truncated .npy file: its header declares {dtype} of shape {shape} "
+            f"({needed} bytes) but {present} bytes follow",
         )
     try:
         array = np.load(io.BytesIO(data), allow_pickle=False)
     except ValueError as err:
         if "pickle" in str(err).lower():
             raise InputError(
-                path, "holds Python objects (needs pickle), which conefit does not load; "
-                "save a numeric array"
+                path,
+                "holds Python objects (needs pickle), which conefit does not load; "
+                "save a numeric array",
             ) from err
         raise InputError(path, f"corrupt .npy file ({err})") from err
     except (OSError, EOFError) as err:
@@ -259,8 +264,15 @@ def _load_npy(path, data: bytes) -> np.ndarray:
 
 
 # Adam7 passes: (first column, first row, column step, row step).
-_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2),
-          (0, 1, 1, 2))
+_ADAM7 = (
+    (0, 0, 8, 8),
+    (4, 0, 8, 8),
+    (0, 4, 4, 8),
+    (2, 0, 4, 4),
+    (0, 2, 2, 4),
+    (1, 0, 2, 2),
+    (0, 1, 1, 2),
+)
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
 
 
@@ -297,7 +309,9 @@ def _check_png(path, data: bytes, expected_shape) -> None:
         pos = end
     width, height, bits, colour, _, _, interlace = ihdr
     if width == 0 or height == 0 or colour not in _PNG_CHANNELS:
-        raise InputError(path, f"{corrupt} (header declares {width}x{height}, colour type {colour})")
+        raise InputError(
+            path, f"{corrupt} (header declares {width}x{height}, colour type {colour})"
+        )
     _check_size(path, width, height, expected_shape)
     bits_per_pixel = _PNG_CHANNELS[colour] * bits
     passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
@@ -312,8 +326,9 @@ def _check_png(path, data: bytes, expected_shape) -> None:
         raise InputError(path, f"{corrupt} (its image data does not inflate: {err})") from err
     if present < needed:
         raise InputError(
-            path, f"{corrupt} (its image data holds {present} of the {needed} bytes its "
-            f"{width}x{height} header declares)"
+            path,
+            f"{corrupt} (its image data holds {present} of the {needed} bytes its "
+            f"{width}x{height} header declares)",
         )
 
 
@@ -341,8 +356,9 @@ def _tiff_size(data: bytes) -> tuple[int, int] | None:
 def _check_size(path, width: int, height: int, expected_shape) -> None:
     if width * height > _MAX_PIXELS:
         raise InputError(
-            path, f"its header declares a {width}x{height} image ({width * height} pixels), more "
-            f"than the {_MAX_PIXELS} conefit reads"
+            path,
+            f"its header declares a {width}x{height} image ({width * height} pixels), more "
+            f"than the {_MAX_PIXELS} conefit reads",
         )
     if expected_shape is not None and (height, width) != tuple(expected_shape):
         eh, ew = expected_shape
@@ -402,9 +418,16 @@ def _describe(array: np.ndarray, kind: str) -> str:
     """'8-bit image', '3-channel 16-bit image', 'int64 array of shape (2, 3, 4)', ..."""
     if kind == "npy":
         return f"{array.dtype} array of shape {array.shape}"
-    bits = {np.uint8: "8-bit", np.int8: "8-bit signed", np.uint16: "16-bit",
-            np.int16: "16-bit signed", np.int32: "32-bit integer", np.float16: "float16",
-            np.float32: "float32", np.float64: "float64"}.get(array.dtype.type, str(array.dtype))
+    bits = {
+        np.uint8: "8-bit",
+        np.int8: "8-bit signed",
+        np.uint16: "16-bit",
+        np.int16: "16-bit signed",
+        np.int32: "32-bit integer",
+        np.float16: "float16",
+        np.float32: "float32",
+        np.float64: "float64",
+    }.get(array.dtype.type, str(array.dtype))
     channels = 1 if array.ndim == 2 else array.shape[-1]
     return f"{channels}-channel {bits} image" if channels != 1 else f"{bits} image"
 
@@ -492,7 +515,8 @@ def read_depth(
     scale = _depth_scale(depth_scale)
     expected_shape = _expected_shape(expected_shape)
     raw, kind = _read_array(
-        path, expected_shape,
+        path,
+        expected_shape,
         jpeg="JPEG image; a depth image must be a 16-bit PNG, a float32 TIFF or EXR, or .npy",
     )
     what = "depth PNG" if kind == "png" else "depth image"
@@ -508,8 +532,9 @@ def read_depth(
     ):
         extra = " (a mask?)" if raw.dtype == np.bool_ else ""
         raise InputError(
-            path, f"{raw.dtype} array{extra}; a depth .npy must hold floats (metres) or integers "
-            "(units of 1/depth_scale metres)"
+            path,
+            f"{raw.dtype} array{extra}; a depth .npy must hold floats (metres) or integers "
+            "(units of 1/depth_scale metres)",
         )
     _check_shape(path, raw, kind, what, expected_shape)
 
@@ -532,9 +557,7 @@ def read_depth(
     return out
 
 
-def write_depth(
-    path: str | os.PathLike, depth_m: Any, *, depth_scale: float = 1000.0
-) -> None:
+def write_depth(path: str | os.PathLike, depth_m: Any, *, depth_scale: float = 1000.0) -> None:
     """Write a depth image in metres, atomically, in the format the extension names.
 
     **Arguments:**
@@ -553,8 +576,9 @@ def write_depth(
     ext = os.path.splitext(os.fspath(path))[1].lower()
     if ext not in _DEPTH_EXTENSIONS:
         raise InputError(
-            path, f"unknown depth format {ext or '(no extension)'!r}; use .png (16-bit), "
-            ".tif/.tiff or .exr (float32 metres), or .npy"
+            path,
+            f"unknown depth format {ext or '(no extension)'!r}; use .png (16-bit), "
+            ".tif/.tiff or .exr (float32 metres), or .npy",
         )
     depth = np.asarray(depth_m)
     if depth.ndim != 2 or not (
@@ -569,8 +593,9 @@ def write_depth(
     if np.any(valid & (depth < 0)):
         negative = valid & (depth < 0)
         raise InputError(
-            path, f"{int(negative.sum())} negative depths (min {depth[negative].min():.6g} m); "
-            "depth must be >= 0 (0, NaN or inf for invalid pixels)"
+            path,
+            f"{int(negative.sum())} negative depths (min {depth[negative].min():.6g} m); "
+            "depth must be >= 0 (0, NaN or inf for invalid pixels)",
         )
     depth = np.where(valid, depth, 0)
 
@@ -636,7 +661,8 @@ def read_mask(
     """
     expected_shape = _expected_shape(expected_shape)
     raw, kind = _read_array(
-        path, expected_shape,
+        path,
+        expected_shape,
         jpeg="JPEG image; JPEG is lossy, and its noise around the silhouette would count as "
         "inside: save the mask as PNG",
     )
@@ -653,8 +679,9 @@ def read_mask(
     if raw.ndim == 3 and raw.shape[2] == 3:
         if not (np.all(raw[..., 1:] == raw[..., :1])):
             raise InputError(
-                path, "colour image whose channels differ; a mask must be single-channel grey "
-                "(non-zero inside)"
+                path,
+                "colour image whose channels differ; a mask must be single-channel grey "
+                "(non-zero inside)",
             )
         raw = raw[..., 0]
     _check_shape(path, raw, kind, "mask", expected_shape)
@@ -670,9 +697,7 @@ def write_mask(path: str | os.PathLike, mask: Any) -> None:
     if ext not in (".png", ".npy"):
         raise InputError(path, f"unknown mask format {ext or '(no extension)'!r}; use .png or .npy")
     mask = np.asarray(mask)
-    if mask.ndim != 2 or not (
-        mask.dtype == np.bool_ or np.issubdtype(mask.dtype, np.number)
-    ):
+    if mask.ndim != 2 or not (mask.dtype == np.bool_ or np.issubdtype(mask.dtype, np.number)):
         raise ValueError(
             f"`mask` must be a bool or numeric array of shape (height, width), got {mask.dtype} "
             f"of shape {mask.shape}."
@@ -734,8 +759,9 @@ def read_camera(path: str | os.PathLike):
         if "camera_matrix" not in content:
             if not any(k in content for k in _PLAIN_CAMERA_KEYS):
                 raise InputError(
-                    path, "not a calibration: expected OpenCV's camera_matrix, image_width, "
-                    "image_height or plain fx, fy, cx, cy, width, height"
+                    path,
+                    "not a calibration: expected OpenCV's camera_matrix, image_width, "
+                    "image_height or plain fx, fy, cx, cy, width, height",
                 )
             return _plain_camera(path, content)
     # OpenCV YAML, or OpenCV JSON: read both by OpenCV itself, so its matrix encodings
@@ -846,14 +872,21 @@ def _opencv_camera(path, values: Mapping[str, Any]):
             path, f"`camera_matrix` must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}"
         )
     fields = {
-        "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
-        "width": values["image_width"], "height": values["image_height"],
+        "fx": K[0, 0],
+        "fy": K[1, 1],
+        "cx": K[0, 2],
+        "cy": K[1, 2],
+        "width": values["image_width"],
+        "height": values["image_height"],
         "dist": values.get("distortion_coefficients"),
     }
     for name in ("R", "t", "rvec", "tvec"):
         fields[name] = values.get(name)
-    return _build_camera(path, fields, names={"width": "image_width", "height": "image_height",
-                                              "dist": "distortion_coefficients"})
+    return _build_camera(
+        path,
+        fields,
+        names={"width": "image_width", "height": "image_height", "dist": "distortion_coefficients"},
+    )
 
 
 def _plain_camera(path, content: Mapping[str, Any]):
@@ -882,8 +915,10 @@ def _build_camera(path, fields: dict[str, Any], names: Mapping[str, str]):
     sizes = {}
     for name in ("width", "height"):
         value = fields[name]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-            float(value).is_integer() and value > 0
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or not (float(value).is_integer() and value > 0)
         ):
             raise InputError(
                 path, f"`{names.get(name, name)}` must be a positive integer, got {value!r}"
@@ -924,8 +959,12 @@ def _build_camera(path, fields: dict[str, Any], names: Mapping[str, str]):
     try:
         # Python floats and lists, so that the Camera takes JAX's default float.
         return Camera(
-            float(fields["fx"]), float(fields["fy"]), float(fields["cx"]), float(fields["cy"]),
-            sizes["width"], sizes["height"],
+            float(fields["fx"]),
+            float(fields["fy"]),
+            float(fields["cx"]),
+            float(fields["cy"]),
+            sizes["width"],
+            sizes["height"],
             R=None if R is None else R.tolist(),
             t=None if t is None else t.tolist(),
             dist=None if dist is None or dist.size == 0 else dist.tolist(),
@@ -1040,7 +1079,7 @@ def write_camera(path: str | os.PathLike, camera) -> None:
     if text.startswith("%YAML") and "\n" in text:
         # OpenCV 5 heads YAML with "%YAML 1.2", which OpenCV 3 and 4 do not accept; all of them
         # read the "%YAML:1.0" that OpenCV 4 writes (the body is the same).
-        text = "%YAML:1.0" + text[text.index("\n"):]
+        text = "%YAML:1.0" + text[text.index("\n") :]
     _write_bytes(path, text.encode("utf-8"))
 
 
@@ -1094,8 +1133,9 @@ def read_cone(path: str | os.PathLike):
         tol = 16 * np.finfo(np.float32).eps * scale
         if not np.all(np.abs(apex - expected) <= tol):
             raise InputError(
-                path, f"`apex` {apex.tolist()} disagrees with base + height * axis/|axis| = "
-                f"{expected.tolist()}; remove it or fix it"
+                path,
+                f"`apex` {apex.tolist()} disagrees with base + height * axis/|axis| = "
+                f"{expected.tolist()}; remove it or fix it",
             )
     return cone
 

@@ -48,7 +48,9 @@ def before_compiling(*trees) -> bool:
     Reading /proc/self/maps costs a few ms per 10^4 mappings, so it is read only for inputs of
     shapes and dtypes not seen since the last clearing, where a compilation is likely anyway.
     """
-    key = tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__))) for x in jax.tree.leaves(trees))
+    key = tuple(
+        (np.shape(x), str(getattr(x, "dtype", type(x).__name__))) for x in jax.tree.leaves(trees)
+    )
     if key in _seen:
         return False
     _seen.add(key)

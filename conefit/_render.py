@@ -21,7 +21,6 @@ from ._camera import Camera
 from ._cone import Cone, _float_dtype
 from ._intersect import _cone_frame, _dot, _intersect_soa
 
-
 # Sampled support directions (the two exact tangent lines from the apex are added to these),
 # then Newton steps from the best of them (`_signed_distance`).
 _N_DIRECTIONS = 32
@@ -51,7 +50,9 @@ def _hits_along(frame, x, y, capped, extended=False):
     return _intersect_soa(frame, (zero, zero, zero), (x, y, one), capped, extended)
 
 
-def render_depth(cone: Cone, camera: Camera, *, capped: bool = True) -> Float[Array, "height width"]:
+def render_depth(
+    cone: Cone, camera: Camera, *, capped: bool = True
+) -> Float[Array, "height width"]:
     """Render the camera-frame depth z of a cone.
 
     **Arguments:**
@@ -98,7 +99,9 @@ def _silhouette(cone: Cone, camera: Camera, dtype):
     apex = centre + cone.height * u
     r = cone.radius
     # An orthonormal pair spanning the base plane (any choice: E does not depend on it).
-    helper = jnp.where(jnp.abs(u[0]) < 0.9, jnp.array([1, 0, 0], dtype), jnp.array([0, 1, 0], dtype))
+    helper = jnp.where(
+        jnp.abs(u[0]) < 0.9, jnp.array([1, 0, 0], dtype), jnp.array([0, 1, 0], dtype)
+    )
     e1 = jnp.cross(u, helper)
     e1 = e1 / jnp.linalg.norm(e1)
     e2 = jnp.cross(u, e1)
@@ -186,7 +189,9 @@ def _signed_distance(sil, px, py):
     S = fixed["S"]
     root_det = jnp.sqrt(jnp.maximum(S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0], 0))
     sqrt_s = S + root_det * jnp.eye(2, dtype=dtype)  # S^(1/2) up to a positive factor
-    adj = jnp.stack([jnp.stack([sqrt_s[1, 1], -sqrt_s[0, 1]]), jnp.stack([-sqrt_s[1, 0], sqrt_s[0, 0]])])
+    adj = jnp.stack(
+        [jnp.stack([sqrt_s[1, 1], -sqrt_s[0, 1]]), jnp.stack([-sqrt_s[1, 0], sqrt_s[0, 0]])]
+    )
     v = jnp.stack([jnp.cos(phi), jnp.sin(phi)], axis=-1)
     en = v @ adj.T
     en_len = jnp.linalg.norm(en, axis=-1, keepdims=True)
@@ -236,7 +241,9 @@ def _signed_distance(sil, px, py):
         g2 = -(ex * mx + ey * my) - (tst - q - ds * ds) / s
         ok &= g2 < 0
         # At most half a sample spacing a step: stay in the basin the search picked.
-        step = jnp.clip(-g1 / jnp.where(ok, g2, -1), -jnp.pi / _N_DIRECTIONS, jnp.pi / _N_DIRECTIONS)
+        step = jnp.clip(
+            -g1 / jnp.where(ok, g2, -1), -jnp.pi / _N_DIRECTIONS, jnp.pi / _N_DIRECTIONS
+        )
         step = jnp.where(ok, step, 0)
         ex, ey = ex + step * tx, ey + step * ty
         norm = jnp.sqrt(ex * ex + ey * ey)
@@ -245,15 +252,24 @@ def _signed_distance(sil, px, py):
     # Only a gain above rounding: next to an exact tangent normal (a kink of h_K, where the
     # max is) a rotated normal can tie with it to rounding, and its derivative, that of one
     # side of the kink, is wrong (it misses the apex's).
-    tie = 32 * jnp.finfo(dtype).eps * (jnp.abs(qx) + jnp.abs(qy) + jnp.abs(c[0]) + jnp.abs(c[1]) + 1)
+    tie = (
+        32 * jnp.finfo(dtype).eps * (jnp.abs(qx) + jnp.abs(qy) + jnp.abs(c[0]) + jnp.abs(c[1]) + 1)
+    )
     take = refined > best + tie
     from_search = ~take
-    n_x, n_y, best = jnp.where(take, ex, n_x), jnp.where(take, ey, n_y), jnp.where(take, refined, best)
+    n_x, n_y, best = (
+        jnp.where(take, ex, n_x),
+        jnp.where(take, ey, n_y),
+        jnp.where(take, refined, best),
+    )
     # The apex direction (where the apex image is the nearest point of the silhouette).
     ax, ay = qx - fixed["a"][0], qy - fixed["a"][1]
     alen = jnp.sqrt(ax * ax + ay * ay)
     has = alen > 0
-    ax, ay = jnp.where(has, ax / jnp.where(has, alen, 1), 1), jnp.where(has, ay / jnp.where(has, alen, 1), 0)
+    ax, ay = (
+        jnp.where(has, ax / jnp.where(has, alen, 1), 1),
+        jnp.where(has, ay / jnp.where(has, alen, 1), 0),
+    )
     take = score(ax, ay) > best + tie
     from_search &= ~take
     n_x, n_y = jnp.where(take, ax, n_x), jnp.where(take, ay, n_y)

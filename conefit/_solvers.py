@@ -35,13 +35,12 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
+from equinox.internal import ω
+from optimistix import RESULTS
 from optimistix._misc import default_verbose
 from optimistix._solver.dogleg import DoglegDescent
 from optimistix._solver.levenberg_marquardt import DampedNewtonDescent
-from equinox.internal import ω
-from optimistix import RESULTS
 from optimistix._solver.trust_region import _TrustRegionState as _OptxState
-
 
 # Levenberg-Marquardt damping never below 1e-6 of the (unit) diagonal of the scaled normal
 # equations, Madsen, Nielsen and Tingleff's recommendation for a start near the minimum:
@@ -69,7 +68,9 @@ class _TrustRegion(optx.ClassicalTrustRegion):
     size, a faster shrink on consecutive rejections, a cap on the size after any rejection,
     and the predicted reduction of the step it judged kept in its state (for `_StallStop`)."""
 
-    initial_step_size: jnp.ndarray = eqx.field(default_factory=lambda: jnp.array(1.0), converter=jnp.asarray)
+    initial_step_size: jnp.ndarray = eqx.field(
+        default_factory=lambda: jnp.array(1.0), converter=jnp.asarray
+    )
     max_step_size: float = _MAX_STEP_SIZE
     rejected_step_size: float = _REJECTED_STEP_SIZE
 
@@ -77,7 +78,9 @@ class _TrustRegion(optx.ClassicalTrustRegion):
         del f_info_struct
         dtype = jnp.result_type(float)
         return _TrustRegionState(
-            jnp.asarray(self.initial_step_size, dtype), jnp.zeros((), dtype), jnp.zeros((), jnp.int32)
+            jnp.asarray(self.initial_step_size, dtype),
+            jnp.zeros((), dtype),
+            jnp.zeros((), jnp.int32),
         )
 
     def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
@@ -88,13 +91,24 @@ class _TrustRegion(optx.ClassicalTrustRegion):
         rejections = jnp.where(accept, 0, state.rejections + 1)
         # The k-th rejection in a row shrinks by low_constant^k (Nielsen's doubling of the
         # damping factor, in this trust region's terms).
-        step_size = jnp.where(accept, step_size, state.step_size * self.low_constant ** rejections.astype(step_size.dtype))
+        step_size = jnp.where(
+            accept,
+            step_size,
+            state.step_size * self.low_constant ** rejections.astype(step_size.dtype),
+        )
         # A rejected step also brings the size down to `rejected_step_size` at once: above it
         # the damping is too small to change the step (see _REJECTED_STEP_SIZE).
         step_size = jnp.where(accept, step_size, jnp.minimum(step_size, self.rejected_step_size))
         step_size = jnp.minimum(step_size, self.max_step_size)
         dtype = state.predicted_reduction.dtype
-        return step_size, accept, result, _TrustRegionState(step_size.astype(state.step_size.dtype), jnp.asarray(predicted, dtype), rejections)
+        return (
+            step_size,
+            accept,
+            result,
+            _TrustRegionState(
+                step_size.astype(state.step_size.dtype), jnp.asarray(predicted, dtype), rejections
+            ),
+        )
 
 
 class _StallStop(optx.AbstractGaussNewton):
@@ -110,7 +124,15 @@ class _StallStop(optx.AbstractGaussNewton):
     min_reduction: float
     _descent: ClassVar[type]
 
-    def __init__(self, rtol, atol, linear_solver=lx.QR(), verbose=False, norm=optx.max_norm, min_reduction=0.0):
+    def __init__(
+        self,
+        rtol,
+        atol,
+        linear_solver=lx.QR(),
+        verbose=False,
+        norm=optx.max_norm,
+        min_reduction=0.0,
+    ):
         self.rtol = rtol
         self.atol = atol
         self.min_reduction = min_reduction
@@ -144,7 +166,11 @@ def with_initial_step(solver, step_size):
     """`solver` with its trust region starting at `step_size` (solvers of this module only;
     any other solver is returned unchanged)."""
     if isinstance(solver, (LevenbergMarquardt, Dogleg)):
-        return eqx.tree_at(lambda s: s.search.initial_step_size, solver, jnp.asarray(step_size, jnp.result_type(float)))
+        return eqx.tree_at(
+            lambda s: s.search.initial_step_size,
+            solver,
+            jnp.asarray(step_size, jnp.result_type(float)),
+        )
     return solver
 
 
@@ -245,8 +271,11 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
             step_size = min(step_size * low_constant**rejections, search.rejected_step_size)
         step_size = min(step_size, search.max_step_size)
         solver.verbose(  # optimistix's fields, as its `verbose=True` prints them
-            num_steps=("Step", steps), accepted=("Accepted", accept), loss_this_step=("Loss on this step", loss_eval),
-            loss_last_accepted_step=("Loss on the last accepted step", loss), step_size=("Step size", step_size),
+            num_steps=("Step", steps),
+            accepted=("Accepted", accept),
+            loss_this_step=("Loss on this step", loss_eval),
+            loss_last_accepted_step=("Loss on the last accepted step", loss),
+            step_size=("Step size", step_size),
         )
         if accept:
             # optimistix's Cauchy test, on the step and on the change of the scaled residuals
@@ -255,7 +284,9 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
             terminate = bool(np.max(np.abs(dy) / (atol + rtol * np.abs(y_eval)), initial=0) < 1)
             if terminate:  # the residuals' part only where the step's passes
                 change = np.abs(r_eval) if r_acc is None else np.abs(r_eval - r_acc)
-                terminate = bool(np.max(change / (atol * rms0 + rtol * np.abs(r_eval)), initial=0) < 1)
+                terminate = bool(
+                    np.max(change / (atol * rms0 + rtol * np.abs(r_eval)), initial=0) < 1
+                )
             JtJ, Jtr = normal_equations(raw_eval)
             gram, grad = JtJ * np.outer(col, col), Jtr * (col / rms0)
             y, r_acc, loss, raw = y_eval, r_eval, loss_eval, raw_eval

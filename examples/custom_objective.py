@@ -28,12 +28,16 @@ def camera_rays(width=48, height=36, f=40.0, eye=(0.0, -1.2, 0.35)):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--steps", type=int, default=8, help="Gauss-Newton steps (default 8)")
     args = parser.parse_args()
 
     origins, directions = camera_rays()
-    truth = conefit.Cone(base=jnp.array([0.03, 0.0, 0.0]), axis=jnp.array([0.0, 0.0, 1.0]), height=0.5, radius=0.18)
+    truth = conefit.Cone(
+        base=jnp.array([0.03, 0.0, 0.0]), axis=jnp.array([0.0, 0.0, 1.0]), height=0.5, radius=0.18
+    )
     observed = conefit.intersect(truth, origins, directions)
     seen = observed.part > 0
 
@@ -48,7 +52,9 @@ def main():
 
     def huber_loss(params, delta=0.01):
         r = residual(params)
-        return jnp.sum(jnp.where(jnp.abs(r) < delta, 0.5 * r**2, delta * (jnp.abs(r) - 0.5 * delta)))
+        return jnp.sum(
+            jnp.where(jnp.abs(r) < delta, 0.5 * r**2, delta * (jnp.abs(r) - 0.5 * delta))
+        )
 
     @jax.jit
     def step(params, delta=0.01):
@@ -61,8 +67,10 @@ def main():
     params = jnp.array([0.0, 0.0, 0.0, jnp.log(0.15)])
     for i in range(args.steps):
         params, value, grad = step(params)
-        print(f"step {i}  huber loss {float(value):.3e}  |grad| {float(jnp.linalg.norm(grad)):.2e}  "
-              f"radius {float(jnp.exp(params[3])):.5f} m")
+        print(
+            f"step {i}  huber loss {float(value):.3e}  |grad| {float(jnp.linalg.norm(grad)):.2e}  "
+            f"radius {float(jnp.exp(params[3])):.5f} m"
+        )
     offset, log_radius = params[:3], params[3]
     print(f"radius: fitted {float(jnp.exp(log_radius)):.4f} m, true {float(truth.radius):.4f} m")
     print(f"base x: fitted {float(offset[0]):+.4f} m, true {float(truth.base[0]):+.4f} m")

@@ -25,8 +25,19 @@ def cameras_around(target, n, distance=1.2, width=640, height=480, f=500.0):
     for k in range(n):
         a = 2 * math.pi * k / n
         eye = np.asarray(target) + distance * np.array([0.9 * math.cos(a), 0.9 * math.sin(a), 0.45])
-        cams.append(conefit.Camera.look_at(eye=eye, target=target, up=[0, 0, 1], fx=f, fy=f,
-                                           cx=(width - 1) / 2, cy=(height - 1) / 2, width=width, height=height))
+        cams.append(
+            conefit.Camera.look_at(
+                eye=eye,
+                target=target,
+                up=[0, 0, 1],
+                fx=f,
+                fy=f,
+                cx=(width - 1) / 2,
+                cy=(height - 1) / 2,
+                width=width,
+                height=height,
+            )
+        )
     return cams
 
 
@@ -35,7 +46,9 @@ def report(result, truth):
     for name in ("base", "axis", "height", "radius"):
         fit = np.atleast_1d(np.asarray(getattr(result.cone, name)))
         std = np.atleast_1d(np.asarray(getattr(result.std, name)))
-        true = np.atleast_1d(np.asarray(truth.direction if name == "axis" else getattr(truth, name)))
+        true = np.atleast_1d(
+            np.asarray(truth.direction if name == "axis" else getattr(truth, name))
+        )
         cells = "  ".join(f"{v:+.5f}±{s:.5f} (true {t:+.5f})" for v, s, t in zip(fit, std, true))
         print(f"  {name:>7}: {cells}")
     err = np.linalg.norm(np.asarray(result.cone.apex) - np.asarray(truth.apex))
@@ -43,9 +56,15 @@ def report(result, truth):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--views", type=int, default=3, help="number of cameras around the cone (>= 2)")
-    parser.add_argument("--flip", type=float, default=0.0, help="fraction of pixels flipped at random")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--views", type=int, default=3, help="number of cameras around the cone (>= 2)"
+    )
+    parser.add_argument(
+        "--flip", type=float, default=0.0, help="fraction of pixels flipped at random"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--overlay", default="fit_multiview_masks.png", help="overlay PNG to write")
     args = parser.parse_args()
@@ -80,7 +99,10 @@ def main():
     print("one view, nothing known:")
     report(conefit.fit_masks(masks[:1], cams[:1], init=init, dtype=jnp.float32), truth)
     print("one view, height known:")
-    report(conefit.fit_masks(masks[:1], cams[:1], init=init, fixed=("height",), dtype=jnp.float32), truth)
+    report(
+        conefit.fit_masks(masks[:1], cams[:1], init=init, fixed=("height",), dtype=jnp.float32),
+        truth,
+    )
 
 
 if __name__ == "__main__":

@@ -8,5 +8,4 @@ subprocess test in tests/test_dtypes.py.
 
 import jax
 
-
 jax.config.update("jax_enable_x64", True)

@@ -13,11 +13,13 @@ import jax.numpy as jnp
 import mpmath as mp
 import numpy as np
 
-
 mp.mp.dps = 50
 
 # Per-dtype machine epsilon; tolerances in the tests are multiples of it with the reason stated.
-EPS = {np.dtype("float32"): float(np.finfo(np.float32).eps), np.dtype("float64"): float(np.finfo(np.float64).eps)}
+EPS = {
+    np.dtype("float32"): float(np.finfo(np.float32).eps),
+    np.dtype("float64"): float(np.finfo(np.float64).eps),
+}
 DTYPES = (jnp.float32, jnp.float64)
 
 
@@ -87,8 +89,13 @@ def reference_batch(cones, origins, directions, capped=True):
     out_t, out_n, out_p = [], [], []
     for i in range(len(origins)):
         t, n, p = reference_intersect(
-            cones["base"][i], cones["axis"][i], cones["height"][i], cones["radius"][i],
-            origins[i], directions[i], capped,
+            cones["base"][i],
+            cones["axis"][i],
+            cones["height"][i],
+            cones["radius"][i],
+            origins[i],
+            directions[i],
+            capped,
         )
         out_t.append(t)
         out_n.append(n)
@@ -154,7 +161,9 @@ def surface_points(rng, cones, part=None):
     return np.where(is_cap, cap, lat), np.where(is_cap, -u, n_lat), part
 
 
-def mesh_depth(base, axis, height, radius, fx, fy, cx, cy, width, height_px, R, t, facets, capped=True):
+def mesh_depth(
+    base, axis, height, radius, fx, fy, cx, cy, width, height_px, R, t, facets, capped=True
+):
     """z-depth of a cone as a triangle mesh (what a mesh renderer, Open3D's RaycastingScene,
     Blender, draws): `facets` triangles from the apex to a regular polygon inscribed in the
     rim (vertices on the true cone), and, capped, `facets` triangles closing the base.

@@ -28,7 +28,6 @@ import pytest
 import conefit
 from conefit._fit import _disc_height_bound, _observe, _planar
 
-
 # The scenes of tests/test_fit.py: its 320x240 camera, its cone, its cap-hidden view (2837 cone
 # pixels, 2109 band pixels).
 from .test_fit import HIDDEN, TRUTH, H, W, camera, depth_of, footprint, unit  # noqa: E402
@@ -155,14 +154,18 @@ def test_needle():
     cam = camera((1.0, 0.3, 0.8), 0.3)
     depth = depth_of(needle, cam)
     assert np.count_nonzero(depth) == 80
-    with pytest.raises(ValueError, match="`depth`: only 0 of its 80 valid pixels have a measurable surface normal"):
+    with pytest.raises(
+        ValueError, match="`depth`: only 0 of its 80 valid pixels have a measurable surface normal"
+    ):
         conefit.fit_depth(depth, cam)
 
 
 def test_along_the_axis():
     """The camera on the axis, 1.1 m above the apex, looking down it: concentric depth rings
     and a circular rim. Everything is determined; the fit must be right."""
-    cam = camera(np.asarray(TRUTH.direction), 1.1, target=np.asarray(TRUTH.apex), up=(0.0, 1.0, 0.0))
+    cam = camera(
+        np.asarray(TRUTH.direction), 1.1, target=np.asarray(TRUTH.apex), up=(0.0, 1.0, 0.0)
+    )
     depth = depth_of(TRUTH, cam)
     assert buckets(depth, cam) == (1976, 1556)
     outcome = fit_or_refusal(depth, cam)
@@ -177,11 +180,19 @@ def _needle_scene():
     """benchmarks/bench_init.py scene 37 (seed 0), its numbers rounded to 6 digits: a needle
     (r/h 0.098, 685 pixels) 2 m from a 640x480 f = 500 camera, the cap hidden."""
     axis = np.array([-0.310433, -0.353135, -0.882569])
-    cone = conefit.Cone(np.array([0.050279, 0.057195, 0.142944]), axis / np.linalg.norm(axis), 0.323926, 0.031779)
+    cone = conefit.Cone(
+        np.array([0.050279, 0.057195, 0.142944]), axis / np.linalg.norm(axis), 0.323926, 0.031779
+    )
     cam = conefit.Camera.look_at(
-        np.array([0.912782, -1.711033, 0.247388], np.float32), np.zeros(3, np.float32),
+        np.array([0.912782, -1.711033, 0.247388], np.float32),
+        np.zeros(3, np.float32),
         np.array([-0.260532, 0.218369, -0.940446], np.float32),
-        np.float32(500), np.float32(500), np.float32(319.5), np.float32(239.5), 640, 480,
+        np.float32(500),
+        np.float32(500),
+        np.float32(319.5),
+        np.float32(239.5),
+        640,
+        480,
     )
     clean = np.asarray(conefit.render_depth(cone, cam))
     rng = np.random.default_rng(37)
@@ -203,10 +214,14 @@ def test_regression_hinges_zero_at_truth_and_positive_past_the_silhouette():
     data = _fit._make_data(obs, cam, jnp.float64, None, True, 5e-5, 1.0)
 
     def hinges(c):
-        c = _fit._make_cone(*(jnp.asarray(x, jnp.float64) for x in (c.base, c.axis, c.height, c.radius)))
+        c = _fit._make_cone(
+            *(jnp.asarray(x, jnp.float64) for x in (c.base, c.axis, c.height, c.radius))
+        )
         sil = _fit._silhouette(c, data.camera, jnp.float64)
         frame = _fit._camera_frame(c, data.camera, jnp.float64)
-        return np.asarray(_fit._hull_hinge(sil, data, jnp.float64)), np.asarray(_fit._front_hinge(frame, data))
+        return np.asarray(_fit._hull_hinge(sil, data, jnp.float64)), np.asarray(
+            _fit._front_hinge(frame, data)
+        )
 
     hull, front = hinges(cone)
     assert np.all(hull == 0) and np.all(front == 0), (hull, front)
@@ -216,8 +231,12 @@ def test_regression_hinges_zero_at_truth_and_positive_past_the_silhouette():
     assert hull[0] > 10, hull  # the apex's image, pixels past the observed silhouette (27 here)
     eye = -np.asarray(cam.R).T @ np.asarray(cam.t)
     to_eye = eye - np.asarray(cone.base)
-    behind = conefit.Cone(np.asarray(cone.base), to_eye / np.linalg.norm(to_eye), 1.5 * float(np.linalg.norm(to_eye)),
-                          float(cone.radius))
+    behind = conefit.Cone(
+        np.asarray(cone.base),
+        to_eye / np.linalg.norm(to_eye),
+        1.5 * float(np.linalg.norm(to_eye)),
+        float(cone.radius),
+    )
     assert np.any(_fit._camera_frame(behind, cam, jnp.float64)["apex"][2] < 0)
     _, front = hinges(behind)
     assert front[0] > 0.5, front  # metres
@@ -239,11 +258,18 @@ def assert_bench_init_success(fit, cone):
     """benchmarks/bench_init.py's success test (apex 5 mm, axis 1 degree, height and radius
     5%; its 1%-of-distance apex term is looser at these distances), and converged."""
     apex_err = float(np.linalg.norm(np.asarray(fit.cone.apex) - np.asarray(cone.apex)))
-    axis_err = math.degrees(math.acos(min(1.0, float(np.asarray(fit.cone.direction) @ np.asarray(cone.direction)))))
+    axis_err = math.degrees(
+        math.acos(min(1.0, float(np.asarray(fit.cone.direction) @ np.asarray(cone.direction))))
+    )
     h_err = abs(float(fit.cone.height) / float(cone.height) - 1)
     r_err = abs(float(fit.cone.radius) / float(cone.radius) - 1)
     assert fit.converged, fit.message
-    assert apex_err < 5e-3 and axis_err < 1 and h_err < 0.05 and r_err < 0.05, (apex_err, axis_err, h_err, r_err)
+    assert apex_err < 5e-3 and axis_err < 1 and h_err < 0.05 and r_err < 0.05, (
+        apex_err,
+        axis_err,
+        h_err,
+        r_err,
+    )
 
 
 def _disc_scene():
@@ -255,7 +281,12 @@ def _disc_scene():
     clean = depth_of(flat, cam)
     assert buckets(clean, cam) == (5536, 2600)
     rng = np.random.default_rng(17)
-    return flat, cam, clean, np.where(clean > 0, clean + 1e-3 * rng.standard_normal(clean.shape), 0.0)
+    return (
+        flat,
+        cam,
+        clean,
+        np.where(clean > 0, clean + 1e-3 * rng.standard_normal(clean.shape), 0.0),
+    )
 
 
 def _disc_errors(fit, truth):
@@ -307,14 +338,20 @@ def test_disc_seen_alone_with_outliers_robust():
     rng = np.random.default_rng(5)
     idx = np.flatnonzero(clean > 0)
     out = depth.copy()
-    out.flat[rng.choice(idx, int(0.05 * len(idx)), replace=False)] = rng.uniform(2.0, 4.0, int(0.05 * len(idx)))
+    out.flat[rng.choice(idx, int(0.05 * len(idx)), replace=False)] = rng.uniform(
+        2.0, 4.0, int(0.05 * len(idx))
+    )
     assert not _planar(_observe(out, cam, 1.0)) and _planar(_observe(out, cam, 1.0), refit=True)
     fp = footprint(flat, cam)
     for robust in ("huber",):
         fit = conefit.fit_depth(out, cam, robust=robust)
         assert not fit.converged and fit.unidentified == ("height",), (robust, fit.message)
         err = _disc_errors(fit, flat)
-        assert err["base"] <= 0.25 * fp and err["radius"] <= 0.25 * fp and err["axis"] < 1e-3, (robust, err, fp)
+        assert err["base"] <= 0.25 * fp and err["radius"] <= 0.25 * fp and err["axis"] < 1e-3, (
+            robust,
+            err,
+            fp,
+        )
 
 
 def test_disc_cut_by_the_border():
@@ -332,7 +369,9 @@ def test_disc_cut_by_the_border():
     rng = np.random.default_rng(3)
     depth = np.where(clean > 0, clean + 1e-3 * rng.standard_normal(clean.shape), 0.0)
     valid = depth > 0
-    assert valid[-1].sum() == 196 and not (valid[0].any() or valid[:, 0].any() or valid[:, -1].any())
+    assert valid[-1].sum() == 196 and not (
+        valid[0].any() or valid[:, 0].any() or valid[:, -1].any()
+    )
     fit = conefit.fit_depth(depth, cam)
     assert not fit.converged and fit.unidentified == ("height",), fit.message
     err = _disc_errors(fit, flat)
@@ -369,7 +408,10 @@ def test_disc_height_bound_against_the_renderer():
     for r in (0.507, 1.0):
         bound = _disc_height_bound(base_c, u_c, r)
         assert math.isfinite(bound) and float(flat.height) < bound
-        depth = {k: depth_of(conefit.Cone(flat.base, flat.axis, k * bound, r), cam) for k in (0.01, 0.95, 1.2)}
+        depth = {
+            k: depth_of(conefit.Cone(flat.base, flat.axis, k * bound, r), cam)
+            for k in (0.01, 0.95, 1.2)
+        }
         np.testing.assert_array_equal(depth[0.95] > 0, depth[0.01] > 0)
         np.testing.assert_allclose(depth[0.95], depth[0.01], rtol=0, atol=1e-12)
         assert ((depth[1.2] > 0) & ~(depth[0.01] > 0)).sum() > 20
@@ -395,8 +437,17 @@ def test_small_needle_that_looks_planar_is_not_fitted_as_a_disc():
     axis = unit((-0.724116, -0.540495, -0.428394))
     h, r = 0.20156358162146534, 0.014387899525071914
     f = lambda x: np.asarray(x, np.float32)
-    cam = conefit.Camera.look_at(f((0.859396, -1.015177, -2.487891)), f((0, 0, 0)), f((-0.692098, -0.192785, 0.695582)),
-                                 f(500.0), f(500.0), f(319.5), f(239.5), 640, 480)
+    cam = conefit.Camera.look_at(
+        f((0.859396, -1.015177, -2.487891)),
+        f((0, 0, 0)),
+        f((-0.692098, -0.192785, 0.695582)),
+        f(500.0),
+        f(500.0),
+        f(319.5),
+        f(239.5),
+        640,
+        480,
+    )
     needle = conefit.Cone(f(-0.5 * h * axis), f(axis), np.float32(h), np.float32(r))
     clean = np.asarray(conefit.render_depth(needle, cam))
     rng = np.random.default_rng(0)
@@ -427,8 +478,17 @@ def test_needle_seen_from_the_side_that_looks_planar_is_determined(capped):
     axis = unit((-0.016484, -0.408164, 0.91276))
     h, r = 0.16384303343633835, 0.009922121128315335
     f = lambda x: np.asarray(x, np.float32)
-    cam = conefit.Camera.look_at(f((0.368752, -0.406092, -0.252538)), f((0, 0, 0)), f((-0.38776, 0.206538, -0.898323)),
-                                 f(500.0), f(500.0), f(319.5), f(239.5), 640, 480)
+    cam = conefit.Camera.look_at(
+        f((0.368752, -0.406092, -0.252538)),
+        f((0, 0, 0)),
+        f((-0.38776, 0.206538, -0.898323)),
+        f(500.0),
+        f(500.0),
+        f(319.5),
+        f(239.5),
+        640,
+        480,
+    )
     needle = conefit.Cone(f(-0.5 * h * axis), f(axis), np.float32(h), np.float32(r))
     clean = np.asarray(conefit.render_depth(needle, cam, capped=capped))
     rng = np.random.default_rng(0)
@@ -437,7 +497,10 @@ def test_needle_seen_from_the_side_that_looks_planar_is_determined(capped):
     assert _planar(obs) and (_planar(obs, refit=True) or not capped)
     assert int((depth > 0).sum()) == 1125
     fit = conefit.fit_depth(depth, cam, capped=capped)
-    assert fit.converged and fit.unidentified == () and "plane" not in fit.message, (fit.message, fit.unidentified)
+    assert fit.converged and fit.unidentified == () and "plane" not in fit.message, (
+        fit.message,
+        fit.unidentified,
+    )
     err = errors(fit.cone, needle)
     std = fit.std
     assert err["axis"] < 5 * float(np.linalg.norm(np.asarray(std.axis))), (err, std.axis)

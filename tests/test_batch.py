@@ -43,7 +43,6 @@ import pytest
 
 import conefit
 
-
 W, H, F = 320, 240, 250.0
 TARGET = np.array([0.0, 0.0, 0.15])
 TRUTH = conefit.Cone(np.zeros(3), np.array([0.1, 0.0, 1.0]), 0.4, 0.15)
@@ -60,7 +59,9 @@ def unit(v):
 
 def camera(view, distance):
     eye = TARGET + distance * unit(view)
-    return conefit.Camera.look_at(eye, TARGET, np.array([0.0, 0.0, 1.0]), F, F, (W - 1) / 2, (H - 1) / 2, W, H)
+    return conefit.Camera.look_at(
+        eye, TARGET, np.array([0.0, 0.0, 1.0]), F, F, (W - 1) / 2, (H - 1) / 2, W, H
+    )
 
 
 HIDDEN = camera((1.0, 0.3, 0.8), 1.25)  # test_fit.py's cap-hidden scene
@@ -75,8 +76,10 @@ def noisy(cam, seed):
 
 def pick(fit, i):
     """Image i's (cone fields, std fields) of a batch result, as numpy."""
-    return ({f: np.asarray(getattr(fit.cone, f))[i] for f in FIELDS},
-            {f: np.asarray(getattr(fit.std, f))[i] for f in FIELDS})
+    return (
+        {f: np.asarray(getattr(fit.cone, f))[i] for f in FIELDS},
+        {f: np.asarray(getattr(fit.std, f))[i] for f in FIELDS},
+    )
 
 
 def check_close(cone, std, ref, *, std_frac=1e-3, std_rel=1e-4):
@@ -123,12 +126,17 @@ def test_output_shapes(per_camera):
         assert isinstance(value, tuple) and len(value) == 2, (name, value)
     assert fit.converged == (True, True), fit.message
     assert fit.unidentified == ((), ())
-    np.testing.assert_allclose(np.linalg.norm(np.asarray(fit.cone.axis), axis=1), 1.0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        np.linalg.norm(np.asarray(fit.cone.axis), axis=1), 1.0, rtol=0, atol=1e-12
+    )
     # The fitted cone is within a few standard deviations of the truth (sanity, not the test).
     for i in range(2):
         cone, std = pick(fit, i)
         for f in FIELDS:
-            assert np.all(np.abs(cone[f] - np.asarray(getattr(TRUTH, f) if f != "axis" else TRUTH.direction)) <= 6 * std[f]), f
+            assert np.all(
+                np.abs(cone[f] - np.asarray(getattr(TRUTH, f) if f != "axis" else TRUTH.direction))
+                <= 6 * std[f]
+            ), f
 
 
 def test_matches_fit_depth(scenes, per_camera):
@@ -138,7 +146,9 @@ def test_matches_fit_depth(scenes, per_camera):
         assert per_camera.message[i] == singles[i].message
         assert per_camera.converged[i] == singles[i].converged
         assert per_camera.unidentified[i] == singles[i].unidentified
-        assert math.isclose(per_camera.rms[i], singles[i].rms, rel_tol=1e-6)  # rms: a 1e-6-std move changes it ~1e-12
+        assert math.isclose(
+            per_camera.rms[i], singles[i].rms, rel_tol=1e-6
+        )  # rms: a 1e-6-std move changes it ~1e-12
 
 
 def test_one_camera_for_all_equals_one_per_image(scenes, one_camera):
@@ -146,7 +156,9 @@ def test_one_camera_for_all_equals_one_per_image(scenes, one_camera):
     both = conefit.fit_depth_batch(np.stack([depths[0], depths[2]]), [HIDDEN, HIDDEN])
     # The same computation on the same numbers: identical.
     for f in FIELDS:
-        np.testing.assert_array_equal(np.asarray(getattr(both.cone, f)), np.asarray(getattr(one_camera.cone, f)))
+        np.testing.assert_array_equal(
+            np.asarray(getattr(both.cone, f)), np.asarray(getattr(one_camera.cone, f))
+        )
     assert both.message == one_camera.message and both.steps == one_camera.steps
     check_close(*pick(one_camera, 0), singles[0])
     check_close(*pick(one_camera, 1), singles[2])
@@ -155,9 +167,13 @@ def test_one_camera_for_all_equals_one_per_image(scenes, one_camera):
 def starts():
     """Per-image starting cones, 1-2 cm and 3 degrees off the truth."""
     u = np.asarray(TRUTH.direction)
-    inits = [conefit.Cone(np.asarray(TRUTH.base) + d, unit(u + a), 0.42, 0.14)
-             for d, a in (([0.01, -0.01, 0.0], [0.05, 0.0, 0.0]), ([-0.01, 0.0, 0.01], [0.0, 0.05, 0.0]))]
-    return inits, conefit.Cone(*(np.stack([np.asarray(getattr(c, f)) for c in inits]) for f in FIELDS))
+    inits = [
+        conefit.Cone(np.asarray(TRUTH.base) + d, unit(u + a), 0.42, 0.14)
+        for d, a in (([0.01, -0.01, 0.0], [0.05, 0.0, 0.0]), ([-0.01, 0.0, 0.01], [0.0, 0.05, 0.0]))
+    ]
+    return inits, conefit.Cone(
+        *(np.stack([np.asarray(getattr(c, f)) for c in inits]) for f in FIELDS)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -181,10 +197,19 @@ def test_init_per_image(scenes, init_fit):
     [
         (lambda d: (d[0], HIDDEN), r"`depths` must be a 3-D"),
         (lambda d: (d.astype(np.int32), HIDDEN), r"`depths` must hold floats"),
-        (lambda d: (d, [HIDDEN, VISIBLE, HIDDEN]), r"`camera_or_cameras` holds 3 cameras but `depths` holds 2"),
+        (
+            lambda d: (d, [HIDDEN, VISIBLE, HIDDEN]),
+            r"`camera_or_cameras` holds 3 cameras but `depths` holds 2",
+        ),
         (lambda d: (d, "camera"), r"`camera_or_cameras` must be a Camera"),
-        (lambda d: (d[:, :, :-1], HIDDEN), r"`camera_or_cameras\[0\]` is 320x240 but the images in `depths` are 319x240"),
-        (lambda d: (d, [HIDDEN, conefit.Camera(F, F, 79.5, 59.5, 160, 120)]), r"`camera_or_cameras\[1\]` is 160x120"),
+        (
+            lambda d: (d[:, :, :-1], HIDDEN),
+            r"`camera_or_cameras\[0\]` is 320x240 but the images in `depths` are 319x240",
+        ),
+        (
+            lambda d: (d, [HIDDEN, conefit.Camera(F, F, 79.5, 59.5, 160, 120)]),
+            r"`camera_or_cameras\[1\]` is 160x120",
+        ),
     ],
 )
 def test_bad_input(scenes, make, match):
@@ -194,12 +219,15 @@ def test_bad_input(scenes, make, match):
         conefit.fit_depth_batch(*make(d))
 
 
-@pytest.mark.parametrize("noise, match", [
-    ([1e-3], r"`noise` has 1 entries for 2 images"),
-    ([1e-3, 0.0], r"`noise\[1\]` must be None or the depth noise level"),
-    (-1.0, r"`noise` must be None or the depth noise level"),
-    ("1mm", r"`noise` must be None, a positive number of metres or a sequence of 2"),
-])
+@pytest.mark.parametrize(
+    "noise, match",
+    [
+        ([1e-3], r"`noise` has 1 entries for 2 images"),
+        ([1e-3, 0.0], r"`noise\[1\]` must be None or the depth noise level"),
+        (-1.0, r"`noise` must be None or the depth noise level"),
+        ("1mm", r"`noise` must be None, a positive number of metres or a sequence of 2"),
+    ],
+)
 def test_bad_noise(scenes, noise, match):
     depths, _, _ = scenes
     with pytest.raises(ValueError, match=match):
@@ -220,11 +248,17 @@ def test_noise_per_image(scenes):
 def test_bad_init_and_empty_image(scenes):
     depths, _, _ = scenes
     d = np.stack(depths[:2])
-    bad = conefit.Cone(np.zeros((3, 3)), np.tile([0.0, 0.0, 1.0], (3, 1)), np.full(3, 0.4), np.full(3, 0.15))
-    with pytest.raises(ValueError, match=r"`init` must be one Cone .* or one per image \(base \(2, 3\)\)"):
+    bad = conefit.Cone(
+        np.zeros((3, 3)), np.tile([0.0, 0.0, 1.0], (3, 1)), np.full(3, 0.4), np.full(3, 0.15)
+    )
+    with pytest.raises(
+        ValueError, match=r"`init` must be one Cone .* or one per image \(base \(2, 3\)\)"
+    ):
         conefit.fit_depth_batch(d, HIDDEN, init=bad)
     with pytest.raises(ValueError, match=r"`init` must have finite fields"):
-        conefit.fit_depth_batch(d, HIDDEN, init=jax.tree.map(lambda x: np.full_like(np.asarray(x), np.nan), TRUTH))
+        conefit.fit_depth_batch(
+            d, HIDDEN, init=jax.tree.map(lambda x: np.full_like(np.asarray(x), np.nan), TRUTH)
+        )
     d[1, 0, 0] = -1.0
     with pytest.raises(ValueError, match=r"`depths\[1\]` has 1 negative values"):
         conefit.fit_depth_batch(d, HIDDEN)
@@ -240,9 +274,16 @@ def test_two_host_devices(scenes, init_fit, tmp_path):
     itself: the same answer."""
     depths, cams, _ = scenes
     _, batched = starts()
-    np.savez(tmp_path / "in.npz", depths=np.stack(depths[:2]),
-             **{f"init_{f}": np.asarray(getattr(batched, f)) for f in FIELDS},
-             **{f"{name}_{k}": np.asarray(getattr(cams[k], name)) for k in range(2) for name in ("fx", "fy", "cx", "cy", "R", "t")})
+    np.savez(
+        tmp_path / "in.npz",
+        depths=np.stack(depths[:2]),
+        **{f"init_{f}": np.asarray(getattr(batched, f)) for f in FIELDS},
+        **{
+            f"{name}_{k}": np.asarray(getattr(cams[k], name))
+            for k in range(2)
+            for name in ("fx", "fy", "cx", "cy", "R", "t")
+        },
+    )
     code = textwrap.dedent(
         f"""
         import jax
@@ -270,8 +311,12 @@ def test_two_host_devices(scenes, init_fit, tmp_path):
         print("ok")
         """
     )
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+    env = dict(
+        os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip().endswith("ok")
     z = np.load(tmp_path / "out.npz")
@@ -302,7 +347,11 @@ def test_disc_seen_alone_in_a_batch(scenes):
         np.testing.assert_array_equal(cone[f], np.asarray(getattr(alone.cone, f)), err_msg=f)
         np.testing.assert_array_equal(std[f], np.asarray(getattr(alone.std, f)), err_msg=f)
     assert (fit.message[0], fit.converged[0], fit.unidentified[0], fit.steps[0]) == (
-        alone.message, alone.converged, alone.unidentified, alone.steps)
+        alone.message,
+        alone.converged,
+        alone.unidentified,
+        alone.steps,
+    )
     assert fit.unidentified[0] == ("height",)
     check_close(*pick(fit, 1), singles[0])
     assert fit.message[1] == singles[0].message and fit.converged[1] == singles[0].converged

@@ -18,7 +18,6 @@ import pytest
 import conefit
 from conefit import Camera
 
-
 # Kept local so that this file depends on nothing but conefit and OpenCV.
 EPS = {np.dtype(d): float(np.finfo(d).eps) for d in (np.float32, np.float64)}
 

@@ -26,7 +26,6 @@ from conefit import _cli
 from conefit._cli import main
 from conefit._io import read_cone, read_depth, write_camera, write_json
 
-
 CAMERA = conefit.Camera(40.0, 40.0, 23.5, 17.5, 48, 36)
 # Fills about 390 pixels of the 48x36 image, at depths between 0.31 and 0.55 m, with the base
 # disc visible (so capped and open renders differ).
@@ -79,8 +78,18 @@ def _read_png(path):
 def test_render_png_and_mask(capsys, scene, tmp_path, truth):
     camera, cone = scene
     depth_path, mask_path = tmp_path / "depth.png", tmp_path / "mask.png"
-    code, out, err = _run(capsys, "render", "--camera", camera, "--cone", cone,
-                          "--depth", depth_path, "--mask", mask_path)
+    code, out, err = _run(
+        capsys,
+        "render",
+        "--camera",
+        camera,
+        "--cone",
+        cone,
+        "--depth",
+        depth_path,
+        "--mask",
+        mask_path,
+    )
     assert code == 0 and err == ""
     expected_depth, expected_mask = truth
     count = int(expected_mask.sum())
@@ -102,8 +111,19 @@ def test_render_png_and_mask(capsys, scene, tmp_path, truth):
 def test_render_depth_scale(capsys, scene, tmp_path, truth):
     camera, cone = scene
     path = tmp_path / "depth.png"
-    code, out, err = _run(capsys, "render", "--camera", camera, "--cone", cone, "--depth", path,
-                          "--depth-scale", 5000, "--quiet")
+    code, out, err = _run(
+        capsys,
+        "render",
+        "--camera",
+        camera,
+        "--cone",
+        cone,
+        "--depth",
+        path,
+        "--depth-scale",
+        5000,
+        "--quiet",
+    )
     assert code == 0 and out == "" and err == ""
     stored = _read_png(path)
     # Units of 0.2 mm: within half of one (0.1 mm) of the rendered depth.
@@ -124,8 +144,9 @@ def test_render_float_formats(capsys, scene, tmp_path, truth, ext):
 def test_render_open(capsys, scene, tmp_path, truth):
     camera, cone = scene
     path = tmp_path / "depth.npy"
-    code, _, _ = _run(capsys, "render", "--camera", camera, "--cone", cone, "--depth", path,
-                      "--open")
+    code, _, _ = _run(
+        capsys, "render", "--camera", camera, "--cone", cone, "--depth", path, "--open"
+    )
     assert code == 0
     # CONE shows its base disc, so without it some pixels see the inside or miss.
     assert not np.array_equal(np.load(path), truth[0].astype(np.float32))
@@ -141,8 +162,20 @@ def test_render_noise(capsys, scene, tmp_path, truth):
 
     def render(name, seed):
         path = tmp_path / name
-        code, _, err = _run(capsys, "render", "--camera", camera, "--cone", cone, "--depth", path,
-                            "--noise", sigma, "--seed", seed)
+        code, _, err = _run(
+            capsys,
+            "render",
+            "--camera",
+            camera,
+            "--cone",
+            cone,
+            "--depth",
+            path,
+            "--noise",
+            sigma,
+            "--seed",
+            seed,
+        )
         assert code == 0 and err == ""
         return path
 
@@ -169,8 +202,9 @@ def test_render_hidden_cone_warns_and_writes(capsys, tmp_path):
     write_camera(camera, CAMERA)
     write_json(cone, HIDDEN_CONE)
     depth, mask = tmp_path / "depth.png", tmp_path / "mask.png"
-    code, out, err = _run(capsys, "render", "--camera", camera, "--cone", cone, "--depth", depth,
-                          "--mask", mask)
+    code, out, err = _run(
+        capsys, "render", "--camera", camera, "--cone", cone, "--depth", depth, "--mask", mask
+    )
     assert code == 0
     assert err.startswith("conefit render: warning: ") and err.count("\n") == 1
     assert "0 valid" in out
@@ -218,13 +252,18 @@ ERROR_CASES = [
     ("depth-bad-extension", ["--depth", "{tmp}/out.jpg"], None, "unknown depth format"),
     # The depth is fine; the mask fails only when written: the depth must not appear either.
     ("mask-bad-extension", ["--mask", "{tmp}/m.jpg"], None, "m.jpg: unknown mask format"),
-    ("old-outputs-kept", ["--mask", "{tmp}/m.png", "--depth-scale", "200000"], _existing_outputs,
-     "does not fit a 16-bit PNG"),
+    (
+        "old-outputs-kept",
+        ["--mask", "{tmp}/m.png", "--depth-scale", "200000"],
+        _existing_outputs,
+        "does not fit a 16-bit PNG",
+    ),
 ]
 
 
-@pytest.mark.parametrize("extra, setup, expected", [c[1:] for c in ERROR_CASES],
-                         ids=[c[0] for c in ERROR_CASES])
+@pytest.mark.parametrize(
+    "extra, setup, expected", [c[1:] for c in ERROR_CASES], ids=[c[0] for c in ERROR_CASES]
+)
 def test_render_errors(capsys, scene, tmp_path, extra, setup, expected):
     camera, cone = scene
     if setup is not None:
@@ -251,12 +290,36 @@ def test_usage_errors_are_one_line(capsys, scene, tmp_path):
     one line on stderr like every expected failure, pointing at --help, exit code 2."""
     camera, cone = scene
     cases = [
-        (["render", "--camera", camera, "--cone", cone],
-         "conefit render: error: the following arguments are required: --depth"),
-        (["render", "--camera", camera, "--cone", cone, "--depth", tmp_path / "x.png", "--bogus"],
-         "conefit: error: unrecognized arguments: --bogus"),
-        (["render", "--camera", camera, "--cone", cone, "--depth", tmp_path / "x.png",
-          "--noise"], "conefit render: error: argument --noise: expected one argument"),
+        (
+            ["render", "--camera", camera, "--cone", cone],
+            "conefit render: error: the following arguments are required: --depth",
+        ),
+        (
+            [
+                "render",
+                "--camera",
+                camera,
+                "--cone",
+                cone,
+                "--depth",
+                tmp_path / "x.png",
+                "--bogus",
+            ],
+            "conefit: error: unrecognized arguments: --bogus",
+        ),
+        (
+            [
+                "render",
+                "--camera",
+                camera,
+                "--cone",
+                cone,
+                "--depth",
+                tmp_path / "x.png",
+                "--noise",
+            ],
+            "conefit render: error: argument --noise: expected one argument",
+        ),
         ([], "conefit: error: the following arguments are required: COMMAND"),
     ]
     for argv, expected in cases:
@@ -275,16 +338,39 @@ def test_help_and_version(capsys):
     assert all(name in out for name in ("render", "fit", "demo", "exit codes"))
     code, out, _ = _run(capsys, "render", "--help")
     assert code == 0
-    for option in ("--camera", "--cone", "--depth", "--mask", "--depth-scale", "--noise",
-                   "--seed", "--open", "--quiet"):
+    for option in (
+        "--camera",
+        "--cone",
+        "--depth",
+        "--mask",
+        "--depth-scale",
+        "--noise",
+        "--seed",
+        "--open",
+        "--quiet",
+    ):
         assert option in out
     flat = " ".join(out.split())
     assert "metres" in flat and "units per metre" in flat and "pixels" in flat
     code, out, _ = _run(capsys, "fit", "--help")
     assert code == 0
-    for option in ("--camera", "--depth-scale", "--fix", "--init", "--robust", "--open",
-                   "--json", "--overlay", "--verbose", "--quiet", "--mask", "--json-dir",
-                   "--overlay-dir", "--csv", "--batch-size"):
+    for option in (
+        "--camera",
+        "--depth-scale",
+        "--fix",
+        "--init",
+        "--robust",
+        "--open",
+        "--json",
+        "--overlay",
+        "--verbose",
+        "--quiet",
+        "--mask",
+        "--json-dir",
+        "--overlay-dir",
+        "--csv",
+        "--batch-size",
+    ):
         assert option in out
 
 
@@ -336,8 +422,9 @@ def test_installed_script(tmp_path, truth):
     write_camera(camera, CAMERA)
     write_json(cone, CONE)
     depth = tmp_path / "depth.png"
-    result = run(script, "render", "--camera", str(camera), "--cone", str(cone),
-                 "--depth", str(depth))
+    result = run(
+        script, "render", "--camera", str(camera), "--cone", str(cone), "--depth", str(depth)
+    )
     assert result.returncode == 0, result.stderr
     assert "48x36" in result.stdout
     stored = _read_png(depth)
@@ -348,8 +435,9 @@ def test_installed_script(tmp_path, truth):
     # The CLI process filled the persistent compilation cache.
     assert os.listdir(tmp_path / "xdg" / "conefit")
 
-    result = run(script, "render", "--camera", str(camera), "--cone", str(cone),
-                 "--depth", str(camera))
+    result = run(
+        script, "render", "--camera", str(camera), "--cone", str(cone), "--depth", str(camera)
+    )
     assert result.returncode == 2
     assert result.stderr.startswith("conefit render: error: ") and result.stderr.count("\n") == 1
 
@@ -366,8 +454,21 @@ def test_fit_real(capsys, scene, tmp_path, truth):
     depth = tmp_path / "depth.npy"
     assert main(["render", "--camera", camera, "--cone", cone, "--depth", str(depth)]) == 0
     out_json, overlay = tmp_path / "fit.json", tmp_path / "overlay.png"
-    code, out, err = _run(capsys, "fit", depth, "--camera", camera, "--init", cone,
-                          "--fix", "radius", "--json", out_json, "--overlay", overlay)
+    code, out, err = _run(
+        capsys,
+        "fit",
+        depth,
+        "--camera",
+        camera,
+        "--init",
+        cone,
+        "--fix",
+        "radius",
+        "--json",
+        out_json,
+        "--overlay",
+        overlay,
+    )
     assert code == 0, err
     assert "converged: yes" in out
     record = json.loads(out_json.read_text())
@@ -393,12 +494,20 @@ class _FakeFit:
     def __call__(self, depth, camera, **kwargs):
         self.calls.append((depth, camera, kwargs))
         cone = conefit.Cone(**CONE)
-        std = types.SimpleNamespace(base=np.full(3, 1e-3), axis=np.full(3, 2e-3),
-                                    height=np.float64(3e-3), radius=np.float64(np.inf))
+        std = types.SimpleNamespace(
+            base=np.full(3, 1e-3),
+            axis=np.full(3, 2e-3),
+            height=np.float64(3e-3),
+            radius=np.float64(np.inf),
+        )
         return types.SimpleNamespace(
-            cone=cone, std=std, converged=self.converged,
+            cone=cone,
+            std=std,
+            converged=self.converged,
             message="converged" if self.converged else "max steps reached",
-            steps=12, rms=0.0021, unidentified=("radius",),
+            steps=12,
+            rms=0.0021,
+            unidentified=("radius",),
         )
 
 
@@ -421,24 +530,30 @@ def depth_png(capsys, scene, tmp_path):
 def test_fit_not_available(capsys, monkeypatch, scene, depth_png, tmp_path, command):
     # A None entry makes `from ._fit import fit_depth` fail as if the module did not exist.
     monkeypatch.setitem(sys.modules, "conefit._fit", None)
-    argv = [depth_png, "--camera", scene[0]] if command == "fit" else [
-        "--overlay", tmp_path / "demo.png"]
+    argv = (
+        [depth_png, "--camera", scene[0]]
+        if command == "fit"
+        else ["--overlay", tmp_path / "demo.png"]
+    )
     code, out, err = _run(capsys, command, *argv)
     assert code == 2 and out == ""
     assert err == f"conefit {command}: not available in this build\n"
     assert not (tmp_path / "demo.png").exists()
 
 
-@pytest.mark.parametrize("extra, expected", [
-    (["--fix", "base,hieght"], "unknown field 'hieght'"),
-    (["--fix", "axis"], "--fix needs --init"),
-    (["--depth-scale", "0"], "--depth-scale"),
-    (["--noise", "0"], "--noise must be a finite number > 0, got 0"),
-    (["--noise", "-0.001"], "--noise must be a finite number > 0, got -0.001"),
-    (["--noise", "nan"], "--noise must be a finite number > 0, got nan"),
-    (["--noise", "1mm"], "argument --noise: invalid float value: '1mm'"),
-    (["--json", "{depth}"], "refusing to overwrite an input"),
-])
+@pytest.mark.parametrize(
+    "extra, expected",
+    [
+        (["--fix", "base,hieght"], "unknown field 'hieght'"),
+        (["--fix", "axis"], "--fix needs --init"),
+        (["--depth-scale", "0"], "--depth-scale"),
+        (["--noise", "0"], "--noise must be a finite number > 0, got 0"),
+        (["--noise", "-0.001"], "--noise must be a finite number > 0, got -0.001"),
+        (["--noise", "nan"], "--noise must be a finite number > 0, got nan"),
+        (["--noise", "1mm"], "argument --noise: invalid float value: '1mm'"),
+        (["--json", "{depth}"], "refusing to overwrite an input"),
+    ],
+)
 def test_fit_option_errors(capsys, fake_fit, scene, depth_png, extra, expected):
     argv = ["fit", depth_png, "--camera", scene[0]] + [a.format(depth=depth_png) for a in extra]
     code, out, err = _run(capsys, *argv)
@@ -453,14 +568,17 @@ def test_fitter_advice_in_cli_options():
     message cannot leave its translation silently unused."""
     import pathlib
 
-    source = "".join((pathlib.Path(conefit.__file__).parent / f).read_text()
-                     for f in ("_fit.py", "_fit_masks.py", "_batch.py"))
+    source = "".join(
+        (pathlib.Path(conefit.__file__).parent / f).read_text()
+        for f in ("_fit.py", "_fit_masks.py", "_batch.py")
+    )
     source = re.sub(r'"\s*\n\s*f?"', "", source)  # adjacent string literals, joined
     for library, option in _cli._CLI_WORDS:
         assert library in source, library
         assert _cli._cli_words(f"x; {library} y") == f"x; {option} y"
-    assert _cli._cli_words("outliers (try robust='huber'), smoothed depth: pass `noise`, the depth error") == (
-        "outliers (try --robust huber), smoothed depth: pass --noise SIGMA, the depth error")
+    assert _cli._cli_words(
+        "outliers (try robust='huber'), smoothed depth: pass `noise`, the depth error"
+    ) == ("outliers (try --robust huber), smoothed depth: pass --noise SIGMA, the depth error")
 
 
 def test_fit_background_value_is_one_line(capsys, scene, tmp_path, truth):
@@ -468,7 +586,9 @@ def test_fit_background_value_is_one_line(capsys, scene, tmp_path, truth):
     fit_depth: one line naming the value, exit 2, no output written."""
     depth, _ = truth
     png = tmp_path / "bg.png"
-    assert cv2.imwrite(str(png), np.where(depth > 0, np.round(depth * 1000), 65535).astype(np.uint16))
+    assert cv2.imwrite(
+        str(png), np.where(depth > 0, np.round(depth * 1000), 65535).astype(np.uint16)
+    )
     out_json = tmp_path / "fit.json"
     code, out, err = _run(capsys, "fit", png, "--camera", scene[0], "--json", out_json)
     assert code == 2 and out == "" and err.count("\n") == 1, err
@@ -481,22 +601,50 @@ def test_fit_outputs(capsys, monkeypatch, scene, depth_png, tmp_path, converged)
     fake = _FakeFit(converged)
     monkeypatch.setitem(sys.modules, "conefit._fit", types.SimpleNamespace(fit_depth=fake))
     out_json, overlay = tmp_path / "fit.json", tmp_path / "overlay.png"
-    code, out, err = _run(capsys, "fit", depth_png, "--camera", scene[0], "--init", scene[1],
-                          "--fix", "axis,height", "--robust", "huber", "--open", "--noise", "0.002",
-                          "--json", out_json, "--overlay", overlay)
+    code, out, err = _run(
+        capsys,
+        "fit",
+        depth_png,
+        "--camera",
+        scene[0],
+        "--init",
+        scene[1],
+        "--fix",
+        "axis,height",
+        "--robust",
+        "huber",
+        "--open",
+        "--noise",
+        "0.002",
+        "--json",
+        out_json,
+        "--overlay",
+        overlay,
+    )
     assert code == (0 if converged else 1)
     assert ("did not converge" in err) == (not converged)
     assert "rms 2.100 mm" in out and "apex" in out
 
-    (depth, camera, kwargs), = fake.calls
+    ((depth, camera, kwargs),) = fake.calls
     assert depth.shape == (36, 48) and camera.width == 48
     assert kwargs["fixed"] == ("axis", "height") and kwargs["capped"] is False
     assert kwargs["robust"] == "huber" and kwargs["verbose"] is False and kwargs["noise"] == 0.002
     assert isinstance(kwargs["init"], conefit.Cone)
 
     record = json.loads(out_json.read_text())
-    assert set(record) == {"base", "axis", "height", "radius", "apex", "std", "converged",
-                           "message", "steps", "rms", "unidentified"}
+    assert set(record) == {
+        "base",
+        "axis",
+        "height",
+        "radius",
+        "apex",
+        "std",
+        "converged",
+        "message",
+        "steps",
+        "rms",
+        "unidentified",
+    }
     assert record["converged"] is converged and record["unidentified"] == ["radius"]
     assert record["std"]["radius"] == float("inf") and record["steps"] == 12
     read_cone(out_json)  # a fit's JSON is a valid --init
@@ -529,7 +677,7 @@ def test_demo(capsys, fake_fit, tmp_path):
     # The truth and fit columns stay apart: the base line shows two vectors, not "][".
     base_line = next(line for line in out.splitlines() if line.startswith("base "))
     assert base_line.count("[") >= 2 and "][" not in base_line, base_line
-    (depth, camera, kwargs), = fake_fit.calls
+    ((depth, camera, kwargs),) = fake_fit.calls
     assert kwargs == {} and depth.shape == (120, 160) and (depth > 0).sum() > 1000
     assert _read_png(overlay).shape == (120, 160, 3)
 
@@ -545,5 +693,7 @@ def test_demo_grid_note():
     assert note is not None and "pixel grid" in note
     z = float(np.asarray(camera.world_to_camera(cone.base))[2])
     assert f"{0.1 * z / 160 * 1e3:.2g} mm" in note
-    flipped = conefit.Cone(base=cone.apex, axis=-np.asarray(cone.axis), height=cone.height, radius=cone.radius)
+    flipped = conefit.Cone(
+        base=cone.apex, axis=-np.asarray(cone.axis), height=cone.height, radius=cone.radius
+    )
     assert _grid_note(flipped, camera) is None

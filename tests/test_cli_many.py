@@ -26,10 +26,15 @@ import pytest
 import conefit
 from conefit import _cli
 from conefit._io import (
-    InputError, read_cone, read_depth, write_camera, write_depth, write_json, write_mask,
+    InputError,
+    read_cone,
+    read_depth,
+    write_camera,
+    write_depth,
+    write_json,
+    write_mask,
 )
 from tests.test_cli import CAMERA, CONE, _read_png, _run
-
 
 # A second calibration of another size: a view paired with the wrong camera fails on size.
 CAMERA_B = conefit.Camera(32.0, 32.0, 19.5, 14.5, 40, 30)
@@ -44,8 +49,9 @@ def _no_compilation_cache(monkeypatch):
 
 def _tree(tmp_path):
     """{relative path: bytes} of every file under tmp_path."""
-    return {str(p.relative_to(tmp_path)): p.read_bytes() for p in tmp_path.rglob("*")
-            if p.is_file()}
+    return {
+        str(p.relative_to(tmp_path)): p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()
+    }
 
 
 def _depth_file(path, camera, value):
@@ -62,15 +68,21 @@ def _cameras(tmp_path):
 
 
 def _fake_result(height, converged=True, message=None):
-    cone = conefit.Cone(base=CONE["base"], axis=CONE["axis"], height=height,
-                        radius=CONE["radius"])
-    std = types.SimpleNamespace(base=np.array([1e-3, 2e-3, 3e-3]),
-                                axis=np.array([4e-3, 5e-3, 6e-3]),
-                                height=np.float64(7e-3), radius=np.float64(np.inf))
+    cone = conefit.Cone(base=CONE["base"], axis=CONE["axis"], height=height, radius=CONE["radius"])
+    std = types.SimpleNamespace(
+        base=np.array([1e-3, 2e-3, 3e-3]),
+        axis=np.array([4e-3, 5e-3, 6e-3]),
+        height=np.float64(7e-3),
+        radius=np.float64(np.inf),
+    )
     return types.SimpleNamespace(
-        cone=cone, std=std, converged=converged,
+        cone=cone,
+        std=std,
+        converged=converged,
         message=message or ("converged" if converged else "max steps reached"),
-        steps=9, rms=0.0015, unidentified=(),
+        steps=9,
+        rms=0.0015,
+        unidentified=(),
     )
 
 
@@ -123,33 +135,39 @@ class _FakeFitDepthBatch:
             converged=tuple(r.converged for r in results),
             message=tuple(r.message for r in results),
             steps=tuple(r.steps + i for i, r in enumerate(results)),
-            rms=tuple(r.rms for r in results), unidentified=tuple(() for _ in results),
+            rms=tuple(r.rms for r in results),
+            unidentified=tuple(() for _ in results),
         )
 
 
 @pytest.fixture
 def fake_batch(monkeypatch, fake_depth):
     fake = _FakeFitDepthBatch()
-    monkeypatch.setitem(sys.modules, "conefit._batch",
-                        types.SimpleNamespace(fit_depth_batch=fake))
+    monkeypatch.setitem(sys.modules, "conefit._batch", types.SimpleNamespace(fit_depth_batch=fake))
     return fake
 
 
 # ---------------------------------------------------------------------- argument order
 
 
-@pytest.mark.parametrize("argv, views, cameras", [
-    ("D1 --camera C1 --mask M2 --camera C2", "d:D1 m:M2", "C1 C2"),
-    ("--mask M2 --camera C2 D1 --camera C1", "m:M2 d:D1", "C2 C1"),
-    # Positionals after options, abbreviations and --opt=value forms.
-    ("D1 D2 --camera C1 D3 --cam=C2 --ma M4 --camera C3 --camera C4", "d:D1 d:D2 d:D3 m:M4",
-     "C1 C2 C3 C4"),
-    # An option's value that looks like a negative number, store_true options between images.
-    ("D1 --depth-scale -5 D2 --camera C --open D3 --quiet", "d:D1 d:D2 d:D3", "C"),
-    # After `--` everything is an image, also what starts with `-`.
-    ("D1 --camera C -- -weird.png D4", "d:D1 d:-weird.png d:D4", "C"),
-    ("D1 --camera C --mask=M=1 -5", "d:D1 m:M=1 d:-5", "C"),
-])
+@pytest.mark.parametrize(
+    "argv, views, cameras",
+    [
+        ("D1 --camera C1 --mask M2 --camera C2", "d:D1 m:M2", "C1 C2"),
+        ("--mask M2 --camera C2 D1 --camera C1", "m:M2 d:D1", "C2 C1"),
+        # Positionals after options, abbreviations and --opt=value forms.
+        (
+            "D1 D2 --camera C1 D3 --cam=C2 --ma M4 --camera C3 --camera C4",
+            "d:D1 d:D2 d:D3 m:M4",
+            "C1 C2 C3 C4",
+        ),
+        # An option's value that looks like a negative number, store_true options between images.
+        ("D1 --depth-scale -5 D2 --camera C --open D3 --quiet", "d:D1 d:D2 d:D3", "C"),
+        # After `--` everything is an image, also what starts with `-`.
+        ("D1 --camera C -- -weird.png D4", "d:D1 d:-weird.png d:D4", "C"),
+        ("D1 --camera C --mask=M=1 -5", "d:D1 m:M=1 d:-5", "C"),
+    ],
+)
 def test_views_in_order(argv, views, cameras):
     parser, fit = _cli._parser()
     args = _cli._parse_args(parser, fit, ["fit", *argv.split()])
@@ -158,11 +176,14 @@ def test_views_in_order(argv, views, cameras):
     assert args.camera == cameras.split()
 
 
-@pytest.mark.parametrize("argv, expected", [
-    ("D1 --camera C --bogus", "unrecognized arguments: --bogus"),
-    ("D1 --camera C --js x", "ambiguous option: --js could match --json, --json-dir"),
-    ("D1", "the following arguments are required: --camera"),
-])
+@pytest.mark.parametrize(
+    "argv, expected",
+    [
+        ("D1 --camera C --bogus", "unrecognized arguments: --bogus"),
+        ("D1 --camera C --js x", "ambiguous option: --js could match --json, --json-dir"),
+        ("D1", "the following arguments are required: --camera"),
+    ],
+)
 def test_fit_usage_errors(capsys, argv, expected):
     code, out, err = _run(capsys, "fit", *argv.split())
     assert (code, out) == (2, "")
@@ -196,8 +217,21 @@ def test_many_images(capsys, fake_depth, tmp_path):
         read_depth(paths[4])
     assert corrupt.value.path == paths[4]
 
-    code, out, err = _run(capsys, "fit", *paths, "--camera", camera, "--json-dir", json_dir,
-                          "--overlay-dir", overlay_dir, "--csv", out_csv, "--robust", "huber")
+    code, out, err = _run(
+        capsys,
+        "fit",
+        *paths,
+        "--camera",
+        camera,
+        "--json-dir",
+        json_dir,
+        "--overlay-dir",
+        overlay_dir,
+        "--csv",
+        out_csv,
+        "--robust",
+        "huber",
+    )
     assert code == 1
     assert "Traceback" not in err and "\r" not in err  # stderr is no terminal: no bar
     assert err.splitlines() == [
@@ -207,7 +241,8 @@ def test_many_images(capsys, fake_depth, tmp_path):
     ]
     lines = out.splitlines()
     assert len(lines) == 4 and lines[-1] == (
-        f"5 images: 2 converged, 1 did not converge, 2 failed; summary -> {out_csv}")
+        f"5 images: 2 converged, 1 did not converge, 2 failed; summary -> {out_csv}"
+    )
     assert lines[0].startswith(f"{paths[0]}: height 0.25000 m") and "converged: yes" in lines[0]
 
     assert [np.max(d) for d, _, _ in fake_depth.calls] == pytest.approx([0.50, 0.52, 0.53, 0.54])
@@ -216,14 +251,37 @@ def test_many_images(capsys, fake_depth, tmp_path):
 
     rows = list(csv.DictReader(io.StringIO(out_csv.read_text())))
     assert [row["file"] for row in rows] == paths
-    assert list(rows[0]) == ["file", "base_x", "base_y", "base_z", "axis_x", "axis_y", "axis_z",
-                             "height", "radius", "std_base_x", "std_base_y", "std_base_z",
-                             "std_axis_x", "std_axis_y", "std_axis_z", "std_height",
-                             "std_radius", "rms", "steps", "converged", "message"]
+    assert list(rows[0]) == [
+        "file",
+        "base_x",
+        "base_y",
+        "base_z",
+        "axis_x",
+        "axis_y",
+        "axis_z",
+        "height",
+        "radius",
+        "std_base_x",
+        "std_base_y",
+        "std_base_z",
+        "std_axis_x",
+        "std_axis_y",
+        "std_axis_z",
+        "std_height",
+        "std_radius",
+        "rms",
+        "steps",
+        "converged",
+        "message",
+    ]
     assert [row["converged"] for row in rows] == ["true", "true", "false", "false", "false"]
     assert [row["message"] for row in rows] == [
-        "converged", "converged", "`depth` has 3 valid pixels; at least 20 are needed",
-        "max steps reached", corrupt.value.reason]
+        "converged",
+        "converged",
+        "`depth` has 3 valid pixels; at least 20 are needed",
+        "max steps reached",
+        corrupt.value.reason,
+    ]
     for row, value in ((rows[0], 0.50), (rows[1], 0.52), (rows[3], 0.54)):
         record = json.loads((json_dir / f"{pathlib.Path(row['file']).stem}.json").read_text())
         # The CSV holds the JSON's numbers to the last digit (repr round-trips a float).
@@ -237,7 +295,10 @@ def test_many_images(capsys, fake_depth, tmp_path):
     # One JSON and overlay per fitted image (converged or not); none for the failures.
     assert sorted(p.name for p in json_dir.iterdir()) == ["a.json", "b.json", "d.json"]
     assert sorted(p.name for p in overlay_dir.iterdir()) == [
-        "a-overlay.png", "b-overlay.png", "d-overlay.png"]
+        "a-overlay.png",
+        "b-overlay.png",
+        "d-overlay.png",
+    ]
     assert _read_png(overlay_dir / "a-overlay.png").shape == (36, 48, 3)
     read_cone(json_dir / "a.json")
     # Inputs untouched, no temporaries left anywhere.
@@ -263,19 +324,45 @@ def test_pattern_and_one_camera_per_image(capsys, fake_depth, tmp_path):
     _depth_file(tmp_path / "s" / "x1.npy", CAMERA, 0.50)
     single = _depth_file(tmp_path / "y.npy", CAMERA_B, 0.50)
     out_csv = tmp_path / "sum.csv"
-    code, _, err = _run(capsys, "fit", str(tmp_path / "s" / "x*.npy"), "--camera", camera_a,
-                        "--camera", camera_b, single, "--camera", camera_b, "--csv", out_csv)
+    code, _, err = _run(
+        capsys,
+        "fit",
+        str(tmp_path / "s" / "x*.npy"),
+        "--camera",
+        camera_a,
+        "--camera",
+        camera_b,
+        single,
+        "--camera",
+        camera_b,
+        "--csv",
+        out_csv,
+    )
     assert code == 0, err
     assert [(np.max(d), cam.width) for d, cam, _ in fake_depth.calls] == [
-        (pytest.approx(0.50), 48), (pytest.approx(0.52), 40), (pytest.approx(0.50), 40)]
+        (pytest.approx(0.50), 48),
+        (pytest.approx(0.52), 40),
+        (pytest.approx(0.50), 40),
+    ]
     rows = list(csv.DictReader(out_csv.open()))
-    assert [row["file"] for row in rows] == [str(tmp_path / "s" / "x1.npy"),
-                                             str(tmp_path / "s" / "x2.npy"), single]
+    assert [row["file"] for row in rows] == [
+        str(tmp_path / "s" / "x1.npy"),
+        str(tmp_path / "s" / "x2.npy"),
+        single,
+    ]
 
     # Pairing is by order: swapping the cameras puts each image beside a camera of another
     # size, which each image's row reports.
-    code, _, err = _run(capsys, "fit", str(tmp_path / "s" / "x*.npy"), "--camera", camera_b,
-                        "--camera", camera_a, "--quiet")
+    code, _, err = _run(
+        capsys,
+        "fit",
+        str(tmp_path / "s" / "x*.npy"),
+        "--camera",
+        camera_b,
+        "--camera",
+        camera_a,
+        "--quiet",
+    )
     assert code == 1
     assert err.count("image is 48x36 but the camera is 40x30") == 1
     assert err.count("image is 40x30 but the camera is 48x36") == 1
@@ -289,21 +376,24 @@ def test_pattern_of_one_image_is_a_batch(capsys, fake_depth, tmp_path):
     assert out.splitlines()[-1] == "1 image: 1 converged, 0 did not converge, 0 failed"
 
 
-@pytest.mark.parametrize("extra, expected", [
-    (["{tmp}/nothing*.npy"], "nothing*.npy: no file matches this pattern"),
-    (["--camera", "{cam}", "--camera", "{cam}"], "2 depth images but 3 --camera"),
-    (["--json", "{tmp}/f.json"], "--json writes one image's fit; for several images"),
-    (["--overlay", "{tmp}/f.png"], "use --overlay-dir DIR"),
-    (["--csv", "{tmp}/a.npy"], "refusing to overwrite an input"),
-    (["--csv", "{tmp}"], "is a directory"),
-    (["--csv", "{tmp}/no/s.csv"], "does not exist"),
-    (["--json-dir", "{tmp}/no/such"], "its parent directory does not exist"),
-    (["--json-dir", "{tmp}/a.npy"], "must be a directory"),
-    # The second image's camera is b.json, which b.npy's JSON would overwrite.
-    (["--camera", "{tmp}/b.json", "--json-dir", "{tmp}"], "b.json: output is the input file"),
-    (["{tmp}/sub/a.npy", "--json-dir", "{tmp}/out"], "would both write"),
-    (["--fix", "height"], "--fix needs --init"),
-])
+@pytest.mark.parametrize(
+    "extra, expected",
+    [
+        (["{tmp}/nothing*.npy"], "nothing*.npy: no file matches this pattern"),
+        (["--camera", "{cam}", "--camera", "{cam}"], "2 depth images but 3 --camera"),
+        (["--json", "{tmp}/f.json"], "--json writes one image's fit; for several images"),
+        (["--overlay", "{tmp}/f.png"], "use --overlay-dir DIR"),
+        (["--csv", "{tmp}/a.npy"], "refusing to overwrite an input"),
+        (["--csv", "{tmp}"], "is a directory"),
+        (["--csv", "{tmp}/no/s.csv"], "does not exist"),
+        (["--json-dir", "{tmp}/no/such"], "its parent directory does not exist"),
+        (["--json-dir", "{tmp}/a.npy"], "must be a directory"),
+        # The second image's camera is b.json, which b.npy's JSON would overwrite.
+        (["--camera", "{tmp}/b.json", "--json-dir", "{tmp}"], "b.json: output is the input file"),
+        (["{tmp}/sub/a.npy", "--json-dir", "{tmp}/out"], "would both write"),
+        (["--fix", "height"], "--fix needs --init"),
+    ],
+)
 def test_many_errors(capsys, fake_depth, tmp_path, extra, expected):
     camera, _ = _cameras(tmp_path)
     shutil.copy(camera, tmp_path / "b.json")
@@ -335,8 +425,18 @@ def test_many_interrupted(capsys, monkeypatch, fake_depth, tmp_path):
 
     monkeypatch.setitem(sys.modules, "conefit._fit", types.SimpleNamespace(fit_depth=fit))
     out_csv, json_dir = tmp_path / "s.csv", tmp_path / "j"
-    code, _, err = _run(capsys, "fit", *paths, "--camera", camera, "--csv", out_csv,
-                        "--json-dir", json_dir, "--quiet")
+    code, _, err = _run(
+        capsys,
+        "fit",
+        *paths,
+        "--camera",
+        camera,
+        "--csv",
+        out_csv,
+        "--json-dir",
+        json_dir,
+        "--quiet",
+    )
     assert code == 130 and err == "conefit fit: interrupted\n"
     rows = list(csv.DictReader(out_csv.open()))
     assert [row["file"] for row in rows] == paths
@@ -358,9 +458,24 @@ def test_batches(capsys, fake_batch, fake_depth, tmp_path):
     (tmp_path / "bad.npy").write_bytes(b"not numpy")
     paths.insert(2, str(tmp_path / "bad.npy"))
     out_csv, json_dir = tmp_path / "s.csv", tmp_path / "j"
-    code, out, err = _run(capsys, "fit", *paths, "--camera", camera, "--init",
-                          _cone_file(tmp_path), "--fix", "radius", "--open", "--batch-size", 2,
-                          "--csv", out_csv, "--json-dir", json_dir)
+    code, out, err = _run(
+        capsys,
+        "fit",
+        *paths,
+        "--camera",
+        camera,
+        "--init",
+        _cone_file(tmp_path),
+        "--fix",
+        "radius",
+        "--open",
+        "--batch-size",
+        2,
+        "--csv",
+        out_csv,
+        "--json-dir",
+        json_dir,
+    )
     assert code == 1
     assert err.count("\n") == 2 and "did not converge" in err and "bad.npy" in err
     assert fake_depth.calls == []
@@ -370,16 +485,18 @@ def test_batches(capsys, fake_batch, fake_depth, tmp_path):
     for depths, cameras, kwargs in fake_batch.calls:
         assert depths.shape == (2, 36, 48) and [c.width for c in cameras] == [48, 48]
         assert set(kwargs) == {"init", "fixed", "capped", "noise"}
-        assert kwargs["fixed"] == ("radius",) and kwargs["capped"] is False and kwargs["noise"] is None
+        assert (
+            kwargs["fixed"] == ("radius",) and kwargs["capped"] is False and kwargs["noise"] is None
+        )
     rows = list(csv.DictReader(out_csv.open()))
     assert [row["file"] for row in rows] == paths
     assert [row["height"] for row in rows] == [
-        repr(float(np.float64(v) / 2)) if v else "" for v in (0.50, 0.52, 0, *values[2:])]
+        repr(float(np.float64(v) / 2)) if v else "" for v in (0.50, 0.52, 0, *values[2:])
+    ]
     # Each image's own static fields (the fake counts steps up within a batch).
     assert [row["steps"] for row in rows] == ["9", "10", "", "9", "9", "10"]
     assert float(rows[1]["std_axis_z"]) == 6e-3 and float(rows[1]["std_radius"]) == np.inf
-    assert [row["converged"] for row in rows] == ["true", "true", "false", "false", "true",
-                                                  "true"]
+    assert [row["converged"] for row in rows] == ["true", "true", "false", "false", "true", "true"]
     assert len(list(json_dir.iterdir())) == 5
     assert json.loads((json_dir / "4.json").read_text())["height"] == pytest.approx(0.29)
 
@@ -388,22 +505,40 @@ def test_batch_refused_falls_back(capsys, fake_batch, fake_depth, tmp_path):
     """A batch the batch fitter refuses is fitted one by one, with a warning: the image at
     fault gets its own verdict, the others their fits."""
     camera, camera_b = _cameras(tmp_path)
-    paths = [_depth_file(tmp_path / f"{i}.npy", CAMERA, v)
-             for i, v in enumerate((0.50, 0.53, 0.52))]
+    paths = [
+        _depth_file(tmp_path / f"{i}.npy", CAMERA, v) for i, v in enumerate((0.50, 0.53, 0.52))
+    ]
     # Another size starts a new run: its own batch, padded to the batch size.
     paths.append(_depth_file(tmp_path / "3.npy", CAMERA_B, 0.56))
-    code, out, err = _run(capsys, "fit", *paths, "--camera", camera, "--camera", camera,
-                          "--camera", camera, "--camera", camera_b, "--quiet")
+    code, out, err = _run(
+        capsys,
+        "fit",
+        *paths,
+        "--camera",
+        camera,
+        "--camera",
+        camera,
+        "--camera",
+        camera,
+        "--camera",
+        camera_b,
+        "--quiet",
+    )
     assert code == 1 and out == ""
     lines = err.splitlines()
     assert len(lines) == 2
-    assert lines[0] == ("conefit fit: warning: fitting 3 images together failed (`depths[1]` "
-                        "has 3 valid pixels; at least 20); fitting them one by one")
-    assert lines[1] == (f"conefit fit: {paths[1]}: `depth` has 3 valid pixels; at least 20 "
-                        "are needed")
+    assert lines[0] == (
+        "conefit fit: warning: fitting 3 images together failed (`depths[1]` "
+        "has 3 valid pixels; at least 20); fitting them one by one"
+    )
+    assert lines[1] == (
+        f"conefit fit: {paths[1]}: `depth` has 3 valid pixels; at least 20 are needed"
+    )
     assert [np.max(d) for d, _, _ in fake_depth.calls] == pytest.approx([0.50, 0.53, 0.52])
-    assert [(d.shape, len(c)) for d, c, _ in fake_batch.calls] == [((4, 36, 48), 4),
-                                                                  ((4, 30, 40), 4)]
+    assert [(d.shape, len(c)) for d, c, _ in fake_batch.calls] == [
+        ((4, 36, 48), 4),
+        ((4, 30, 40), 4),
+    ]
 
 
 @pytest.mark.parametrize("extra", [["--robust", "huber"], ["--verbose"], ["--batch-size", "1"]])
@@ -490,7 +625,12 @@ def test_progress_bar_only_on_a_terminal(capsys, monkeypatch, fake_depth, tmp_pa
 
 def test_duration():
     assert [_cli._duration(s) for s in (0, 59.4, 61, 3600 + 62, float("inf"))] == [
-        "0:00", "0:59", "1:01", "1:01:02", "?"]
+        "0:00",
+        "0:59",
+        "1:01",
+        "1:01:02",
+        "?",
+    ]
 
 
 # ---------------------------------------------------------------------- mask views
@@ -536,16 +676,40 @@ def test_mask_views(capsys, fake_masks, views, tmp_path, converged):
     (m1, d2, m3), (c1, c2, c3), (mask1, mask3) = views
     fake_masks.converged = converged
     out_json, overlay = tmp_path / "fit.json", tmp_path / "ov.png"
-    code, out, err = _run(capsys, "fit", "--mask", m1, "--camera", c1, d2, "--camera", c2,
-                          "--mask", m3, "--camera", c3, "--init", _cone_file(tmp_path),
-                          "--fix", "height", "--open", "--noise", "0.002",
-                          "--json", out_json, "--overlay", overlay, "--depth-scale", "1000")
+    code, out, err = _run(
+        capsys,
+        "fit",
+        "--mask",
+        m1,
+        "--camera",
+        c1,
+        d2,
+        "--camera",
+        c2,
+        "--mask",
+        m3,
+        "--camera",
+        c3,
+        "--init",
+        _cone_file(tmp_path),
+        "--fix",
+        "height",
+        "--open",
+        "--noise",
+        "0.002",
+        "--json",
+        out_json,
+        "--overlay",
+        overlay,
+        "--depth-scale",
+        "1000",
+    )
     assert code == (0 if converged else 1), err
     assert ("did not converge" in err) == (not converged)
     assert out.splitlines()[0] == "3 views: 2 masks, 1 depth image"
     assert "rms 0.002 px (edge distance), 9 steps" in out  # fit_masks' rms is in pixels
 
-    (masks, cameras, kwargs), = fake_masks.calls
+    ((masks, cameras, kwargs),) = fake_masks.calls
     assert [c.width for c in cameras] == [48, 40, 40]
     np.testing.assert_array_equal(masks[0], mask1)
     np.testing.assert_array_equal(masks[2], mask3)
@@ -578,36 +742,64 @@ def _cone_file(tmp_path):
 def test_one_mask_view(capsys, fake_masks, views, tmp_path):
     (m1, _, _), (c1, _, _), _ = views
     overlay = tmp_path / "ov.png"
-    code, _, _ = _run(capsys, "fit", "--mask", m1, "--camera", c1, "--overlay", overlay,
-                      "--init", _cone_file(tmp_path), "--fix", "radius")
+    code, _, _ = _run(
+        capsys,
+        "fit",
+        "--mask",
+        m1,
+        "--camera",
+        c1,
+        "--overlay",
+        overlay,
+        "--init",
+        _cone_file(tmp_path),
+        "--fix",
+        "radius",
+    )
     assert code == 0
-    (masks, cameras, kwargs), = fake_masks.calls
+    ((masks, cameras, kwargs),) = fake_masks.calls
     assert len(masks) == 1 and kwargs["depths"] is None and kwargs["fixed"] == ("radius",)
     assert _read_png(overlay).shape == (36, 48, 3)
 
 
-@pytest.mark.parametrize("argv, expected", [
-    ("--mask {m1} --camera {c1} --mask {m3}", "2 views (2 --mask) but 1 --camera"),
-    ("--mask {m1} --camera {c1} {d2} --mask {m3} --camera {c3}",
-     "3 views (2 --mask and 1 depth image) but 2 --camera"),
-    ("--mask {m1} --camera {c1} --mask {m3} --camera {c1}",
-     "m3.png: image is 40x30 but the camera is 48x36"),
-    ("{d2} --camera {c1} --mask {m1} --camera {c1}", "d2.npy: image is 40x30 but the camera"),
-    ("--mask {d2} --camera {c3} --mask {m1} --camera {c1}",
-     "d2.npy: float32 array; a mask .npy must be bool or integer"),
-    ("--mask {m1} --camera {c1} --robust huber", "--robust applies to fits of depth images"),
-    ("--mask {m1} --camera {c1} --mask {m3} --camera {c1} --noise 0.001",
-     "--noise is the depth images' noise level, and these views are all --mask views"),
-    ("--mask {m1} --camera {c1} --csv {tmp}/s.csv", "--csv is for depth images fitted one by"),
-    ("--mask {m1} --camera {c1} --json-dir {tmp}", "--json-dir is for depth images"),
-    ("--mask {m1} --camera {c1} --json {m1}", "refusing to overwrite an input"),
-    # Two views write o-view0.png and o-view1.png, and the second view's mask is o-view1.png.
-    ("--mask {m1} --camera {c1} --mask {tmp}/o-view1.png --camera {c1} --overlay {tmp}/o.png",
-     "o-view1.png: output is the input file"),
-    ("--mask {tmp}/none.png --camera {c1} {d2} --camera {c3}", "none.png: no such file"),
-    ("--mask {m1} --camera {c1}", "one mask view does not fix the cone's scale along the camera "
-     "ray: give --init CONE.json with --fix height (or radius)"),
-])
+@pytest.mark.parametrize(
+    "argv, expected",
+    [
+        ("--mask {m1} --camera {c1} --mask {m3}", "2 views (2 --mask) but 1 --camera"),
+        (
+            "--mask {m1} --camera {c1} {d2} --mask {m3} --camera {c3}",
+            "3 views (2 --mask and 1 depth image) but 2 --camera",
+        ),
+        (
+            "--mask {m1} --camera {c1} --mask {m3} --camera {c1}",
+            "m3.png: image is 40x30 but the camera is 48x36",
+        ),
+        ("{d2} --camera {c1} --mask {m1} --camera {c1}", "d2.npy: image is 40x30 but the camera"),
+        (
+            "--mask {d2} --camera {c3} --mask {m1} --camera {c1}",
+            "d2.npy: float32 array; a mask .npy must be bool or integer",
+        ),
+        ("--mask {m1} --camera {c1} --robust huber", "--robust applies to fits of depth images"),
+        (
+            "--mask {m1} --camera {c1} --mask {m3} --camera {c1} --noise 0.001",
+            "--noise is the depth images' noise level, and these views are all --mask views",
+        ),
+        ("--mask {m1} --camera {c1} --csv {tmp}/s.csv", "--csv is for depth images fitted one by"),
+        ("--mask {m1} --camera {c1} --json-dir {tmp}", "--json-dir is for depth images"),
+        ("--mask {m1} --camera {c1} --json {m1}", "refusing to overwrite an input"),
+        # Two views write o-view0.png and o-view1.png, and the second view's mask is o-view1.png.
+        (
+            "--mask {m1} --camera {c1} --mask {tmp}/o-view1.png --camera {c1} --overlay {tmp}/o.png",
+            "o-view1.png: output is the input file",
+        ),
+        ("--mask {tmp}/none.png --camera {c1} {d2} --camera {c3}", "none.png: no such file"),
+        (
+            "--mask {m1} --camera {c1}",
+            "one mask view does not fix the cone's scale along the camera "
+            "ray: give --init CONE.json with --fix height (or radius)",
+        ),
+    ],
+)
 def test_mask_view_errors(capsys, fake_masks, views, tmp_path, argv, expected):
     (m1, d2, m3), (c1, _, c3), _ = views
     shutil.copy(m1, tmp_path / "o-view1.png")
@@ -626,19 +818,34 @@ def test_mask_fitter_refuses(capsys, monkeypatch, views, tmp_path):
     fake = _FakeFitMasks(error="`masks[2]` is empty: no pixel is inside the silhouette.")
     monkeypatch.setitem(sys.modules, "conefit._fit_masks", types.SimpleNamespace(fit_masks=fake))
     before = _tree(tmp_path)
-    code, out, err = _run(capsys, "fit", "--mask", m1, "--camera", c1, d2, "--camera", c2,
-                          "--mask", m3, "--camera", c3, "--json", tmp_path / "f.json")
+    code, out, err = _run(
+        capsys,
+        "fit",
+        "--mask",
+        m1,
+        "--camera",
+        c1,
+        d2,
+        "--camera",
+        c2,
+        "--mask",
+        m3,
+        "--camera",
+        c3,
+        "--json",
+        tmp_path / "f.json",
+    )
     assert code == 2 and out == ""
-    assert err == (f"conefit fit: error: view 2 ({m3}) is empty: no pixel is inside the "
-                   "silhouette.\n")
+    assert err == (
+        f"conefit fit: error: view 2 ({m3}) is empty: no pixel is inside the silhouette.\n"
+    )
     assert _tree(tmp_path) == before
 
 
 def test_mask_fitter_not_available(capsys, monkeypatch, views):
     (m1, _, _), (c1, _, _), _ = views
     monkeypatch.setitem(sys.modules, "conefit._fit_masks", None)
-    code, out, err = _run(capsys, "fit", "--mask", m1, "--camera", c1, "--mask", m1,
-                          "--camera", c1)
+    code, out, err = _run(capsys, "fit", "--mask", m1, "--camera", c1, "--mask", m1, "--camera", c1)
     assert (code, out) == (2, "")
     assert err == "conefit fit: fitting masks is not available in this build\n"
 
@@ -659,9 +866,23 @@ def test_many_real(capsys, tmp_path):
     (tmp_path / "c.npy").write_bytes(b"")
     paths = [str(tmp_path / name) for name in ("a.npy", "b.tiff", "c.npy")]
     out_csv, json_dir = tmp_path / "s.csv", tmp_path / "fits"
-    code, out, err = _run(capsys, "fit", *paths, "--camera", camera, "--init", cone_path,
-                          "--fix", "radius", "--csv", out_csv, "--json-dir", json_dir,
-                          "--batch-size", "1")
+    code, out, err = _run(
+        capsys,
+        "fit",
+        *paths,
+        "--camera",
+        camera,
+        "--init",
+        cone_path,
+        "--fix",
+        "radius",
+        "--csv",
+        out_csv,
+        "--json-dir",
+        json_dir,
+        "--batch-size",
+        "1",
+    )
     assert code == 1 and err == f"conefit fit: {paths[2]}: empty file\n"
     rows = list(csv.DictReader(out_csv.open()))
     assert [row["converged"] for row in rows] == ["true", "true", "false"]
@@ -696,18 +917,37 @@ def test_mask_views_real(capsys, tmp_path):
     target = np.asarray(cone.base) + 0.5 * np.asarray(cone.apex - cone.base)
     argv = []
     for i, eye in enumerate(([0.0, -0.4, -0.2], [0.6, 0.3, 0.4], [-0.6, 0.3, 0.5])):
-        camera = conefit.Camera.look_at(eye=eye, target=target.tolist(), up=[0.0, 1.0, 0.0],
-                                        fx=40.0, fy=40.0, cx=23.5, cy=17.5, width=48, height=36)
+        camera = conefit.Camera.look_at(
+            eye=eye,
+            target=target.tolist(),
+            up=[0.0, 1.0, 0.0],
+            fx=40.0,
+            fy=40.0,
+            cx=23.5,
+            cy=17.5,
+            width=48,
+            height=36,
+        )
         mask = np.asarray(jax.jit(conefit.render_mask)(cone, camera))
         # The whole silhouette in view, away from the border.
-        assert mask.sum() > 100 and not (mask[0].any() or mask[-1].any() or mask[:, 0].any()
-                                         or mask[:, -1].any())
+        assert mask.sum() > 100 and not (
+            mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()
+        )
         write_mask(tmp_path / f"m{i}.png", mask)
         write_camera(tmp_path / f"c{i}.yaml", camera)
         argv += ["--mask", tmp_path / f"m{i}.png", "--camera", tmp_path / f"c{i}.yaml"]
     out_json = tmp_path / "fit.json"
-    code, out, err = _run(capsys, "fit", *argv, "--init", _cone_file(tmp_path),
-                          "--json", out_json, "--overlay", tmp_path / "ov.png")
+    code, out, err = _run(
+        capsys,
+        "fit",
+        *argv,
+        "--init",
+        _cone_file(tmp_path),
+        "--json",
+        out_json,
+        "--overlay",
+        tmp_path / "ov.png",
+    )
     assert code == 0, err
     assert out.splitlines()[0] == "3 views: 3 masks, 0 depth images"
     fitted = read_cone(out_json)

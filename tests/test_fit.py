@@ -46,7 +46,6 @@ from conefit._fit import _depth_step
 
 from .helpers import mesh_depth
 
-
 # ----------------------------------------------------------------------------- scenes
 
 W, H, F = 320, 240, 250.0
@@ -66,7 +65,9 @@ def camera(view, distance, *, target=TARGET, up=(0.0, 0.0, 1.0), f=F, size=(W, H
     target = np.asarray(target, np.float64)
     eye = target + distance * unit(view)
     w, h = size
-    return conefit.Camera.look_at(eye, target, np.asarray(up, np.float64), f, f, (w - 1) / 2, (h - 1) / 2, w, h)
+    return conefit.Camera.look_at(
+        eye, target, np.asarray(up, np.float64), f, f, (w - 1) / 2, (h - 1) / 2, w, h
+    )
 
 
 # 2837 cone pixels, 2109 band pixels; the cap faces away from the camera.
@@ -169,6 +170,7 @@ def test_noise_free_cap_visible_from_nearby_init():
 
 # ----------------------------------------------------------------------------- 2. noise and the CRB
 
+
 def test_fixed_height_recovers_the_rest():
     """Height held at the truth's value (init: base 2 cm, axis 5 degrees off): every other
     field is then depth-determined, so to 1e-6 relative; the fixed field is returned exactly,
@@ -241,7 +243,10 @@ def test_open_cone_depth_extension_is_continuous_at_the_rim():
             step = max(step, float(np.max(np.abs(ext[edge] - np.roll(real, shift, (0, 1))[edge]))))
         return step
 
-    assert largest_step(False) <= 1.1 * largest_step(True), (largest_step(False), largest_step(True))
+    assert largest_step(False) <= 1.1 * largest_step(True), (
+        largest_step(False),
+        largest_step(True),
+    )
 
 
 def test_open_cone_open_end_visible_with_noise():
@@ -463,7 +468,10 @@ def test_regression_occluder_across_the_edge_biases_no_height(bar):
     err = errors(fit.cone)
     check_depth_determined(err)
     fp = footprint(TRUTH, HIDDEN)
-    assert err["height"] <= 0.1 * fp and err["radius"] <= 0.1 * fp, (err["height"] / fp, err["radius"] / fp)
+    assert err["height"] <= 0.1 * fp and err["radius"] <= 0.1 * fp, (
+        err["height"] / fp,
+        err["radius"] / fp,
+    )
     clean = depth_of(TRUTH, HIDDEN)
     hole = clean.copy()
     cv, cu = int(np.median(vi)), int(np.median(ui))
@@ -485,15 +493,26 @@ def test_enclosed_against_opencv_point_polygon_test():
     cv_, cu = int(np.median(vi)), int(np.median(ui))
     valid[cv_ - 5 : cv_ + 5, cu - 9 : cu + 1] = False
     valid[:, cu + 8 : cu + 11] = False
-    distorted = conefit.Camera(F, F, (W - 1) / 2 + 3, (H - 1) / 2 - 2, W, H, R=np.asarray(HIDDEN.R), t=np.asarray(HIDDEN.t),
-                               dist=np.array([-0.15, 0.04, 1e-3, -1e-3, 0.0]))
+    distorted = conefit.Camera(
+        F,
+        F,
+        (W - 1) / 2 + 3,
+        (H - 1) / 2 - 2,
+        W,
+        H,
+        R=np.asarray(HIDDEN.R),
+        t=np.asarray(HIDDEN.t),
+        dist=np.array([-0.15, 0.04, 1e-3, -1e-3, 0.0]),
+    )
     for cam in (HIDDEN, distorted):
         x, y = (np.asarray(a, np.float64) for a in cam.pixel_rays())
         got = _fit._enclosed(valid, x, y, cam)
         px = np.stack([float(cam.fx) * x + float(cam.cx), float(cam.fy) * y + float(cam.cy)], -1)
         hull = cv2.convexHull(px[valid].astype(np.float32))
         qi, qu = np.nonzero(~valid)
-        dist = np.array([cv2.pointPolygonTest(hull, (float(a), float(b)), True) for a, b in px[qi, qu]])
+        dist = np.array(
+            [cv2.pointPolygonTest(hull, (float(a), float(b)), True) for a, b in px[qi, qu]]
+        )
         clear = np.abs(dist - _fit._ENCLOSED_MARGIN_PX) > 1e-3
         assert np.array_equal(got[qi, qu][clear], (dist >= _fit._ENCLOSED_MARGIN_PX)[clear])
         assert got[qi, qu].sum() >= 100 + 3 * 20  # the hole and the bar's inside part, at least
@@ -506,7 +525,10 @@ def test_background_value_left_in_is_refused(background):
     a 16-bit image's 65535 at 1000 units per metre: 65.535 m) made every background pixel a
     cone pixel, and the fit failed with "a wrong local minimum". Now a ValueError names it."""
     depth = np.where(depth_of(TRUTH, HIDDEN) > 0, depth_of(TRUTH, HIDDEN), background)
-    with pytest.raises(ValueError, match=r"`depth` has \d+ valid pixels \(\d+%\) at the same depth .* a background or no-data value\?"):
+    with pytest.raises(
+        ValueError,
+        match=r"`depth` has \d+ valid pixels \(\d+%\) at the same depth .* a background or no-data value\?",
+    ):
         conefit.fit_depth(depth, HIDDEN)
 
 
@@ -534,7 +556,9 @@ def test_range_image_passed_as_depth_is_refused_with_a_word():
     x, y = (np.asarray(a, np.float64) for a in HIDDEN.pixel_rays())
     fit = conefit.fit_depth(z * np.sqrt(1 + x**2 + y**2), HIDDEN)
     assert not fit.converged
-    assert "depth that is not camera-frame z (a distance along each ray)" in fit.message, fit.message
+    assert "depth that is not camera-frame z (a distance along each ray)" in fit.message, (
+        fit.message
+    )
 
 
 MESH_FACETS = 24
@@ -546,9 +570,21 @@ def mesh_depth_hidden():
     the cone; `helpers.mesh_depth`), float32, and the facets' largest departure from the cone,
     r (1 - cos(pi / 24)) = 1.28 mm."""
     c = HIDDEN
-    depth = mesh_depth(np.asarray(TRUTH.base), np.asarray(TRUTH.axis), float(TRUTH.height), float(TRUTH.radius),
-                       float(c.fx), float(c.fy), float(c.cx), float(c.cy), c.width, c.height,
-                       np.asarray(c.R), np.asarray(c.t), MESH_FACETS)
+    depth = mesh_depth(
+        np.asarray(TRUTH.base),
+        np.asarray(TRUTH.axis),
+        float(TRUTH.height),
+        float(TRUTH.radius),
+        float(c.fx),
+        float(c.fy),
+        float(c.cx),
+        float(c.cy),
+        c.width,
+        c.height,
+        np.asarray(c.R),
+        np.asarray(c.t),
+        MESH_FACETS,
+    )
     return depth.astype(np.float32), float(TRUTH.radius) * (1 - math.cos(math.pi / MESH_FACETS))
 
 
@@ -582,7 +618,10 @@ def test_mesh_render_with_its_error_as_noise_converges(mesh_depth_hidden):
     assert fit.rms <= delta
     err, fp = errors(fit.cone), footprint(TRUTH, HIDDEN)
     assert err["apex"] <= delta, err
-    assert -delta <= float(fit.cone.radius) - float(TRUTH.radius) <= 0.1 * fp, (float(fit.cone.radius), delta)
+    assert -delta <= float(fit.cone.radius) - float(TRUTH.radius) <= 0.1 * fp, (
+        float(fit.cone.radius),
+        delta,
+    )
     assert err["height"] <= delta + 0.1 * fp, err
 
 
@@ -600,7 +639,9 @@ def test_bad_noise(noise, mesh_depth_hidden):
         conefit.fit_depth(mesh_depth_hidden[0], HIDDEN, noise=noise)
 
 
-@pytest.mark.parametrize("free", [(True,) * 4, (False, True, True, True), (True, False, True, False)])
+@pytest.mark.parametrize(
+    "free", [(True,) * 4, (False, True, True, True), (True, False, True, False)]
+)
 def test_rebased_jacobian_is_a_fresh_one(free):
     """`_rebased`: the Jacobian at a round's end, turned into the next round's coordinates
     (the tangent basis re-based on the fitted axis) instead of formed again, is the one
@@ -616,7 +657,14 @@ def test_rebased_jacobian_is_a_fresh_one(free):
     start = perturbed(TRUTH)
     old = _fit._Model(start, _fit._tangent_basis(start.direction), free)
     # A step away from the start, turning the axis by about 2 degrees where it is free.
-    step = np.concatenate([[2e-3, -1e-3, 3e-3][: 3 * free[0]], [0.03, -0.02][: 2 * free[1]], [0.01][: free[2]], [0.02][: free[3]]])
+    step = np.concatenate(
+        [
+            [2e-3, -1e-3, 3e-3][: 3 * free[0]],
+            [0.03, -0.02][: 2 * free[1]],
+            [0.01][: free[2]],
+            [0.02][: free[3]],
+        ]
+    )
     theta = _fit._initial_at(old, jnp.float64) + jnp.asarray(step)
     lin = _fit._jacobian(old, data, theta)
     end = _fit._cone_of(old, theta)
@@ -638,7 +686,10 @@ def test_rebased_jacobian_is_a_fresh_one(free):
     # Not the identity: the axis columns do turn (else the test would not see a wrong A).
     if free[1]:
         axis = slice(3 * free[0], 3 * free[0] + 2)
-        assert np.linalg.norm(np.asarray(lin[0]) - J_ref, axis=0)[axis].max() > 1e-3 * np.linalg.norm(J_ref, axis=0)[axis].min()
+        assert (
+            np.linalg.norm(np.asarray(lin[0]) - J_ref, axis=0)[axis].max()
+            > 1e-3 * np.linalg.norm(J_ref, axis=0)[axis].min()
+        )
 
 
 def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
@@ -671,7 +722,9 @@ def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
     # of the diagonal's scale, Cauchy-Schwarz's bound on each entry).
     d = np.sqrt(np.diag(J64.T @ J64))
     assert np.all(np.abs(np.asarray(G) - J64.T @ J64) <= 1e-10 * np.outer(d, d))
-    assert np.all(np.abs(np.asarray(g) - J64.T @ np.asarray(r)) <= 1e-10 * d * np.linalg.norm(np.asarray(r)))
+    assert np.all(
+        np.abs(np.asarray(g) - J64.T @ np.asarray(r)) <= 1e-10 * d * np.linalg.norm(np.asarray(r))
+    )
     J_ref = np.asarray(jax.jacfwd(lambda t: _fit._residuals(t, (model, data)))(theta))
     r_ref = _fit._residuals_at(model, data, theta)
     ulp = np.finfo(np.float32).eps * float(depth.max())
@@ -714,14 +767,22 @@ def test_x64_off_subprocess():
     float32 test above."""
     env = dict(os.environ, JAX_ENABLE_X64="0")
     proc = subprocess.run(
-        [sys.executable, "-c", _X64_OFF_SCRIPT], env=env, capture_output=True, text=True, timeout=600,
+        [sys.executable, "-c", _X64_OFF_SCRIPT],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["depth_dtype"] == "float32" and out["dtype"] == "float32", out
     assert out["converged"], out
-    got = conefit.Cone(np.array(out["apex"]) - out["height"] * np.array(out["axis"]), np.array(out["axis"]),
-                       out["height"], out["radius"])
+    got = conefit.Cone(
+        np.array(out["apex"]) - out["height"] * np.array(out["axis"]),
+        np.array(out["axis"]),
+        out["height"],
+        out["radius"],
+    )
     err = errors(got)
     check_depth_determined(err, rel=1e-4)
     fp = footprint(TRUTH, HIDDEN)
@@ -748,7 +809,9 @@ def _outlier_errors(robust, init, draws=4, plain=True):
         pick = rng.choice(hit, size=int(round(0.05 * len(hit))), replace=False)
         bad[pick] = rng.uniform(0.5, 2.0, size=len(pick))
         bad = bad.reshape(depth0.shape)
-        runs = (("clean", noisy, None), ("robust", bad, robust)) + ((("plain", bad, None),) if plain else ())
+        runs = (("clean", noisy, None), ("robust", bad, robust)) + (
+            (("plain", bad, None),) if plain else ()
+        )
         for name, d, kind in runs:
             fit = conefit.fit_depth(d, HIDDEN, robust=kind, init=init)
             e = errors(fit.cone)
@@ -838,8 +901,17 @@ def test_pixel_rays_cached_by_intrinsics():
     for got, ref in zip(a, HIDDEN.pixel_rays()):
         np.testing.assert_array_equal(got, np.asarray(ref, np.float64))
         assert got.dtype == np.float64 and not got.flags.writeable
-    distorted = conefit.Camera(F, F, (W - 1) / 2, (H - 1) / 2, W, H, R=np.asarray(HIDDEN.R), t=np.asarray(HIDDEN.t),
-                               dist=np.array([-0.15, 0.0, 0.0, 0.0, 0.0]))
+    distorted = conefit.Camera(
+        F,
+        F,
+        (W - 1) / 2,
+        (H - 1) / 2,
+        W,
+        H,
+        R=np.asarray(HIDDEN.R),
+        t=np.asarray(HIDDEN.t),
+        dist=np.array([-0.15, 0.0, 0.0, 0.0, 0.0]),
+    )
     b = _fit._pixel_rays_host(distorted)
     assert b is not a and np.abs(b[0] - a[0]).max() > 1e-3
     np.testing.assert_array_equal(b[0], np.asarray(distorted.pixel_rays()[0], np.float64))
@@ -861,7 +933,9 @@ def test_gauss_newton_gain_against_lstsq():
     r = rng.standard_normal(400)
     for Jk in (J, np.column_stack([J[:, :3], 5 * J[:, 2], J[:, 4:]])):
         d = np.linalg.lstsq(Jk, -r, rcond=None)[0]
-        np.testing.assert_allclose(conefit._fit._gauss_newton_gain(Jk.T @ Jk, Jk.T @ r), np.sum((Jk @ d) ** 2), rtol=1e-8)
+        np.testing.assert_allclose(
+            conefit._fit._gauss_newton_gain(Jk.T @ Jk, Jk.T @ r), np.sum((Jk @ d) ** 2), rtol=1e-8
+        )
     r_nan = np.where(np.arange(400) == 7, np.nan, r)
     assert conefit._fit._gauss_newton_gain(J.T @ J, J.T @ r_nan) == math.inf
 
@@ -905,11 +979,20 @@ def test_polish_from_the_host_matches_the_jitted_loop():
 
     depth = depth_of(TRUTH, HIDDEN).astype(np.float32)
     rng = np.random.default_rng(12)
-    depth = np.where(depth > 0, depth + np.float32(SIGMA) * rng.standard_normal(depth.shape).astype(np.float32), 0)
+    depth = np.where(
+        depth > 0,
+        depth + np.float32(SIGMA) * rng.standard_normal(depth.shape).astype(np.float32),
+        0,
+    )
     fit = conefit.fit_depth(depth, HIDDEN)
     obs = conefit._fit._observe(depth, HIDDEN, 1.0, True)
     data = conefit._fit._make_data(obs, HIDDEN, jnp.float32, None, True, 5e-5, 1.0)
-    cone = conefit._fit._make_cone(*(jnp.asarray(getattr(fit.cone, f), jnp.float64) for f in ("base", "axis", "height", "radius")))
+    cone = conefit._fit._make_cone(
+        *(
+            jnp.asarray(getattr(fit.cone, f), jnp.float64)
+            for f in ("base", "axis", "height", "radius")
+        )
+    )
     model = conefit._fit._Model(cone, conefit._fit._tangent_basis(cone.direction), (True,) * 4)
     sigma_logh = float(fit.std.height) / float(fit.cone.height)
     theta0 = model.initial(jnp.float64).at[-1].add(0.3 * sigma_logh)
@@ -919,7 +1002,9 @@ def test_polish_from_the_host_matches_the_jitted_loop():
     assert -0.45 <= moved <= -0.15, moved  # back towards the fit's log h
     assert abs(float(host[0][-1]) - float(jitted[0][-1])) <= 1e-6 * sigma_logh
     for a, b in zip(host[1:], jitted[1:]):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6 * float(np.max(np.abs(b))))
+        np.testing.assert_allclose(
+            np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6 * float(np.max(np.abs(b)))
+        )
 
 
 def test_polish_left_out_where_the_depth_sees_the_height(monkeypatch):
@@ -934,7 +1019,9 @@ def test_polish_left_out_where_the_depth_sees_the_height(monkeypatch):
     rng = np.random.default_rng(21)
     passes = []
     update = conefit._fit._polish_update_at
-    monkeypatch.setattr(conefit._fit, "_polish_update_at", lambda *a: passes.append(1) or update(*a))
+    monkeypatch.setattr(
+        conefit._fit, "_polish_update_at", lambda *a: passes.append(1) or update(*a)
+    )
     for cam, polished in ((VISIBLE, False), (HIDDEN, True)):
         depth0 = depth_of(TRUTH, cam)
         noisy = np.where(depth0 > 0, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
@@ -1009,7 +1096,9 @@ def test_lone_pixel_left_out_of_the_covariance():
         np.testing.assert_allclose(G, J[rows].T @ J[rows], rtol=1e-14, atol=0)
     out, grams_out = _fit._without_lone_pixels(J, grams, nd, real)
     assert np.all(out[17] == 0) and np.all(out[nd + 17] == 0)
-    np.testing.assert_array_equal(np.delete(out, [17, nd + 17], axis=0), np.delete(J, [17, nd + 17], axis=0))
+    np.testing.assert_array_equal(
+        np.delete(out, [17, nd + 17], axis=0), np.delete(J, [17, nd + 17], axis=0)
+    )
     # The grams of what is left, the band's untouched.
     np.testing.assert_allclose(sum(grams_out), out.T @ out, rtol=1e-12, atol=1e-15)
     assert grams_out[2] is grams[2]

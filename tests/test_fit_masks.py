@@ -27,7 +27,6 @@ import pytest
 import conefit
 from conefit._fit_masks import _clean_mask, _edge_points
 
-
 TRUTH = conefit.Cone(np.array([0.02, -0.01, 0.0]), np.array([0.1, 0.05, 1.0]), 0.4, 0.15)
 TARGET = np.array([0.0, 0.0, 0.15])
 render_mask = jax.jit(conefit.render_mask, static_argnames="capped")
@@ -38,8 +37,17 @@ def make_camera(azimuth_deg, *, distance=1.2, elevation=0.45, size=(640, 480), f
     a = math.radians(azimuth_deg)
     eye = TARGET + distance * np.array([0.9 * math.cos(a), 0.9 * math.sin(a), elevation])
     w, h = size
-    return conefit.Camera.look_at(eye=eye, target=TARGET, up=[0, 0, 1], fx=f, fy=f,
-                                  cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
+    return conefit.Camera.look_at(
+        eye=eye,
+        target=TARGET,
+        up=[0, 0, 1],
+        fx=f,
+        fy=f,
+        cx=(w - 1) / 2,
+        cy=(h - 1) / 2,
+        width=w,
+        height=h,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +63,9 @@ def errors(cone):
     return dict(
         base=float(np.linalg.norm(np.asarray(c.base) - np.asarray(TRUTH.base))),
         apex=float(np.linalg.norm(np.asarray(c.apex) - np.asarray(TRUTH.apex))),
-        axis=math.degrees(math.acos(min(1.0, float(np.dot(np.asarray(c.direction), np.asarray(TRUTH.direction)))))),
+        axis=math.degrees(
+            math.acos(min(1.0, float(np.dot(np.asarray(c.direction), np.asarray(TRUTH.direction)))))
+        ),
         height=abs(float(c.height) - float(TRUTH.height)),
         radius=abs(float(c.radius) - float(TRUTH.radius)),
     )
@@ -79,8 +89,10 @@ def test_three_views_no_guess(scene):
     assert_within(r.cone, 1e-3)
     # A right fit leaves the edge points at the quantisation level (0.29 px nominal).
     assert r.rms < 0.5
-    assert all(np.all(np.isfinite(np.asarray(x))) and np.all(np.asarray(x) > 0)
-               for x in (r.std.base, r.std.height, r.std.radius))
+    assert all(
+        np.all(np.isfinite(np.asarray(x))) and np.all(np.asarray(x) > 0)
+        for x in (r.std.base, r.std.height, r.std.radius)
+    )
 
 
 def test_three_views_flipped_pixels(scene):
@@ -104,7 +116,9 @@ def perturbed_init():
 
 def test_one_view_known_height(scene):
     cams, masks = scene
-    r = conefit.fit_masks(masks[:1], cams[:1], init=perturbed_init(), fixed=("height",), dtype=jnp.float32)
+    r = conefit.fit_masks(
+        masks[:1], cams[:1], init=perturbed_init(), fixed=("height",), dtype=jnp.float32
+    )
     assert r.converged, r.message
     assert_within(r.cone, 3e-3, degrees=0.5)
     assert float(r.std.height) == 0.0
@@ -143,8 +157,12 @@ def test_depth_and_masks_in_one_fit(scene):
     rng = np.random.default_rng(2)
     depth = np.asarray(render_depth(TRUTH, cams[0]), np.float64)
     depth = np.where(depth > 0, depth + 1e-3 * rng.standard_normal(depth.shape), 0.0)
-    r = conefit.fit_masks([None, masks[1], masks[2]], cams, depths=[depth.astype(np.float32), None, None],
-                          dtype=jnp.float32)
+    r = conefit.fit_masks(
+        [None, masks[1], masks[2]],
+        cams,
+        depths=[depth.astype(np.float32), None, None],
+        dtype=jnp.float32,
+    )
     assert r.converged, r.message
     assert_within(r.cone, 1e-3)
 
@@ -158,12 +176,19 @@ def test_depth_noise_given(scene, monkeypatch):
     cams, masks = scene
     seen = []
     observe = _fit_masks._observe
-    monkeypatch.setattr(_fit_masks, "_observe", lambda *a, **k: seen.append(k.get("noise")) or observe(*a, **k))
+    monkeypatch.setattr(
+        _fit_masks, "_observe", lambda *a, **k: seen.append(k.get("noise")) or observe(*a, **k)
+    )
     rng = np.random.default_rng(2)
     depth = np.asarray(render_depth(TRUTH, cams[0]), np.float64)
     depth = np.where(depth > 0, depth + 1e-3 * rng.standard_normal(depth.shape), 0.0)
-    r = conefit.fit_masks([None, masks[1], masks[2]], cams, depths=[depth.astype(np.float32), None, None],
-                          dtype=jnp.float32, noise=1e-3)
+    r = conefit.fit_masks(
+        [None, masks[1], masks[2]],
+        cams,
+        depths=[depth.astype(np.float32), None, None],
+        dtype=jnp.float32,
+        noise=1e-3,
+    )
     assert seen == [1e-3]
     assert r.converged, r.message
     assert_within(r.cone, 1e-3)
@@ -257,8 +282,19 @@ def test_regression_apex_hidden_in_every_view_is_not_a_confident_mirror_image():
         a = math.radians(az)
         el = math.radians(-55)
         eye = 1.2 * np.array([math.cos(el) * math.cos(a), math.cos(el) * math.sin(a), math.sin(el)])
-        cams.append(conefit.Camera.look_at(eye=eye, target=np.zeros(3), up=[0, 0, 1], fx=500, fy=500,
-                                           cx=319.5, cy=239.5, width=640, height=480))
+        cams.append(
+            conefit.Camera.look_at(
+                eye=eye,
+                target=np.zeros(3),
+                up=[0, 0, 1],
+                fx=500,
+                fy=500,
+                cx=319.5,
+                cy=239.5,
+                width=640,
+                height=480,
+            )
+        )
     masks = [np.asarray(render_mask(flat, c)) for c in cams]
     r = conefit.fit_masks(masks, cams, dtype=jnp.float32)
     assert not r.converged
@@ -274,14 +310,29 @@ def test_views_of_different_sizes_intrinsics_and_distortion():
     with its own focal lengths (fx != fy) and principal point. Exercises the per-image-size
     grouping of the edge residuals and the undistortion of edge points (masks are rendered
     through the distortion model by ray casting). Tolerances: the issue's 1 mm / 0.2 degrees."""
-    specs = [(0, (640, 480), 500.0, None), (120, (320, 240), 260.0, [-0.2, 0.05, 0.001, -0.001, 0.0]),
-             (240, (800, 600), 620.0, None)]
+    specs = [
+        (0, (640, 480), 500.0, None),
+        (120, (320, 240), 260.0, [-0.2, 0.05, 0.001, -0.001, 0.0]),
+        (240, (800, 600), 620.0, None),
+    ]
     cams = []
     for az, (w, h), f, dist in specs:
         a = math.radians(az)
         eye = TARGET + 1.2 * np.array([0.9 * math.cos(a), 0.9 * math.sin(a), 0.45])
-        cams.append(conefit.Camera.look_at(eye=eye, target=TARGET, up=[0, 0, 1], fx=f, fy=1.01 * f,
-                                           cx=(w - 1) / 2 + 3, cy=(h - 1) / 2 - 2, width=w, height=h, dist=dist))
+        cams.append(
+            conefit.Camera.look_at(
+                eye=eye,
+                target=TARGET,
+                up=[0, 0, 1],
+                fx=f,
+                fy=1.01 * f,
+                cx=(w - 1) / 2 + 3,
+                cy=(h - 1) / 2 - 2,
+                width=w,
+                height=h,
+                dist=dist,
+            )
+        )
     masks = [np.asarray(conefit.render_mask(TRUTH, c)) for c in cams]
     r = conefit.fit_masks(masks, cams, dtype=jnp.float32)
     assert r.converged, r.message

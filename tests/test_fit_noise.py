@@ -18,7 +18,6 @@ import conefit
 
 from .test_fit import SIGMA, TRUTH, camera, footprint, opening_angle, unit
 
-
 CRB_CAMERA = camera((1.0, 0.3, 0.6), 1.0, f=500.0, size=(640, 480))  # 18533 cone pixels
 N_DRAWS = 50
 
@@ -58,27 +57,38 @@ def crb():
     """
     u0 = np.asarray(TRUTH.direction)
     basis = _tangent_basis(u0)
-    theta0 = np.concatenate([np.asarray(TRUTH.apex), [0.0, 0.0], [opening_angle(TRUTH)], [float(TRUTH.height)]])
+    theta0 = np.concatenate(
+        [np.asarray(TRUTH.apex), [0.0, 0.0], [opening_angle(TRUTH)], [float(TRUTH.height)]]
+    )
     depth_fn = jax.jit(lambda th: conefit.render_depth(_crb_cone(th, u0, basis), CRB_CAMERA))
     parts_fn = jax.jit(lambda th: _parts(_crb_cone(th, u0, basis), CRB_CAMERA))
     part0 = np.asarray(parts_fn(theta0))
     keep = part0 > 0
-    scales = np.array([float(TRUTH.height)] * 3 + [1.0, 1.0, opening_angle(TRUTH), float(TRUTH.height)])
+    scales = np.array(
+        [float(TRUTH.height)] * 3 + [1.0, 1.0, opening_angle(TRUTH), float(TRUTH.height)]
+    )
     for i in range(7):
         for sign in (1, -1):
             th = theta0.copy()
             th[i] += sign * 1e-6 * scales[i]
             keep &= np.asarray(parts_fn(th)) == part0
     assert np.all(part0[keep] == 1)  # the cap is hidden: every kept pixel is lateral
-    J = np.asarray(jax.jit(jax.jacfwd(lambda th: conefit.render_depth(_crb_cone(th, u0, basis), CRB_CAMERA)))(theta0))
+    J = np.asarray(
+        jax.jit(jax.jacfwd(lambda th: conefit.render_depth(_crb_cone(th, u0, basis), CRB_CAMERA)))(
+            theta0
+        )
+    )
     J = J[keep]
     norms = np.linalg.norm(J, axis=0)
     assert norms[6] <= 1e-9 * norms[:6].min(), norms  # height is not depth-determined
     cov = SIGMA**2 * np.linalg.inv(J[:, :6].T @ J[:, :6])
     depth0 = np.asarray(depth_fn(theta0))
     return dict(
-        bound=np.sqrt(np.diag(cov)), basis=basis, depth=depth0,
-        n_kept=int(keep.sum()), n_hit=int((part0 > 0).sum()),
+        bound=np.sqrt(np.diag(cov)),
+        basis=basis,
+        depth=depth0,
+        n_kept=int(keep.sum()),
+        n_hit=int((part0 > 0).sum()),
     )
 
 
@@ -101,12 +111,24 @@ def noise_draws(crb):
             failed.append((k, fit.message))
         c = fit.cone
         u = np.asarray(c.direction)
-        rows.append(np.concatenate([
-            np.asarray(c.apex), u @ basis, [opening_angle(c)], [float(c.height), float(c.radius)],
-            np.asarray(c.base), u,
-        ]))
+        rows.append(
+            np.concatenate(
+                [
+                    np.asarray(c.apex),
+                    u @ basis,
+                    [opening_angle(c)],
+                    [float(c.height), float(c.radius)],
+                    np.asarray(c.base),
+                    u,
+                ]
+            )
+        )
         s = fit.std
-        stds.append(np.concatenate([np.asarray(s.base), np.asarray(s.axis), [float(s.height), float(s.radius)]]))
+        stds.append(
+            np.concatenate(
+                [np.asarray(s.base), np.asarray(s.axis), [float(s.height), float(s.radius)]]
+            )
+        )
     return dict(rows=np.array(rows), stds=np.array(stds), failed=failed)
 
 
@@ -125,15 +147,24 @@ def test_noise_cramer_rao(crb, noise_draws):
     """
     rows = noise_draws["rows"]
     assert not noise_draws["failed"], noise_draws["failed"]
-    truth = np.concatenate([
-        np.asarray(TRUTH.apex), [0.0, 0.0], [opening_angle(TRUTH)],
-        [float(TRUTH.height), float(TRUTH.radius)],
-    ])
+    truth = np.concatenate(
+        [
+            np.asarray(TRUTH.apex),
+            [0.0, 0.0],
+            [opening_angle(TRUTH)],
+            [float(TRUTH.height), float(TRUTH.radius)],
+        ]
+    )
     rms = np.sqrt(np.mean((rows[:, :8] - truth) ** 2, axis=0))
     ratio = rms[:6] / crb["bound"]
     names = ["apex x", "apex y", "apex z", "axis t1", "axis t2", "angle"]
     fp = footprint(TRUTH, CRB_CAMERA)
-    print("RMS / CRB:", dict(zip(names, ratio.round(3))), "height, radius RMS / footprint:", (rms[6:8] / fp).round(4))
+    print(
+        "RMS / CRB:",
+        dict(zip(names, ratio.round(3))),
+        "height, radius RMS / footprint:",
+        (rms[6:8] / fp).round(4),
+    )
     assert np.all(ratio <= 1.5), dict(zip(names, ratio.round(3)))
     assert rms[6] <= 0.25 * fp, (rms[6], fp)
     assert rms[7] <= 0.25 * fp, (rms[7], fp)

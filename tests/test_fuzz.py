@@ -49,10 +49,10 @@ import jax.numpy as jnp
 import mpmath as mp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, example, given, settings, strategies as st
+from hypothesis import HealthCheck, example, given, settings
+from hypothesis import strategies as st
 
 import conefit
-
 
 N_RAYS = 1024
 EXAMPLES = 45  # per dtype, plus the corner examples: 2 x 45 x 1024 + 15 x 1024 = 107520 rays
@@ -111,7 +111,11 @@ def _scene(seed, log_h, log_ratio, log_base, dtype):
     inner = around(zi, 0.9 * r * (1 - zi / h) * np.sqrt(rng.uniform(0, 1, n)))
     # Near the surface, and past the rim and the apex: grazing and near-miss rays.
     zs = h * rng.uniform(-0.2, 1.2, n)
-    rho_s = r * np.clip(1 - zs / h, 0, None) * (1 + rng.choice([-1, 1], n) * 10.0 ** rng.uniform(-8, 0, n))
+    rho_s = (
+        r
+        * np.clip(1 - zs / h, 0, None)
+        * (1 + rng.choice([-1, 1], n) * 10.0 ** rng.uniform(-8, 0, n))
+    )
     outer = around(zs, np.abs(rho_s))
     aims = np.where((kind == 0)[:, None], inner, outer)
     directions = np.where((kind == 2)[:, None], _unit_rows(rng, n), aims - origins)
@@ -140,7 +144,9 @@ def _segment_distance(px, py, ax, ay, bx, by):
 def _reference(cone, origins, directions, t, part, wide):
     """Distance of each hit point from the surface `part` names, and that surface's outward
     unit normal, in the precision `wide`; the inputs' own values are taken as exact."""
-    base, axis, h, r = (np.asarray(x).astype(wide) for x in (cone.base, cone.axis, cone.height, cone.radius))
+    base, axis, h, r = (
+        np.asarray(x).astype(wide) for x in (cone.base, cone.axis, cone.height, cone.radius)
+    )
     u = axis / np.sqrt(axis @ axis)
     points = origins.astype(wide) + t.astype(wide)[:, None] * directions.astype(wide)
     rho, zeta, e_rho = _meridian(points, base, u)
@@ -196,7 +202,9 @@ def _check(seed, log_h, log_ratio, log_base, dtype):
     idx = np.flatnonzero(on)
     if wide is not None and len(idx):
         # 2. Backward error.
-        distance, n_ref, rho = _reference(cone, origins[idx], directions[idx], t[idx], part[idx], wide)
+        distance, n_ref, rho = _reference(
+            cone, origins[idx], directions[idx], t[idx], part[idx], wide
+        )
         ratio = np.asarray(distance, np.float64) / (eps * L[idx])
         assert np.max(ratio) <= BOUND, (np.max(ratio), idx[np.argmax(ratio)])
         # 3. Unit, outward normals.
@@ -206,8 +214,9 @@ def _check(seed, log_h, log_ratio, log_base, dtype):
         assert np.all(np.abs(np.linalg.norm(n, axis=1) - 1) <= unit_limit)
         cos = np.clip(np.sum(n * np.asarray(n_ref, np.float64), axis=1), -1, 1)
         angle = np.arccos(cos)
-        limit = np.where(part[idx] == 2, 8 * eps,
-                         BOUND * eps * L[idx] / np.maximum(rho, 1e-300) + 8 * eps)
+        limit = np.where(
+            part[idx] == 2, 8 * eps, BOUND * eps * L[idx] / np.maximum(rho, 1e-300) + 8 * eps
+        )
         # arccos near 1 loses half the digits: compare through the chord as well.
         chord = np.linalg.norm(n - np.asarray(n_ref, np.float64), axis=1)
         assert np.all((angle <= limit) | (chord <= limit)), np.max(angle / limit)
@@ -217,8 +226,16 @@ def _check(seed, log_h, log_ratio, log_base, dtype):
             exact = float(_mp_distance(cone, origins[i], directions[i], t[i], part[i]))
             assert exact <= BOUND * eps * L[i], (exact, eps * L[i])
             if wide is not None:
-                got = float(_reference(cone, origins[i : i + 1], directions[i : i + 1], t[i : i + 1],
-                                       part[i : i + 1], wide)[0][0])
+                got = float(
+                    _reference(
+                        cone,
+                        origins[i : i + 1],
+                        directions[i : i + 1],
+                        t[i : i + 1],
+                        part[i : i + 1],
+                        wide,
+                    )[0][0]
+                )
                 # The long-double evaluation's own rounding: a few of its eps times L.
                 assert abs(got - exact) <= 16 * float(np.finfo(wide).eps) * L[i] + 1e-300
 
@@ -226,8 +243,12 @@ def _check(seed, log_h, log_ratio, log_base, dtype):
     o = origins[aimed].astype(np.float64)
     rho_o, zeta_o, _ = _meridian(o, base, np.asarray(cone.direction, np.float64))
     h, r = float(cone.height), float(cone.radius)
-    clear = np.minimum(_segment_distance(rho_o, zeta_o, r, 0, 0, h), _segment_distance(rho_o, zeta_o, 0, 0, r, 0))
-    outside = ((zeta_o < 0) | (zeta_o > h) | (rho_o > r * (1 - zeta_o / h))) & (clear > 4 * BOUND * eps * L[aimed])
+    clear = np.minimum(
+        _segment_distance(rho_o, zeta_o, r, 0, 0, h), _segment_distance(rho_o, zeta_o, 0, 0, r, 0)
+    )
+    outside = ((zeta_o < 0) | (zeta_o > h) | (rho_o > r * (1 - zeta_o / h))) & (
+        clear > 4 * BOUND * eps * L[aimed]
+    )
     rho_m, zeta_m, _ = _meridian(inner[aimed], base, np.asarray(cone.direction, np.float64))
     depth_in = np.minimum.reduce([zeta_m, (r * (1 - zeta_m / h) - rho_m) * h / np.hypot(h, r)])
     deep = depth_in > 4 * BOUND * eps * L[aimed]
@@ -251,14 +272,27 @@ SCENES = dict(
     log_ratio=st.floats(-4, 4),
     log_base=st.floats(-3, 2),
 )
-SETTINGS = settings(max_examples=EXAMPLES, derandomize=True, deadline=None, database=None,
-                    suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = settings(
+    max_examples=EXAMPLES,
+    derandomize=True,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 
 
 # The corners of the domain, which hypothesis's own search rarely reaches: needles and discs,
 # tiny and huge, near the origin and 100 m from it.
-CORNERS = [(11, -4, -4, -3), (12, -4, 4, -3), (13, 3, -4, 2), (14, 3, 4, 2), (15, -4, -4, 2),
-           (16, 3, -4, -3), (17, -4, 0, 2), (18, 0, 4, 0)]
+CORNERS = [
+    (11, -4, -4, -3),
+    (12, -4, 4, -3),
+    (13, 3, -4, 2),
+    (14, 3, 4, 2),
+    (15, -4, -4, 2),
+    (16, 3, -4, -3),
+    (17, -4, 0, 2),
+    (18, 0, 4, 0),
+]
 # Corner 12, a flat disc, found the float32 false-hit defect fixed in `_intersect` (the rim
 # check on lateral roots); its regression tests are below.
 FLAT_DISC = (12, -4, 4, -3)
@@ -293,17 +327,32 @@ def test_regression_flat_disc_far_from_origin_float32():
     axial test -h <= p_par <= 0 but lay outside the rim. Found by the fuzzing's corner scenes
     (seed 2, log_h -4, log_ratio 4, log_base 2); fixed by the rim check on lateral roots."""
     f = lambda v: np.asarray(v, np.float32)
-    cone = conefit.Cone(f([27.29806900024414, -75.4814453125, -59.6436653137207]),
-                        f([-0.04250872880220413, 0.03133495897054672, 0.019921232014894485]),
-                        f(9.999999747378752e-05), f(1.0))
-    origins = f([[8.322392463684082, -257.8651123046875, 4.808262825012207],
-                 [27.040250778198242, -75.47113037109375, -59.773841857910156]])
-    directions = f([[13961.0673828125, 137655.703125, -48709.81640625],
-                    [0.0009471781086176634, 0.0004458448674995452, 0.0008575959363952279]])
+    cone = conefit.Cone(
+        f([27.29806900024414, -75.4814453125, -59.6436653137207]),
+        f([-0.04250872880220413, 0.03133495897054672, 0.019921232014894485]),
+        f(9.999999747378752e-05),
+        f(1.0),
+    )
+    origins = f(
+        [
+            [8.322392463684082, -257.8651123046875, 4.808262825012207],
+            [27.040250778198242, -75.47113037109375, -59.773841857910156],
+        ]
+    )
+    directions = f(
+        [
+            [13961.0673828125, 137655.703125, -48709.81640625],
+            [0.0009471781086176634, 0.0004458448674995452, 0.0008575959363952279],
+        ]
+    )
     hit = _intersect(cone, origins, directions)
     t, part = np.asarray(hit.t), np.asarray(hit.part)
     eps = float(np.finfo(np.float32).eps)
-    L = np.linalg.norm(origins.astype(np.float64), axis=1) + np.linalg.norm(np.asarray(cone.base, np.float64)) + 1.0001
+    L = (
+        np.linalg.norm(origins.astype(np.float64), axis=1)
+        + np.linalg.norm(np.asarray(cone.base, np.float64))
+        + 1.0001
+    )
     for i in range(2):
         # The exact answer is a miss; a hit is acceptable only within the backward-error bound.
         if part[i] != 0:

@@ -79,7 +79,6 @@ from conefit._io import (
     write_json,
 )
 
-
 # A small camera and images: nothing here renders or fits, so nothing compiles but the
 # pixel-ray grid of this one camera size.
 W, H = 48, 36
@@ -105,16 +104,29 @@ def _png(width, height, data=b"\x00" * 64, bits=16):
     """A PNG whose header declares `width` x `height` grey pixels and whose image data is
     `data`, deflated: small on disk whatever it claims."""
     header = struct.pack(">IIBBBBB", width, height, bits, 0, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", header)
-            + _png_chunk(b"IDAT", zlib.compress(data)) + _png_chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + _png_chunk(b"IHDR", header)
+        + _png_chunk(b"IDAT", zlib.compress(data))
+        + _png_chunk(b"IEND", b"")
+    )
 
 
 def _tiff(width, height):
     """A little-endian TIFF header and first directory declaring `width` x `height` float32
     pixels, with 16 bytes of strip data."""
-    entries = [(256, 4, 1, width), (257, 4, 1, height), (258, 3, 1, 32), (259, 3, 1, 1),
-               (262, 3, 1, 1), (273, 4, 1, 8), (277, 3, 1, 1), (278, 4, 1, height),
-               (279, 4, 1, 16), (339, 3, 1, 3)]
+    entries = [
+        (256, 4, 1, width),
+        (257, 4, 1, height),
+        (258, 3, 1, 32),
+        (259, 3, 1, 1),
+        (262, 3, 1, 1),
+        (273, 4, 1, 8),
+        (277, 3, 1, 1),
+        (278, 4, 1, height),
+        (279, 4, 1, 16),
+        (339, 3, 1, 3),
+    ]
     ifd = struct.pack("<H", len(entries))
     for tag, kind, count, value in entries:
         ifd += struct.pack("<HHI", tag, kind, count) + struct.pack("<I", value)
@@ -125,7 +137,8 @@ def _tiff(width, height):
 def _npy(shape, dtype="<f8", data=b"\x00" * 64):
     buffer = io.BytesIO()
     np.lib.format.write_array_header_1_0(
-        buffer, {"descr": dtype, "fortran_order": False, "shape": shape})
+        buffer, {"descr": dtype, "fortran_order": False, "shape": shape}
+    )
     return buffer.getvalue() + data
 
 
@@ -143,30 +156,36 @@ NESTED = 100_000  # far past Python's recursion limit (1000) and OpenCV's nestin
 # ---------------------------------------------------------------------- 1-3: Cone, Camera, intersect
 
 
-@pytest.mark.parametrize("name, value", [
-    ("base", [np.nan, 0.0, 0.0]),
-    ("base", [0.0, 0.0]),
-    ("axis", [0.0, 0.0, 0.0]),
-    ("axis", [0.0, np.inf, 1.0]),
-    ("height", np.inf),
-    ("height", 0.0),
-    ("height", "tall"),
-    ("radius", -0.1),
-    ("radius", np.nan),
-    ("radius", None),
-])
+@pytest.mark.parametrize(
+    "name, value",
+    [
+        ("base", [np.nan, 0.0, 0.0]),
+        ("base", [0.0, 0.0]),
+        ("axis", [0.0, 0.0, 0.0]),
+        ("axis", [0.0, np.inf, 1.0]),
+        ("height", np.inf),
+        ("height", 0.0),
+        ("height", "tall"),
+        ("radius", -0.1),
+        ("radius", np.nan),
+        ("radius", None),
+    ],
+)
 def test_cone_invalid(name, value):
     fields = {"base": [0.0, 0.0, 0.0], "axis": [0.0, 0.0, 1.0], "height": 0.4, "radius": 0.1}
     with pytest.raises(ValueError, match=f"`{name}`"):
         conefit.Cone(**{**fields, name: value})
 
 
-@pytest.mark.parametrize("name, value", [
-    ("t", [0.0, np.inf, 0.0]),
-    ("R", np.eye(3)[[1, 0, 2]]),  # a permutation with det -1: a reflection
-    ("R", [[1.0, 0, 0], [0, 1, 0]]),
-    ("dist", [0.0, np.nan, 0.0, 0.0, 0.0]),
-])
+@pytest.mark.parametrize(
+    "name, value",
+    [
+        ("t", [0.0, np.inf, 0.0]),
+        ("R", np.eye(3)[[1, 0, 2]]),  # a permutation with det -1: a reflection
+        ("R", [[1.0, 0, 0], [0, 1, 0]]),
+        ("dist", [0.0, np.nan, 0.0, 0.0, 0.0]),
+    ],
+)
 def test_camera_invalid(name, value):
     with pytest.raises(ValueError, match=f"`{name}`"):
         conefit.Camera(50.0, 50.0, 23.5, 17.5, W, H, **{name: value})
@@ -228,10 +247,13 @@ def test_fit_depth_bad_camera_and_init():
     with pytest.raises(ValueError, match="`init` must be a conefit.Cone or None, got dict"):
         conefit.fit_depth(depth, CAMERA, init=dict(CONE))
     batched = conefit.Cone(np.zeros((2, 3)), np.tile([0.0, 0.0, 1.0], (2, 1)), [0.3, 0.4], 0.1)
-    with pytest.raises(ValueError, match=r"`init` must be a single cone, got one with batch shape \(2,\)"):
+    with pytest.raises(
+        ValueError, match=r"`init` must be a single cone, got one with batch shape \(2,\)"
+    ):
         conefit.fit_depth(depth, CAMERA, init=batched)
     # A Cone rebuilt by a tree operation skips Cone's checks: fit_depth does them.
     import jax
+
     negative = jax.tree.map(lambda x: -x, cone)
     with pytest.raises(ValueError, match="`init` must have finite fields"):
         conefit.fit_depth(depth, CAMERA, init=negative)
@@ -248,12 +270,21 @@ def test_fit_depth_bad_fixed():
         conefit.fit_depth(depth, CAMERA, init=cone, fixed="apex")
 
 
-@pytest.mark.parametrize("name, value", [
-    ("sigma", 0.0), ("sigma", "wide"), ("sigma", np.nan), ("sigma", True),
-    ("silhouette_weight", -1.0), ("silhouette_weight", np.inf),
-    ("max_steps", 0), ("max_steps", 10.5), ("max_rounds", -1),
-    ("capped", "yes"),
-])
+@pytest.mark.parametrize(
+    "name, value",
+    [
+        ("sigma", 0.0),
+        ("sigma", "wide"),
+        ("sigma", np.nan),
+        ("sigma", True),
+        ("silhouette_weight", -1.0),
+        ("silhouette_weight", np.inf),
+        ("max_steps", 0),
+        ("max_steps", 10.5),
+        ("max_rounds", -1),
+        ("capped", "yes"),
+    ],
+)
 def test_fit_depth_bad_options(name, value):
     with pytest.raises(ValueError, match=f"`{name}`"):
         conefit.fit_depth(_blob_depth(), CAMERA, **{name: value})
@@ -286,8 +317,13 @@ def test_truncated_and_corrupt_png_are_silent(tmp_path, capfd):
         "cut-idat.png": (data[:-20], "chunk runs past the end of the file"),
         "crc.png": (data[:60] + bytes([data[60] ^ 0xFF]) + data[61:], "CRC mismatch"),
         "short.png": (_png(W, H, data=b"\x00" * 100), f"holds 100 of the {H * (1 + 2 * W)} bytes"),
-        "bad-zlib.png": (data[:8] + _png_chunk(b"IHDR", data[16:29]) + _png_chunk(b"IDAT", b"junk")
-                         + _png_chunk(b"IEND", b""), "does not inflate"),
+        "bad-zlib.png": (
+            data[:8]
+            + _png_chunk(b"IHDR", data[16:29])
+            + _png_chunk(b"IDAT", b"junk")
+            + _png_chunk(b"IEND", b""),
+            "does not inflate",
+        ),
     }
     for name, (content, reason) in cases.items():
         path = tmp_path / name
@@ -328,8 +364,11 @@ def test_npy_huge_header_allocates_nothing(tmp_path):
     huge.write_bytes(_npy((100_000, 100_000)))
     tracemalloc.start()
     try:
-        with pytest.raises(InputError, match=r"truncated .npy file: its header declares float64 "
-                           r"of shape \(8000, 8000\) \(512000000 bytes\) but 64 bytes follow"):
+        with pytest.raises(
+            InputError,
+            match=r"truncated .npy file: its header declares float64 "
+            r"of shape \(8000, 8000\) \(512000000 bytes\) but 64 bytes follow",
+        ):
             read_depth(claim)
         with pytest.raises(InputError, match=r"shape \(100000, 100000\) \(10000000000 elements\)"):
             read_depth(huge)
@@ -385,7 +424,10 @@ def _snapshot(directory):
     for root, _, files in os.walk(directory):
         for name in files:
             path = os.path.join(root, name)
-            out[os.path.relpath(path, directory)] = (open(path, "rb").read(), os.stat(path).st_mtime_ns)
+            out[os.path.relpath(path, directory)] = (
+                open(path, "rb").read(),
+                os.stat(path).st_mtime_ns,
+            )
     return out
 
 
@@ -405,6 +447,7 @@ def _write(name, content):
             path.write_bytes(content)
         else:
             path.write_text(content)
+
     return setup
 
 
@@ -420,8 +463,11 @@ def _crc_png(tmp):
 
 
 def _pickle_npy(tmp):
-    np.save(tmp / "bad.npy", np.array([_CreatesFileWhenUnpickled(tmp / "ran")], dtype=object),
-            allow_pickle=True)
+    np.save(
+        tmp / "bad.npy",
+        np.array([_CreatesFileWhenUnpickled(tmp / "ran")], dtype=object),
+        allow_pickle=True,
+    )
 
 
 def _truncated_npy(tmp):
@@ -441,8 +487,11 @@ def _camera_without(key):
         text = (tmp / "cam.yaml").read_text()
         lines = text.splitlines(keepends=True)
         start = next(i for i, line in enumerate(lines) if line.startswith(key + ":"))
-        end = next((i for i in range(start + 1, len(lines)) if not lines[i].startswith(" ")), len(lines))
+        end = next(
+            (i for i in range(start + 1, len(lines)) if not lines[i].startswith(" ")), len(lines)
+        )
         (tmp / "bad.yaml").write_text("".join(lines[:start] + lines[end:]))
+
     return setup
 
 
@@ -456,59 +505,160 @@ def _unreadable(tmp):
 
 
 FIT = ["fit", "{tmp}/depth.png", "--camera", "{tmp}/cam.yaml"]
-RENDER = ["render", "--camera", "{tmp}/cam.yaml", "--cone", "{tmp}/cone.json", "--depth", "{tmp}/out.png"]
+RENDER = [
+    "render",
+    "--camera",
+    "{tmp}/cam.yaml",
+    "--cone",
+    "{tmp}/cone.json",
+    "--depth",
+    "{tmp}/out.png",
+]
 
 # (id, argv, setup(tmp) or None, what the one line must contain)
 CLI_CASES = [
-    ("depth-missing", ["fit", "{tmp}/nope.png", "--camera", "{tmp}/cam.yaml"], None, "nope.png: no such file"),
+    (
+        "depth-missing",
+        ["fit", "{tmp}/nope.png", "--camera", "{tmp}/cam.yaml"],
+        None,
+        "nope.png: no such file",
+    ),
     ("depth-unreadable", FIT, _unreadable, "depth.png: cannot read: Permission denied"),
-    ("depth-truncated-png", ["fit", "{tmp}/bad.png", "--camera", "{tmp}/cam.yaml"], _truncated_png,
-     "bad.png: truncated or corrupt PNG"),
-    ("depth-png-crc", ["fit", "{tmp}/bad.png", "--camera", "{tmp}/cam.yaml"], _crc_png, "CRC mismatch"),
-    ("depth-huge-png", ["fit", "{tmp}/bad.png", "--camera", "{tmp}/cam.yaml"],
-     _write("bad.png", _png(100_000, 100_000)), "header declares a 100000x100000 image"),
-    ("depth-png-short-data", ["fit", "{tmp}/bad.png", "--camera", "{tmp}/cam.yaml"],
-     _write("bad.png", _png(W, H)), "its image data holds 64 of the"),
-    ("depth-huge-tiff", ["fit", "{tmp}/bad.tiff", "--camera", "{tmp}/cam.yaml"],
-     _write("bad.tiff", _tiff(60_000, 60_000)), "header declares a 60000x60000 image"),
-    ("depth-pickle-npy", ["fit", "{tmp}/bad.npy", "--camera", "{tmp}/cam.yaml"], _pickle_npy,
-     "holds Python objects"),
-    ("depth-huge-npy", ["fit", "{tmp}/bad.npy", "--camera", "{tmp}/cam.yaml"],
-     _write("bad.npy", _npy((100_000, 100_000))), "(10000000000 elements)"),
-    ("depth-truncated-npy", ["fit", "{tmp}/bad.npy", "--camera", "{tmp}/cam.yaml"], _truncated_npy,
-     "truncated .npy file"),
-    ("depth-negative", ["fit", "{tmp}/bad.tiff", "--camera", "{tmp}/cam.yaml"], _negative_tiff,
-     "1 negative depths (min -2 m)"),
-    ("depth-wrong-size", ["fit", "{tmp}/bad.png", "--camera", "{tmp}/cam.yaml"],
-     lambda tmp: write_depth(tmp / "bad.png", np.ones((H, W + 1))), f"image is {W + 1}x{H} but the camera is {W}x{H}"),
-    ("depth-no-valid-pixel", ["fit", "{tmp}/bad.png", "--camera", "{tmp}/cam.yaml"],
-     lambda tmp: write_depth(tmp / "bad.png", np.zeros((H, W))), "`depth` has 0 valid pixels"),
-    ("depth-scale-negative", FIT + ["--depth-scale", "-1"], None, "--depth-scale must be a finite number > 0"),
-    ("camera-missing-key", ["fit", "{tmp}/depth.png", "--camera", "{tmp}/bad.yaml"],
-     _camera_without("camera_matrix"), "bad.yaml: missing key camera_matrix"),
-    ("camera-not-rotation", ["fit", "{tmp}/depth.png", "--camera", "{tmp}/bad.json"],
-     _camera_json(R=[[2.0, 0, 0], [0, 2, 0], [0, 0, 2]]), "`R` is not a rotation"),
-    ("camera-nan-fx", RENDER[:2] + ["{tmp}/bad.json"] + RENDER[3:], _camera_json(fx=float("nan")),
-     "focal length fx = nan"),
-    ("camera-nested-json", ["fit", "{tmp}/depth.png", "--camera", "{tmp}/bad.json"],
-     _write("bad.json", '{"fx": ' + "[" * NESTED + "]" * NESTED + "}"), "nested too deeply"),
+    (
+        "depth-truncated-png",
+        ["fit", "{tmp}/bad.png", "--camera", "{tmp}/cam.yaml"],
+        _truncated_png,
+        "bad.png: truncated or corrupt PNG",
+    ),
+    (
+        "depth-png-crc",
+        ["fit", "{tmp}/bad.png", "--camera", "{tmp}/cam.yaml"],
+        _crc_png,
+        "CRC mismatch",
+    ),
+    (
+        "depth-huge-png",
+        ["fit", "{tmp}/bad.png", "--camera", "{tmp}/cam.yaml"],
+        _write("bad.png", _png(100_000, 100_000)),
+        "header declares a 100000x100000 image",
+    ),
+    (
+        "depth-png-short-data",
+        ["fit", "{tmp}/bad.png", "--camera", "{tmp}/cam.yaml"],
+        _write("bad.png", _png(W, H)),
+        "its image data holds 64 of the",
+    ),
+    (
+        "depth-huge-tiff",
+        ["fit", "{tmp}/bad.tiff", "--camera", "{tmp}/cam.yaml"],
+        _write("bad.tiff", _tiff(60_000, 60_000)),
+        "header declares a 60000x60000 image",
+    ),
+    (
+        "depth-pickle-npy",
+        ["fit", "{tmp}/bad.npy", "--camera", "{tmp}/cam.yaml"],
+        _pickle_npy,
+        "holds Python objects",
+    ),
+    (
+        "depth-huge-npy",
+        ["fit", "{tmp}/bad.npy", "--camera", "{tmp}/cam.yaml"],
+        _write("bad.npy", _npy((100_000, 100_000))),
+        "(10000000000 elements)",
+    ),
+    (
+        "depth-truncated-npy",
+        ["fit", "{tmp}/bad.npy", "--camera", "{tmp}/cam.yaml"],
+        _truncated_npy,
+        "truncated .npy file",
+    ),
+    (
+        "depth-negative",
+        ["fit", "{tmp}/bad.tiff", "--camera", "{tmp}/cam.yaml"],
+        _negative_tiff,
+        "1 negative depths (min -2 m)",
+    ),
+    (
+        "depth-wrong-size",
+        ["fit", "{tmp}/bad.png", "--camera", "{tmp}/cam.yaml"],
+        lambda tmp: write_depth(tmp / "bad.png", np.ones((H, W + 1))),
+        f"image is {W + 1}x{H} but the camera is {W}x{H}",
+    ),
+    (
+        "depth-no-valid-pixel",
+        ["fit", "{tmp}/bad.png", "--camera", "{tmp}/cam.yaml"],
+        lambda tmp: write_depth(tmp / "bad.png", np.zeros((H, W))),
+        "`depth` has 0 valid pixels",
+    ),
+    (
+        "depth-scale-negative",
+        FIT + ["--depth-scale", "-1"],
+        None,
+        "--depth-scale must be a finite number > 0",
+    ),
+    (
+        "camera-missing-key",
+        ["fit", "{tmp}/depth.png", "--camera", "{tmp}/bad.yaml"],
+        _camera_without("camera_matrix"),
+        "bad.yaml: missing key camera_matrix",
+    ),
+    (
+        "camera-not-rotation",
+        ["fit", "{tmp}/depth.png", "--camera", "{tmp}/bad.json"],
+        _camera_json(R=[[2.0, 0, 0], [0, 2, 0], [0, 0, 2]]),
+        "`R` is not a rotation",
+    ),
+    (
+        "camera-nan-fx",
+        RENDER[:2] + ["{tmp}/bad.json"] + RENDER[3:],
+        _camera_json(fx=float("nan")),
+        "focal length fx = nan",
+    ),
+    (
+        "camera-nested-json",
+        ["fit", "{tmp}/depth.png", "--camera", "{tmp}/bad.json"],
+        _write("bad.json", '{"fx": ' + "[" * NESTED + "]" * NESTED + "}"),
+        "nested too deeply",
+    ),
     ("camera-directory", ["fit", "{tmp}/depth.png", "--camera", "{tmp}"], None, "is a directory"),
-    ("init-nested-json", FIT + ["--init", "{tmp}/bad.json"],
-     _write("bad.json", '{"base": ' + "[" * NESTED + "]" * NESTED + "}"), "bad.json: not valid JSON for conefit: nested too deeply"),
-    ("init-huge-integer", FIT + ["--init", "{tmp}/bad.json"],
-     _write("bad.json", '{"height": 1' + "0" * 5000 + "}"), "bad.json: not valid JSON"),
-    ("init-nan", FIT + ["--init", "{tmp}/bad.json"], _write("bad.json", json.dumps({**CONE, "height": float("nan")})),
-     "`height` must be finite"),
-    ("cone-zero-axis", RENDER[:4] + ["{tmp}/bad.json"] + RENDER[5:],
-     _write("bad.json", json.dumps({**CONE, "axis": [0, 0, 0]})), "`axis` must be non-zero"),
-    ("cone-nested-json", RENDER[:4] + ["{tmp}/bad.json"] + RENDER[5:],
-     _write("bad.json", "[" * NESTED + "]" * NESTED), "nested too deeply"),
+    (
+        "init-nested-json",
+        FIT + ["--init", "{tmp}/bad.json"],
+        _write("bad.json", '{"base": ' + "[" * NESTED + "]" * NESTED + "}"),
+        "bad.json: not valid JSON for conefit: nested too deeply",
+    ),
+    (
+        "init-huge-integer",
+        FIT + ["--init", "{tmp}/bad.json"],
+        _write("bad.json", '{"height": 1' + "0" * 5000 + "}"),
+        "bad.json: not valid JSON",
+    ),
+    (
+        "init-nan",
+        FIT + ["--init", "{tmp}/bad.json"],
+        _write("bad.json", json.dumps({**CONE, "height": float("nan")})),
+        "`height` must be finite",
+    ),
+    (
+        "cone-zero-axis",
+        RENDER[:4] + ["{tmp}/bad.json"] + RENDER[5:],
+        _write("bad.json", json.dumps({**CONE, "axis": [0, 0, 0]})),
+        "`axis` must be non-zero",
+    ),
+    (
+        "cone-nested-json",
+        RENDER[:4] + ["{tmp}/bad.json"] + RENDER[5:],
+        _write("bad.json", "[" * NESTED + "]" * NESTED),
+        "nested too deeply",
+    ),
     ("json-dir-missing", FIT + ["--json", "{tmp}/no/such/fit.json"], None, "does not exist"),
     ("overlay-is-directory", FIT + ["--overlay", "{tmp}"], None, "is a directory"),
 ]
 
 
-@pytest.mark.parametrize("argv, setup, expected", [c[1:] for c in CLI_CASES], ids=[c[0] for c in CLI_CASES])
+@pytest.mark.parametrize(
+    "argv, setup, expected", [c[1:] for c in CLI_CASES], ids=[c[0] for c in CLI_CASES]
+)
 def test_cli_errors(capfd, monkeypatch, files, argv, setup, expected):
     if setup is _unreadable and os.geteuid() == 0:
         # Root reads files without read permission: the refusal the OS gives everyone else
@@ -542,10 +692,12 @@ def test_cli_usage_errors(capfd, files):
     traceback, nothing written."""
     before = _snapshot(files)
     fit = [a.replace("{tmp}", str(files)) for a in FIT]
-    for argv, expected in ((fit + ["--bogus"], "unrecognized arguments: --bogus"),
-                           (fit + ["--depth-scale"], "argument --depth-scale: expected one argument"),
-                           (["fit"], "required"),
-                           (["frobnicate"], "invalid choice: 'frobnicate'")):
+    for argv, expected in (
+        (fit + ["--bogus"], "unrecognized arguments: --bogus"),
+        (fit + ["--depth-scale"], "argument --depth-scale: expected one argument"),
+        (["fit"], "required"),
+        (["frobnicate"], "invalid choice: 'frobnicate'"),
+    ):
         code = main(argv)
         out, err = capfd.readouterr()
         assert code == 2 and out == "", (argv, code, out)
@@ -570,12 +722,27 @@ def test_subprocess_no_traceback(files):
     env["XDG_CACHE_HOME"] = str(files / "xdg")
     before = _snapshot(files)
     proc = subprocess.run(
-        [sys.executable, "-m", "conefit", "fit", str(files / "bad.png"), "--camera",
-         str(files / "cam.yaml"), "--json", str(files / "fit.json")],
-        capture_output=True, text=True, env=env, timeout=300)
+        [
+            sys.executable,
+            "-m",
+            "conefit",
+            "fit",
+            str(files / "bad.png"),
+            "--camera",
+            str(files / "cam.yaml"),
+            "--json",
+            str(files / "fit.json"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert proc.returncode == 2, proc.stderr
     assert proc.stdout == ""
-    assert proc.stderr.count("\n") == 1 and proc.stderr.startswith("conefit fit: error: "), proc.stderr
+    assert proc.stderr.count("\n") == 1 and proc.stderr.startswith("conefit fit: error: "), (
+        proc.stderr
+    )
     assert "Traceback" not in proc.stderr
     assert "bad.png: truncated or corrupt PNG" in proc.stderr
     after = {k: v for k, v in _snapshot(files).items() if not k.startswith("xdg")}

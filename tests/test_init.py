@@ -95,10 +95,15 @@ def test_cone_from_cap_on_a_visible_cap():
     clean = depth_of(TRUTH, VISIBLE)
     r = float(TRUTH.radius)
     cases = [(clean, dict(axis=0.1, base=0.005 * r, height=0.01, radius=0.01))]
-    cases += [(noisy(clean, seed), dict(axis=0.2, base=0.03 * r, height=0.06, radius=0.03)) for seed in range(1, 6)]
+    cases += [
+        (noisy(clean, seed), dict(axis=0.2, base=0.03 * r, height=0.06, radius=0.03))
+        for seed in range(1, 6)
+    ]
     for depth, tol in cases:
         obs, points, size = samples(depth, VISIBLE)
-        err = start_errors(_fit._cone_from_cap(points, obs.noise, size, np.random.default_rng(0)), TRUTH, VISIBLE)
+        err = start_errors(
+            _fit._cone_from_cap(points, obs.noise, size, np.random.default_rng(0)), TRUTH, VISIBLE
+        )
         assert err["axis"] < tol["axis"] and err["base"] < tol["base"], (err, tol)
         assert abs(err["height"]) < tol["height"] and abs(err["radius"]) < tol["radius"], (err, tol)
 
@@ -182,11 +187,20 @@ def _cap_scene():
     1189 pixels, 2.8 m from a 640x480 f = 500 camera that sees the cap 61 degrees below the
     base plane."""
     axis = np.array([0.756271, 0.35149, -0.551823])
-    cone = conefit.Cone(np.array([-0.161031, -0.074842, 0.117499]), axis / np.linalg.norm(axis), 0.425856, 0.096016)
+    cone = conefit.Cone(
+        np.array([-0.161031, -0.074842, 0.117499]), axis / np.linalg.norm(axis), 0.425856, 0.096016
+    )
     f32 = lambda x: np.asarray(x, np.float32)
     cam = conefit.Camera.look_at(
-        f32([-1.380257, -2.00707, 1.297661]), f32([0.0, 0.0, 0.0]), f32([-0.97746, -0.124506, 0.170498]),
-        f32(500), f32(500), f32(319.5), f32(239.5), 640, 480,
+        f32([-1.380257, -2.00707, 1.297661]),
+        f32([0.0, 0.0, 0.0]),
+        f32([-0.97746, -0.124506, 0.170498]),
+        f32(500),
+        f32(500),
+        f32(319.5),
+        f32(239.5),
+        640,
+        480,
     )
     clean = np.asarray(jax.jit(conefit.render_depth)(cone, cam))
     return cone, cam, noisy(clean, 34).astype(np.float32)
@@ -246,8 +260,17 @@ def test_regression_small_object_keeps_the_best_of_its_starts():
     axis = unit((-0.64706, -0.760062, 0.060157))
     h, r = 0.10569568183723424, 0.02854923826900106
     f = lambda x: np.asarray(x, np.float32)
-    cam = conefit.Camera.look_at(f((0.861109, 2.155566, 0.389053)), f((0, 0, 0)), f((-0.110729, 0.789211, 0.604057)),
-                                 f(500.0), f(500.0), f(319.5), f(239.5), 640, 480)
+    cam = conefit.Camera.look_at(
+        f((0.861109, 2.155566, 0.389053)),
+        f((0, 0, 0)),
+        f((-0.110729, 0.789211, 0.604057)),
+        f(500.0),
+        f(500.0),
+        f(319.5),
+        f(239.5),
+        640,
+        480,
+    )
     cone = conefit.Cone(f(-0.5 * h * axis), f(axis), np.float32(h), np.float32(r))
     clean = np.asarray(conefit.render_depth(cone, cam))
     for seed in (0, 3, 5):

@@ -22,14 +22,15 @@ from .helpers import (
     surface_points,
 )
 
-
 intersect = jax.jit(conefit.intersect, static_argnames="capped")
 
 
 def make_cone(c, dtype):
     return conefit.Cone(
-        jnp.asarray(c["base"], dtype), jnp.asarray(c["axis"], dtype),
-        jnp.asarray(c["height"], dtype), jnp.asarray(c["radius"], dtype),
+        jnp.asarray(c["base"], dtype),
+        jnp.asarray(c["axis"], dtype),
+        jnp.asarray(c["height"], dtype),
+        jnp.asarray(c["radius"], dtype),
     )
 
 
@@ -57,10 +58,16 @@ def check_against_reference(cones, origins, directions, dtype, *, capped=True, t
     c = as_dtype(cones, dtype)
     o = np.asarray(np.asarray(origins, dtype), np.float64)
     d = np.asarray(np.asarray(directions, dtype), np.float64)
-    hit = intersect(make_cone(c, dtype), jnp.asarray(o, dtype), jnp.asarray(d, dtype), capped=capped)
+    hit = intersect(
+        make_cone(c, dtype), jnp.asarray(o, dtype), jnp.asarray(d, dtype), capped=capped
+    )
     assert hit.t.dtype == dtype and hit.normal.dtype == dtype
     t_ref, n_ref, p_ref = reference_batch(c, o, d, capped)
-    t, normal, part = np.asarray(hit.t, np.float64), np.asarray(hit.normal, np.float64), np.asarray(hit.part)
+    t, normal, part = (
+        np.asarray(hit.t, np.float64),
+        np.asarray(hit.normal, np.float64),
+        np.asarray(hit.part),
+    )
     np.testing.assert_array_equal(part, p_ref)
     hits = p_ref != MISS
     dlen = np.linalg.norm(d, axis=1)
@@ -109,9 +116,7 @@ def test_far_camera_float32_rms():
     cones = random_cones(rng, 400)
     size = cones["height"] + cones["radius"]
     o, d, _ = aimed_rays(rng, cones, 300.0 * size[:, None])
-    err = check_against_reference(
-        cones, o, d, jnp.float32, t_tol=np.inf, n_tol=np.inf
-    )
+    err = check_against_reference(cones, o, d, jnp.float32, t_tol=np.inf, n_tol=np.inf)
     assert np.sqrt(np.mean((err / size) ** 2)) <= 1e-4
 
 
@@ -137,7 +142,12 @@ def test_special_rays(dtype, capped):
         (apex + 2 * (0.6 * u - 0.8 * e2), -(0.6 * u - 0.8 * e2)),
     ]
     for o_, d_ in apex_rays:
-        hit = intersect(make_cone(dict(base=base, axis=axis, height=h, radius=r), dtype), jnp.asarray(o_, dtype), jnp.asarray(d_, dtype), capped=capped)
+        hit = intersect(
+            make_cone(dict(base=base, axis=axis, height=h, radius=r), dtype),
+            jnp.asarray(o_, dtype),
+            jnp.asarray(d_, dtype),
+            capped=capped,
+        )
         assert np.isinf(hit.t) or abs(float(hit.t) - 2) <= 64 * EPS[np.dtype(dtype)]
     rays = [
         (apex + 3 * u, -u),  # along the axis from above: hits the apex
@@ -153,7 +163,12 @@ def test_special_rays(dtype, capped):
     o = np.array([x for x, _ in rays])
     d = np.array([y for _, y in rays])
     n = len(rays)
-    cones = dict(base=np.tile(base, (n, 1)), axis=np.tile(axis, (n, 1)), height=np.full(n, h), radius=np.full(n, r))
+    cones = dict(
+        base=np.tile(base, (n, 1)),
+        axis=np.tile(axis, (n, 1)),
+        height=np.full(n, h),
+        radius=np.full(n, r),
+    )
     eps = EPS[np.dtype(dtype)]
     # Generic conditioning (incidence cosines here are >= 0.15) and distances <= 3: as in
     # test_against_reference. Normals: rays along the axis meet the surface at the apex, where
@@ -162,7 +177,9 @@ def test_special_rays(dtype, capped):
     n_tol = np.full(n, 1e3 * eps / r)
     n_tol[: 1 if capped else 2] = 2.0
     check_against_reference(cones, o, d, dtype, capped=capped, t_tol=t_tol, n_tol=n_tol)
-    hit = intersect(make_cone(cones, dtype), jnp.asarray(o, dtype), jnp.asarray(d, dtype), capped=capped)
+    hit = intersect(
+        make_cone(cones, dtype), jnp.asarray(o, dtype), jnp.asarray(d, dtype), capped=capped
+    )
     lengths = np.linalg.norm(np.asarray(hit.normal, np.float64), axis=1)
     np.testing.assert_allclose(lengths[np.asarray(hit.part) > 0], 1, atol=8 * eps)
     if capped:  # every ray from inside the closed solid leaves it somewhere
@@ -227,7 +244,9 @@ def test_grazing_rays_finite(dtype):
     eps = EPS[np.dtype(dtype)]
     assert np.all(np.abs(t[hits] - 2) <= 64 * np.sqrt(eps))
     # Derivatives: the sum over rays mixes hits and misses.
-    loss = lambda c, o, d: jnp.sum(jnp.where(jnp.isfinite(intersect(c, o, d).t), intersect(c, o, d).t, 0))
+    loss = lambda c, o, d: jnp.sum(
+        jnp.where(jnp.isfinite(intersect(c, o, d).t), intersect(c, o, d).t, 0)
+    )
     grads = jax.grad(loss, argnums=(0, 1, 2))(cone, o, d)
     assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
     jac = jax.jacfwd(lambda d: intersect(cone, o, d).normal)(d)
@@ -241,18 +260,39 @@ def test_no_nan_gradients_anywhere():
     base, axis, h, r = jnp.array([0.0, 0, 0]), jnp.array([0.0, 0, 1]), 1.0, 0.5
     cone = conefit.Cone(base, axis, h, r)
     g = jnp.array([0.5, 0, -1.0]) / jnp.sqrt(1.25)  # a generatrix direction
-    o = jnp.array([
-        [5.0, 5, 5], [0, 0, 3], [0, 0, -3], [0, 0, 1], [1, 0, 0.5], [-2.0, 0.3, 0.5],
-        [0, 0, 0.5], [0.3, 0, 2], [0, 0, 3], [0.5, 0, 0],
-    ])
-    d = jnp.stack([
-        jnp.array([1.0, 0, 0]), jnp.array([0, 0, -1.0]), jnp.array([0, 0, 1.0]),
-        jnp.array([0, 0, -1.0]), jnp.array([0, 0, 0.0]), g, jnp.array([1.0, 0, 0]),
-        -g, jnp.array([0.0, 0, 1]), jnp.array([1.0, 0, 0]),
-    ])
+    o = jnp.array(
+        [
+            [5.0, 5, 5],
+            [0, 0, 3],
+            [0, 0, -3],
+            [0, 0, 1],
+            [1, 0, 0.5],
+            [-2.0, 0.3, 0.5],
+            [0, 0, 0.5],
+            [0.3, 0, 2],
+            [0, 0, 3],
+            [0.5, 0, 0],
+        ]
+    )
+    d = jnp.stack(
+        [
+            jnp.array([1.0, 0, 0]),
+            jnp.array([0, 0, -1.0]),
+            jnp.array([0, 0, 1.0]),
+            jnp.array([0, 0, -1.0]),
+            jnp.array([0, 0, 0.0]),
+            g,
+            jnp.array([1.0, 0, 0]),
+            -g,
+            jnp.array([0.0, 0, 1]),
+            jnp.array([1.0, 0, 0]),
+        ]
+    )
     for fn in (lambda c, o, d: intersect(c, o, d).t, lambda c, o, d: intersect(c, o, d).normal):
         for jac in (jax.jacfwd, jax.jacrev):
-            out = jac(lambda c, o, d: jnp.where(jnp.isinf(fn(c, o, d)), 0, fn(c, o, d)), argnums=(0, 1, 2))(cone, o, d)
+            out = jac(
+                lambda c, o, d: jnp.where(jnp.isinf(fn(c, o, d)), 0, fn(c, o, d)), argnums=(0, 1, 2)
+            )(cone, o, d)
             assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(out))
     hit = intersect(cone, o, d)
     assert np.all(np.isfinite(np.asarray(hit.normal)))
@@ -293,9 +333,7 @@ def test_derivatives_match_central_differences(part):
     # (curvature up to ~1/(0.1 r) ~ 1e2 at incidence cosines >= 0.3, so <= 1e-8) and
     # rounding ~ eps |f| / step ~ 1e-10. Tolerance 1e-6 absolute on derivatives of O(1-100).
     step = 1e-6
-    fd = central_jvp(
-        lambda s: f(jax.tree.map(lambda a, b: a + s * b, x, v)), 0.0, 1.0, step
-    )
+    fd = central_jvp(lambda s: f(jax.tree.map(lambda a, b: a + s * b, x, v)), 0.0, 1.0, step)
     jvp, fd = np.asarray(jvp), np.asarray(fd)
     err = np.abs(jvp - fd) / (1 + np.abs(fd))
     assert np.all(err <= 1e-6), err.max()
@@ -327,17 +365,23 @@ def test_broadcasting_and_vmap(shape):
     assert hit.t.shape == shape and hit.normal.shape == shape + (3,) and hit.part.shape == shape
     flat = intersect(cone, o.reshape(-1, 3), jnp.broadcast_to(d, o.reshape(-1, 3).shape))
     # Same rays, another compilation: equal to a few roundings.
-    np.testing.assert_allclose(np.asarray(hit.t).ravel(), np.asarray(flat.t), rtol=8 * EPS[np.dtype("float64")])
+    np.testing.assert_allclose(
+        np.asarray(hit.t).ravel(), np.asarray(flat.t), rtol=8 * EPS[np.dtype("float64")]
+    )
     # vmap over a batch of cones against the same rays, and a broadcast cone batch.
     cones = jax.tree.map(lambda x: jnp.stack([x, x * 1.1]), cone)
     vm = jax.vmap(conefit.intersect, in_axes=(0, None, None))(cones, o, d)
     assert vm.t.shape == (2,) + shape
-    np.testing.assert_allclose(np.asarray(vm.t[0]), np.asarray(hit.t), rtol=8 * EPS[np.dtype("float64")])
+    np.testing.assert_allclose(
+        np.asarray(vm.t[0]), np.asarray(hit.t), rtol=8 * EPS[np.dtype("float64")]
+    )
 
 
 def test_float32_stays_float32_under_x64():
     assert jax.config.jax_enable_x64
-    cone = conefit.Cone(np.zeros(3, np.float32), np.array([0, 0, 1], np.float32), np.float32(1), np.float32(0.5))
+    cone = conefit.Cone(
+        np.zeros(3, np.float32), np.array([0, 0, 1], np.float32), np.float32(1), np.float32(0.5)
+    )
     o, d = jnp.array([0.1, 0, 3], jnp.float32), jnp.array([0, 0, -1], jnp.float32)
     hit = conefit.intersect(cone, o, d)
     assert hit.t.dtype == jnp.float32 and hit.normal.dtype == jnp.float32

@@ -30,7 +30,6 @@ from conefit._io import (
     write_mask,
 )
 
-
 HEIGHT, WIDTH = 24, 32
 
 
@@ -381,8 +380,15 @@ def test_mask_missing_and_text(tmp_path):
 def _camera(**kwargs):
     rvec = np.array([0.1, -0.2, 0.3])
     fields = dict(
-        fx=525.5, fy=520.25, cx=15.5, cy=11.75, width=WIDTH, height=HEIGHT,
-        R=cv2.Rodrigues(rvec)[0], t=[0.1, -0.05, 1.5], dist=[0.1, -0.02, 0.001, 0.002, 0.003],
+        fx=525.5,
+        fy=520.25,
+        cx=15.5,
+        cy=11.75,
+        width=WIDTH,
+        height=HEIGHT,
+        R=cv2.Rodrigues(rvec)[0],
+        t=[0.1, -0.05, 1.5],
+        dist=[0.1, -0.02, 0.001, 0.002, 0.003],
     )
     fields.update(kwargs)
     return Camera(**fields)
@@ -392,8 +398,13 @@ def _assert_same_camera(a, b):
     assert (a.width, a.height) == (b.width, b.height)
     for name in ("fx", "fy", "cx", "cy", "R", "t", "dist"):
         # Text round trips of float64 values: OpenCV prints 17 significant digits.
-        np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)),
-                                   rtol=1e-15, atol=1e-15, err_msg=name)
+        np.testing.assert_allclose(
+            np.asarray(getattr(a, name)),
+            np.asarray(getattr(b, name)),
+            rtol=1e-15,
+            atol=1e-15,
+            err_msg=name,
+        )
 
 
 @pytest.mark.parametrize("name", ["cam.yaml", "cam.yml", "cam.json"])
@@ -505,8 +516,21 @@ def test_camera_ros_style_yaml(tmp_path):
 def test_camera_plain_json(tmp_path):
     path = tmp_path / "plain.json"
     rvec = [0.1, 0.2, 0.3]
-    path.write_text(json.dumps(dict(fx=500, fy=505, cx=16, cy=12, width=32, height=24,
-                                    dist=[0.1, 0, 0, 0], rvec=rvec, tvec=[0, 0, 1])))
+    path.write_text(
+        json.dumps(
+            dict(
+                fx=500,
+                fy=505,
+                cx=16,
+                cy=12,
+                width=32,
+                height=24,
+                dist=[0.1, 0, 0, 0],
+                rvec=rvec,
+                tvec=[0, 0, 1],
+            )
+        )
+    )
     camera = read_camera(path)
     np.testing.assert_array_equal(np.asarray(camera.K), _K)
     np.testing.assert_allclose(np.asarray(camera.R), cv2.Rodrigues(np.array(rvec))[0], atol=1e-15)
@@ -559,14 +583,20 @@ def test_camera_plain_json_missing_and_unknown_keys(tmp_path):
     _fails("not a calibration", read_camera, path)
 
 
-@pytest.mark.parametrize("content, match", [
-    ("this is not a calibration\n", "not an OpenCV YAML/JSON calibration"),
-    ("%YAML:1.0\ncamera_matrix: [1, 2,\n", r"not an OpenCV YAML/JSON calibration \(line \d+:"),
-    ('{"camera_matrix": [1, 2', r"not valid JSON \(line 1"),
-    ("", "empty file"),
-    ("[1, 2, 3]", "the top level must be a map"),
-    ('{"camera_matrix": 1, "image_width": 32, "image_height": 24}', "must be 3x3, got a scalar"),
-])
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        ("this is not a calibration\n", "not an OpenCV YAML/JSON calibration"),
+        ("%YAML:1.0\ncamera_matrix: [1, 2,\n", r"not an OpenCV YAML/JSON calibration \(line \d+:"),
+        ('{"camera_matrix": [1, 2', r"not valid JSON \(line 1"),
+        ("", "empty file"),
+        ("[1, 2, 3]", "the top level must be a map"),
+        (
+            '{"camera_matrix": 1, "image_width": 32, "image_height": 24}',
+            "must be 3x3, got a scalar",
+        ),
+    ],
+)
 def test_camera_not_a_calibration(tmp_path, capfd, content, match):
     path = tmp_path / "c.yaml"
     path.write_text(content)
@@ -683,31 +713,46 @@ def test_cone_round_trip(tmp_path):
     np.testing.assert_allclose(saved["apex"], [0.1, -0.2, 1.8], rtol=1e-15)
     back = read_cone(path)
     for name in ("base", "height", "radius", "apex", "direction"):
-        np.testing.assert_allclose(np.asarray(getattr(back, name)), np.asarray(getattr(cone, name)),
-                                   rtol=1e-15, err_msg=name)
+        np.testing.assert_allclose(
+            np.asarray(getattr(back, name)),
+            np.asarray(getattr(cone, name)),
+            rtol=1e-15,
+            err_msg=name,
+        )
 
 
 def test_cone_minimal_and_fit_output(tmp_path):
     cone = {"base": [0, 0, 1], "axis": [0, 1, 0], "height": 0.5, "radius": 0.25}
     back = read_cone(_write(tmp_path / "c.json", cone))
     np.testing.assert_array_equal(np.asarray(back.apex), [0, 0.5, 1])
-    fit = {**cone, "apex": [0, 0.5, 1], "std": {"height": 0.01}, "converged": True,
-           "message": "ok", "steps": 12, "rms": 0.001, "unidentified": []}
+    fit = {
+        **cone,
+        "apex": [0, 0.5, 1],
+        "std": {"height": 0.01},
+        "converged": True,
+        "message": "ok",
+        "steps": 12,
+        "rms": 0.001,
+        "unidentified": [],
+    }
     read_cone(_write(tmp_path / "fit.json", fit))
 
 
-@pytest.mark.parametrize("change, match", [
-    ({"hieght": 0.5}, "unknown key 'hieght' \\(did you mean 'height'\\?\\)"),
-    ({"height": None}, "`height` must be a number"),
-    ({"radius": "0.1"}, "`radius` must be a number"),
-    ({"base": [0, 0]}, "`base` must be a list of 3 numbers"),
-    ({"axis": [0, 0, "1"]}, "`axis` must be a number"),
-    ({"base": [0, True, 1]}, "`base` must be a number"),
-    ({"axis": [0, 0, 0]}, "`axis` must be non-zero"),
-    ({"height": -0.5}, "`height` must be > 0"),
-    ({"radius": 0}, "`radius` must be > 0"),
-    ({"apex": [0, 0, 9]}, "`apex` .* disagrees"),
-])
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"hieght": 0.5}, "unknown key 'hieght' \\(did you mean 'height'\\?\\)"),
+        ({"height": None}, "`height` must be a number"),
+        ({"radius": "0.1"}, "`radius` must be a number"),
+        ({"base": [0, 0]}, "`base` must be a list of 3 numbers"),
+        ({"axis": [0, 0, "1"]}, "`axis` must be a number"),
+        ({"base": [0, True, 1]}, "`base` must be a number"),
+        ({"axis": [0, 0, 0]}, "`axis` must be non-zero"),
+        ({"height": -0.5}, "`height` must be > 0"),
+        ({"radius": 0}, "`radius` must be > 0"),
+        ({"apex": [0, 0, 9]}, "`apex` .* disagrees"),
+    ],
+)
 def test_cone_bad_file(tmp_path, change, match):
     cone = {"base": [0, 0, 1], "axis": [0, 0, 1], "height": 0.5, "radius": 0.25}
     cone.update(change)
@@ -717,8 +762,11 @@ def test_cone_bad_file(tmp_path, change, match):
 
 
 def test_cone_missing_key_not_json_and_missing_file(tmp_path):
-    _fails("missing key radius", read_cone,
-           _write(tmp_path / "a.json", {"base": [0, 0, 1], "axis": [0, 0, 1], "height": 1}))
+    _fails(
+        "missing key radius",
+        read_cone,
+        _write(tmp_path / "a.json", {"base": [0, 0, 1], "axis": [0, 0, 1], "height": 1}),
+    )
     (tmp_path / "b.json").write_text("{base: [0, 0, 1]}")
     _fails("not valid JSON", read_cone, tmp_path / "b.json")
     _fails("a cone must be a JSON object", read_cone, _write(tmp_path / "c.json", [1, 2]))
@@ -730,10 +778,16 @@ def test_cone_missing_key_not_json_and_missing_file(tmp_path):
 def test_write_json_numpy_and_jax_values(tmp_path):
     import jax.numpy as jnp
 
-    write_json(tmp_path / "o.json", {"a": np.arange(3), "b": jnp.ones(2), "c": np.float32(0.5),
-                                     "d": float("inf")})
+    write_json(
+        tmp_path / "o.json",
+        {"a": np.arange(3), "b": jnp.ones(2), "c": np.float32(0.5), "d": float("inf")},
+    )
     assert json.loads((tmp_path / "o.json").read_text()) == {
-        "a": [0, 1, 2], "b": [1.0, 1.0], "c": 0.5, "d": float("inf")}
+        "a": [0, 1, 2],
+        "b": [1.0, 1.0],
+        "c": 0.5,
+        "d": float("inf"),
+    }
 
 
 # ---------------------------------------------------------------------- atomic writes

@@ -41,7 +41,9 @@ def test_counts_only_for_new_sizes(counts, monkeypatch):
     for _ in range(3):
         _jit_cache.before_compiling({"a": np.ones((4, 2), np.float32)})
     assert len(reads) == 1
-    _jit_cache.before_compiling({"a": np.ones((4, 2), np.float64)})  # another dtype is another program
+    _jit_cache.before_compiling(
+        {"a": np.ones((4, 2), np.float64)}
+    )  # another dtype is another program
     assert len(reads) == 2
 
 

@@ -34,7 +34,6 @@ from conefit._render import _signed_distance, _silhouette
 
 from .helpers import DTYPES, EPS, central_jvp, reference_intersect
 
-
 W, H = 64, 48
 FX, FY, CX, CY = 80.0, 82.0, 31.7, 23.4
 DIST = np.array([-0.2, 0.05, 1e-3, -1e-3])
@@ -96,16 +95,21 @@ class Scene:
 
     def cone(self, dtype) -> conefit.Cone:
         return conefit.Cone(
-            np.asarray(self.base, dtype), np.asarray(self.axis, dtype),
-            np.asarray(self.height, dtype), np.asarray(self.radius, dtype),
+            np.asarray(self.base, dtype),
+            np.asarray(self.axis, dtype),
+            np.asarray(self.height, dtype),
+            np.asarray(self.radius, dtype),
         )
 
     def camera(self, dtype) -> conefit.Camera:
         dist = None if self.dist is None else np.asarray(self.dist, dtype)
         return conefit.Camera(
             *(np.asarray(v, dtype) for v in (self.fx, self.fy, self.cx, self.cy)),
-            self.width, self.height_px,
-            R=np.asarray(self.R, dtype), t=np.asarray(self.t, dtype), dist=dist,
+            self.width,
+            self.height_px,
+            R=np.asarray(self.R, dtype),
+            t=np.asarray(self.t, dtype),
+            dist=dist,
         )
 
     @property
@@ -134,8 +138,15 @@ class Scene:
 def look_at(eye, target, up):
     """(R, t) of a camera at `eye` looking at `target`, from conefit's float64 look_at."""
     camera = conefit.Camera.look_at(
-        np.asarray(eye, np.float64), np.asarray(target, np.float64), np.asarray(up, np.float64),
-        FX, FY, CX, CY, W, H,
+        np.asarray(eye, np.float64),
+        np.asarray(target, np.float64),
+        np.asarray(up, np.float64),
+        FX,
+        FY,
+        CX,
+        CY,
+        W,
+        H,
     )
     return np.asarray(camera.R), np.asarray(camera.t)
 
@@ -153,7 +164,9 @@ def scene_in_camera_frame(base_cam, axis_cam, height, radius, R, t, **kw):
     return Scene(base, axis, height, radius, R, t, **kw)
 
 
-_CONE = dict(base=np.array([0.1, -0.2, 0.05]), axis=np.array([0.2, 0.1, 1.0]), height=1.0, radius=0.45)
+_CONE = dict(
+    base=np.array([0.1, -0.2, 0.05]), axis=np.array([0.2, 0.1, 1.0]), height=1.0, radius=0.45
+)
 
 
 def _random_scene(seed):
@@ -180,7 +193,9 @@ def _apex_on():
     return Scene(**_CONE, R=R, t=t)
 
 
-_ABOVE = Scene(**_CONE, **dict(zip("Rt", look_at([2.2, -1.7, 1.4], [0.15, -0.15, 0.45], [0, 0, 1]))))
+_ABOVE = Scene(
+    **_CONE, **dict(zip("Rt", look_at([2.2, -1.7, 1.4], [0.15, -0.15, 0.45], [0, 0, 1])))
+)
 # Below the base plane, looking up: the cap is visible. Rotation from cv2.Rodrigues (a vector
 # that points the camera at the cone, rounded to 4 digits).
 _BELOW = Scene(**_CONE, **dict(zip("Rt", rodrigues([0.428, 1.1355, -2.1909], [1.6, 1.5, -1.2]))))
@@ -195,9 +210,15 @@ SCENES = {
     "above-lens": _ABOVE.with_dist(DIST),
     "below-lens": _BELOW.with_dist(DIST),
     # Cones reaching behind the camera plane z = 0 (the R, t of "above").
-    "crossing": scene_in_camera_frame([0.45, -0.1, -0.5], [-0.15, 0.05, 1.0], 2.0, 0.4, _ABOVE.R, _ABOVE.t),
-    "camera-inside": scene_in_camera_frame([0.05, 0.0, -0.5], [0, 0.1, 1.0], 2.0, 0.6, _ABOVE.R, _ABOVE.t),
-    "apex-behind": scene_in_camera_frame([0.4, 0.1, 2.0], [0.05, 0.1, -1.0], 3.0, 0.8, _ABOVE.R, _ABOVE.t),
+    "crossing": scene_in_camera_frame(
+        [0.45, -0.1, -0.5], [-0.15, 0.05, 1.0], 2.0, 0.4, _ABOVE.R, _ABOVE.t
+    ),
+    "camera-inside": scene_in_camera_frame(
+        [0.05, 0.0, -0.5], [0, 0.1, 1.0], 2.0, 0.6, _ABOVE.R, _ABOVE.t
+    ),
+    "apex-behind": scene_in_camera_frame(
+        [0.4, 0.1, 2.0], [0.05, 0.1, -1.0], 3.0, 0.8, _ABOVE.R, _ABOVE.t
+    ),
 }
 IN_FRONT = ("above", "below", "apex-on", "random-0", "random-1", "random-2")
 BEHIND = ("crossing", "camera-inside", "apex-behind")
@@ -219,18 +240,22 @@ def rim_points(scene, n, phase=0.0):
 def cv_project(scene, points, distorted=True):
     rvec, _ = cv2.Rodrigues(scene.R)
     dist = scene.dist if (distorted and scene.dist is not None) else np.zeros(5)
-    uv, _ = cv2.projectPoints(np.asarray(points, np.float64).reshape(-1, 3), rvec, scene.t, scene.K, dist)
+    uv, _ = cv2.projectPoints(
+        np.asarray(points, np.float64).reshape(-1, 3), rvec, scene.t, scene.K, dist
+    )
     return uv.reshape(-1, 2)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def hull(name, n=1024):
     """The silhouette in ideal (undistorted) pixels: the convex hull of the projected rim
     (`n` points: the chords stray r_px (1 - cos(pi / n)) < 1e-4 px inside the ellipse) and apex.
 
     Returns (vertices (m, 2) in order, whether each vertex is the apex)."""
     scene = SCENES[name]
-    pts = cv_project(scene, np.concatenate([rim_points(scene, n), scene.apex[None]]), distorted=False)
+    pts = cv_project(
+        scene, np.concatenate([rim_points(scene, n), scene.apex[None]]), distorted=False
+    )
     idx = cv2.convexHull(pts.astype(np.float32), returnPoints=False).ravel()
     return pts[idx], idx == n
 
@@ -255,7 +280,7 @@ def polygon_distance(vertices, points):
     return np.where(inside, -1, 1) * edge_distances(vertices, points).min(axis=1)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def pixel_distance(name):
     """Signed distance of every pixel centre (H * W,), in ideal pixels, to the silhouette."""
     scene = SCENES[name]
@@ -296,7 +321,9 @@ def reference_rays(scene, uv, capped):
     z, part, cos, dist = (np.zeros(len(uv)) for _ in range(4))
     part = part.astype(int)
     for i, (o, d) in enumerate(zip(origins, directions)):
-        t, n, p = reference_intersect(scene.base, scene.axis, scene.height, scene.radius, o, d, capped)
+        t, n, p = reference_intersect(
+            scene.base, scene.axis, scene.height, scene.radius, o, d, capped
+        )
         if p:
             hit = o + t * d
             z[i] = scene.in_camera(hit)[2]
@@ -331,7 +358,7 @@ def sample_pixels(name):
     return grid[np.sort(np.concatenate([np.flatnonzero(chosen), others]))].astype(int), box
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def reference(name, capped=True):
     uv, box = sample_pixels(name)
     return uv, box, reference_rays(SCENES[name], uv, capped)
@@ -425,7 +452,9 @@ def test_apex_and_rim_land_where_opencv_projects_them(name, dtype):
     # rounding (tests/test_camera.py), 2 m / 2.5 m here; 16 roundings.
     points = np.concatenate([rim_w, scene.apex[None], scene.base[None]])
     got = np.asarray(project(camera, jnp.asarray(points, dtype)), np.float64)
-    np.testing.assert_allclose(got, np.concatenate([rim, [apex], [centre]]), rtol=0, atol=16 * eps * FX * 2)
+    np.testing.assert_allclose(
+        got, np.concatenate([rim, [apex], [centre]]), rtol=0, atol=16 * eps * FX * 2
+    )
 
     # The rim's image is an ellipse; its largest radius of curvature A^2 / B bounds the error of
     # the sampled support: a boundary point whose normal is at most pi / 256 from a sampled one
@@ -441,7 +470,8 @@ def test_apex_and_rim_land_where_opencv_projects_them(name, dtype):
     # difference of the projected rim.
     dphi = 1e-6
     tangent = cv_project(scene, rim_points(scene, n, 0.1 + dphi)) - cv_project(
-        scene, rim_points(scene, n, 0.1 - dphi))
+        scene, rim_points(scene, n, 0.1 - dphi)
+    )
     normal = np.stack([tangent[:, 1], -tangent[:, 0]], axis=1)
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     normal *= np.sign(np.sum(normal * (rim - centre), axis=1))[:, None]
@@ -459,7 +489,10 @@ def test_apex_and_rim_land_where_opencv_projects_them(name, dtype):
     # The sampled maximum can only fall short: a boundary point is measured inside, by at most
     # the sampling bound (observed: up to 0.9 of it).
     sd_on = sd_rim[on_silhouette]
-    assert np.all((sd_on >= -sample_tol - round_tol) & (sd_on <= round_tol)), (sd_on.min(), sd_on.max())
+    assert np.all((sd_on >= -sample_tol - round_tol) & (sd_on <= round_tol)), (
+        sd_on.min(),
+        sd_on.max(),
+    )
     assert np.all(sd_rim <= round_tol)  # every rim point is in the silhouette
     if apex_vertex:  # a vertex, where the exact tangent normals make the distance exact
         assert abs(sd_apex) <= round_tol
@@ -498,7 +531,9 @@ def masks_shifted(cone, camera, shifts):
     """render_mask with the principal point moved by each row of `shifts` (N, 2)."""
 
     def one(shift):
-        moved = eqx.tree_at(lambda c: (c.cx, c.cy), camera, (camera.cx + shift[0], camera.cy + shift[1]))
+        moved = eqx.tree_at(
+            lambda c: (c.cx, c.cy), camera, (camera.cx + shift[0], camera.cy + shift[1])
+        )
         return conefit.render_mask(cone, moved)
 
     return jax.vmap(one)(shifts)
@@ -596,7 +631,9 @@ def test_soft_mask_gradient_near_silhouette(name):
     bisector = (normals[0] + normals[1]) / np.linalg.norm(normals[0] + normals[1])
     half = np.arccos(np.clip(normals[0] @ normals[1], -1, 1)) / 2
     ray = grid - a
-    angle = np.arccos(np.clip(ray @ bisector / np.maximum(np.linalg.norm(ray, axis=1), 1e-300), -1, 1))
+    angle = np.arccos(
+        np.clip(ray @ bisector / np.maximum(np.linalg.norm(ray, axis=1), 1e-300), -1, 1)
+    )
     margin = 2 * 2 * np.pi / N_DIRECTIONS
     apex_cone = band & (dist > 0) & (angle < half - margin)
     tangent = band & (d_tan < d_ell - 0.1) & ((dist < 0) | (angle > half + margin))
@@ -630,10 +667,14 @@ def test_soft_mask_jvp_matches_central_differences(name):
     rng = np.random.default_rng(zlib.crc32(name.encode()))
     v = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=np.shape(x))), cone)
     jac = soft_jacfwd(cone, camera)
-    jvp = sum(np.tensordot(np.asarray(j), np.asarray(t), axes=np.ndim(t))
-              for j, t in zip(jax.tree.leaves(jac), jax.tree.leaves(v)))
+    jvp = sum(
+        np.tensordot(np.asarray(j), np.asarray(t), axes=np.ndim(t))
+        for j, t in zip(jax.tree.leaves(jac), jax.tree.leaves(v))
+    )
     step = 1e-6
-    f = lambda s: np.asarray(render_soft_mask(jax.tree.map(lambda a, b: a + s * b, cone, v), camera))
+    f = lambda s: np.asarray(
+        render_soft_mask(jax.tree.map(lambda a, b: a + s * b, cone, v), camera)
+    )
     fd = central_jvp(f, 0.0, 1.0, step)
     assert np.abs(fd).max() > 1  # the edge moves by pixels per metre
     err = np.abs(jvp - fd)
@@ -696,7 +737,9 @@ def test_cone_reaching_behind_the_camera(name, dtype):
     assert not bool(sil["in_front"])
     soft = render_soft_mask(cone, camera)
     assert soft.dtype == dtype
-    np.testing.assert_array_equal(np.asarray(soft), np.asarray(render_mask(cone, camera)).astype(dtype))
+    np.testing.assert_array_equal(
+        np.asarray(soft), np.asarray(render_mask(cone, camera)).astype(dtype)
+    )
     # Zero derivative of the fallback (float64: the reverse-mode Jacobian compiled for
     # test_soft_mask_jacfwd_equals_jacrev; finiteness in both dtypes: test_no_nan_...).
     if dtype == jnp.float64:
@@ -743,7 +786,8 @@ def test_vmap_over_cones_equals_loop():
     cones = conefit.Cone(
         base.base[None] + jnp.array([[0.0, 0, 0], [0.1, 0, 0], [0, -0.1, 0.05]]),
         base.axis[None] + jnp.array([[0.0, 0, 0], [0.1, 0.2, 0], [-0.2, 0, 0.1]]),
-        base.height * scales, base.radius / scales,
+        base.height * scales,
+        base.radius / scales,
     )
     batched = jax.jit(jax.vmap(conefit.render_depth, in_axes=(0, None)))(cones, camera)
     assert batched.shape == (3, H, W)
@@ -752,7 +796,8 @@ def test_vmap_over_cones_equals_loop():
         assert np.asarray(one).any()
         # Same rays, another compilation: equal to a few roundings.
         np.testing.assert_allclose(
-            np.asarray(batched[i]), np.asarray(one), rtol=8 * EPS[np.dtype("float64")], atol=0)
+            np.asarray(batched[i]), np.asarray(one), rtol=8 * EPS[np.dtype("float64")], atol=0
+        )
 
 
 @pytest.mark.parametrize("name", ["above", "below-lens"])
@@ -773,8 +818,11 @@ def grad_sum(cone, camera):
     (one backward pass: a NaN or inf in either shows in the sum, and the gradient of render_depth
     compiles in seconds on a CPU, so one function rather than two). With respect to the camera
     too would triple the compile time: tests/test_camera.py differentiates the camera's pieces."""
+
     def loss(c):
-        return jnp.sum(conefit.render_depth(c, camera)) + jnp.sum(conefit.render_soft_mask(c, camera))
+        return jnp.sum(conefit.render_depth(c, camera)) + jnp.sum(
+            conefit.render_soft_mask(c, camera)
+        )
 
     return jax.grad(loss)(cone)
 
@@ -824,20 +872,37 @@ def test_regression_signed_distance_of_a_nearly_flat_rim(elevation_deg):
     points and the apex (chords of < 1e-4 px), sharing nothing with the support function.
     Tolerance 1e-3 px, pixels within 3 px of the edge (the fitter's band)."""
     h, r = 0.3, 0.1
-    cone = conefit.Cone(jnp.asarray([0.0, 0.0, 0.0]), jnp.asarray([0.0, 0.0, 1.0]), jnp.asarray(h), jnp.asarray(r))
+    cone = conefit.Cone(
+        jnp.asarray([0.0, 0.0, 0.0]), jnp.asarray([0.0, 0.0, 1.0]), jnp.asarray(h), jnp.asarray(r)
+    )
     el = np.radians(elevation_deg)
     eye = 1.2 * np.array([np.cos(el), 0.3, np.sin(el)])
-    camera = conefit.Camera.look_at(eye, np.array([0.0, 0.0, 0.12]), np.array([0.0, 0.0, 1.0]),
-                                    fx=FX, fy=FX, cx=(W - 1) / 2, cy=(H - 1) / 2, width=W, height=H)
+    camera = conefit.Camera.look_at(
+        eye,
+        np.array([0.0, 0.0, 0.12]),
+        np.array([0.0, 0.0, 1.0]),
+        fx=FX,
+        fy=FX,
+        cx=(W - 1) / 2,
+        cy=(H - 1) / 2,
+        width=W,
+        height=H,
+    )
     phi = np.linspace(0, 2 * np.pi, 4096, endpoint=False)
-    pts = np.concatenate([np.stack([r * np.cos(phi), r * np.sin(phi), np.zeros_like(phi)], 1), [[0.0, 0.0, h]]])
+    pts = np.concatenate(
+        [np.stack([r * np.cos(phi), r * np.sin(phi), np.zeros_like(phi)], 1), [[0.0, 0.0, h]]]
+    )
     R, t = np.asarray(camera.R), np.asarray(camera.t)
     pc = pts @ R.T + t
-    img = np.asarray(camera.K)[:2, :2] @ (pc[:, :2] / pc[:, 2:]).T + np.array([[camera.cx], [camera.cy]])
+    img = np.asarray(camera.K)[:2, :2] @ (pc[:, :2] / pc[:, 2:]).T + np.array(
+        [[camera.cx], [camera.cy]]
+    )
     hull_pts = cv2.convexHull(img.T.astype(np.float32))
     ys, xs = np.mgrid[0:H, 0:W]
     px, py = xs.ravel().astype(np.float64), ys.ravel().astype(np.float64)
-    ref = np.array([-cv2.pointPolygonTest(hull_pts, (float(x), float(y)), True) for x, y in zip(px, py)])
+    ref = np.array(
+        [-cv2.pointPolygonTest(hull_pts, (float(x), float(y)), True) for x, y in zip(px, py)]
+    )
     got = np.asarray(signed_distance(cone, camera, jnp.asarray(px), jnp.asarray(py)), np.float64)
     near = np.abs(ref) <= 3
     assert near.sum() > 50

@@ -14,7 +14,6 @@ import pytest
 
 from conefit import _solvers
 
-
 N = 20000
 _t = np.linspace(-1, 1, N)
 _rng = np.random.default_rng(0)
@@ -44,9 +43,16 @@ def test_regression_float32_noise_floor_stops_without_rejection_loop():
     first such rejection, at the same point: the parameters agree to 1e-3 of their standard
     deviation."""
     lsolver = lx.Normal(lx.Cholesky())
-    plain = _solve(optx.LevenbergMarquardt(1e-3, 1e-3, linear_solver=lsolver), noisy_float32_residuals, [3.0, -2.0, 1.0])
-    ours = _solve(_solvers.LevenbergMarquardt(1e-3, 1e-3, linear_solver=lsolver, min_reduction=0.005),
-                  noisy_float32_residuals, [3.0, -2.0, 1.0])
+    plain = _solve(
+        optx.LevenbergMarquardt(1e-3, 1e-3, linear_solver=lsolver),
+        noisy_float32_residuals,
+        [3.0, -2.0, 1.0],
+    )
+    ours = _solve(
+        _solvers.LevenbergMarquardt(1e-3, 1e-3, linear_solver=lsolver, min_reduction=0.005),
+        noisy_float32_residuals,
+        [3.0, -2.0, 1.0],
+    )
     assert ours.result == optx.RESULTS.successful
     rejected = lambda sol: int(sol.stats["num_steps"]) - int(sol.state.num_accepted_steps)
     assert rejected(plain) >= 10  # the defect, still in optimistix: else this test is moot
@@ -57,7 +63,9 @@ def test_regression_float32_noise_floor_stops_without_rejection_loop():
     exact = np.linalg.lstsq(A, rhs, rcond=None)[0]
     cov = np.linalg.inv(A.T @ A)
     err = (np.asarray(ours.value) - exact) / np.sqrt(np.diag(cov))
-    assert np.all(np.abs(err) < 0.1), err  # within the float32 floor (0.1 sigma, `_fit._MIN_REDUCTION`)
+    assert np.all(np.abs(err) < 0.1), (
+        err
+    )  # within the float32 floor (0.1 sigma, `_fit._MIN_REDUCTION`)
 
 
 def rosenbrock(y, args):
@@ -69,7 +77,9 @@ def test_stall_stop_does_not_stop_far_from_the_minimum(cls):
     """A curved valley in float64 (Rosenbrock from (-1.2, 1)), where steps are rejected for
     nonlinearity, not rounding: the solvers reach the minimum (1, 1), as optimistix's own do."""
     solver = cls(1e-10, 1e-10, linear_solver=lx.Normal(lx.Cholesky()), min_reduction=0.5 * 1e-4**2)
-    sol = _solve(solver, rosenbrock, jnp.asarray([-1.2, 1.0], jnp.float64), max_steps=500)  # x64: conftest
+    sol = _solve(
+        solver, rosenbrock, jnp.asarray([-1.2, 1.0], jnp.float64), max_steps=500
+    )  # x64: conftest
     assert sol.result == optx.RESULTS.successful
     # 1e-6: the tolerance 1e-10 on steps of a problem with condition number ~1e3.
     np.testing.assert_allclose(np.asarray(sol.value), [1.0, 1.0], rtol=0, atol=1e-6)
@@ -95,15 +105,24 @@ def test_rejection_from_an_undamped_start_drops_the_size_at_once():
     16 steps, 4 of them rejected, the capped one 12; both reach the root y = 0 (to 1e-8:
     tolerance 1e-10 on the steps of a problem whose Jacobian at the root is 1)."""
     lsolver = lx.Normal(lx.Cholesky())
-    ours = _solvers.with_initial_step(_solvers.LevenbergMarquardt(1e-10, 1e-10, linear_solver=lsolver), 1e6)
-    plain = eqx.tree_at(lambda s: s.search, ours, _solvers._TrustRegion(initial_step_size=1e6, rejected_step_size=np.inf))
+    ours = _solvers.with_initial_step(
+        _solvers.LevenbergMarquardt(1e-10, 1e-10, linear_solver=lsolver), 1e6
+    )
+    plain = eqx.tree_at(
+        lambda s: s.search,
+        ours,
+        _solvers._TrustRegion(initial_step_size=1e6, rejected_step_size=np.inf),
+    )
     fn = lambda y, args: jnp.exp(y) - 1
     y0 = jnp.asarray([-3.0], jnp.float64)
     a, b = _solve(ours, fn, y0), _solve(plain, fn, y0)
     assert a.result == b.result == optx.RESULTS.successful
     np.testing.assert_allclose(np.asarray(a.value), [0.0], rtol=0, atol=1e-8)
     np.testing.assert_allclose(np.asarray(b.value), [0.0], rtol=0, atol=1e-8)
-    assert int(a.stats["num_steps"]) < int(b.stats["num_steps"]), (a.stats["num_steps"], b.stats["num_steps"])
+    assert int(a.stats["num_steps"]) < int(b.stats["num_steps"]), (
+        a.stats["num_steps"],
+        b.stats["num_steps"],
+    )
 
 
 # ----------------------------------------------------------------------------- on the host
@@ -124,13 +143,17 @@ def _scaled_on_host(fn, solver, y0, max_steps):
 
     linearise = jax.jit(lambda t: _fit._jacfwd_in(lambda s: fn(s, None), t, t.dtype))
     n_real = int(np.size(fn(y0, None)))
-    return _solvers.levenberg_marquardt_on_host(linearise, y0, linearise(y0), n_real, solver, max_steps), linearise
+    return _solvers.levenberg_marquardt_on_host(
+        linearise, y0, linearise(y0), n_real, solver, max_steps
+    ), linearise
 
 
 _EXP = lambda y, args: jnp.exp(y) - 1
 
 
-@pytest.mark.parametrize("problem", ["float32 noise floor", "rosenbrock", "exp overshoot", "max steps"])
+@pytest.mark.parametrize(
+    "problem", ["float32 noise floor", "rosenbrock", "exp overshoot", "max steps"]
+)
 @pytest.mark.parametrize("initial_step", [1.0, 1e6])
 def test_host_loop_takes_optimistix_steps(problem, initial_step):
     """`levenberg_marquardt_on_host` (what `fit_depth` runs, around its one compiled
@@ -147,11 +170,14 @@ def test_host_loop_takes_optimistix_steps(problem, initial_step):
         "max steps": (rosenbrock, [-1.2, 1.0], 1e-10, 0.0, 4),
     }[problem]
     solver = _solvers.with_initial_step(
-        _solvers.LevenbergMarquardt(tol, tol, linear_solver=lsolver, min_reduction=min_reduction), initial_step
+        _solvers.LevenbergMarquardt(tol, tol, linear_solver=lsolver, min_reduction=min_reduction),
+        initial_step,
     )
     y0 = jnp.asarray(y0, jnp.float64)
     theta_j, result_j, steps_j, cost0_j, cost1_j = _scaled_in_jit(fn, solver, y0, max_steps)
-    (theta_h, result_h, steps_h, cost0_h, cost1_h, (J, r)), linearise = _scaled_on_host(fn, solver, y0, max_steps)
+    (theta_h, result_h, steps_h, cost0_h, cost1_h, (J, r)), linearise = _scaled_on_host(
+        fn, solver, y0, max_steps
+    )
     assert int(steps_h) == int(steps_j)
     assert result_h == result_j, (result_h, result_j)
     if problem == "max steps":
@@ -159,7 +185,9 @@ def test_host_loop_takes_optimistix_steps(problem, initial_step):
     # Rounding: the host sums the normal equations in another order (float64, condition
     # number of the scaled problems <= ~1e4), so the iterates agree to ~1e-12 relative.
     np.testing.assert_allclose(np.asarray(theta_h), np.asarray(theta_j), rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose([cost0_h, cost1_h], [float(cost0_j), float(cost1_j)], rtol=1e-9, atol=1e-20)
+    np.testing.assert_allclose(
+        [cost0_h, cost1_h], [float(cost0_j), float(cost1_j)], rtol=1e-9, atol=1e-20
+    )
     # The linearisation handed back is the one at the returned point (the same executable:
     # exactly), not at a later rejected one.
     J_ref, r_ref = linearise(theta_h)
@@ -169,4 +197,6 @@ def test_host_loop_takes_optimistix_steps(problem, initial_step):
 
 def test_host_loop_refuses_other_solvers():
     with pytest.raises(TypeError, match="LevenbergMarquardt"):
-        _solvers.levenberg_marquardt_on_host(None, jnp.zeros(2), None, 1, _solvers.Dogleg(1e-3, 1e-3), 10)
+        _solvers.levenberg_marquardt_on_host(
+            None, jnp.zeros(2), None, 1, _solvers.Dogleg(1e-3, 1e-3), 10
+        )
