@@ -24,7 +24,13 @@ import pytest
 import conefit
 from conefit import _cli
 from conefit._cli import main
-from conefit._io import read_cone, read_depth, write_camera, write_json
+from conefit._cli_fitters import CLI_WORDS, cli_words
+from conefit._cli_render import _demo_scene
+from conefit._cli_report import grid_note
+from conefit._io_camera import write_camera
+from conefit._io_cone import read_cone, write_json
+from conefit._io_images import read_depth
+from conefit._overlay import write_overlay
 
 CAMERA = conefit.Camera(40.0, 40.0, 23.5, 17.5, 48, 36)
 # Fills about 390 pixels of the 48x36 image, at depths between 0.31 and 0.55 m, with the base
@@ -573,10 +579,10 @@ def test_fitter_advice_in_cli_options():
         for f in ("_fit.py", "_fit_masks.py", "_batch.py")
     )
     source = re.sub(r'"\s*\n\s*f?"', "", source)  # adjacent string literals, joined
-    for library, option in _cli._CLI_WORDS:
+    for library, option in CLI_WORDS:
         assert library in source, library
-        assert _cli._cli_words(f"x; {library} y") == f"x; {option} y"
-    assert _cli._cli_words(
+        assert cli_words(f"x; {library} y") == f"x; {option} y"
+    assert cli_words(
         "outliers (try robust='huber'), smoothed depth: pass `noise`, the depth error"
     ) == ("outliers (try --robust huber), smoothed depth: pass --noise SIGMA, the depth error")
 
@@ -655,7 +661,7 @@ def test_fit_outputs(capsys, monkeypatch, scene, depth_png, tmp_path, converged)
 def test_overlay(tmp_path, truth):
     depth, mask = truth
     path = tmp_path / "overlay.png"
-    _cli._write_overlay(path, depth, CAMERA, conefit.Cone(**CONE))
+    write_overlay(path, depth, CAMERA, conefit.Cone(**CONE))
     image = _read_png(path)
     assert image.shape == (36, 48, 3)
     white = np.all(image == 255, axis=-1)
@@ -686,14 +692,12 @@ def test_demo_grid_note():
     """The demo says what its ± leaves out when the cap is hidden: the pixel grid's cut of the
     rim, up to ~0.1 px footprint at the base (0.1 x ~0.8 m / 160 px = ~0.5 mm for the demo
     scene). No note when the camera sees the cap (the same cone with its axis reversed)."""
-    from conefit._cli import _demo_scene, _grid_note
-
     camera, cone = _demo_scene()
-    note = _grid_note(cone, camera)
+    note = grid_note(cone, camera)
     assert note is not None and "pixel grid" in note
     z = float(np.asarray(camera.world_to_camera(cone.base))[2])
     assert f"{0.1 * z / 160 * 1e3:.2g} mm" in note
     flipped = conefit.Cone(
         base=cone.apex, axis=-np.asarray(cone.axis), height=cone.height, radius=cone.radius
     )
-    assert _grid_note(flipped, camera) is None
+    assert grid_note(flipped, camera) is None

@@ -25,15 +25,11 @@ import pytest
 
 import conefit
 from conefit import _cli
-from conefit._io import (
-    InputError,
-    read_cone,
-    read_depth,
-    write_camera,
-    write_depth,
-    write_json,
-    write_mask,
-)
+from conefit._io import InputError
+from conefit._io_camera import write_camera
+from conefit._io_cone import read_cone, write_json
+from conefit._io_images import read_depth, write_depth, write_mask
+from conefit._progress import Progress, duration
 from tests.test_cli import CAMERA, CONE, _read_png, _run
 
 # A second calibration of another size: a view paired with the wrong camera fails on size.
@@ -570,7 +566,7 @@ def test_progress_bar():
     time left; cleared before any other line and at the end."""
     now = [0.0]
     stream = _Terminal()
-    bar = _cli._Progress(4, stream, enabled=True, clock=lambda: now[0])
+    bar = Progress(4, stream, enabled=True, clock=lambda: now[0])
     assert stream.getvalue() == "\r0/4 [........................] 0:00 elapsed"
     now[0] = 30.0  # the first image took 30 s (compiling)
     bar.advance()
@@ -593,7 +589,7 @@ def test_progress_bar():
 
     # Batches end several images at once: the rate counts from the first batch's end.
     now[0], stream = 0.0, _Terminal()
-    bar = _cli._Progress(12, stream, enabled=True, clock=lambda: now[0])
+    bar = Progress(12, stream, enabled=True, clock=lambda: now[0])
     now[0] = 40.0
     bar.advance(4)
     now[0] = 44.0
@@ -603,7 +599,7 @@ def test_progress_bar():
 
 def test_progress_bar_off():
     stream = _Terminal()
-    bar = _cli._Progress(3, stream, enabled=False, clock=lambda: 0.0)
+    bar = Progress(3, stream, enabled=False, clock=lambda: 0.0)
     bar.advance()
     bar.write("x", io.StringIO())
     bar.close()
@@ -624,7 +620,7 @@ def test_progress_bar_only_on_a_terminal(capsys, monkeypatch, fake_depth, tmp_pa
 
 
 def test_duration():
-    assert [_cli._duration(s) for s in (0, 59.4, 61, 3600 + 62, float("inf"))] == [
+    assert [duration(s) for s in (0, 59.4, 61, 3600 + 62, float("inf"))] == [
         "0:00",
         "0:59",
         "1:01",

@@ -68,16 +68,10 @@ import pytest
 import conefit
 from conefit._cli import main
 from conefit._fit import _observe
-from conefit._io import (
-    InputError,
-    read_camera,
-    read_cone,
-    read_depth,
-    read_mask,
-    write_camera,
-    write_depth,
-    write_json,
-)
+from conefit._io import InputError
+from conefit._io_camera import read_camera, write_camera
+from conefit._io_cone import read_cone, write_json
+from conefit._io_images import read_depth, read_mask, write_depth
 
 # A small camera and images: nothing here renders or fits, so nothing compiles but the
 # pixel-ray grid of this one camera size.

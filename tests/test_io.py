@@ -14,21 +14,11 @@ import pytest
 
 import conefit
 from conefit._camera import Camera
-from conefit._io import (
-    InputError,
-    _exr_supported,
-    atomic_write,
-    cone_to_dict,
-    ensure_not_input,
-    read_camera,
-    read_cone,
-    read_depth,
-    read_mask,
-    write_camera,
-    write_depth,
-    write_json,
-    write_mask,
-)
+from conefit._io import InputError, atomic_write, ensure_not_input
+from conefit._io_camera import read_camera, write_camera
+from conefit._io_cone import cone_to_dict, read_cone, write_json
+from conefit._io_decode import exr_supported
+from conefit._io_images import read_depth, read_mask, write_depth, write_mask
 
 HEIGHT, WIDTH = 24, 32
 
@@ -128,7 +118,7 @@ def test_depth_accepts_jax_arrays(tmp_path):
 
 def test_depth_exr(tmp_path):
     path = tmp_path / "d.exr"
-    if _exr_supported():
+    if exr_supported():
         write_depth(path, _depth())
         np.testing.assert_array_equal(read_depth(path), _valid(_depth()))
     else:
