@@ -4,7 +4,7 @@ with nothing written, and the `fit`/`demo` plumbing around a stand-in fitter.
 Most tests call `main([...])` in-process. All renders use one 48x36 camera, so the CLI's jitted
 render compiles once per `capped` value for the whole module. One test runs the installed
 `conefit` script in a subprocess, the only one that lets the CLI set up JAX's persistent
-compilation cache (in-process, that would change the whole test session's JAX configuration).
+compilation cache (in-process, that would change the whole test process's JAX configuration).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ _enable_compilation_cache = _cli._enable_compilation_cache
 
 @pytest.fixture(autouse=True)
 def _no_compilation_cache(monkeypatch):
-    # In-process runs must not point this session's JAX at a persistent cache.
+    # In-process runs must not point this test process's JAX at a persistent cache.
     monkeypatch.setattr(_cli, "_enable_compilation_cache", lambda: None)
 
 

@@ -39,7 +39,7 @@ FIELDS = ("base", "axis", "height", "radius")
 
 @pytest.fixture(autouse=True)
 def _no_compilation_cache(monkeypatch):
-    # In-process runs must not point this session's JAX at a persistent cache.
+    # In-process runs must not point this test process's JAX at a persistent cache.
     monkeypatch.setattr(_cli, "_enable_compilation_cache", lambda: None)
 
 
@@ -785,7 +785,8 @@ def test_one_mask_view(capsys, fake_masks, views, tmp_path):
         ("--mask {m1} --camera {c1} --json {m1}", "refusing to overwrite an input"),
         # Two views write o-view0.png and o-view1.png, and the second view's mask is o-view1.png.
         (
-            "--mask {m1} --camera {c1} --mask {tmp}/o-view1.png --camera {c1} --overlay {tmp}/o.png",
+            "--mask {m1} --camera {c1} --mask {tmp}/o-view1.png --camera {c1} "
+            "--overlay {tmp}/o.png",
             "o-view1.png: output is the input file",
         ),
         ("--mask {tmp}/none.png --camera {c1} {d2} --camera {c3}", "none.png: no such file"),

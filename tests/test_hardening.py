@@ -6,48 +6,81 @@ every input file as it was and writes no output, not even a temporary. Untrusted
 code and cannot make conefit allocate what their headers claim: a crafted file is refused
 from its header.
 
-Catalogue (new tests in this file unless a test is named with its file):
+Catalogue, each bad input with where it is tested (in this file unless a test is named with
+its file):
 
-| #  | bad input                                              | where tested |
-|----|--------------------------------------------------------|--------------|
-| 1  | Cone with NaN/inf fields, zero axis, height/radius <= 0, wrong shapes, strings | `test_cone_invalid` |
-| 2  | Camera with NaN/inf/0/negative focal lengths, NaN principal point, bad sizes, non-rotation or reflected R, non-finite t, bad distortion | test_camera.py::test_invalid_arguments_raise, ::test_reflection_and_unsupported_models_say_why, ::test_from_opencv_invalid, ::test_look_at_invalid, `test_camera_invalid` |
-| 3  | intersect: origins/directions of the wrong shape      | test_intersect.py::test_bad_shapes, `test_intersect_invalid` |
-| 4  | fit_depth: depth of the wrong shape, integer depth    | test_fit.py::test_bad_depth_shape, ::test_integer_depth |
-| 5  | fit_depth: a bool mask or complex array as depth      | `test_fit_depth_wrong_dtype` |
-| 6  | fit_depth: depth with no valid pixel (0, NaN, inf)    | test_fit.py::test_no_valid_pixels |
-| 7  | fit_depth: negative depths                            | `test_fit_depth_negative` |
-| 8  | fit_depth: 0, NaN, +inf, -inf are invalid markers, honoured alike (not errors) | `test_invalid_markers_are_honoured` |
-| 9  | fit_depth: camera not a Camera, init not a single Cone, init with bad values | `test_fit_depth_bad_camera_and_init` |
-| 10 | fit_depth: `fixed` naming an unknown field / without init | test_fit.py::test_fixed_unknown_field, ::test_fixed_needs_init |
-| 11 | fit_depth: `fixed` holding every field, not a sequence | `test_fit_depth_bad_fixed` |
-| 12 | fit_depth: bad robust / solver                        | test_fit.py::test_bad_robust_and_solver |
-| 13 | fit_depth: sigma, silhouette_weight, max_steps, max_rounds, capped out of range or of the wrong type | `test_fit_depth_bad_options` |
-| 14 | depth scale 0, negative, NaN, inf, a string, a bool   | test_io.py::test_invalid_depth_scale (API); `test_cli_errors[depth-scale-negative]`, test_cli.py::test_render_errors (CLI) |
-| 15 | depth scale missing (the option without its value)    | `test_cli_usage_errors`, `test_cli_usage_error_is_one_line` |
-| 16 | write_depth/read_depth: depth array of the wrong shape; bad expected_shape | `test_io_bad_arrays` |
-| 17 | depth file missing, a directory, empty, text named .png, 8-bit, colour | test_io.py::test_depth_missing_file, ::test_depth_directory, ::test_depth_empty_file, ::test_depth_text_named_png, ::test_depth_8bit_png, ::test_depth_colour_png; `test_cli_errors[depth-missing]` |
-| 18 | depth file unreadable (no read permission)            | `test_cli_errors[depth-unreadable]` |
-| 19 | truncated PNG; PNG with a corrupt chunk; nothing on stderr from libpng | test_io.py::test_depth_truncated_png, `test_truncated_and_corrupt_png_are_silent`, `test_cli_errors[depth-truncated-png]`, `[depth-png-crc]` |
-| 20 | PNG header declaring 100000x100000, or a size its data do not hold | `test_huge_declared_image`, `test_cli_errors[depth-huge-png]`, `[depth-png-short-data]` |
-| 21 | TIFF header declaring 60000x60000                     | `test_huge_declared_image`, `test_cli_errors[depth-huge-tiff]` |
-| 22 | .npy with a pickled object (code in __reduce__)       | test_io.py::test_depth_pickled_npy_is_not_unpickled, `test_cli_errors[depth-pickle-npy]` |
-| 23 | .npy header with a huge shape; truncated .npy         | `test_npy_huge_header_allocates_nothing`, `test_cli_errors[depth-huge-npy]`, `[depth-truncated-npy]` |
-| 24 | depth negative in a file; wrong size for the camera   | test_io.py::test_depth_negative, ::test_depth_wrong_size; `test_cli_errors[depth-negative]`, `[depth-wrong-size]` |
-| 25 | depth file with no valid pixel (CLI)                  | `test_cli_errors[depth-no-valid-pixel]` |
-| 26 | calibration missing keys (OpenCV and plain JSON)      | test_io.py::test_camera_missing_key, ::test_camera_plain_json_missing_and_unknown_keys; `test_cli_errors[camera-missing-key]` |
-| 27 | calibration R not a rotation / a reflection           | test_io.py::test_camera_not_a_rotation, ::test_camera_reflection; `test_cli_errors[camera-not-rotation]` |
-| 28 | calibration with NaN focal length, skew, binary, a directory | test_io.py::test_camera_nan_focal_length, ::test_camera_skew, ::test_camera_binary_file; `test_cli_errors[camera-nan-fx]`, `[camera-directory]` |
-| 29 | deeply nested JSON (cone, calibration), nested YAML   | `test_deeply_nested_files`, `test_cli_errors[camera-nested-json]`, `[init-nested-json]`, `[cone-nested-json]` |
-| 30 | YAML with a `!!python/object/apply` tag               | `test_yaml_python_tag_runs_nothing` |
-| 31 | JSON integer of 5000 digits (beyond Python's int-conversion limit) | `test_cli_errors[init-huge-integer]` |
-| 32 | cone file with NaN, zero axis, unknown key            | test_io.py::test_cone_bad_file, test_cli.py::test_render_errors[cone-bad-key]; `test_cli_errors[init-nan]`, `[cone-zero-axis]` |
-| 33 | `--fix` naming an unknown field, `--fix` without `--init` | test_cli.py::test_fit_option_errors |
-| 34 | unknown option; an option without its value; no command | test_cli.py::test_usage_errors_are_argparse; `test_cli_usage_errors`; `test_cli_usage_error_is_one_line` (was a strict xfail until the CLI's fix in 18f15fd) |
-| 35 | output in a missing folder (render, fit --json)       | test_cli.py::test_render_errors[depth-dir-missing]; `test_cli_errors[json-dir-missing]` |
-| 36 | output that is a directory / that is an input         | test_cli.py::test_render_errors, ::test_fit_option_errors; `test_cli_errors[overlay-is-directory]` |
-| 37 | no traceback end to end, in a fresh process           | `test_subprocess_no_traceback` |
-| 38 | masks and cameras in different numbers               | not applicable yet: neither `fit_masks` nor a multi-view `conefit fit` exists |
+1.  Cone with NaN/inf fields, zero axis, height/radius <= 0, wrong shapes, strings:
+    `test_cone_invalid`
+2.  Camera with NaN/inf/0/negative focal lengths, NaN principal point, bad sizes, non-rotation or
+    reflected R, non-finite t, bad distortion: test_camera.py::test_invalid_arguments_raise,
+    ::test_reflection_and_unsupported_models_say_why, ::test_from_opencv_invalid,
+    ::test_look_at_invalid, `test_camera_invalid`
+3.  intersect: origins/directions of the wrong shape: test_intersect.py::test_bad_shapes,
+    `test_intersect_invalid`
+4.  fit_depth: depth of the wrong shape, integer depth: test_fit.py::test_bad_depth_shape,
+    ::test_integer_depth
+5.  fit_depth: a bool mask or complex array as depth: `test_fit_depth_wrong_dtype`
+6.  fit_depth: depth with no valid pixel (0, NaN, inf): test_fit.py::test_no_valid_pixels
+7.  fit_depth: negative depths: `test_fit_depth_negative`
+8.  fit_depth: 0, NaN, +inf, -inf are invalid markers, honoured alike (not errors):
+    `test_invalid_markers_are_honoured`
+9.  fit_depth: camera not a Camera, init not a single Cone, init with bad values:
+    `test_fit_depth_bad_camera_and_init`
+10. fit_depth: `fixed` naming an unknown field / without init:
+    test_fit.py::test_fixed_unknown_field, ::test_fixed_needs_init
+11. fit_depth: `fixed` holding every field, not a sequence: `test_fit_depth_bad_fixed`
+12. fit_depth: bad robust / solver: test_fit.py::test_bad_robust_and_solver
+13. fit_depth: sigma, silhouette_weight, max_steps, max_rounds, capped out of range or of the wrong
+    type: `test_fit_depth_bad_options`
+14. depth scale 0, negative, NaN, inf, a string, a bool: test_io.py::test_invalid_depth_scale (API);
+    `test_cli_errors[depth-scale-negative]`, test_cli.py::test_render_errors (CLI)
+15. depth scale missing (the option without its value): `test_cli_usage_errors`,
+    `test_cli_usage_error_is_one_line`
+16. write_depth/read_depth: depth array of the wrong shape; bad expected_shape: `test_io_bad_arrays`
+17. depth file missing, a directory, empty, text named .png, 8-bit, colour:
+    test_io.py::test_depth_missing_file, ::test_depth_directory, ::test_depth_empty_file,
+    ::test_depth_text_named_png, ::test_depth_8bit_png, ::test_depth_colour_png;
+    `test_cli_errors[depth-missing]`
+18. depth file unreadable (no read permission): `test_cli_errors[depth-unreadable]`
+19. truncated PNG; PNG with a corrupt chunk; nothing on stderr from libpng:
+    test_io.py::test_depth_truncated_png, `test_truncated_and_corrupt_png_are_silent`,
+    `test_cli_errors[depth-truncated-png]`, `[depth-png-crc]`
+20. PNG header declaring 100000x100000, or a size its data do not hold: `test_huge_declared_image`,
+    `test_cli_errors[depth-huge-png]`, `[depth-png-short-data]`
+21. TIFF header declaring 60000x60000: `test_huge_declared_image`,
+    `test_cli_errors[depth-huge-tiff]`
+22. .npy with a pickled object (code in __reduce__):
+    test_io.py::test_depth_pickled_npy_is_not_unpickled, `test_cli_errors[depth-pickle-npy]`
+23. .npy header with a huge shape; truncated .npy: `test_npy_huge_header_allocates_nothing`,
+    `test_cli_errors[depth-huge-npy]`, `[depth-truncated-npy]`
+24. depth negative in a file; wrong size for the camera: test_io.py::test_depth_negative,
+    ::test_depth_wrong_size; `test_cli_errors[depth-negative]`, `[depth-wrong-size]`
+25. depth file with no valid pixel (CLI): `test_cli_errors[depth-no-valid-pixel]`
+26. calibration missing keys (OpenCV and plain JSON): test_io.py::test_camera_missing_key,
+    ::test_camera_plain_json_missing_and_unknown_keys; `test_cli_errors[camera-missing-key]`
+27. calibration R not a rotation / a reflection: test_io.py::test_camera_not_a_rotation,
+    ::test_camera_reflection; `test_cli_errors[camera-not-rotation]`
+28. calibration with NaN focal length, skew, binary, a directory:
+    test_io.py::test_camera_nan_focal_length, ::test_camera_skew, ::test_camera_binary_file;
+    `test_cli_errors[camera-nan-fx]`, `[camera-directory]`
+29. deeply nested JSON (cone, calibration), nested YAML: `test_deeply_nested_files`,
+    `test_cli_errors[camera-nested-json]`, `[init-nested-json]`, `[cone-nested-json]`
+30. YAML with a `!!python/object/apply` tag: `test_yaml_python_tag_runs_nothing`
+31. JSON integer of 5000 digits (beyond Python's int-conversion limit):
+    `test_cli_errors[init-huge-integer]`
+32. cone file with NaN, zero axis, unknown key: test_io.py::test_cone_bad_file,
+    test_cli.py::test_render_errors[cone-bad-key]; `test_cli_errors[init-nan]`, `[cone-zero-axis]`
+33. `--fix` naming an unknown field, `--fix` without `--init`: test_cli.py::test_fit_option_errors
+34. unknown option; an option without its value; no command:
+    test_cli.py::test_usage_errors_are_argparse; `test_cli_usage_errors`;
+    `test_cli_usage_error_is_one_line`
+35. output in a missing folder (render, fit --json):
+    test_cli.py::test_render_errors[depth-dir-missing]; `test_cli_errors[json-dir-missing]`
+36. output that is a directory / that is an input: test_cli.py::test_render_errors,
+    ::test_fit_option_errors; `test_cli_errors[overlay-is-directory]`
+37. no traceback end to end, in a fresh process: `test_subprocess_no_traceback`
+38. masks and cameras in different numbers: test_fit_masks.py::test_counts_must_match;
+    test_cli_many.py::test_mask_view_errors
 """
 
 from __future__ import annotations
@@ -147,7 +180,7 @@ class _CreatesFileWhenUnpickled:
 NESTED = 100_000  # far past Python's recursion limit (1000) and OpenCV's nesting limit
 
 
-# ---------------------------------------------------------------------- 1-3: Cone, Camera, intersect
+# ------------------------------------------------------------------ 1-3: Cone, Camera, intersect
 
 
 @pytest.mark.parametrize(

@@ -566,7 +566,8 @@ def test_camera_plain_json_missing_and_unknown_keys(tmp_path):
     path.write_text('{"fx": 500, "fy": 505, "cx": 16, "cy": 12, "width": 32}')
     _fails("missing key height", read_camera, path)
     path.write_text(
-        '{"fx": 500, "fy": 505, "cx": 16, "cy": 12, "width": 32, "height": 24, "dsit": [0, 0, 0, 0]}'
+        '{"fx": 500, "fy": 505, "cx": 16, "cy": 12, "width": 32, "height": 24, '
+        '"dsit": [0, 0, 0, 0]}'
     )
     _fails("unknown key 'dsit' \\(did you mean 'dist'\\?\\)", read_camera, path)
     path.write_text('{"foo": 1}')
