@@ -854,7 +854,7 @@ def test_many_real(capsys, tmp_path):
     """The real fit_depth over three files: CONE's depth as .npy and as float32 TIFF (the same
     float32 metres), and an empty file. The fits are those of test_cli.py's real fit (from the
     truth, radius fixed, one by one), so its compiled programs serve these too; the batch path
-    is covered around a stand-in above (a real batch compiles its own programs, ~100 s here)."""
+    is covered around a stand-in above (a real batch compiles programs of its own)."""
     camera, _ = _cameras(tmp_path)
     cone_path = _cone_file(tmp_path)
     depth = np.asarray(jax.jit(conefit.render_depth)(conefit.Cone(**CONE), CAMERA))
@@ -908,8 +908,8 @@ def test_mask_views_real(capsys, tmp_path):
     """The real fit_masks on three 48x36 masks of CONE from cameras around it, from the truth:
     the fit stays within a pixel's footprint of the truth. At these distances (0.67-0.83 m,
     fx = 40) a pixel spans 17-21 mm; a mask holds the silhouette to a pixel, nothing finer.
-    (Three masks: a depth view beside them costs this machine 110 s of compiling instead of
-    40 s; the mixed views are covered around a stand-in above.)"""
+    (Masks alone: a depth view beside them would compile the depth programs too; the mixed
+    views are covered around a stand-in above.)"""
     cone = conefit.Cone(**CONE)
     target = np.asarray(cone.base) + 0.5 * np.asarray(cone.apex - cone.base)
     argv = []

@@ -741,9 +741,9 @@ def test_cli_usage_error_is_one_line(capfd, files):
 
 
 def test_subprocess_no_traceback(files):
-    """End to end in a fresh process (`python -m conefit`, about 5 s of importing JAX): a
-    truncated depth PNG gives exit 2 and exactly one line on stderr (libpng's and the
-    interpreter's own output included), and touches nothing."""
+    """End to end in a fresh process (`python -m conefit`): a truncated depth PNG gives exit 2
+    and exactly one line on stderr (libpng's and the interpreter's own output included), and
+    touches nothing."""
     _truncated_png(files)
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
     env["XDG_CACHE_HOME"] = str(files / "xdg")
