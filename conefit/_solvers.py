@@ -1,81 +1,137 @@
-"""optimistix's trust-region least-squares solvers with the changes the fits need (a stall
-stop, a chosen first trust region, and, see `_TrustRegion`, a ceiling on its size and a
-faster shrink on consecutive rejections), and `levenberg_marquardt_on_host`, the same
-Levenberg-Marquardt iterates driven from the host around a compiled Jacobian (what
-`fit_depth` and `fit_masks` run: no solve program of their own to compile).
+"""optimistix's trust-region least-squares solvers with the changes the fits need, and
+`levenberg_marquardt_on_host`, the same Levenberg-Marquardt iterates driven from the host around
+a compiled Jacobian (what `fit_depth` and `fit_masks` run: no solve program of their own).
 
-The first two come from traces of `fit_depth` on float32 depth (`verbose=True`, 640x480, 1 mm noise):
+- **A stall stop: a rejected step that promises less than `min_reduction` ends the solve** at
+  the last accepted point. optimistix applies its Cauchy test to accepted steps only; near the
+  minimum of a float32 residual the loss is known only to its rounding, so a step that should
+  lower it is as likely to raise it, and the trust region would shrink step after rejected step
+  until the loss is bitwise unchanged
+  (`tests/test_solvers.py::test_regression_float32_noise_floor_stops_without_rejection_loop`).
+- **A first trust region of the caller's choice** (`with_initial_step`). optimistix starts at 1,
+  damping 1 on the fitters' unit-norm columns; a refinement round starts next to the minimum,
+  where the undamped Gauss-Newton step is right. A bad first step is rejected as usual.
+- **A ceiling on the trust region and a faster shrink after rejections** (`_MAX_STEP_SIZE`,
+  `_REJECTED_STEP_SIZE`, `trust_region_update`).
 
-- **Stop when the proposed step is below the tolerance, accepted or not.** optimistix applies
-  its Cauchy test only to accepted steps. Near the minimum of a float32 residual the loss is
-  known only to its rounding (about 1e-6 relative for some 10^4 residuals), so a step that
-  should lower it is as likely to raise it: the trust region rejects it, shrinks by 4 and
-  tries again, until a step so small that the loss is bitwise unchanged is accepted. That
-  took 22 of a round's 36 steps, each rejected. Here a rejected step whose parameter change
-  already passes the Cauchy test's parameter part (`norm(dy) < atol + rtol norm(y)`) ends the
-  solve at the last accepted point: no step the solver could still propose would move the
-  parameters by more than the tolerance.
-- **An initial trust region of the caller's choice** (`initial_step_size`). optimistix starts
-  at 1, i.e. Levenberg-Marquardt damping lambda = 1 on a Jacobian whose columns the fitters
-  scale to unit norm. A refinement round starts next to the minimum, where the undamped
-  Gauss-Newton step is right, but with lambda = 1 on a problem whose correlated directions
-  have eigenvalues far below 1 it took ten steps, the damping falling 3.5x a step, before the
-  solver moved at full speed. A large initial size makes the first step Gauss-Newton's; a bad
-  one is rejected and the region shrinks as usual.
+The update rules are written once, against an array namespace (`numpy` or `jax.numpy`), and
+used both by the traced solvers (`_TrustRegion.step`, `_StallStop.terminate`) and by the host loop
+(`test_host_loop_takes_optimistix_steps`).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
-from equinox.internal import ω
 from optimistix import RESULTS
-from optimistix._misc import default_verbose
-from optimistix._solver.dogleg import DoglegDescent
-from optimistix._solver.levenberg_marquardt import DampedNewtonDescent
-from optimistix._solver.trust_region import _TrustRegionState as _OptxState
 
 # Levenberg-Marquardt damping never below 1e-6 of the (unit) diagonal of the scaled normal
-# equations, Madsen, Nielsen and Tingleff's recommendation for a start near the minimum:
-# uncapped, optimistix grew the size 3.5x every good step, to 5e8 in one round, and then
-# needed 14 rejected steps, each bringing it down 4x, before the damping took effect.
+# equations (Madsen, Nielsen and Tingleff's recommendation for a start near the minimum):
+# uncapped, the size grows 3.5x every good step, and each rejection then brings it down 4x only.
 _MAX_STEP_SIZE = 1e6
-# The trust region's size after a rejected step is at most this. A refinement round starts at
-# _MAX_STEP_SIZE (damping 1e-6, Gauss-Newton's step); where that step is rejected, shrinking
-# 4x, 16x, 64x gave the same step again, every time rejected, until the damping reached the
-# scale of the weak directions' eigenvalues (about 1e-2 of the unit diagonal): 4 of the 6
-# steps of a round in a trace of bench_fit's 640x480 float32 draw 3. Damping 1/16 is where
-# the step first shrinks. Over 8 draws of that scene: float64 steps 343 -> 327, float32
-# 177 -> 174, the same errors.
+# The trust region's size after a rejected step is at most this. From _MAX_STEP_SIZE (damping
+# 1e-6) a shrink by 4x, 16x, 64x gives the same step again while the damping stays below the
+# weak directions' eigenvalues (about 1e-2 of the unit diagonal); damping 1/16 is where the
+# step first shrinks (`test_rejection_from_an_undamped_start_drops_the_size_at_once`).
 _REJECTED_STEP_SIZE = 16.0
 
 
+# ----------------------------------------------------------------------------- the rules
+
+
+class TrustRegionRules(NamedTuple):
+    """The constants of the trust-region update: optimistix's `ClassicalTrustRegion` cutoffs
+    and constants, and this module's ceiling and cap after a rejection."""
+
+    high_cutoff: Any
+    low_cutoff: Any
+    high_constant: Any
+    low_constant: Any
+    rejected_step_size: Any
+    max_step_size: Any
+
+
+class TrustRegionUpdate(NamedTuple):
+    """What `trust_region_update` decides about one evaluated step."""
+
+    accept: Any  # bool: the step is kept
+    step_size: Any  # the trust region's size for the next step
+    rejections: Any  # consecutive rejected steps, this one included
+
+
+def trust_region_update(xp, rules, first_step, loss_change, predicted, step_size, rejections):
+    """Judge one evaluated step and size the next, on numpy or jax.numpy values (`xp`).
+
+    `loss_change`: the loss at the step minus the loss at the last accepted point;
+    `predicted`: the reduction the linear model predicts (negative: a decrease);
+    `step_size`, `rejections`: the trust region's size and consecutive rejections before it.
+
+    optimistix's `ClassicalTrustRegion`: the first step and a step whose loss change is at most
+    `low_cutoff` of the prediction are accepted, one better than `high_cutoff` of it grows the
+    size by `high_constant`. A rejection shrinks by `low_constant` to the power of the
+    rejections in a row (Nielsen's doubling of the damping factor, in trust-region terms), and to
+    at most `rejected_step_size` at once: above it the damping is too small to change the step.
+    The size never exceeds `max_step_size`.
+    """
+    accept = xp.logical_or(loss_change <= rules.low_cutoff * predicted, first_step)
+    good = xp.logical_and(loss_change < rules.high_cutoff * predicted, predicted < 0)
+    good = xp.logical_and(good, xp.logical_not(first_step))
+    rejections = xp.where(accept, 0, rejections + 1)
+    grown = xp.where(good, rules.high_constant, 1) * step_size
+    shrunk = step_size * rules.low_constant ** xp.asarray(rejections, step_size.dtype)
+    shrunk = xp.minimum(shrunk, rules.rejected_step_size)
+    step_size = xp.minimum(xp.where(accept, grown, shrunk), rules.max_step_size)
+    return TrustRegionUpdate(accept, step_size, rejections)
+
+
+def stalled(rejections, predicted, min_reduction):
+    """The stall stop: the step just judged was rejected and promised a reduction of at most
+    `min_reduction` (numpy, jax.numpy or Python values)."""
+    return (rejections > 0) & (-predicted <= min_reduction)
+
+
+# ----------------------------------------------------------------------------- traced
+
+_QR = lx.QR()  # the default linear solver, as `optx.LevenbergMarquardt`'s
+
+
 class _TrustRegionState(eqx.Module):
-    step_size: jnp.ndarray
-    predicted_reduction: jnp.ndarray  # of the step just evaluated (negative: a decrease)
-    rejections: jnp.ndarray  # consecutive rejected steps
+    step_size: jax.Array
+    predicted_reduction: jax.Array  # of the step just judged (negative: a decrease)
+    rejections: jax.Array  # consecutive rejected steps
 
 
 class _TrustRegion(optx.ClassicalTrustRegion):
-    """`optx.ClassicalTrustRegion` with a (dynamic) first step size, a ceiling on the step
-    size, a faster shrink on consecutive rejections, a cap on the size after any rejection,
-    and the predicted reduction of the step it judged kept in its state (for `_StallStop`)."""
+    """`optx.ClassicalTrustRegion` with a (dynamic) first step size and `trust_region_update`'s
+    ceiling and shrink, keeping the judged step's predicted reduction and the rejections in a
+    row in its state (for the stall stop)."""
 
-    initial_step_size: jnp.ndarray = eqx.field(
+    initial_step_size: jax.Array = eqx.field(
         default_factory=lambda: jnp.array(1.0), converter=jnp.asarray
     )
     max_step_size: float = _MAX_STEP_SIZE
     rejected_step_size: float = _REJECTED_STEP_SIZE
 
+    def rules(self) -> TrustRegionRules:
+        return TrustRegionRules(
+            self.high_cutoff,
+            self.low_cutoff,
+            self.high_constant,
+            self.low_constant,
+            self.rejected_step_size,
+            self.max_step_size,
+        )
+
     def init(self, y, f_info_struct):
-        del f_info_struct
+        del y, f_info_struct
         dtype = jnp.result_type(float)
         return _TrustRegionState(
             jnp.asarray(self.initial_step_size, dtype),
@@ -84,36 +140,47 @@ class _TrustRegion(optx.ClassicalTrustRegion):
         )
 
     def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
-        predicted = self.predict_reduction((y_eval**ω - y**ω).ω, f_info)
-        step_size, accept, result, _ = super().step(
-            first_step, y, y_eval, f_info, f_eval_info, _OptxState(step_size=state.step_size)
+        predicted = self.predict_reduction(jax.tree.map(jnp.subtract, y_eval, y), f_info)
+        loss_change = f_eval_info.as_min() - f_info.as_min()
+        update = trust_region_update(
+            jnp,
+            self.rules(),
+            first_step,
+            loss_change,
+            predicted,
+            state.step_size,
+            state.rejections,
         )
-        rejections = jnp.where(accept, 0, state.rejections + 1)
-        # The k-th rejection in a row shrinks by low_constant^k (Nielsen's doubling of the
-        # damping factor, in this trust region's terms).
-        step_size = jnp.where(
-            accept,
-            step_size,
-            state.step_size * self.low_constant ** rejections.astype(step_size.dtype),
+        new_state = _TrustRegionState(
+            update.step_size.astype(state.step_size.dtype),
+            jnp.asarray(predicted, state.predicted_reduction.dtype),
+            update.rejections,
         )
-        # A rejected step also brings the size down to `rejected_step_size` at once: above it
-        # the damping is too small to change the step (see _REJECTED_STEP_SIZE).
-        step_size = jnp.where(accept, step_size, jnp.minimum(step_size, self.rejected_step_size))
-        step_size = jnp.minimum(step_size, self.max_step_size)
-        dtype = state.predicted_reduction.dtype
-        return (
-            step_size,
-            accept,
-            result,
-            _TrustRegionState(
-                step_size.astype(state.step_size.dtype), jnp.asarray(predicted, dtype), rejections
-            ),
-        )
+        return update.step_size, update.accept, RESULTS.successful, new_state
+
+
+def _print_verbose(**fields):
+    """optimistix's `verbose=True` format: `Name: value` pairs, comma-separated."""
+    if fields:
+        names, values = zip(*fields.values())
+        jax.debug.print(", ".join(name + ": {}" for name in names), *values)
+
+
+def _no_verbose(**fields):
+    del fields
+
+
+def _verbose(verbose):
+    if callable(verbose):
+        return verbose
+    if verbose is True or verbose is False:
+        return _print_verbose if verbose else _no_verbose
+    raise ValueError(f"`verbose` must be a bool or a callable, got {type(verbose)}.")
 
 
 class _StallStop(optx.AbstractGaussNewton):
-    """A Gauss-Newton-type solver with this module's trust region and the rejected-step
-    termination (module docstring); subclasses name their descent in `_descent`."""
+    """A Gauss-Newton-type solver with this module's trust region and the stall stop (module
+    docstring); subclasses name their descent in `_descent`."""
 
     rtol: float
     atol: float
@@ -128,7 +195,7 @@ class _StallStop(optx.AbstractGaussNewton):
         self,
         rtol,
         atol,
-        linear_solver=lx.QR(),
+        linear_solver=_QR,
         verbose=False,
         norm=optx.max_norm,
         min_reduction=0.0,
@@ -139,27 +206,26 @@ class _StallStop(optx.AbstractGaussNewton):
         self.norm = norm
         self.descent = self._descent(linear_solver=linear_solver)
         self.search = _TrustRegion()
-        self.verbose = default_verbose(verbose)
+        self.verbose = _verbose(verbose)
 
-    def step(self, fn, y, args, options, state, tags):
-        y_new, new_state, aux = super().step(fn, y, args, options, state, tags)
-        rejected = new_state.num_steps_since_acceptance > 0
-        predicted = new_state.search_state.predicted_reduction
-        stalled = rejected & (-predicted <= self.min_reduction)
-        new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | stalled)
-        return y_new, new_state, aux
+    def terminate(self, fn, y, args, options, state, tags):
+        done, result = super().terminate(fn, y, args, options, state, tags)
+        # The search's state, not optimistix's step counters: both run on the same `accept`.
+        search = state.search_state
+        stop = stalled(search.rejections, search.predicted_reduction, self.min_reduction)
+        return done | stop, result
 
 
 class LevenbergMarquardt(_StallStop):
     """`optx.LevenbergMarquardt` with the changes of this module."""
 
-    _descent: ClassVar[type] = DampedNewtonDescent
+    _descent: ClassVar[type] = optx.DampedNewtonDescent
 
 
 class Dogleg(_StallStop):
     """`optx.Dogleg` with the changes of this module."""
 
-    _descent: ClassVar[type] = DoglegDescent
+    _descent: ClassVar[type] = optx.DoglegDescent
 
 
 def with_initial_step(solver, step_size):
@@ -183,19 +249,14 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
     coordinates (`_fit._solve_scaled`): the same iterates as optimistix's loop inside a jit,
     to rounding, without an executable of their own.
 
-    Each step of the solver inside a jit evaluates one Jacobian (and the residuals with it),
-    accepted or not, and does O(columns^2) work besides, so the loop costs about the same from
-    the host (640x480 float32: a 7 ms Jacobian and 0.9 ms of dispatch, the Cauchy test's pass
-    over the residuals and the small solve); but a jitted solve is one more
-    copy of the residual's tangent graph to compile (about 6 s of XLA and 2.5 s of tracing
-    each on 2 cores, and `fit_depth` needed two, for its coarse and its full-size pixels),
-    where `linearise` is the executable the fit compiles anyway (`_fit._jacobian`: the
-    polish, the covariance and each round's start).
+    Each step inside a jit evaluates one Jacobian, accepted or not, and little else, so the
+    loop costs about the same from the host; a jitted solve, though, is one more copy of the
+    residual's tangent graph for XLA to compile, where `linearise` is the executable the fit
+    compiles anyway (`_fit._jacobian`: the polish, the covariance and each round's start).
 
     `linearise(theta)` returns (J, residuals) or (J, residuals, J^T J, J^T residuals): the
-    products are best formed by XLA with the Jacobian. numpy's BLAS (OpenBLAS) runs them on
-    threads that spin for a while after each call, and on 2 cores they took the cores from
-    the next Jacobian (`_fit._linearise_normal`).
+    products are best formed by XLA with the Jacobian, as numpy's BLAS threads keep spinning
+    after each call and take the cores from the next Jacobian (`_fit._linearise_normal`).
 
     `theta0`: the start; `lin0`: `linearise(theta0)`; `n_real`: the number of non-padding
     residuals; `solver`: a `LevenbergMarquardt` whose `rtol`, `atol`, `min_reduction`,
@@ -208,8 +269,7 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
         raise TypeError("levenberg_marquardt_on_host runs this module's LevenbergMarquardt only")
     dtype = np.dtype(jnp.asarray(theta0).dtype)
     search = solver.search
-    high_cutoff, low_cutoff = float(search.high_cutoff), float(search.low_cutoff)
-    high_constant, low_constant = float(search.high_constant), float(search.low_constant)
+    rules = TrustRegionRules(*(np.float64(c) for c in search.rules()))
     rtol, atol, min_reduction = float(solver.rtol), float(solver.atol), float(solver.min_reduction)
     eps = np.finfo(jnp.result_type(float)).eps
 
@@ -240,8 +300,8 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
     r_acc, gram, grad, loss = None, np.zeros((n, n)), np.zeros(n), 0.0
     raw = lin0
     y_eval = y
-    step_size = float(search.initial_step_size)
-    rejections = 0
+    step_size = np.float64(search.initial_step_size)
+    rejections = np.int64(0)
     first = True
     terminate = False
     steps = 0
@@ -256,26 +316,19 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
             break
         r_eval = np.asarray(raw_eval[1], np.float64)
         loss_eval = 0.5 * sum_squares(r_eval) / (rms0 * rms0)
-        # The trust region (optx.ClassicalTrustRegion with `_TrustRegion`'s changes); the
-        # predicted reduction 0.5 (|J dy + r|^2 - |r|^2) from the normal equations.
+        # The predicted reduction 0.5 (|J dy + r|^2 - |r|^2), from the normal equations.
         dy = y_eval - y
-        predicted = float(0.5 * dy @ gram @ dy + dy @ grad)
-        f_min_diff = loss_eval - loss
-        accept = first or f_min_diff <= low_cutoff * predicted
-        good = (not first) and f_min_diff < high_cutoff * predicted and predicted < 0
-        mul = (high_constant if good else 1.0) if accept else low_constant
-        rejections = 0 if accept else rejections + 1
-        if accept:
-            step_size = mul * step_size
-        else:
-            step_size = min(step_size * low_constant**rejections, search.rejected_step_size)
-        step_size = min(step_size, search.max_step_size)
+        predicted = np.float64(0.5 * dy @ gram @ dy + dy @ grad)
+        update = trust_region_update(
+            np, rules, first, np.float64(loss_eval - loss), predicted, step_size, rejections
+        )
+        accept, step_size, rejections = bool(update.accept), update.step_size, update.rejections
         solver.verbose(  # optimistix's fields, as its `verbose=True` prints them
             num_steps=("Step", steps),
             accepted=("Accepted", accept),
             loss_this_step=("Loss on this step", loss_eval),
             loss_last_accepted_step=("Loss on the last accepted step", loss),
-            step_size=("Step size", step_size),
+            step_size=("Step size", float(step_size)),
         )
         if accept:
             # optimistix's Cauchy test, on the step and on the change of the scaled residuals
@@ -291,9 +344,8 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
             gram, grad = JtJ * np.outer(col, col), Jtr * (col / rms0)
             y, r_acc, loss, raw = y_eval, r_eval, loss_eval, raw_eval
         else:
-            # `_StallStop`: a rejected step that promised less than the solver acts on.
-            terminate = -predicted <= min_reduction
-        # The damped Newton step from the last accepted point (`DampedNewtonDescent`).
+            terminate = bool(stalled(rejections, predicted, min_reduction))
+        # The damped Newton step from the last accepted point (`optx.DampedNewtonDescent`).
         lm = 1 / step_size if step_size > eps else np.finfo(np.float64).max
         try:
             chol = np.linalg.cholesky(gram + lm * np.eye(n))

@@ -1,6 +1,6 @@
 """conefit._solvers: optimistix's Levenberg-Marquardt and Dogleg with the stall stop, the
 step-size ceiling and the cap after a rejection (see that module's docstring), on small
-problems with known answers."""
+problems with known answers, and the trust-region rules they share with the host loop."""
 
 from __future__ import annotations
 
@@ -36,12 +36,12 @@ def _solve(solver, fn, y0, max_steps=200):
 
 
 def test_regression_float32_noise_floor_stops_without_rejection_loop():
-    """optimistix applies its Cauchy test to accepted steps only; at a float32 noise floor a
-    step that should lower the loss is as likely to raise it, and the trust region shrinks 4x
-    per rejection until a step leaves the loss bitwise unchanged (measured here: 26 of 29
-    steps rejected; in fit_depth 22 of a round's 36). The stall stop ends the solve at the
-    first such rejection, at the same point: the parameters agree to 1e-3 of their standard
-    deviation."""
+    """The stall stop ends a solve at a float32 noise floor at its first rejected step.
+
+    optimistix applies its Cauchy test to accepted steps only; at a float32 noise floor a step
+    that should lower the loss is as likely to raise it, and its trust region shrinks 4x per
+    rejection until a step leaves the loss bitwise unchanged. The stall stop ends the solve at
+    the first such rejection, at the same minimum."""
     lsolver = lx.Normal(lx.Cholesky())
     plain = _solve(
         optx.LevenbergMarquardt(1e-3, 1e-3, linear_solver=lsolver),
@@ -63,9 +63,8 @@ def test_regression_float32_noise_floor_stops_without_rejection_loop():
     exact = np.linalg.lstsq(A, rhs, rcond=None)[0]
     cov = np.linalg.inv(A.T @ A)
     err = (np.asarray(ours.value) - exact) / np.sqrt(np.diag(cov))
-    assert np.all(np.abs(err) < 0.1), (
-        err
-    )  # within the float32 floor (0.1 sigma, `_fit._MIN_REDUCTION`)
+    # Within the float32 floor: 0.1 sigma, the fitters' `min_reduction` for float32.
+    assert np.all(np.abs(err) < 0.1), err
 
 
 def rosenbrock(y, args):
@@ -77,9 +76,8 @@ def test_stall_stop_does_not_stop_far_from_the_minimum(cls):
     """A curved valley in float64 (Rosenbrock from (-1.2, 1)), where steps are rejected for
     nonlinearity, not rounding: the solvers reach the minimum (1, 1), as optimistix's own do."""
     solver = cls(1e-10, 1e-10, linear_solver=lx.Normal(lx.Cholesky()), min_reduction=0.5 * 1e-4**2)
-    sol = _solve(
-        solver, rosenbrock, jnp.asarray([-1.2, 1.0], jnp.float64), max_steps=500
-    )  # x64: conftest
+    y0 = jnp.asarray([-1.2, 1.0], jnp.float64)  # x64: conftest
+    sol = _solve(solver, rosenbrock, y0, max_steps=500)
     assert sol.result == optx.RESULTS.successful
     # 1e-6: the tolerance 1e-10 on steps of a problem with condition number ~1e3.
     np.testing.assert_allclose(np.asarray(sol.value), [1.0, 1.0], rtol=0, atol=1e-6)
@@ -97,13 +95,14 @@ def test_initial_step_size_is_a_dynamic_leaf():
 
 
 def test_rejection_from_an_undamped_start_drops_the_size_at_once():
-    """From trust-region size 1e6 (damping 1e-6, what a refinement round starts with) a
-    rejected step used to shrink the size 4x, 16x, 64x: the same step again, rejected every
-    time, until the damping reached the problem's scale (in a trace of bench_fit's 640x480
-    float32 draw 3, 4 of a round's 6 steps). Capping the size at 16 after a rejection skips those. Here
-    exp(y) - 1 from y = -3, whose Gauss-Newton step (+19) overshoots: the plain search needs
-    16 steps, 4 of them rejected, the capped one 12; both reach the root y = 0 (to 1e-8:
-    tolerance 1e-10 on the steps of a problem whose Jacobian at the root is 1)."""
+    """A rejection from an undamped start caps the trust region at 16 at once.
+
+    From size 1e6 (damping 1e-6, what a refinement round starts with), shrinking 4x, 16x, 64x
+    per rejection proposes the same step again, rejected every time, until the damping reaches
+    the problem's scale; the cap skips those. Here exp(y) - 1 from y = -3, whose Gauss-Newton
+    step (+19) overshoots: the plain search needs 16 steps, 4 of them rejected, the capped one
+    12; both reach the root y = 0 (to 1e-8: tolerance 1e-10 on the steps of a problem whose
+    Jacobian at the root is 1)."""
     lsolver = lx.Normal(lx.Cholesky())
     ours = _solvers.with_initial_step(
         _solvers.LevenbergMarquardt(1e-10, 1e-10, linear_solver=lsolver), 1e6
@@ -125,23 +124,97 @@ def test_rejection_from_an_undamped_start_drops_the_size_at_once():
     )
 
 
+# ----------------------------------------------------------------------------- the rules
+
+
+_RATIOS = (1.5, 0.995, 0.5, 0.01, 0.005, -1.0)  # good, accepted and rejected
+
+
+def test_trust_region_rules_same_on_numpy_and_jax():
+    """`trust_region_update` and `stalled` give the same numbers on numpy (the host loop) and
+    jax.numpy values (the traced solvers), bit for bit in float64, for first and later steps,
+    good, accepted and rejected ones, sizes below, at and above the cap and the ceiling, and up
+    to three rejections in a row before."""
+    first, predicted, ratio, step_size, rejections = (
+        a.ravel()
+        for a in np.meshgrid(
+            [True, False],
+            [-2.0, -1e-9, 0.0, 3.0],
+            _RATIOS,
+            [1e-3, 1.0, 16.0, 20.0, 1e6],
+            [0, 1, 3],
+            indexing="ij",
+        )
+    )
+    change = ratio * predicted
+    jax_rules = _solvers._TrustRegion().rules()
+    np_rules = _solvers.TrustRegionRules(*(np.float64(c) for c in jax_rules))
+    args = first, change, predicted, step_size, rejections
+    a = _solvers.trust_region_update(np, np_rules, *args)
+    b = jax.jit(lambda *args: _solvers.trust_region_update(jnp, jax_rules, *args))(*args)
+    np.testing.assert_array_equal(a.accept, b.accept)
+    np.testing.assert_array_equal(a.step_size, b.step_size)
+    np.testing.assert_array_equal(a.rejections, b.rejections)
+    assert a.accept[first].all() and not a.accept.all()
+    assert (a.step_size > step_size).any() and (a.step_size == 1e6).any()
+    for min_reduction in (0.0, 1e-9, 5.0):
+        stop_a = _solvers.stalled(a.rejections, predicted, min_reduction)
+        stop_b = _solvers.stalled(b.rejections, jnp.asarray(predicted), min_reduction)
+        np.testing.assert_array_equal(stop_a, stop_b)
+
+
+def test_trust_region_is_optimistix_below_the_cap():
+    """`_TrustRegion` accepts, rejects and resizes as `optx.ClassicalTrustRegion` does where
+    neither the ceiling nor the cap after a rejection applies (sizes up to 16, the first
+    rejection in a row)."""
+    J = lx.MatrixLinearOperator(jnp.asarray([[2.0, 0.5], [0.0, 1.0], [1.0, -1.0]]))
+    f_info = optx.FunctionInfo.ResidualJac(jnp.asarray([10.0, -20.0, 5.0]), J)
+    y = jnp.zeros(2)
+    ours, plain = _solvers._TrustRegion(), optx.ClassicalTrustRegion()
+
+    @jax.jit
+    def both(first, y_eval, ratio, step_size):
+        predicted = plain.predict_reduction(y_eval - y, f_info)
+        # A residual vector whose loss is the start's plus ratio * predicted.
+        loss = f_info.as_min() + ratio * predicted
+        f_eval = optx.FunctionInfo.ResidualJac(jnp.sqrt(2 * loss) * jnp.eye(3)[0], J)
+        state_a = eqx.tree_at(lambda s: s.step_size, ours.init(y, f_info), step_size)
+        state_b = eqx.tree_at(lambda s: s.step_size, plain.init(y, f_info), step_size)
+        a = ours.step(first, y, y_eval, f_info, f_eval, state_a)
+        b = plain.step(first, y, y_eval, f_info, f_eval, state_b)
+        return a[:2], b[:2]
+
+    seen = set()
+    for first in (True, False):
+        for y_eval in ([-3.0, 9.0], [0.3, -0.2]):
+            for ratio in _RATIOS:
+                for step_size in (1e-3, 1.0, 16.0):
+                    a, b = both(first, jnp.asarray(y_eval), ratio, jnp.float64(step_size))
+                    assert bool(a[1]) == bool(b[1])
+                    assert float(a[0]) == float(b[0])
+                    seen.add((bool(a[1]), float(a[0]) / step_size))
+    assert seen == {(True, 1.0), (True, 3.5), (False, 0.25)}  # kept, grown and shrunk
+
+
 # ----------------------------------------------------------------------------- on the host
 
 
 def _scaled_in_jit(fn, solver, y0, max_steps):
-    """`_fit._solve_scaled` (optimistix's loop on the fitters' scaled coordinates) in a jit."""
-    from conefit import _fit
+    """`_solve.solve_scaled` (optimistix's loop on the fitters' scaled coordinates) in a jit."""
+    from conefit import _solve
 
     residuals = lambda t, args: fn(t, None)
     n_real = int(np.size(fn(y0, None)))
-    run = jax.jit(lambda y: _fit._solve_scaled(residuals, solver, None, None, y, max_steps, n_real))
+    run = jax.jit(
+        lambda y: _solve.solve_scaled(residuals, solver, None, None, y, max_steps, n_real)
+    )
     return run(y0)
 
 
 def _scaled_on_host(fn, solver, y0, max_steps):
-    from conefit import _fit
+    from conefit import _solve
 
-    linearise = jax.jit(lambda t: _fit._jacfwd_in(lambda s: fn(s, None), t, t.dtype))
+    linearise = jax.jit(lambda t: _solve.jacfwd_in(lambda s: fn(s, None), t, t.dtype))
     n_real = int(np.size(fn(y0, None)))
     return _solvers.levenberg_marquardt_on_host(
         linearise, y0, linearise(y0), n_real, solver, max_steps
@@ -156,12 +229,13 @@ _EXP = lambda y, args: jnp.exp(y) - 1
 )
 @pytest.mark.parametrize("initial_step", [1.0, 1e6])
 def test_host_loop_takes_optimistix_steps(problem, initial_step):
-    """`levenberg_marquardt_on_host` (what `fit_depth` runs, around its one compiled
-    Jacobian) against the same solver in optimistix's loop inside a jit, both on
-    `_fit._solve_scaled`'s scaled coordinates: the same number of steps and result, and the
-    same point to rounding. The problems exercise accepted and rejected steps, the stall stop
-    on a float32 noise floor, the cap after a rejection from an undamped start, the Cauchy
-    test, and `max_steps`."""
+    """`levenberg_marquardt_on_host` takes the steps of optimistix's loop inside a jit.
+
+    The host loop (what `fit_depth` runs, around its one compiled Jacobian) against the same
+    solver in optimistix's loop inside a jit, both on `_solve.solve_scaled`'s scaled
+    coordinates: the same number of steps and result, and the same point to rounding. The
+    problems exercise accepted and rejected steps, the stall stop on a float32 noise floor, the
+    cap after a rejection from an undamped start, the Cauchy test, and `max_steps`."""
     lsolver = lx.Normal(lx.Cholesky())
     fn, y0, tol, min_reduction, max_steps = {
         "float32 noise floor": (noisy_float32_residuals, [3.0, -2.0, 1.0], 1e-3, 0.005, 200),
