@@ -7,7 +7,7 @@ a compiled Jacobian (what `fit_depth` and `fit_masks` run: no solve program of t
   minimum of a float32 residual the loss is known only to its rounding, so a step that should
   lower it is as likely to raise it, and the trust region would shrink step after rejected step
   until the loss is bitwise unchanged
-  (`tests/test_solvers.py::test_regression_float32_noise_floor_stops_without_rejection_loop`).
+  (`tests/test_solvers.py::test_float32_noise_floor_stops_without_rejection_loop`).
 - **A first trust region of the caller's choice** (`with_initial_step`). optimistix starts at 1,
   damping 1 on the fitters' unit-norm columns; a refinement round starts next to the minimum,
   where the undamped Gauss-Newton step is right. A bad first step is rejected as usual.

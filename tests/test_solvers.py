@@ -35,7 +35,7 @@ def _solve(solver, fn, y0, max_steps=200):
     return optx.least_squares(fn, solver, jnp.asarray(y0), max_steps=max_steps, throw=False)
 
 
-def test_regression_float32_noise_floor_stops_without_rejection_loop():
+def test_float32_noise_floor_stops_without_rejection_loop():
     """The stall stop ends a solve at a float32 noise floor at its first rejected step.
 
     optimistix applies its Cauchy test to accepted steps only; at a float32 noise floor a step
