@@ -181,7 +181,7 @@ def _intersect_soa(frame, origin, direction, capped: bool, extended: bool = Fals
 
     # On the nappe, -h <= p_par <= 0 is the same as rho <= r; a root whose point passes the
     # first test but lies well outside the rim radially is rounding, not a hit (a flat disc's
-    # grazing rays in float32, where the quadratic's roots carry errors far above h: found by
+    # grazing rays in float32, where the quadratic's roots carry errors far above h: pinned by
     # tests/test_fuzz.py). The slack covers the rounding of a true hit's point.
     rim_slack = r + 64 * eps * (jnp.abs(shift) + size)
 
@@ -274,8 +274,7 @@ def intersect(
     t, normal, part = _intersect_soa(frame, _split(origins), _split(directions), capped)
     # Assemble (..., 3) as a sum of the components times unit vectors, not jnp.stack: XLA's
     # CPU backend fuses a stack (a concatenate) with the whole intersection and recomputes it
-    # per component in an unvectorised loop (measured at 640x480: 86 ms with stack, 11 ms
-    # this way, 2.5 ms for t alone).
+    # per component in an unvectorised loop, several times slower.
     unit = jnp.eye(3, dtype=dtype)
     normal = sum(n[..., None] * e for n, e in zip(normal, unit))
     return Hit(t=t, normal=normal, part=part)

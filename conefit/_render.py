@@ -219,7 +219,7 @@ def _signed_distance(sil, px, py):
 
         init = (jnp.full(px.shape, -jnp.inf, dtype), jnp.zeros(px.shape, jnp.int32))
         # Unrolled: the loop body is a few flops a pixel, and XLA CPU runs a rolled loop of
-        # them 2-5x slower (measured in benchmarks/profile_render.py, section 3).
+        # them several times slower (benchmarks/profile_render.py).
         best, arg = jax.lax.fori_loop(0, normals.shape[0], body, init, unroll=8)
     n_x, n_y = nx[arg], ny[arg]
 
@@ -332,8 +332,8 @@ def _extended_depth(frame, x, y, capped: bool):
       cap continued past the rim. The same for an open cone whose open end faces the camera:
       the plane meets the rim where the inner wall does, and the lower nappe's hit there
       can be the far side's, 0.3 m off the rim's depth one pixel away in tests/test_fit.py's
-      view into an open end (the fits' depth residuals then jumped as the rim moved across a
-      pixel, and right fits were refused as 8-80x the noise level);
+      view into an open end (taking it, the fits' depth residuals would jump as the rim moves
+      across a pixel, and right fits would be refused as many times the noise level);
     - a ray that meets the lower nappe otherwise takes that hit: the lateral surface continued
       below the base;
     - a ray that misses the nappe takes the depth of its point nearest it (the vertex -B/A of

@@ -122,7 +122,8 @@ def random_unit(rng, n):
 
 
 def random_cones(rng, n, *, ratio=None):
-    """`n` cones of size ~1 at random poses; `ratio` fixes r/h, else it is log-uniform in [0.1, 10]."""
+    """`n` cones of size ~1 at random poses; `ratio` fixes r/h, else it is log-uniform in
+    [0.1, 10]."""
     base = rng.uniform(-1, 1, size=(n, 3))
     axis = random_unit(rng, n) * rng.uniform(0.5, 2.0, size=(n, 1))  # unnormalised on purpose
     if ratio is None:

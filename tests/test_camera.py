@@ -241,11 +241,12 @@ def test_pixel_rays_dtype_and_no_baked_constants(x64):
 
 
 def test_undistort_beyond_the_fold_is_finite():
-    """Regression: plain Newton diverged (to 1e13) for pixels with no preimage under the lens.
+    """Undistortion stays finite for pixels with no preimage under the lens.
 
     With k1 = -0.45, k2 = 0.2, k3 = -0.05 the distorted radius peaks at 0.74 (r = 1.25) while
-    the corners of this fx = 50 image are at 0.78. There is no answer there; the damped search
-    returns the best point it finds, finite, near the fold, with finite gradients.
+    the corners of this fx = 50 image are at 0.78. There is no answer there, and plain Newton
+    diverges (to 1e13); the damped search returns the best point it finds, finite, near the
+    fold, with finite gradients.
     """
     camera = Camera(50.0, 51.0, 31.5, 23.7, W, H, dist=[-0.45, 0.2, 1e-3, -5e-4, -0.05])
     x, y = pixel_rays(camera)

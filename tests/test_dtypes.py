@@ -17,7 +17,8 @@ def test_x64_off_defaults_to_float32():
         assert cone.dtype == jnp.float32, cone.dtype
         hit = conefit.intersect(cone, jnp.array([0.5, 0.0, 0.1]), jnp.array([-1.0, 0.0, 0.0]))
         assert hit.t.dtype == jnp.float32 and abs(float(hit.t) - (0.5 - 0.15 * 0.75)) < 1e-6
-        g = jax.grad(lambda c: conefit.intersect(c, jnp.array([0.5, 0, 0.1]), jnp.array([-1.0, 0, 0])).t)(cone)
+        o, d = jnp.array([0.5, 0, 0.1]), jnp.array([-1.0, 0, 0])
+        g = jax.grad(lambda c: conefit.intersect(c, o, d).t)(cone)
         assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(g))
         cam = conefit.Camera.look_at(eye=[0.6, -0.6, 0.5], target=[0, 0, 0.1], up=[0, 0, 1],
                                      fx=40.0, fy=40.0, cx=23.5, cy=17.5, width=48, height=36)

@@ -232,7 +232,8 @@ def tangent_rays(rng, n):
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_grazing_rays_finite(dtype):
     """At a tangent ray dt/d(angle) is unbounded: values and gradients must stay finite, and a
-    reported hit is within the double root's conditioning, sqrt(eps) * size, of the tangent point."""
+    reported hit is within the double root's conditioning, sqrt(eps) * size, of the tangent
+    point."""
     rng = np.random.default_rng(5)
     cones, o, d = tangent_rays(rng, 64)
     cone = make_cone(cones, dtype)
@@ -254,9 +255,11 @@ def test_grazing_rays_finite(dtype):
 
 
 def test_no_nan_gradients_anywhere():
-    """Regression: sqrt of a negative discriminant and 1/0 in untaken branches (misses,
-    generatrix-parallel rays, rays along the axis, the apex, zero directions) poison gradients
-    through jnp.where unless the unsafe input is replaced first."""
+    """Gradients have no NaN for misses, generatrix-parallel rays, rays along the axis, the
+    apex and zero directions.
+
+    sqrt of a negative discriminant and 1/0 in untaken branches poison gradients through
+    jnp.where unless the unsafe input is replaced first."""
     base, axis, h, r = jnp.array([0.0, 0, 0]), jnp.array([0.0, 0, 1]), 1.0, 0.5
     cone = conefit.Cone(base, axis, h, r)
     g = jnp.array([0.5, 0, -1.0]) / jnp.sqrt(1.25)  # a generatrix direction
@@ -290,9 +293,8 @@ def test_no_nan_gradients_anywhere():
     )
     for fn in (lambda c, o, d: intersect(c, o, d).t, lambda c, o, d: intersect(c, o, d).normal):
         for jac in (jax.jacfwd, jax.jacrev):
-            out = jac(
-                lambda c, o, d: jnp.where(jnp.isinf(fn(c, o, d)), 0, fn(c, o, d)), argnums=(0, 1, 2)
-            )(cone, o, d)
+            finite = lambda c, o, d, fn=fn: jnp.where(jnp.isinf(fn(c, o, d)), 0, fn(c, o, d))
+            out = jac(finite, argnums=(0, 1, 2))(cone, o, d)
             assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(out))
     hit = intersect(cone, o, d)
     assert np.all(np.isfinite(np.asarray(hit.normal)))

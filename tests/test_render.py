@@ -40,10 +40,10 @@ DIST = np.array([-0.2, 0.05, 1e-3, -1e-3])
 # cv2.undistortPoints (undistortPointsIter) run to float64 rounding (tests/test_camera.py says
 # why 1e-15 px).
 TIGHT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-15)
-# The bounds below were derived for a support search over 256 evenly spaced directions. The
-# search now adds the ellipse's own normals and refines its best direction by Newton steps
+# The bounds below hold for a support search over 256 evenly spaced directions. conefit's
+# search also takes the ellipse's own normals and refines its best direction by Newton steps
 # (conefit._render._signed_distance), so its error lies well inside them; the direct check of
-# that error is test_regression_signed_distance_of_a_nearly_flat_rim (1e-3 px against OpenCV).
+# that error is test_signed_distance_of_a_nearly_flat_rim (1e-3 px against OpenCV).
 N_DIRECTIONS = 256
 # A hit/miss disagreement with the reference is accepted only for a pixel whose reference
 # changes within DELTA px of its centre: 100x the ~1e-5 px by which float32 rounding of the
@@ -792,7 +792,7 @@ def test_vmap_over_cones_equals_loop():
     batched = jax.jit(jax.vmap(conefit.render_depth, in_axes=(0, None)))(cones, camera)
     assert batched.shape == (3, H, W)
     for i in range(3):
-        one = render_depth(jax.tree.map(lambda x: x[i], cones), camera)
+        one = render_depth(jax.tree.map(lambda x, i=i: x[i], cones), camera)
         assert np.asarray(one).any()
         # Same rays, another compilation: equal to a few roundings.
         np.testing.assert_allclose(
@@ -843,10 +843,12 @@ def test_no_nan_in_values_or_gradients(name, dtype):
     assert np.abs(np.asarray(g.base)).max() > 0
 
 
-def test_regression_support_sqrt_at_degenerate_ellipse():
-    """Regression: a rim seen edge-on has a singular (in float32 even slightly indefinite)
-    shape matrix S; sqrt(n^T S n) at n^T S n <= 0 had an infinite derivative that turned
-    forward-mode gradients into NaN. The support function now uses a double-where sqrt."""
+def test_support_gradients_finite_at_degenerate_ellipse():
+    """The support function has finite gradients for a rim seen edge-on.
+
+    Its shape matrix S is then singular (in float32 even slightly indefinite), and
+    sqrt(n^T S n) at n^T S n <= 0 has an infinite derivative that would turn forward-mode
+    gradients into NaN: the support function takes a double-where sqrt."""
     from conefit._render import _support
 
     n = jnp.array([[0.0, 1.0], [1.0, 0.0], [0.6, 0.8]])
@@ -863,12 +865,14 @@ def test_regression_support_sqrt_at_degenerate_ellipse():
 
 
 @pytest.mark.parametrize("elevation_deg", [0.5, 3.0, 30.0])
-def test_regression_signed_distance_of_a_nearly_flat_rim(elevation_deg):
-    """Regression: the sampled support search missed the narrow fan of normals along a nearly
-    flat rim ellipse (camera near the base plane): 256 evenly spaced directions left up to
-    0.06 px, 64 of them 0.2 px, beside the long sides of an ellipse of semi-axes 10 px and
-    0.09 px. The search now adds the ellipse's own normals at evenly spaced parametric angles,
-    then Newton steps. Reference: OpenCV's distance to the convex hull of 4096 projected rim
+def test_signed_distance_of_a_nearly_flat_rim(elevation_deg):
+    """The signed distance is right to 1e-3 px beside a nearly flat rim ellipse.
+
+    A sampled support search misses the narrow fan of normals along a nearly flat rim ellipse
+    (camera near the base plane): 256 evenly spaced directions leave up to 0.06 px, 64 of them
+    0.2 px, beside the long sides of an ellipse of semi-axes 10 px and 0.09 px. The search
+    adds the ellipse's own normals at evenly spaced parametric angles, then Newton steps.
+    Reference: OpenCV's distance to the convex hull of 4096 projected rim
     points and the apex (chords of < 1e-4 px), sharing nothing with the support function.
     Tolerance 1e-3 px, pixels within 3 px of the edge (the fitter's band)."""
     h, r = 0.3, 0.1
