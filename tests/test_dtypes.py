@@ -1,4 +1,4 @@
-"""The default configuration, x64 off, in a fresh interpreter (the test session runs with x64
+"""The default configuration, x64 off, in a fresh interpreter (the other tests run with x64
 on, see conftest.py): Python floats become float32 everywhere and nothing promotes."""
 
 import os
