@@ -123,9 +123,9 @@ def run_batches(sizes, loop, repeats, seed, with_loop=True):
             images=loop,
             wall=med_w,
             cpu=med_c,
-            converged=sum(f.converged for f in fits),
+            converged=sum(bool(f.converged) for f in fits),
             apex=max(apex_errors([f.cone for f in fits], cones)),
-            steps=[f.steps for f in fits],
+            steps=[int(f.steps) for f in fits],
         )
         print(f"  loop of {loop}: {med_w:.2f} s wall, {med_c:.2f} s cpu", flush=True)
         del t0
@@ -146,9 +146,9 @@ def run_batches(sizes, loop, repeats, seed, with_loop=True):
             wall=med_w,
             cpu=med_c,
             first=w1 - w0,
-            converged=sum(fit.converged),
+            converged=int(np.sum(np.asarray(fit.converged))),
             apex=max(apex_errors(fit_cones, cones[:b])),
-            steps=list(fit.steps),
+            steps=np.asarray(fit.steps).tolist(),
             devices=len(jax.devices()),
         )
         print(

@@ -63,7 +63,7 @@ def main(argv=None):
             t0 = time.perf_counter()
             fit = conefit.fit_depth(d.astype(dtype), cam)
             times.append(time.perf_counter() - t0)
-            steps.append(fit.steps)
+            steps.append(int(fit.steps))
         print(
             f"{dtype.__name__}: first fit {first:.1f} s, XLA compile {sum(compiles.values()):.1f} s "
             f"({', '.join(f'{k} {v:.1f}' for k, v in top)}); fit median {1e3 * statistics.median(times):.0f} ms, "

@@ -217,8 +217,8 @@ def run_config(name, depths, cam, cone, bound, footprint, **kw):
             continue
         times.append(dt)
         errs.append(param_errors(fit.cone, cone))
-        steps.append(fit.steps)
-        conv += fit.converged
+        steps.append(int(fit.steps))
+        conv += bool(fit.converged)
         messages.add(fit.message)
     med = statistics.median(times)
     row = dict(
@@ -367,25 +367,26 @@ def run_scipy(name, depths, cam, cone, bound, start, loss="linear", seed=0):
 def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
     """The starting cone `fit_depth(depth, cam)` would use (a copy of its candidate ranking,
     through private helpers of `conefit._fit`: a diagnostic that breaks loudly if they move)."""
-    from conefit import _fit
+    from conefit import _depth_data, _model, _observation, _programs, _starts
 
     t0 = time.perf_counter()
-    obs = _fit._observe(depth, cam, 1.0)
+    obs = _observation.observe_depth(depth, cam, 1.0)
     t1 = time.perf_counter()
-    data = _fit._make_data(obs, cam, dtype, None, True, 5e-5, 1.0)
+    data = _depth_data.make_depth_data(obs, cam, dtype, None, True, 5e-5, 1.0)
     # fit_depth ranks on the coarse subsample of the pixels (its first round's data).
-    stride = max(1, int(obs.valid.sum()) // _fit._COARSE_PIXELS)
-    coarse = _fit._make_data(obs, cam, dtype, None, True, 5e-5, 1.0, stride)
+    stride = max(1, int(obs.valid.sum()) // _depth_data.COARSE_PIXELS)
+    coarse = _depth_data.make_depth_data(obs, cam, dtype, None, True, 5e-5, 1.0, stride)
     t2 = time.perf_counter()
-    cands = _fit._initial_candidates(obs, np.random.default_rng(0))
+    cands = _starts.initial_candidates(obs, np.random.default_rng(0))
     t3 = time.perf_counter()
     best, best_cost = None, np.inf
     for base_c, u_c, h, r in cands:
-        base_w, u_w = _fit._to_world(cam, base_c, u_c)
-        cand = _fit._make_cone(*(jnp.asarray(x, jnp.float64) for x in (base_w, u_w, h, r)))
-        model = _fit._Model(cand, _fit._tangent_basis(cand.direction), (True, True, True, True))
+        base_w, u_w = _starts.to_world(cam, base_c, u_c)
+        cand = _model.make_cone(*(jnp.asarray(x, jnp.float64) for x in (base_w, u_w, h, r)))
+        model = _model.Model(cand, _model.tangent_basis(cand.direction), _model.Free(True, True, True, True))
         res = np.asarray(
-            _fit._jacobian(model, coarse, _fit._initial_at(model, jnp.float64))[1], np.float64
+            _programs.linearise_depth(model, coarse, _programs.initial_at(model, jnp.float64))[1],
+            np.float64,
         )
         cost = float(np.sum(res**2))
         if cost < best_cost:
@@ -408,8 +409,8 @@ def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
 
 
 def breakdown(depth, cam, repeats=5):
-    """Where a float32 fit's time goes (private helpers of conefit._fit; diagnostics only)."""
-    from conefit import _fit
+    """Where a float32 fit's time goes (private helpers of conefit; diagnostics only)."""
+    from conefit import _depth_residuals, _model
 
     d = depth.astype(np.float32)
     tims = []
@@ -418,10 +419,10 @@ def breakdown(depth, cam, repeats=5):
     tims = tims[1:]
     med = lambda k: statistics.median(t[k] for t in tims)
     data, start, obs = tims[0]["data"], tims[0]["start"], tims[0]["obs"]
-    model = _fit._Model(start, _fit._tangent_basis(start.direction), (True, True, True, True))
+    model = _model.Model(start, _model.tangent_basis(start.direction), _model.Free(True, True, True, True))
     theta = model.initial(jnp.float64)
-    res_j = jax.jit(_fit._residuals)
-    jac_j = jax.jit(jax.jacfwd(_fit._residuals))
+    res_j = jax.jit(_depth_residuals.depth_residuals)
+    jac_j = jax.jit(jax.jacfwd(_depth_residuals.depth_residuals))
     jax.block_until_ready(res_j(theta, (model, data)))
     jax.block_until_ready(jac_j(theta, (model, data)))
     tm = lambda f: statistics.median([_t(f) for _ in range(repeats)])
@@ -447,9 +448,9 @@ def breakdown(depth, cam, repeats=5):
         residual=t_res,
         jacobian=t_jac,
         fit=t_fit,
-        steps=fit.steps,
+        steps=int(fit.steps),
         fit_from_start=t_from,
-        steps_from_start=fit_from.steps,
+        steps_from_start=int(fit_from.steps),
         n_depth=len(data.depth_obs),
         n_band=len(data.band_obs),
         n_valid=int(obs.valid.sum()),

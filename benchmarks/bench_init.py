@@ -277,10 +277,10 @@ def problem_size(depth, camera):
     """fit_depth's padded problem size (depth pixels, silhouette band pixels), which decides
     whether a call compiles; None if the private helpers have moved."""
     try:
-        from conefit import _fit
+        from conefit import _depth_data, _observation
 
-        obs = _fit._observe(depth, camera, 1.0)
-        return (_fit._bucket(int(obs.valid.sum())), _fit._bucket(int(obs.band.sum())))
+        obs = _observation.observe_depth(depth, camera, 1.0)
+        return (_depth_data.bucket(int(obs.valid.sum())), _depth_data.bucket(int(obs.band.sum())))
     except Exception:  # noqa: BLE001
         return None
 
@@ -307,9 +307,9 @@ def oracle_fit(noisy, camera, params):
     err = errors(fit.cone, params)
     return dict(
         ok=success(err, params),
-        disc_ok=disc_recovered(err, params, fit.unidentified, bool(fit.converged)),
+        disc_ok=disc_recovered(err, params, fit.unidentified_names, bool(fit.converged)),
         err=err,
-        rms_mm=1e3 * fit.rms,
+        rms_mm=1e3 * float(fit.rms),
         converged=bool(fit.converged),
         steps=int(fit.steps),
     )
@@ -351,10 +351,10 @@ def fit_scene(seed, index, verbose=False):
         false_conv=bool(fit.converged) and not ok,
         message=fit.message,
         steps=int(fit.steps),
-        rms_mm=1e3 * fit.rms,
-        unidentified=list(fit.unidentified),
+        rms_mm=1e3 * float(fit.rms),
+        unidentified=list(fit.unidentified_names),
         std_ratio=std_ratio(fit, params),
-        disc_ok=disc_recovered(err, params, fit.unidentified, bool(fit.converged)),
+        disc_ok=disc_recovered(err, params, fit.unidentified_names, bool(fit.converged)),
         fit=dict(
             apex=np.asarray(fit.cone.apex, np.float64).tolist(),
             axis=np.asarray(fit.cone.direction, np.float64).tolist(),
@@ -819,6 +819,7 @@ def main(argv=None):
         help="JAX persistent compilation cache directory (speeds up reruns; compile times then drop)",
     )
     args = ap.parse_args(argv)
+    conefit.clear_when_maps_run_out()  # many problem sizes in one process
     if args.cache:
         jax.config.update("jax_compilation_cache_dir", args.cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

@@ -199,14 +199,14 @@ def run_scenes(args):
         try:
             res = conefit.fit_masks(masks, cams, dtype=jnp.float32)
             e = errors(res.cone, truth)
-            ok, conv, msg = success(e, D, res, truth), res.converged, res.message
+            ok, conv, msg = success(e, D, res, truth), bool(res.converged), res.message
         except ValueError as err:
             e, ok, conv, msg = None, False, False, f"ValueError: {err}"
         dt = time.perf_counter() - t0
         hidden = all(apex_inside_rim(truth, c) for c in cams)
         if hidden:  # nothing shows the apex: the right answer is "not determined"
             ok = e is not None and (
-                ok or (not conv and bool({"axis", "height"} & set(res.unidentified)))
+                ok or (not conv and bool({"axis", "height"} & set(res.unidentified_names)))
             )
         rows.append(
             dict(
@@ -340,7 +340,7 @@ def run_table(args):
         n_edges = sum(int(np.sum(m[:, 1:] != m[:, :-1]) + np.sum(m[1:] != m[:-1])) for m in masks)
         med = float(np.median(times))
         lines.append(
-            f"| {views} | {size[0]}x{size[1]} | {f:g} | {n_edges} | {med:.2f} | {first:.1f} | {res.steps} | "
+            f"| {views} | {size[0]}x{size[1]} | {f:g} | {n_edges} | {med:.2f} | {first:.1f} | {int(res.steps)} | "
             f"{e['apex'] * 1e3:.3f} | {e['axis']:.4f} | {e['height'] * 0.4e3:.3f} | {e['radius'] * 0.15e3:.3f} |"
         )
         print(lines[-1], flush=True)
@@ -349,6 +349,7 @@ def run_table(args):
 
 
 def main():
+    conefit.clear_when_maps_run_out()  # many problem sizes in one process
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

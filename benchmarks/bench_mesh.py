@@ -121,7 +121,7 @@ def open3d_pinhole_rows(cam):
                     f"{axis:.4f}",
                     f"{dh:+.3f}",
                     f"{dr:+.3f}",
-                    f"{1e3 * fit.rms:.4f}",
+                    f"{1e3 * float(fit.rms):.4f}",
                 )
             )
             print(" | ".join(rows[-1]), flush=True)
@@ -205,7 +205,7 @@ def main(argv=None):
                         f"{axis:.4f}",
                         f"{dh:+.3f}",
                         f"{dr:+.3f}",
-                        f"{1e3 * fit.rms:.3f}",
+                        f"{1e3 * float(fit.rms):.3f}",
                         msg,
                     )
                 )

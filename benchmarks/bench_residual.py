@@ -39,7 +39,13 @@ from bench_init import machine_lines, replace_section, table  # noqa: E402
 from numpy_reference import textbook_intersect  # noqa: E402
 
 import conefit  # noqa: E402
-from conefit import _fit  # noqa: E402
+from conefit import (
+    _depth_data,
+    _linearise,
+    _model,
+    _observation,
+    _programs,
+)
 
 
 def timed(f, repeats):
@@ -73,12 +79,12 @@ def main(argv=None):
     )
 
     # conefit: the fit's own residual function and Jacobian, compiled, data on the device.
-    obs = _fit._observe(depth, cam, 1.0)
-    data = _fit._make_data(obs, cam, jnp.float32, None, True, 5e-5, 1.0)
-    model = _fit._Model(cone, _fit._tangent_basis(cone.direction), (True,) * 4)
+    obs = _observation.observe_depth(depth, cam, 1.0)
+    data = _depth_data.make_depth_data(obs, cam, jnp.float32, None, True, 5e-5, 1.0)
+    model = _model.Model(cone, _model.tangent_basis(cone.direction), _model.Free(True, True, True, True))
     theta = model.initial(jnp.float64)
-    res = lambda: jax.block_until_ready(_fit._residuals_at(model, data, theta))
-    jac = lambda: jax.block_until_ready(_fit._jacobian(model, data, theta))
+    res = lambda: jax.block_until_ready(_linearise.depth_residuals_at(model, data, theta))
+    jac = lambda: jax.block_until_ready(_programs.linearise_depth(model, data, theta))
     t0 = time.perf_counter()
     res()
     jac()

@@ -181,7 +181,7 @@ def fit_camera_scene(index, variant="closed"):
         converged=bool(fit.converged),
         err=err,
         message=fit.message,
-        unidentified=list(fit.unidentified),
+        unidentified=list(fit.unidentified_names),
         seconds=time.perf_counter() - t0,
         variant=variant,
     )
@@ -352,6 +352,7 @@ def main(argv=None):
     parser.add_argument("--results", help="markdown file to write the section into")
     parser.add_argument("--cache", help="JAX persistent compilation cache directory")
     args = parser.parse_args(argv)
+    conefit.clear_when_maps_run_out()  # many problem sizes in one process
     if args.cache:
         jax.config.update("jax_compilation_cache_dir", args.cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)

@@ -27,156 +27,31 @@ restarted from its own solution (a few steps; its result is not used).
 from __future__ import annotations
 
 import contextlib
-import math
+import dataclasses
 from collections.abc import Sequence
+from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, NamedSharding
 
 from . import _jit_cache, _solvers
+from ._batch_programs import AXIS, SPEC, linearise_all, rank_all, solve_all
 from ._camera import Camera
 from ._cone import Cone
-from ._fit import (
-    _COARSE_PIXELS,
-    _MAX_CANDIDATES,
-    _MAX_STARTS,
-    _MISFIT_LIMIT,
-    _WARM_STEP_SIZE,
-    FIELDS,
-    FitResult,
-    _allowed_wrong,
-    _bucket,
-    _check_arguments,
-    _check_fixed,
-    _check_noise,
-    _disagreement,
-    _disc_seen_alone,
-    _distinct_starts,
-    _initial_candidates,
-    _make_cone,
-    _make_data,
-    _make_solver,
-    _misfit,
-    _Model,
-    _observe,
-    _outcome,
-    _planar_ambiguous,
-    _polished_linearisation,
-    _positive_number,
-    _residuals,
-    _solve,
-    _tangent_basis,
-    _to_world,
-    fit_depth,
-)
-
-_AXIS = "batch"
-_SPEC = PartitionSpec(_AXIS)
-
-
-# ----------------------------------------------------------------------------- compiled calls
-#
-# Every function below takes cones (a Cone with a leading batch axis, in the parameters' dtype)
-# and builds the solver's `_Model` inside the trace, so that the tangent basis of each axis is
-# computed there too. `_over_batch` maps a one-image function over the leading axis: vmap on
-# each device's slice, shard_map over the mesh.
-
-
-def _over_batch(fn, mesh, sequential):
-    """`fn` (one image) mapped over the leading axis of its arguments, that axis sharded over
-    `mesh`. XLA's partitioner gives each device its slice.
-
-    `sequential` (CPU devices): each device runs its images one after another (`lax.map`), each
-    image's solver loop for its own number of steps. Otherwise `vmap`: the whole slice in lock
-    step, which is what an accelerator wants, but on a CPU a whole fit took 3.2x the CPU time
-    of the sequential map (54.8 s against 17.1 s for 8 images at 640x480 float32, both after
-    compilation, `benchmarks/bench_batch.py`'s images): a vmapped solver loop runs the
-    slowest image's steps for every image, and optimistix's accept/reject `cond` becomes a
-    `select` that evaluates both branches (the Jacobian at every step). With several CPU
-    devices the batch is a `(devices, B / devices)` grid: vmap over the sharded first axis (one
-    row per device), `lax.map` along the second.
-
-    (Not `jax.shard_map`: inside it, lineax's operator-structure checks in optimistix 0.1.0
-    fail, "Incompatible linear operator structures".)
-    """
-    sharding = NamedSharding(mesh, _SPEC)
-    constrain = lambda tree: jax.tree.map(
-        lambda x: jax.lax.with_sharding_constraint(x, sharding), tree
-    )
-    one = lambda args: fn(*args)
-
-    def run(*args):
-        args = constrain(args)
-        if not sequential:
-            return constrain(jax.vmap(fn)(*args))
-        if mesh.size == 1:
-            return constrain(jax.lax.map(one, args))
-        grid = jax.tree.map(lambda x: x.reshape((mesh.size, -1) + x.shape[1:]), args)
-        out = jax.vmap(lambda a: jax.lax.map(one, a))(constrain(grid))
-        return constrain(jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), out))
-
-    return run
-
-
-def _model(cone, free):
-    return _Model(cone, _tangent_basis(cone.direction), free)
-
-
-def _next_cone(model, theta):
-    c = model.cone(theta, theta.dtype)
-    return _make_cone(c.base, c.axis, c.height, c.radius)
-
-
-@eqx.filter_jit
-def _solve_all(solver, mesh, sequential, free, max_steps, cones, data):
-    """One round for every image: (next cone, whether it is finite, result, steps, cost at
-    the start, cost at the end)."""
-
-    def one(cone, d):
-        model = _model(cone, free)
-        theta, result, steps, cost0, cost1 = _solve(
-            solver, model, d, model.initial(cone.height.dtype), max_steps
-        )
-        return _next_cone(model, theta), jnp.all(jnp.isfinite(theta)), result, steps, cost0, cost1
-
-    return _over_batch(one, mesh, sequential)(cones, data)
-
-
-@eqx.filter_jit
-def _rank_all(mesh, free, cones, data):
-    """The fit's cost at each of every image's candidates: cones `(B, K)`, data `(B,)`."""
-
-    def one(cands, d):
-        def cost(cone):
-            model = _model(cone, free)
-            r = _residuals(model.initial(cone.height.dtype), (model, d))
-            return jnp.sum(r * r)
-
-        return jax.vmap(cost)(cands)
-
-    return _over_batch(one, mesh, False)(cones, data)
-
-
-@eqx.filter_jit
-def _linearise_all(mesh, free, cones, data):
-    """Every image's residual Jacobian and residuals at its cone (re-linearised there), the
-    Jacobian of the Cone's fields with respect to the parameters, and the Cone itself."""
-
-    def one(cone, d):
-        model = _model(cone, free)
-        theta = model.initial(cone.height.dtype)
-        theta, J, res = _polished_linearisation(model, d, theta)  # as `fit_depth` does
-        Jc = jax.jacfwd(lambda th: model.cone(th, th.dtype))(theta)
-        return J, res, Jc, _next_cone(model, theta)
-
-    return _over_batch(one, mesh, False)(cones, data)
-
-
-# ----------------------------------------------------------------------------- host side
+from ._depth_data import DepthProblem, bucket
+from ._depth_starts import Start
+from ._disc import disc_seen_alone
+from ._fit import depth_outcome, fit_depth
+from ._model import make_cone
+from ._noise import MIN_CONVERGED_PIXELS, depth_misfit
+from ._options import WARM_STEP_SIZE, FitOptions, check_noise, positive_number
+from ._result import FIELDS, AdvisedError, FitResult, details, fit_result
+from ._starts import MAX_CANDIDATES, MAX_STARTS, initial_candidates, rank_starts, to_world
+from ._verdict import DEPTH, is_bad, silhouette_disagreement
 
 
 def _cone_arrays(cone, dtype):
@@ -185,11 +60,11 @@ def _cone_arrays(cone, dtype):
 
 def _stack_cones(cones, dtype) -> Cone:
     """A Cone of numpy arrays with a leading axis from a list of per-image field tuples."""
-    return _make_cone(*(np.stack([np.asarray(c[k], dtype) for c in cones]) for k in range(4)))
+    return make_cone(*(np.stack([np.asarray(c[k], dtype) for c in cones]) for k in range(4)))
 
 
 def _pad_data(data, n, nb):
-    """`_make_data`'s output padded (zero weight, as `_make_data` pads) to n depth and nb band
+    """`make_depth_data`'s output padded (zero weight, as `make_depth_data` pads) to n depth and nb band
     entries, as numpy arrays."""
     grow = lambda a, m: np.concatenate(
         [np.asarray(a), np.zeros(m - a.shape[0], np.asarray(a).dtype)]
@@ -219,26 +94,28 @@ def _naming(i):
     """`fit_depth`'s ValueErrors about `depth`, re-raised naming `depths[i]`."""
     try:
         yield
+    except AdvisedError as e:
+        raise e.renamed("`depth`", f"`depths[{i}]`") from None
     except ValueError as e:
         raise ValueError(str(e).replace("`depth`", f"`depths[{i}]`", 1)) from None
 
 
 def _check_noises(noise, batch) -> list[float | None]:
-    """`fit_depth_batch`'s `noise` as one entry per image (each checked by `_check_noise`)."""
+    """`fit_depth_batch`'s `noise` as one entry per image (each checked by `check_noise`)."""
     if isinstance(noise, (str, bytes)):
         raise ValueError(
             f"`noise` must be None, a positive number of metres or a sequence of {batch}, "
             f"got {noise!r}."
         )
     if noise is None or np.ndim(noise) == 0:
-        return [_check_noise(noise)] * batch
+        return [check_noise(noise)] * batch
     noises = list(noise)  # np.ndim >= 1: a sequence or an array
     if len(noises) != batch:
         raise ValueError(f"`noise` has {len(noises)} entries for {batch} images.")
     out = []
     for i, n in enumerate(noises):
         try:
-            out.append(_check_noise(n))
+            out.append(check_noise(n))
         except ValueError as err:
             raise ValueError(str(err).replace("`noise`", f"`noise[{i}]`", 1)) from None
     return out
@@ -300,39 +177,6 @@ def _check_init(init, batch, dtype):
     )
 
 
-def _merged(batch, alone, rest, sub, sharding, n_devices) -> FitResult:
-    """One batch FitResult from single-image ones (`alone`, by index) and a batch one for
-    the other indices (`rest`, `sub`)."""
-    where = {i: (alone[i], None) for i in alone} | {i: (sub, j) for j, i in enumerate(rest)}
-
-    def field(tree_of, name):
-        def one(i):
-            r, j = where[i]
-            x = np.asarray(getattr(tree_of(r), name))
-            return x if j is None else x[j]
-
-        return np.stack([one(i) for i in range(batch)])
-
-    def static(name):
-        return tuple(
-            getattr(r, name) if j is None else getattr(r, name)[j]
-            for r, j in (where[i] for i in range(batch))
-        )
-
-    cone = _make_cone(*(field(lambda r: r.cone, f) for f in FIELDS))
-    if batch % n_devices == 0:
-        cone = jax.device_put(cone, sharding)
-    return FitResult(
-        cone=jax.tree.map(jnp.asarray, cone),
-        std=jax.tree.map(jnp.asarray, _make_cone(*(field(lambda r: r.std, f) for f in FIELDS))),
-        converged=static("converged"),
-        message=static("message"),
-        steps=static("steps"),
-        rms=static("rms"),
-        unidentified=static("unidentified"),
-    )
-
-
 def fit_depth_batch(
     depths,
     camera_or_cameras: Camera | Sequence[Camera],
@@ -383,313 +227,297 @@ def fit_depth_batch(
     **Returns:** one `FitResult` for the whole batch. `cone` and `std` are Cones whose fields
     have a leading batch axis of length B (`cone.base` `(B, 3)`, `cone.height` `(B,)`, ...);
     `cone`'s fields are JAX arrays sharded along that axis over `devices` when B is a
-    multiple of their number. The static fields `converged`, `message`, `steps`, `rms` and
-    `unidentified` are tuples of length B, one entry per image (tuples, not arrays, because
-    they are static fields of an `eqx.Module` and have to be hashable).
+    multiple of their number. Every other leaf has the same leading axis, and `results[k]` is
+    image k's FitResult.
 
     **Raises:** `ValueError` naming the argument: `depths` not 3-D or not floats, an image
     with fewer than 20 valid pixels (named by its index), a camera count other than 1 or B,
     a camera of another size than the images, a malformed `init`, or any of `fit_depth`'s
     option errors.
     """
+    depths = _check_depths(depths)
+    batch, height, width = depths.shape
+    cameras = _check_cameras(camera_or_cameras, batch, height, width)
+    options = FitOptions.resolve(
+        dtype=dtype, data_dtype=depths.dtype, solver=solver, rtol=rtol, atol=atol, fixed=fixed,
+        init=init, capped=capped, max_steps=max_steps, max_rounds=max_rounds,
+    )  # fmt: skip
+    sigma = positive_number("sigma", sigma, "a positive number of pixels")
+    silhouette_weight = positive_number("silhouette_weight", silhouette_weight, "positive (metres)")
+    inits = _check_init(init, batch, options.param_dtype)
+    grid = _Grid.over(devices, batch)
+    noises = _check_noises(noise, batch)
+    problems = []
+    for i in range(batch):
+        with _naming(i):
+            problems.append(
+                DepthProblem.build(
+                    depths[i],
+                    cameras[i],
+                    options,
+                    sigma=sigma,
+                    silhouette_weight=silhouette_weight,
+                    robust=None,
+                    noise=noises[i],
+                )  # fmt: skip
+            )
+    discs = [i for i, p in enumerate(problems) if disc_seen_alone(p.obs, p.n_valid, capped)]
+    if discs:
+        kwargs = dict(
+            fixed=fixed, capped=capped, solver=solver, rtol=rtol, atol=atol, max_steps=max_steps,
+            max_rounds=max_rounds, sigma=sigma, silhouette_weight=silhouette_weight,
+            dtype=options.dtype,
+        )  # fmt: skip
+        return _with_discs_alone(depths, cameras, inits, noises, discs, grid, kwargs)
+    coarse, full = grid.stack([p.coarse for p in problems]), grid.stack([p.data for p in problems])
+    _jit_cache.before_compiling(coarse, full)
+    starts = _starts(problems, grid, coarse, inits)
+    best, steps = _lock_step(problems, grid, coarse, full, starts)
+    return _outcome(problems, grid, full, best, steps)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Grid:
+    """The devices a batch is spread over: B padded to a multiple of their number with copies
+    of the last image (`rows`: the image behind each batch row)."""
+
+    mesh: Any
+    sharding: Any
+    sequential: bool
+    rows: list[int]
+
+    @classmethod
+    def over(cls, devices, batch) -> _Grid:
+        devices = list(jax.devices() if devices is None else devices)
+        if not devices:
+            raise ValueError("`devices` is empty.")
+        mesh = Mesh(np.array(devices), (AXIS,))
+        padded = -(-batch // len(devices)) * len(devices)
+        rows = list(range(batch)) + [batch - 1] * (padded - batch)
+        sequential = all(d.platform == "cpu" for d in devices)
+        return cls(mesh, NamedSharding(mesh, SPEC), sequential, rows)
+
+    @property
+    def batch(self) -> int:
+        return self.rows[-1] + 1
+
+    def stack(self, datas):
+        """Every image's data padded to the batch's largest bucket, stacked by rows, sharded."""
+        n = max(bucket(d.depth_obs.shape[0]) for d in datas)
+        nb = max(bucket(d.band_obs.shape[0]) for d in datas)
+        return _stack([_pad_data(datas[i], n, nb) for i in self.rows], self.sharding)
+
+    def cones(self, cones, dtype):
+        """A per-image list of field tuples as one sharded Cone, by rows."""
+        return jax.device_put(_stack_cones([cones[i] for i in self.rows], dtype), self.sharding)
+
+
+def _check_depths(depths) -> np.ndarray:
     depths = np.asarray(depths)
     if depths.ndim != 3 or depths.shape[0] == 0:
         raise ValueError(
-            f"`depths` must be a 3-D (batch, height, width) stack of images, got shape {depths.shape}."
+            "`depths` must be a 3-D (batch, height, width) stack of images, got shape "
+            f"{depths.shape}."
         )
     if not np.issubdtype(depths.dtype, np.floating):
         raise ValueError(f"`depths` must hold floats in metres, got dtype {depths.dtype}.")
-    batch, height, width = depths.shape
-    cameras = _check_cameras(camera_or_cameras, batch, height, width)
-    _check_arguments(cameras[0], None, capped, max_steps, max_rounds)  # `init` is checked below
-    fixed = _check_fixed(fixed, init)
-    sigma = _positive_number("sigma", sigma, "a positive number of pixels")
-    silhouette_weight = _positive_number(
-        "silhouette_weight", silhouette_weight, "positive (metres)"
-    )
-    max_steps = int(max_steps)
-    if dtype is None:
-        dtype = depths.dtype if depths.dtype in (np.float32, np.float64) else jnp.result_type(float)
-    dtype = jnp.dtype(dtype)
-    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
-        dtype = jnp.dtype(jnp.float32)
-    param_dtype = np.dtype(jnp.result_type(float))
-    tol = 1e-6 if dtype == jnp.float64 else 1e-3
-    solver_ = _make_solver(
-        solver, tol if rtol is None else rtol, tol if atol is None else atol, False, dtype
-    )
-    inits = _check_init(init, batch, param_dtype)
-    devices = list(jax.devices() if devices is None else devices)
-    if not devices:
-        raise ValueError("`devices` is empty.")
-    mesh = Mesh(np.array(devices), (_AXIS,))
-    sequential = all(d.platform == "cpu" for d in devices)
-    sharding = NamedSharding(mesh, _SPEC)
-    free = ("base" not in fixed, "axis" not in fixed, "radius" not in fixed, "height" not in fixed)
+    return depths
 
-    # ------------------------------------------------------------------ per image, numpy
-    noises = _check_noises(noise, batch)
-    obs, n_valid = [], []
-    for i in range(batch):
+
+def _with_discs_alone(depths, cameras, inits, noises, discs, grid, kwargs) -> FitResult:
+    """`fit_depth` fits a disc seen alone with its height held (`_depth_starts`), another set
+    of parameters than the batch's: those images go through `fit_depth` one by one, the rest
+    through the batch, and the results are put in their places."""
+    batch = grid.batch
+    cone_at = lambda fields: make_cone(*(jnp.asarray(x) for x in fields))
+    results = {
+        i: fit_depth(
+            depths[i],
+            cameras[i],
+            init=None if inits is None else cone_at(inits[i]),
+            noise=noises[i],
+            **kwargs,
+        )  # fmt: skip
+        for i in discs
+    }
+    rest = [i for i in range(batch) if i not in results]
+    if rest:
+        sub_init = None
+        if inits is not None:
+            sub_init = cone_at(np.stack(f) for f in zip(*(inits[i] for i in rest)))
+        sub = fit_depth_batch(
+            depths[rest], [cameras[i] for i in rest], init=sub_init,
+            devices=list(grid.mesh.devices.flat), noise=[noises[i] for i in rest], **kwargs,
+        )  # fmt: skip
+        results |= {i: sub[j] for j, i in enumerate(rest)}
+    merged = jax.tree.map(lambda *xs: jnp.stack(xs), *(results[i] for i in range(batch)))
+    if len(grid.rows) == batch:
+        merged = eqx.tree_at(lambda r: r.cone, merged, jax.device_put(merged.cone, grid.sharding))
+    return merged
+
+
+def _starts(problems, grid, coarse, inits) -> list[list[tuple]]:
+    """Every image's starts: its `init`, or its candidates ranked by the fit's cost at their
+    start on the coarse pixels (all images' candidates in one compiled call), less near
+    repeats, at most MAX_STARTS, as `fit_depth` ranks them."""
+    if inits is not None:
+        return [[c] for c in inits]
+    options = problems[0].options
+    cands = []
+    for i, p in enumerate(problems):
         with _naming(i):
-            o = _observe(depths[i], cameras[i], sigma, capped, noises[i])
-        n = int(o.valid.sum())
-        if n < 20:
-            raise ValueError(f"`depths[{i}]` has {n} valid pixels; a cone fit needs at least 20.")
-        obs.append(o)
-        n_valid.append(n)
-    discs = [i for i in range(batch) if _disc_seen_alone(obs[i], n_valid[i], capped)]
-    if discs:
-        # `fit_depth` fits a disc seen alone with its height held (see `_fit._disc_start`),
-        # another set of parameters than the batch's: those images go through `fit_depth`
-        # one by one, and the rest through the batch.
-        options = dict(
-            fixed=fixed,
-            capped=capped,
-            solver=solver,
-            rtol=rtol,
-            atol=atol,
-            max_steps=max_steps,
-            max_rounds=max_rounds,
-            sigma=sigma,
-            silhouette_weight=silhouette_weight,
-            dtype=dtype,
-        )
-        cone_at = lambda fields: _make_cone(*(jnp.asarray(x) for x in fields))
-        alone = {
-            i: fit_depth(
-                depths[i],
-                cameras[i],
-                init=None if inits is None else cone_at(inits[i]),
-                noise=noises[i],
-                **options,
+            found = initial_candidates(p.obs, np.random.default_rng(0), options.capped)
+        cs = []
+        for base_c, u_c, h, r in found:
+            base_w, u_w = to_world(p.camera, base_c, u_c)
+            cs.append(tuple(np.asarray(x, options.param_dtype) for x in (base_w, u_w, h, r)))
+        if not cs:
+            raise AdvisedError(
+                f"`depths[{i}]`: no starting cone could be derived from the image; {{advice}}.",
+                "init",
             )
-            for i in discs
-        }
-        rest = [i for i in range(batch) if i not in alone]
-        sub = None
-        if rest:
-            sub_init = (
-                None
-                if inits is None
-                else cone_at(np.stack(f) for f in zip(*(inits[i] for i in rest)))
+        cands.append(cs)
+    k_max = max(MAX_CANDIDATES, max(len(c) for c in cands))
+    rows = [[cands[i][min(k, len(cands[i]) - 1)] for k in range(k_max)] for i in grid.rows]
+    cones = make_cone(
+        *(np.stack([np.stack([c[f] for c in row]) for row in rows]) for f in range(4))
+    )
+    cones = jax.device_put(cones, grid.sharding)
+    costs = np.asarray(rank_all(grid.mesh, options.free, cones, coarse), np.float64)
+    starts = []
+    for i, cs in enumerate(cands):
+        ranked = rank_starts(cs, [float(c) for c in costs[i, : len(cs)]], MAX_STARTS)
+        if not ranked:
+            raise AdvisedError(
+                f"`depths[{i}]`: no starting cone could be derived from the image; {{advice}}.",
+                "init",
             )
-            sub = fit_depth_batch(
-                depths[rest],
-                [cameras[i] for i in rest],
-                init=sub_init,
-                devices=devices,
-                noise=[noises[i] for i in rest],
-                **options,
-            )
-        return _merged(batch, alone, rest, sub, sharding, len(devices))
-    strides = [max(1, n // _COARSE_PIXELS) for n in n_valid]
-    coarse = [
-        _make_data(o, c, dtype, None, capped, silhouette_weight, sigma, k)
-        for o, c, k in zip(obs, cameras, strides)
-    ]
-    full = [
-        _make_data(o, c, dtype, None, capped, silhouette_weight, sigma)
-        for o, c in zip(obs, cameras)
-    ]
-    padded = -(-batch // len(devices)) * len(devices)
-    rows = list(range(batch)) + [batch - 1] * (padded - batch)  # image behind each batch row
+        starts.append(ranked)
+    return starts
 
-    def stacked(datas):
-        n = max(_bucket(d.depth_obs.shape[0]) for d in datas)
-        nb = max(_bucket(d.band_obs.shape[0]) for d in datas)
-        return _stack([_pad_data(datas[i], n, nb) for i in rows], sharding)
 
-    coarse_b, full_b = stacked(coarse), stacked(full)
-    _jit_cache.before_compiling(coarse_b, full_b)
+def _solve(problems, grid, cones, data, warm=False):
+    """One round for every image from `cones` (a field tuple each): (next cones, finite,
+    result, steps, cost0, cost1), per image."""
+    o = problems[0].options
+    solver = _solvers.with_initial_step(o.solver, WARM_STEP_SIZE) if warm else o.solver
+    out = solve_all(
+        solver, grid.mesh, grid.sequential, o.free, o.max_steps, grid.cones(cones, o.param_dtype),
+        data,
+    )  # fmt: skip
+    nxt, finite, result, steps, cost0, cost1 = out
+    nxt = _cone_arrays(nxt, o.param_dtype)
+    return (
+        [tuple(f[i] for f in nxt) for i in range(grid.batch)],
+        np.asarray(finite),
+        result,
+        np.asarray(steps),
+        np.asarray(cost0, np.float64),
+        np.asarray(cost1, np.float64),
+    )
 
-    # ------------------------------------------------------------------ starts
-    if inits is None:
-        cands = []
-        for i in range(batch):
-            cs = []
-            with _naming(i):
-                candidates = _initial_candidates(obs[i], np.random.default_rng(0), capped)
-            for base_c, u_c, h, r in candidates:
-                base_w, u_w = _to_world(cameras[i], base_c, u_c)
-                cs.append(tuple(np.asarray(x, param_dtype) for x in (base_w, u_w, h, r)))
-            if not cs:
-                raise ValueError(
-                    f"`depths[{i}]`: no starting cone could be derived from the image; pass `init`."
-                )
-            cands.append(cs)
-        k_max = max(_MAX_CANDIDATES, max(len(c) for c in cands))
-        grid = [[cands[i][min(k, len(cands[i]) - 1)] for k in range(k_max)] for i in rows]
-        grid_cones = _make_cone(
-            *(np.stack([np.stack([c[f] for c in row]) for row in grid]) for f in range(4))
-        )
-        costs = np.asarray(
-            _rank_all(mesh, free, jax.device_put(grid_cones, sharding), coarse_b), np.float64
-        )
-        starts = []
-        for i in range(batch):
-            ranked = [
-                (float(costs[i, k]), k)
-                for k in range(len(cands[i]))
-                if math.isfinite(float(costs[i, k]))
-            ]
-            if not ranked:
-                raise ValueError(
-                    f"`depths[{i}]`: no starting cone could be derived from the image; pass `init`."
-                )
-            starts.append(
-                list(_distinct_starts([cands[i][k] for _, k in sorted(ranked)], _MAX_STARTS))
-            )
-    else:
-        starts = [[c] for c in inits]
 
-    # ------------------------------------------------------------------ rounds, all images at once
-    def solve(cones, data, warm=False):
-        solver_k = _solvers.with_initial_step(solver_, _WARM_STEP_SIZE) if warm else solver_
-        out = _solve_all(
-            solver_k,
-            mesh,
-            sequential,
-            free,
-            max_steps,
-            jax.device_put(_stack_cones([cones[i] for i in rows], param_dtype), sharding),
-            data,
-        )
-        nxt, finite, result, steps, cost0, cost1 = out
-        nxt = _cone_arrays(nxt, param_dtype)
-        return (
-            [tuple(f[i] for f in nxt) for i in range(batch)],
-            np.asarray(finite),
-            result,
-            np.asarray(steps),
-            np.asarray(cost0, np.float64),
-            np.asarray(cost1, np.float64),
-        )
+def _rounds(problems, grid, coarse, full, current, active, steps) -> dict:
+    """`fit_depth`'s rounds (`_rounds.depth_rounds`) for the `active` images in lock step: a
+    coarse round where the coarse data are a proper subsample, then rounds on every pixel
+    until each image's round makes no progress. Updates `current` and `steps`; returns each
+    active image's last solver result. One trust-region size a call: undamped only where
+    that holds for every image in it."""
+    o = problems[0].options
+    results = {i: optx.RESULTS.successful for i in active}
+    strided = [i for i in active if problems[i].stride > 1]
+    if strided:
+        nxt, finite, _, n, cost0, cost1 = _solve(problems, grid, current, coarse)
+        for i in strided:
+            steps[i] += int(n[i])
+            if finite[i] and cost1[i] <= cost0[i]:
+                current[i] = nxt[i]
+    running = list(active)
+    for k in range(o.max_rounds):
+        if not running:
+            break
+        warm = k > 0 or all(problems[i].stride > 1 for i in running)
+        nxt, finite, result, n, cost0, cost1 = _solve(problems, grid, current, full, warm)
+        still = []
+        for i in running:
+            steps[i] += int(n[i])
+            results[i] = jax.tree.map(lambda x, i=i: x[i], result)
+            if finite[i] and cost1[i] <= cost0[i]:
+                current[i] = nxt[i]
+            if cost0[i] - cost1[i] > o.progress * cost0[i]:
+                still.append(i)
+        running = still
+    return results
 
-    progress = 1e-10 if dtype == jnp.float64 else 1e-5
-    successful = optx.RESULTS.successful
-    tried = [[] for _ in range(batch)]
-    done = [False] * batch
-    total_steps = [0] * batch
+
+def _lock_step(problems, grid, coarse, full, starts):
+    """Each image's attempts, its p-th start in the p-th pass for every image not yet done,
+    assessed as `fit_depth` assesses them: (each image's best (bad, cost, index, cone, result,
+    misfit, wrong), the last pass's linearisation, each image's steps)."""
+    o = problems[0].options
+    batch = grid.batch
+    tried, done, steps = [[] for _ in range(batch)], [False] * batch, [0] * batch
     current = [s[0] for s in starts]
+    last = None
     for p in range(max(len(s) for s in starts)):
         active = [i for i in range(batch) if not done[i] and p < len(starts[i])]
         if not active:
             break
         for i in active:
             current[i] = starts[i][p]
-        results = {i: successful for i in active}
-        # The coarse round, for the images whose coarse data are a proper subsample.
-        if any(strides[i] > 1 for i in active):
-            nxt, finite, _, steps, cost0, cost1 = solve(current, coarse_b)
-            for i in active:
-                if strides[i] > 1:
-                    total_steps[i] += int(steps[i])
-                    if finite[i] and cost1[i] <= cost0[i]:
-                        current[i] = nxt[i]
-        running = list(active)
-        for k in range(max_rounds):
-            if not running:
-                break
-            # As in `fit_depth`: a round that starts next to a minimum (after the coarse round,
-            # or after a first round) starts undamped. One trust-region size for the call:
-            # undamped only when that holds for every image in it.
-            warm = k > 0 or all(strides[i] > 1 for i in running)
-            nxt, finite, result, steps, cost0, cost1 = solve(current, full_b, warm)
-            still = []
-            for i in running:
-                total_steps[i] += int(steps[i])
-                results[i] = jax.tree.map(lambda x: x[i], result)
-                if finite[i] and cost1[i] <= cost0[i]:
-                    current[i] = nxt[i]
-                if cost0[i] - cost1[i] > progress * cost0[i]:
-                    still.append(i)
-            running = still
-        # The misfit and mask tests of `fit_depth`: residuals far above the image's own noise
-        # level, or a rendered mask unlike the valid pixels, mean a wrong minimum, and the
-        # next-ranked start gets its chance.
-        # (`_linearise_all` rather than a residual-only function: one compilation less, for
-        # the price of a Jacobian, about one solver step.)
-        last = (
-            list(current),
-            _linearise_all(
-                mesh,
-                free,
-                jax.device_put(_stack_cones([current[i] for i in rows], param_dtype), sharding),
-                full_b,
-            ),
-        )
-        res = np.asarray(last[1][1], np.float64)
-        depth_w = np.asarray(full_b.depth_w, np.float64)
+        results = _rounds(problems, grid, coarse, full, current, active, steps)
+        # One linearisation for the misfit test and, where the last start wins, the covariance.
+        lin = linearise_all(grid.mesh, o.free, grid.cones(current, o.param_dtype), full)
+        last = (list(current), lin)
+        res = np.asarray(lin[1], np.float64)
+        depth_w = np.asarray(full.depth_w, np.float64)
         for i in active:
-            misfit = _misfit(res[i, : n_valid[i]], depth_w[i, : n_valid[i]], obs[i].noise)
-            cone_i = _make_cone(*(np.asarray(x) for x in current[i]))
-            wrong = (
-                _disagreement(
-                    cone_i, cameras[i], obs[i].valid, capped, (obs[i].dist_out, obs[i].dist_in)
-                )
-                if np.all(np.isfinite(res[i]))
-                else 0
-            )
-            bad = misfit > _MISFIT_LIMIT or wrong > _allowed_wrong(n_valid[i])
-            tried[i].append(
-                (
-                    bad,
-                    float(np.sum(res[i] ** 2)),
-                    len(tried[i]),
-                    current[i],
-                    results[i],
-                    misfit,
-                    wrong,
-                )
-            )
-            if not bad:
-                done[i] = True
+            pb, n = problems[i], problems[i].n_valid
+            misfit = depth_misfit(res[i, :n], depth_w[i, :n], pb.obs.noise)
+            wrong = 0
+            if np.all(np.isfinite(res[i])):
+                cone = make_cone(*(np.asarray(x) for x in current[i]))
+                distances = (pb.obs.dist_out, pb.obs.dist_in)
+                wrong = silhouette_disagreement(cone, pb.camera, pb.obs.valid, o.capped, distances)
+            bad = is_bad(DEPTH, misfit, wrong, n)
+            cost = float(np.sum(res[i] ** 2))
+            tried[i].append((bad, cost, len(tried[i]), current[i], results[i], misfit, wrong))
+            done[i] = not bad and n >= MIN_CONVERGED_PIXELS
     best = [min(t, key=lambda x: x[:3]) for t in tried]
+    return (best, last), steps
 
-    # ------------------------------------------------------------------ covariance
+
+def _outcome(problems, grid, full, best_last, steps) -> FitResult:
+    """Each image's covariance and verdict at its best attempt (`_fit.depth_outcome`), as one
+    batch FitResult."""
+    (best, last), o = best_last, problems[0].options
+    batch = grid.batch
     if all(best[i][3] is last[0][i] for i in range(batch)):  # the usual case: the last start won
-        J_all, res_all, Jc_all, cone_all = last[1]
+        lin = last[1]
     else:
-        cones = jax.device_put(_stack_cones([best[i][3] for i in rows], param_dtype), sharding)
-        J_all, res_all, Jc_all, cone_all = _linearise_all(mesh, free, cones, full_b)
-    J_all, res_all = np.asarray(J_all, np.float64), np.asarray(res_all, np.float64)
-    Jc_np = jax.tree.map(np.asarray, Jc_all)
-    cone_np = jax.tree.map(np.asarray, cone_all)
-    nd = full_b.depth_obs.shape[1]
-    depth_w_all = np.asarray(full_b.depth_w, np.float64)
-    band_w_all = np.asarray(full_b.band_w) > 0
-    outcomes = []
-    for i in range(batch):
-        pick = lambda tree: jax.tree.map(lambda x: x[i], tree)
-        outcomes.append(
-            _outcome(
-                J_all[i],
-                res_all[i],
-                pick(Jc_np),
-                pick(cone_np),
-                depth_w_all[i],
-                band_w_all[i],
-                nd,
-                free,
-                silhouette_weight,
-                best[i][4],
-                best[i][5],
-                best[i][6],
-                n_valid[i],
-                _planar_ambiguous(obs[i], pick(cone_np), cameras[i]),
-                None,
-                (obs[i].noise, obs[i].noise_given),
-            )
+        lin = linearise_all(
+            grid.mesh, o.free, grid.cones([b[3] for b in best], o.param_dtype), full
         )
-    std = _make_cone(*(np.stack([np.asarray(getattr(o[0], f)) for o in outcomes]) for f in FIELDS))
-    cone = cone_all if padded == batch else jax.tree.map(lambda x: x[:batch], cone_all)
-    return FitResult(
-        cone=_make_cone(cone.base, cone.axis, cone.height, cone.radius),
-        std=jax.tree.map(jnp.asarray, std),
-        converged=tuple(o[1] for o in outcomes),
-        message=tuple(o[2] for o in outcomes),
-        steps=tuple(total_steps),
-        rms=tuple(o[3] for o in outcomes),
-        unidentified=tuple(o[4] for o in outcomes),
+    J_all, res_all, Jc_all, cone_all = jax.tree.map(np.asarray, lin)
+    results = []
+    for i, pb in enumerate(problems):
+        pick = lambda tree, i=i: jax.tree.map(lambda x: x[i], tree)
+        data = pick(full)
+        _, _, _, _, solver_result, misfit, wrong = best[i]
+        J, res = J_all[i].astype(np.float64), res_all[i].astype(np.float64)
+        std, unidentified, result, rms, _ = depth_outcome(
+            pb, J, res, pick(Jc_all), pick(cone_all), data, Start(None, o.free), solver_result,
+            misfit, wrong,
+        )  # fmt: skip
+        fit_details = details(
+            misfit=misfit, noise=pb.obs.noise, noise_given=pb.obs.noise_given,
+            wrong_pixels=wrong, pixels=pb.n_valid,
+        )  # fmt: skip
+        results.append(
+            fit_result(pick(cone_all), std, result, steps[i], rms, unidentified, fit_details)
+        )
+    out = jax.tree.map(lambda *xs: jnp.stack(xs), *results)
+    cone = lin[3] if len(grid.rows) == batch else jax.tree.map(lambda x: x[:batch], lin[3])
+    return eqx.tree_at(
+        lambda r: r.cone, out, make_cone(cone.base, cone.axis, cone.height, cone.radius)
     )

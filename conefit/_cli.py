@@ -39,6 +39,7 @@ import jax
 
 import conefit
 
+from . import _jit_cache
 from ._cli_fit import cmd_fit
 from ._cli_options import UsageError, one_line
 from ._cli_render import cmd_demo, cmd_render
@@ -95,8 +96,11 @@ def _enable_compilation_cache() -> str | None:
 
 def _configure_jax() -> None:
     """JAX's process-wide settings for a run of the command line, made here and not on
-    `import conefit`: the persistent compilation cache."""
+    `import conefit`: the persistent compilation cache, and the fitters' leave to clear JAX's
+    caches where a run over images of many sizes would exhaust the process's memory maps (the
+    command line holds no compiled programs of its own to lose)."""
     _enable_compilation_cache()
+    _jit_cache.clear_when_maps_run_out()
 
 
 # ---------------------------------------------------------------------- views in order

@@ -3,8 +3,8 @@
 Each fitter is imported where a command calls it (`conefit._fit.fit_depth`,
 `conefit._batch.fit_depth_batch`, `conefit._fit_masks.fit_masks`), so that a build without one
 says so in one line. A fitter's refusal of its inputs becomes a `UsageError`, and its advice
-reaches the user as `conefit fit`'s options (`cli_words`, the one place the CLI rewords a
-fitter's message).
+reaches the user as `conefit fit`'s options (`CLI_ADVICE`: the fitters' results and errors
+carry their advice as keys, `FitResult.describe` and `AdvisedError.describe` put it in words).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import numpy as np
 from ._cli_options import FIELDS, UsageError, one_line
 from ._io import InputError
 from ._io_cone import cone_to_dict
+from ._result import AdvisedError
 
 
 def load_fit_depth():
@@ -58,29 +59,21 @@ def call_fitter(fitter, *args, **kwargs):
     except (InputError, np.linalg.LinAlgError):
         # LinAlgError is a ValueError too, but a failure inside the fitter: a bug to show.
         raise
+    except AdvisedError as err:
+        raise UsageError(one_line(err.describe(CLI_ADVICE))) from err
     except ValueError as err:
-        raise UsageError(cli_words(one_line(err))) from err
+        raise UsageError(one_line(err)) from err
 
 
-# The fitters' advice in their own keywords, and the same advice as options of `conefit fit`.
-CLI_WORDS = (
-    (
-        "pass `init` with `fixed=('height',)` (or 'radius')",
-        "pass --init CONE.json with --fix height (or radius)",
-    ),
-    ("pass `init` with fixed=('height',)", "pass --init CONE.json with --fix height"),
-    ("pass `init`", "pass --init CONE.json"),
-    ("try an `init`", "try --init CONE.json"),
-    ("robust='huber'", "--robust huber"),
-    ("pass `noise`", "pass --noise SIGMA"),
-)
-
-
-def cli_words(message: str) -> str:
-    """A fitter's message with its advice put as `conefit fit`'s options."""
-    for library, option in CLI_WORDS:
-        message = message.replace(library, option)
-    return message
+# The fitters' advice (`conefit.FitResult.describe`'s keys) as options of `conefit fit`.
+CLI_ADVICE = {
+    "init": "pass --init CONE.json",
+    "try_init": "try --init CONE.json",
+    "robust": "try --robust huber",
+    "noise": "pass --noise SIGMA, the depth error to accept, in metres",
+    "fix_height": "pass --init CONE.json with --fix height to fit the rest at a known height",
+    "init_fix_scale": "pass --init CONE.json with --fix height (or radius)",
+}
 
 
 def fit_record(result) -> dict:
@@ -90,8 +83,8 @@ def fit_record(result) -> dict:
         name: np.asarray(getattr(result.std, name), dtype=np.float64).tolist() for name in FIELDS
     }
     record["converged"] = bool(result.converged)
-    record["message"] = cli_words(str(result.message))
+    record["message"] = result.describe(CLI_ADVICE)
     record["steps"] = int(result.steps)
     record["rms"] = float(result.rms)
-    record["unidentified"] = [str(name) for name in result.unidentified]
+    record["unidentified"] = list(result.unidentified_names)
     return record

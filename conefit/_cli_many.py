@@ -8,10 +8,8 @@ import csv
 import io
 import os
 import sys
-import types
 from collections.abc import Sequence
 
-import jax
 import numpy as np
 
 from ._cli_fitters import call_fitter, fit_record, load_fit_depth, load_fit_depth_batch
@@ -151,22 +149,7 @@ def _fit_batch(fit_depth_batch, fit_one, group, size: int, fit_options, progress
             sys.stderr,
         )
         return [_fit_or_error(fit_one, depth, camera) for _, camera, depth in group]
-    return [_batch_member(result, i) for i in range(len(group))]
-
-
-def _batch_member(result, i: int):
-    """Image `i`'s fit from a batch FitResult (array fields with a leading batch axis, static
-    fields as tuples), in the shape of one image's FitResult."""
-    member = lambda tree: jax.tree.map(lambda x: x[i], tree)
-    return types.SimpleNamespace(
-        cone=member(result.cone),
-        std=member(result.std),
-        converged=result.converged[i],
-        message=result.message[i],
-        steps=result.steps[i],
-        rms=result.rms[i],
-        unidentified=result.unidentified[i],
-    )
+    return [result[i] for i in range(len(group))]
 
 
 def _record_outcome(path, outcome, camera, depth, jsons, overlays, counts, progress, quiet):

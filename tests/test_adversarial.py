@@ -26,7 +26,9 @@ import numpy as np
 import pytest
 
 import conefit
-from conefit._fit import _disc_height_bound, _observe, _planar
+from conefit._disc import disc_height_bound
+from conefit._noise import is_planar
+from conefit._observation import observe_depth
 
 # The scenes of tests/test_fit.py: its 320x240 camera, its cone, its cap-hidden view (2837 cone
 # pixels, 2109 band pixels).
@@ -34,7 +36,7 @@ from .test_fit import HIDDEN, TRUTH, H, W, camera, depth_of, footprint, unit  # 
 
 
 def buckets(depth, cam):
-    obs = _observe(depth, cam, 1.0)
+    obs = observe_depth(depth, cam, 1.0)
     return int(obs.valid.sum()), int(obs.band.sum())
 
 
@@ -133,7 +135,7 @@ def test_thirty_percent_outliers(robust):
 def test_two_cones():
     """Two cones in one image (2678 pixels between them): no single cone explains it. (The
     background between them lies inside the hull of their pixels and is taken as lost depth,
-    `_fit._enclosed`, so the band holds 1353 pixels, not the 2875 of both silhouettes' edges:
+    `_observation.enclosed_pixels`, so the band holds 1353 pixels, not the 2875 of both silhouettes' edges:
     2259 until the fifteenth session, which also leaves out the band's pixels near where that
     lost depth meets the background outside the hull.)"""
     cam = camera((1.0, 0.3, 0.8), 1.6)
@@ -201,26 +203,26 @@ def _needle_scene():
 
 
 def test_regression_hinges_zero_at_truth_and_positive_past_the_silhouette():
-    """The containment hinges of fit_depth's residual (`_fit._hull_hinge`, `_fit._front_hinge`)
+    """The containment hinges of fit_depth's residual (`_depth_residuals.hull_hinge`, `_depth_residuals.front_hinge`)
     are exactly 0 for the true cone, so they bias nothing, and positive for the two wrong
     models bench_init found converged: the needle four times too long (apex beyond the
     observed tip) and one reaching behind the camera."""
     import jax.numpy as jnp
 
-    from conefit import _fit
+    from conefit import _depth_data, _depth_residuals, _model, _observation, _render
 
     cone, cam, depth = _needle_scene()
-    obs = _fit._observe(depth, cam, 1.0)
-    data = _fit._make_data(obs, cam, jnp.float64, None, True, 5e-5, 1.0)
+    obs = _observation.observe_depth(depth, cam, 1.0)
+    data = _depth_data.make_depth_data(obs, cam, jnp.float64, None, True, 5e-5, 1.0)
 
     def hinges(c):
-        c = _fit._make_cone(
+        c = _model.make_cone(
             *(jnp.asarray(x, jnp.float64) for x in (c.base, c.axis, c.height, c.radius))
         )
-        sil = _fit._silhouette(c, data.camera, jnp.float64)
-        frame = _fit._camera_frame(c, data.camera, jnp.float64)
-        return np.asarray(_fit._hull_hinge(sil, data, jnp.float64)), np.asarray(
-            _fit._front_hinge(frame, data)
+        sil = _render._silhouette(c, data.camera, jnp.float64)
+        frame = _render._camera_frame(c, data.camera, jnp.float64)
+        return np.asarray(_depth_residuals.hull_hinge(sil, data, jnp.float64)), np.asarray(
+            _depth_residuals.front_hinge(frame, data)
         )
 
     hull, front = hinges(cone)
@@ -237,7 +239,7 @@ def test_regression_hinges_zero_at_truth_and_positive_past_the_silhouette():
         1.5 * float(np.linalg.norm(to_eye)),
         float(cone.radius),
     )
-    assert np.any(_fit._camera_frame(behind, cam, jnp.float64)["apex"][2] < 0)
+    assert np.any(_render._camera_frame(behind, cam, jnp.float64)["apex"][2] < 0)
     _, front = hinges(behind)
     assert front[0] > 0.5, front  # metres
 
@@ -247,7 +249,7 @@ def test_regression_far_needle_fitted_right():
     1.2 m off and the height 377% too long (the model reached behind the camera, where it has
     no silhouette residual); once the hinges and the rendered-mask check refused that, it came
     out not converged, every start being in a wrong basin (the normals cannot place a
-    needle's apex). `_fit._cone_from_widths` now gives a start in the right one: the fit must
+    needle's apex). `_starts.cone_from_widths` now gives a start in the right one: the fit must
     pass bench_init's success test (apex 5 mm, axis 1 degree, height and radius 5%) and say
     converged."""
     cone, cam, depth = _needle_scene()
@@ -310,9 +312,9 @@ def test_disc_seen_alone_fits_the_disc_not_the_height():
     grid cuts: a quarter of a pixel's footprint (issue 4's bound for silhouette-determined
     fields), as the reported std holds only the depth noise."""
     flat, cam, _, depth = _disc_scene()
-    assert _planar(_observe(depth, cam, 1.0))
+    assert is_planar(observe_depth(depth, cam, 1.0))
     fit = conefit.fit_depth(depth, cam)
-    assert not fit.converged and fit.unidentified == ("height",), (fit.unidentified, fit.message)
+    assert not fit.converged and fit.unidentified_names == ("height",), (fit.unidentified_names, fit.message)
     assert "does not determine the height" in fit.message, fit.message
     assert math.isinf(float(fit.std.height))
     err = _disc_errors(fit, flat)
@@ -323,7 +325,7 @@ def test_disc_seen_alone_fits_the_disc_not_the_height():
 
 def test_disc_seen_alone_with_outliers_robust():
     """Regression: the disc scene with 5% of its pixels replaced by random depths (2-4 m; issue
-    4's outlier test). `_planar` fits one least-squares plane, which the outliers tilt, so
+    4's outlier test). `is_planar` fits one least-squares plane, which the outliers tilt, so
     the disc went unnoticed; once it was refitted to the 90% nearest (`refit=True`, the test
     `fit_depth` takes the disc's start on; the cone's own starts follow where the disc does
     not explain the image), the disc's start was
@@ -341,11 +343,13 @@ def test_disc_seen_alone_with_outliers_robust():
     out.flat[rng.choice(idx, int(0.05 * len(idx)), replace=False)] = rng.uniform(
         2.0, 4.0, int(0.05 * len(idx))
     )
-    assert not _planar(_observe(out, cam, 1.0)) and _planar(_observe(out, cam, 1.0), refit=True)
+    assert not is_planar(observe_depth(out, cam, 1.0)) and is_planar(
+        observe_depth(out, cam, 1.0), refit=True
+    )
     fp = footprint(flat, cam)
     for robust in ("huber",):
         fit = conefit.fit_depth(out, cam, robust=robust)
-        assert not fit.converged and fit.unidentified == ("height",), (robust, fit.message)
+        assert not fit.converged and fit.unidentified_names == ("height",), (robust, fit.message)
         err = _disc_errors(fit, flat)
         assert err["base"] <= 0.25 * fp and err["radius"] <= 0.25 * fp and err["axis"] < 1e-3, (
             robust,
@@ -356,7 +360,7 @@ def test_disc_seen_alone_with_outliers_robust():
 
 def test_disc_cut_by_the_border():
     """Regression: the disc scene's base seen from 1 m with the bottom of the disc past the
-    image border (196 border pixels). The containment hinge (`_fit._hull_hinge`) tested rim
+    image border (196 border pixels). The containment hinge (`_depth_residuals.hull_hinge`) tested rim
     points past the border against the observed hull's half-planes extended beyond the image;
     one such point lay 6 px "outside" at the truth, and the fit shrank the disc to match:
     radius 10.7 mm and base 13.8 mm off (2.1 and 2.7 pixel footprints), with a radius std of
@@ -373,7 +377,7 @@ def test_disc_cut_by_the_border():
         valid[0].any() or valid[:, 0].any() or valid[:, -1].any()
     )
     fit = conefit.fit_depth(depth, cam)
-    assert not fit.converged and fit.unidentified == ("height",), fit.message
+    assert not fit.converged and fit.unidentified_names == ("height",), fit.message
     err = _disc_errors(fit, flat)
     fp = footprint(flat, cam)
     assert err["base"] <= 0.25 * fp and err["radius"] <= 0.25 * fp and err["axis"] < 1e-3, (err, fp)
@@ -388,7 +392,7 @@ def test_disc_seen_alone_at_a_known_height_converges():
     flat, cam, clean, _ = _disc_scene()
     init = conefit.Cone(np.array([0.01, -0.01, 0.005]), np.array([0.03, 0.0, 1.0]), 0.28, 0.53)
     fit = conefit.fit_depth(clean, cam, init=init, fixed=("height",))
-    assert fit.converged and fit.unidentified == (), fit.message
+    assert fit.converged and fit.unidentified_names == (), fit.message
     assert float(fit.cone.height) == 0.28
     err = _disc_errors(fit, flat)
     fp = footprint(flat, cam)
@@ -397,7 +401,7 @@ def test_disc_seen_alone_at_a_known_height_converges():
 
 
 def test_disc_height_bound_against_the_renderer():
-    """`_disc_height_bound` (the tallest cone on a disc whose lateral surface the camera does
+    """`disc_height_bound` (the tallest cone on a disc whose lateral surface the camera does
     not see) against `render_depth`, on the disc scene's base with two radii: a cone 0.95x the
     bound renders exactly the depth of one 0.01x the bound (the disc alone), and one 1.2x the
     bound covers pixels past the rim (its lateral surface; measured: none at 0.99x, 6-8 at
@@ -406,7 +410,7 @@ def test_disc_height_bound_against_the_renderer():
     R, t = np.asarray(cam.R), np.asarray(cam.t)
     base_c, u_c = R @ np.asarray(flat.base) + t, R @ np.asarray(flat.direction)
     for r in (0.507, 1.0):
-        bound = _disc_height_bound(base_c, u_c, r)
+        bound = disc_height_bound(base_c, u_c, r)
         assert math.isfinite(bound) and float(flat.height) < bound
         depth = {
             k: depth_of(conefit.Cone(flat.base, flat.axis, k * bound, r), cam)
@@ -418,19 +422,19 @@ def test_disc_height_bound_against_the_renderer():
 
 
 def test_planar_check_passes_a_cone():
-    """`_planar` is false for the cone of these tests with its lateral surface in view (noisy
+    """`is_planar` is false for the cone of these tests with its lateral surface in view (noisy
     and noise-free), and for the cut cone: their depth is curved far above the noise."""
     depth = depth_of(TRUTH, HIDDEN)
     rng = np.random.default_rng(0)
     noisy = np.where(depth > 0, depth + 1e-3 * rng.standard_normal(depth.shape), 0.0)
     for d in (depth, noisy):
-        assert not _planar(_observe(d, HIDDEN, 1.0))
+        assert not is_planar(observe_depth(d, HIDDEN, 1.0))
 
 
 def test_small_needle_that_looks_planar_is_not_fitted_as_a_disc():
     """Regression (bench_init scene 112, float32, 1 mm noise): a needle (r/h = 0.07) 2.8 m away
     covers 87 pixels, too few for the second-difference noise estimate to be anything but the
-    surface's curvature, and `_planar` takes its depth for a plane (for every noise draw tried).
+    surface's curvature, and `is_planar` takes its depth for a plane (for every noise draw tried).
     Fitted as a disc seen alone, its axis came out 93 degrees off. Below 300 pixels (the
     small-object rule) the disc route is not taken: the cone's own starts give the axis to
     within 2 degrees (measured 0.75; the fit still says not converged, being this small)."""
@@ -452,7 +456,7 @@ def test_small_needle_that_looks_planar_is_not_fitted_as_a_disc():
     clean = np.asarray(conefit.render_depth(needle, cam))
     rng = np.random.default_rng(0)
     depth = np.where(clean > 0, clean + rng.normal(0, 1e-3, clean.shape), 0).astype(np.float32)
-    assert int((depth > 0).sum()) == 87 and _planar(_observe(depth, cam, 1.0))
+    assert int((depth > 0).sum()) == 87 and is_planar(observe_depth(depth, cam, 1.0))
     fit = conefit.fit_depth(depth, cam)
     assert "plane" not in fit.message and not fit.converged, fit.message
     assert math.degrees(errors(fit.cone, needle)["axis"]) < 2.0, errors(fit.cone, needle)
@@ -462,7 +466,7 @@ def test_small_needle_that_looks_planar_is_not_fitted_as_a_disc():
 def test_needle_seen_from_the_side_that_looks_planar_is_determined(capped):
     """Regression (bench_unseen's scene 6 before the fix, the probe of bench_init-like scenes
     through other cameras; float32, 1 mm noise): a needle 10 mm in radius and 164 mm long,
-    0.55 m away and seen from the side (1125 pixels), passes `_planar` (its depth relief across
+    0.55 m away and seen from the side (1125 pixels), passes `is_planar` (its depth relief across
     the pixels is a few noise levels, and the plane test drops the worst 10%). Capped, the
     disc's starts were tried first and rejected by their outlines; open, none are tried. Either
     way the cone's own start then explained the image, but because the depth was "planar" the
@@ -493,13 +497,13 @@ def test_needle_seen_from_the_side_that_looks_planar_is_determined(capped):
     clean = np.asarray(conefit.render_depth(needle, cam, capped=capped))
     rng = np.random.default_rng(0)
     depth = np.where(clean > 0, clean + rng.normal(0, 1e-3, clean.shape), 0).astype(np.float32)
-    obs = _observe(depth, cam, 1.0, capped)
-    assert _planar(obs) and (_planar(obs, refit=True) or not capped)
+    obs = observe_depth(depth, cam, 1.0, capped)
+    assert is_planar(obs) and (is_planar(obs, refit=True) or not capped)
     assert int((depth > 0).sum()) == 1125
     fit = conefit.fit_depth(depth, cam, capped=capped)
-    assert fit.converged and fit.unidentified == () and "plane" not in fit.message, (
+    assert fit.converged and fit.unidentified_names == () and "plane" not in fit.message, (
         fit.message,
-        fit.unidentified,
+        fit.unidentified_names,
     )
     err = errors(fit.cone, needle)
     std = fit.std

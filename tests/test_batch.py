@@ -121,11 +121,27 @@ def test_output_shapes(per_camera):
     for tree in (fit.cone, fit.std):
         assert np.shape(tree.base) == (2, 3) and np.shape(tree.axis) == (2, 3)
         assert np.shape(tree.height) == (2,) and np.shape(tree.radius) == (2,)
-    for name in ("converged", "message", "steps", "rms", "unidentified"):
-        value = getattr(fit, name)
-        assert isinstance(value, tuple) and len(value) == 2, (name, value)
-    assert fit.converged == (True, True), fit.message
-    assert fit.unidentified == ((), ())
+    for name, shape in (("converged", (2,)), ("steps", (2,)), ("rms", (2,)), ("unidentified", (2, 4))):
+        assert np.shape(getattr(fit, name)) == shape, name
+    assert isinstance(fit.message, tuple) and len(fit.message) == 2
+    assert np.asarray(fit.converged).tolist() == [True, True], fit.message
+    assert fit.unidentified_names == ((), ())
+
+
+def test_batch_result_indexes_as_image_results(per_camera):
+    """`results[k]` is image k's FitResult: every leaf sliced at k, its message the batch's
+    k-th, and the batch goes through jax.tree operations."""
+    fit = per_camera
+    assert len(fit) == 2
+    for k in range(2):
+        one = fit[k]
+        assert one.batch_shape == ()
+        assert one.message == fit.message[k]
+        assert bool(one.converged) == bool(fit.converged[k])
+        np.testing.assert_array_equal(np.asarray(one.cone.base), np.asarray(fit.cone.base)[k])
+        assert one.result == conefit.RESULTS.converged
+    doubled = jax.tree.map(lambda x: x, fit)
+    assert doubled.message == fit.message
     np.testing.assert_allclose(
         np.linalg.norm(np.asarray(fit.cone.axis), axis=1), 1.0, rtol=0, atol=1e-12
     )
@@ -145,7 +161,7 @@ def test_matches_fit_depth(scenes, per_camera):
         check_close(*pick(per_camera, i), singles[i])
         assert per_camera.message[i] == singles[i].message
         assert per_camera.converged[i] == singles[i].converged
-        assert per_camera.unidentified[i] == singles[i].unidentified
+        assert per_camera.unidentified_names[i] == singles[i].unidentified_names
         assert math.isclose(
             per_camera.rms[i], singles[i].rms, rel_tol=1e-6
         )  # rms: a 1e-6-std move changes it ~1e-12
@@ -333,7 +349,7 @@ def test_two_host_devices(scenes, init_fit, tmp_path):
 
 def test_disc_seen_alone_in_a_batch(scenes):
     """A disc seen alone (tests/test_adversarial.py's scene) in a batch with a cone: `fit_depth`
-    fits it with its height held (see `_fit._disc_start`), so the batch hands it to
+    fits it with its height held (see `_disc.disc_start`), so the batch hands it to
     `fit_depth` and its entry is that result exactly; the cone's entry is the batch's own,
     against its single-image fit as in `test_matches_fit_depth`."""
     from .test_adversarial import _disc_scene
@@ -346,12 +362,12 @@ def test_disc_seen_alone_in_a_batch(scenes):
     for f in FIELDS:
         np.testing.assert_array_equal(cone[f], np.asarray(getattr(alone.cone, f)), err_msg=f)
         np.testing.assert_array_equal(std[f], np.asarray(getattr(alone.std, f)), err_msg=f)
-    assert (fit.message[0], fit.converged[0], fit.unidentified[0], fit.steps[0]) == (
+    assert (fit.message[0], fit.converged[0], fit.unidentified_names[0], fit.steps[0]) == (
         alone.message,
         alone.converged,
-        alone.unidentified,
+        alone.unidentified_names,
         alone.steps,
     )
-    assert fit.unidentified[0] == ("height",)
+    assert fit.unidentified_names[0] == ("height",)
     check_close(*pick(fit, 1), singles[0])
     assert fit.message[1] == singles[0].message and fit.converged[1] == singles[0].converged

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import subprocess
 import sys
 import types
 
 import cv2
+import equinox as eqx
 import jax
 import numpy as np
 import pytest
@@ -24,13 +24,15 @@ import pytest
 import conefit
 from conefit import _cli
 from conefit._cli import main
-from conefit._cli_fitters import CLI_WORDS, cli_words
+from conefit._cli_fitters import CLI_ADVICE
 from conefit._cli_render import _demo_scene
 from conefit._cli_report import grid_note
 from conefit._io_camera import write_camera
 from conefit._io_cone import read_cone, write_json
 from conefit._io_images import read_depth
 from conefit._overlay import write_overlay
+
+from .fakes import STD, fake_result
 
 CAMERA = conefit.Camera(40.0, 40.0, 23.5, 17.5, 48, 36)
 # Fills about 390 pixels of the 48x36 image, at depths between 0.31 and 0.55 m, with the base
@@ -499,22 +501,10 @@ class _FakeFit:
 
     def __call__(self, depth, camera, **kwargs):
         self.calls.append((depth, camera, kwargs))
-        cone = conefit.Cone(**CONE)
-        std = types.SimpleNamespace(
-            base=np.full(3, 1e-3),
-            axis=np.full(3, 2e-3),
-            height=np.float64(3e-3),
-            radius=np.float64(np.inf),
-        )
-        return types.SimpleNamespace(
-            cone=cone,
-            std=std,
-            converged=self.converged,
-            message="converged" if self.converged else "max steps reached",
-            steps=12,
-            rms=0.0021,
+        return fake_result(
+            conefit.Cone(**CONE), STD, converged=self.converged, steps=12, rms=0.0021,
             unidentified=("radius",),
-        )
+        )  # fmt: skip
 
 
 @pytest.fixture
@@ -569,22 +559,21 @@ def test_fit_option_errors(capsys, fake_fit, scene, depth_png, extra, expected):
 
 
 def test_fitter_advice_in_cli_options():
-    """The fitters' advice (`init`, robust='huber', `noise`, fixed=...) reaches the command line
-    as its options. Each phrase is looked up in the library's source, so that a reworded
-    message cannot leave its translation silently unused."""
-    import pathlib
+    """Every piece of advice the fitters give (`conefit._result.ADVICE`) has the command line's
+    words, and a result's message and an error's text put them in place of the library's."""
+    from conefit._result import ADVICE, AdvisedError
 
-    source = "".join(
-        (pathlib.Path(conefit.__file__).parent / f).read_text()
-        for f in ("_fit.py", "_fit_masks.py", "_batch.py")
-    )
-    source = re.sub(r'"\s*\n\s*f?"', "", source)  # adjacent string literals, joined
-    for library, option in CLI_WORDS:
-        assert library in source, library
-        assert cli_words(f"x; {library} y") == f"x; {option} y"
-    assert cli_words(
-        "outliers (try robust='huber'), smoothed depth: pass `noise`, the depth error"
-    ) == ("outliers (try --robust huber), smoothed depth: pass --noise SIGMA, the depth error")
+    assert set(CLI_ADVICE) <= set(ADVICE)
+    assert set(ADVICE) - set(CLI_ADVICE) == {"fix_scale"}  # the same words in both
+    for key, option in CLI_ADVICE.items():
+        err = AdvisedError("`depth`: no start; {advice}.", key)
+        assert str(err) == f"`depth`: no start; {ADVICE[key]}."
+        assert err.describe(CLI_ADVICE) == f"`depth`: no start; {option}."
+    misfit = fake_result(conefit.Cone(**CONE), STD, converged=False)
+    misfit = eqx.tree_at(lambda r: r.result, misfit, conefit.RESULTS.misfit)
+    words = misfit.describe(CLI_ADVICE)
+    assert "outliers (try --robust huber)" in words and "pass --noise SIGMA" in words, words
+    assert "robust='huber'" in misfit.message and "pass `noise`" in misfit.message
 
 
 def test_fit_background_value_is_one_line(capsys, scene, tmp_path, truth):

@@ -10,7 +10,6 @@ written with NumPy: no JAX at all.
 
 from __future__ import annotations
 
-import collections
 import csv
 import io
 import json
@@ -19,6 +18,7 @@ import shutil
 import sys
 import types
 
+import equinox as eqx
 import jax
 import numpy as np
 import pytest
@@ -30,6 +30,7 @@ from conefit._io_camera import write_camera
 from conefit._io_cone import read_cone, write_json
 from conefit._io_images import read_depth, write_depth, write_mask
 from conefit._progress import Progress, duration
+from tests.fakes import MAX_STEPS_MESSAGE, fake_result, stacked
 from tests.test_cli import CAMERA, CONE, _read_png, _run
 
 # A second calibration of another size: a view paired with the wrong camera fails on size.
@@ -63,23 +64,10 @@ def _cameras(tmp_path):
     return str(a), str(b)
 
 
-def _fake_result(height, converged=True, message=None):
+def _fake_result(height, converged=True):
     cone = conefit.Cone(base=CONE["base"], axis=CONE["axis"], height=height, radius=CONE["radius"])
-    std = types.SimpleNamespace(
-        base=np.array([1e-3, 2e-3, 3e-3]),
-        axis=np.array([4e-3, 5e-3, 6e-3]),
-        height=np.float64(7e-3),
-        radius=np.float64(np.inf),
-    )
-    return types.SimpleNamespace(
-        cone=cone,
-        std=std,
-        converged=converged,
-        message=message or ("converged" if converged else "max steps reached"),
-        steps=9,
-        rms=0.0015,
-        unidentified=(),
-    )
+    std = {"base": [1e-3, 2e-3, 3e-3], "axis": [4e-3, 5e-3, 6e-3], "height": 7e-3, "radius": np.inf}
+    return fake_result(cone, std, converged=converged)
 
 
 class _FakeFitDepth:
@@ -107,9 +95,6 @@ def fake_depth(monkeypatch):
     return fake
 
 
-Std = collections.namedtuple("Std", FIELDS)  # a pytree with the fields as attributes
-
-
 class _FakeFitDepthBatch:
     """A stand-in fit_depth_batch answering each image as _FakeFitDepth does, in the batch
     FitResult's shape: Cone and std fields with a leading batch axis, tuples for the rest.
@@ -124,16 +109,8 @@ class _FakeFitDepthBatch:
         if 0.53 in values:
             raise ValueError(f"`depths[{values.index(0.53)}]` has 3 valid pixels; at least 20")
         results = [_fake_result(v / 2, converged=v != 0.54) for v in values]
-        stack = lambda *xs: np.stack([np.asarray(x) for x in xs])
-        return types.SimpleNamespace(
-            cone=jax.tree.map(stack, *(r.cone for r in results)),
-            std=Std(*(stack(*(getattr(r.std, f) for r in results)) for f in FIELDS)),
-            converged=tuple(r.converged for r in results),
-            message=tuple(r.message for r in results),
-            steps=tuple(r.steps + i for i, r in enumerate(results)),
-            rms=tuple(r.rms for r in results),
-            unidentified=tuple(() for _ in results),
-        )
+        results = [eqx.tree_at(lambda r: r.steps, r, r.steps + i) for i, r in enumerate(results)]
+        return stacked(results)
 
 
 @pytest.fixture
@@ -232,7 +209,7 @@ def test_many_images(capsys, fake_depth, tmp_path):
     assert "Traceback" not in err and "\r" not in err  # stderr is no terminal: no bar
     assert err.splitlines() == [
         f"conefit fit: {paths[2]}: `depth` has 3 valid pixels; at least 20 are needed",
-        f"conefit fit: {paths[3]}: did not converge: max steps reached",
+        f"conefit fit: {paths[3]}: did not converge: {MAX_STEPS_MESSAGE}",
         f"conefit fit: {paths[4]}: {corrupt.value.reason}",
     ]
     lines = out.splitlines()
@@ -275,7 +252,7 @@ def test_many_images(capsys, fake_depth, tmp_path):
         "converged",
         "converged",
         "`depth` has 3 valid pixels; at least 20 are needed",
-        "max steps reached",
+        MAX_STEPS_MESSAGE,
         corrupt.value.reason,
     ]
     for row, value in ((rows[0], 0.50), (rows[1], 0.52), (rows[3], 0.54)):

@@ -41,8 +41,17 @@ import numpy as np
 import pytest
 
 import conefit
-from conefit import _fit
-from conefit._fit import _depth_step
+from conefit import (
+    _covariance,
+    _depth_data,
+    _depth_residuals,
+    _linearise,
+    _model,
+    _observation,
+    _options,
+    _programs,
+)
+from conefit._noise import depth_step
 
 from .helpers import mesh_depth
 
@@ -135,7 +144,7 @@ def hidden_fit():
 def test_noise_free_cap_hidden(hidden_fit):
     fit = hidden_fit
     assert fit.converged, fit.message
-    assert fit.unidentified == ()
+    assert fit.unidentified_names == ()
     err = errors(fit.cone)
     check_depth_determined(err)
     fp = footprint(TRUTH, HIDDEN)
@@ -148,7 +157,7 @@ def test_noise_free_cap_hidden(hidden_fit):
 
 def check_all_relative(fit, rel=1e-6):
     assert fit.converged, fit.message
-    assert fit.unidentified == ()
+    assert fit.unidentified_names == ()
     err = errors(fit.cone)
     check_depth_determined(err, rel=rel)
     assert err["base"] <= rel * float(TRUTH.height), err
@@ -178,7 +187,7 @@ def test_fixed_height_recovers_the_rest():
     init = perturbed(TRUTH)
     fit = conefit.fit_depth(depth_of(TRUTH, HIDDEN), HIDDEN, init=init, fixed=("height",))
     assert fit.converged, fit.message
-    assert fit.unidentified == ()
+    assert fit.unidentified_names == ()
     assert float(fit.cone.height) == float(init.height)
     assert float(fit.std.height) == 0.0
     err = errors(fit.cone)
@@ -207,15 +216,15 @@ def test_open_cone_open_end_visible():
 
     Regression: a strict xfail until the sixth session. Every start was far off (apex
     0.37-0.95 m: the least-squares tangent-plane apex is pulled off by the normals smoothing
-    spoils where the rim hides the inner wall; now `_fit._apex_by_ransac`), and from the
+    spoils where the rim hides the inner wall; now `_starts.apex_by_ransac`), and from the
     truth's basin the solve still stopped 0.5 mm off with residuals 45x the noise (pixels by
-    that depth jump flip between the walls as the rim moves; `_fit._occluding` now leaves
+    that depth jump flip between the walls as the rim moves; `_observation.occluding_pixels` now leaves
     them to the silhouette)."""
     depth = depth_of(TRUTH, VISIBLE, capped=False)
     assert np.any(depth != depth_of(TRUTH, VISIBLE))  # the open end is in view
     fit = conefit.fit_depth(depth, VISIBLE, capped=False)
     assert fit.converged, fit.message
-    assert fit.unidentified == ()
+    assert fit.unidentified_names == ()
     err = errors(fit.cone)
     check_depth_determined(err)
     fp = footprint(TRUTH, VISIBLE)
@@ -232,7 +241,7 @@ def test_open_cone_depth_extension_is_continuous_at_the_rim():
     there; measured 0.035 m open)."""
     from conefit._render import _camera_frame, _extended_depth
 
-    x, y = (jnp.asarray(a) for a in _fit._pixel_rays(VISIBLE))
+    x, y = (jnp.asarray(a) for a in _programs.pixel_rays_at(VISIBLE))
 
     def largest_step(capped):
         real = depth_of(TRUTH, VISIBLE, capped=capped)
@@ -286,7 +295,7 @@ def test_rim_outside_the_image_is_unidentified():
     inside = (px[:, 0] > -0.5) & (px[:, 0] < W - 0.5) & (px[:, 1] > -0.5) & (px[:, 1] < H - 0.5)
     assert not inside.any()
     fit = conefit.fit_depth(depth_of(TRUTH, cam), cam)
-    assert {"base", "height", "radius"} <= set(fit.unidentified), fit.unidentified
+    assert {"base", "height", "radius"} <= set(fit.unidentified_names), fit.unidentified_names
     assert not fit.converged
     for name in ("base", "height", "radius"):
         assert np.all(np.isinf(np.asarray(getattr(fit.std, name)))), (name, getattr(fit.std, name))
@@ -303,7 +312,7 @@ def test_too_few_pixels():
     except ValueError as e:
         assert "`depth`" in str(e)
     else:
-        assert not fit.converged and fit.unidentified
+        assert not fit.converged and fit.unidentified_names
 
 
 @pytest.mark.parametrize("fill", [0.0, np.nan, np.inf])
@@ -338,7 +347,7 @@ def test_float32_depth_with_x64():
 
 
 def test_depth_step_reads_the_grid_of_rounded_depths():
-    """`_depth_step` finds the grid a 16-bit depth image was stored on (depth scales 1000, 5000,
+    """`depth_step` finds the grid a 16-bit depth image was stored on (depth scales 1000, 5000,
     10000 and 4000/3 units per metre, the values as float32 and float64), and none in depths
     with float noise or in levels off any grid. The step is recovered to 1e-6 relative (it is
     fitted through every level; float32 rounds each by 6e-8 relative)."""
@@ -347,17 +356,17 @@ def test_depth_step_reads_the_grid_of_rounded_depths():
     for scale in (1000.0, 5000.0, 10000.0, 4000.0 / 3):
         stored = np.round(z * scale).astype(np.uint16)
         for read in (stored / scale, (stored.astype(np.float32) / np.float32(scale))):
-            assert _depth_step(read) == pytest.approx(1 / scale, rel=1e-6), scale
-    assert _depth_step(z) == 0 and _depth_step(z.astype(np.float32)) == 0
-    assert _depth_step(z + 1e-3 * rng.standard_normal(z.shape)) == 0
-    assert _depth_step(np.array([1.0, 1.001, 1.002, 1.0035])) == 0
+            assert depth_step(read) == pytest.approx(1 / scale, rel=1e-6), scale
+    assert depth_step(z) == 0 and depth_step(z.astype(np.float32)) == 0
+    assert depth_step(z + 1e-3 * rng.standard_normal(z.shape)) == 0
+    assert depth_step(np.array([1.0, 1.001, 1.002, 1.0035])) == 0
     # Depth from a stereo disparity d = f B / z rounded to 1/k pixel: steps z^2 / (k f B) in
     # depth, reported at the median depth (to the 1e-3 the gap changes across one step there).
     for fB, k in ((25.0, 32), (40.0, 16)):
         disparity = np.round(fB / z * k) / k
         for read in (fB / disparity, (fB / disparity).astype(np.float32)):
             want = float(np.median(read)) ** 2 / (k * fB)
-            assert _depth_step(read) == pytest.approx(want, rel=1e-3), (fB, k)
+            assert depth_step(read) == pytest.approx(want, rel=1e-3), (fB, k)
 
 
 def check_rounded_depth_fit(fit, rounding_rms):
@@ -380,7 +389,7 @@ def test_depth_rounded_to_a_grid_converges():
     bench_fit's 640x480 scene at 1 mm): the image's noise was estimated at the 1e-9 floor,
     and a fit to within 0.03 mm of the true apex was refused as depth residuals hundreds of
     thousands of times the noise level. The rounding's own noise, step / sqrt(12), is now the
-    least the estimate can be (`_depth_step`).
+    least the estimate can be (`depth_step`).
 
     Tolerances: depth residuals of that rms within 10% (measured 0.2% under); the axis, which
     the depth determines, within 5 reported std (measured 0.3); apex, base, height and radius
@@ -420,7 +429,7 @@ def test_lost_depth_inside_the_object_is_not_background(occluder):
     allows 28 here), or a 5-pixel bar across it, had a right fit refused ("the fitted cone's
     silhouette and the valid pixels disagree on N pixels"), and the hole's edge put band
     pixels where the rim is not. On bench_fit's 640x480 scenes: a 32x32 hole refused both,
-    16x16 the cap-visible one. A cone's silhouette is convex (`_fit._enclosed`), so a pixel
+    16x16 the cap-visible one. A cone's silhouette is convex (`_observation.enclosed_pixels`), so a pixel
     inside the valid pixels' hull sees the cone: it is now in neither the band nor the test.
 
     Tolerances: those of test_noise_free_cap_hidden (the depth determines apex, axis and
@@ -451,7 +460,7 @@ def test_regression_occluder_across_the_edge_biases_no_height(bar):
     pixel footprints short, over the issue's 0.1 (bench_fit's 640x480 scene: 0.78 mm short
     for a 40 px bar; with 1 mm noise and a 20 px bar 4x the height's std, converged). The
     band now leaves out the pixels within its width of where the lost depth meets the
-    outside (`_fit._observe`); measured after: 0.010 and 0.044 footprints. Tolerance: that of
+    outside (`_observation.observe_depth`); measured after: 0.010 and 0.044 footprints. Tolerance: that of
     test_noise_free_cap_hidden (0.1 footprint for height and radius, pixel quantisation of
     the rim), and the depth-determined fields as there. And lost depth wholly inside the
     object (a hole: no crossing) leaves the band as it is without the hole."""
@@ -476,7 +485,7 @@ def test_regression_occluder_across_the_edge_biases_no_height(bar):
     hole = clean.copy()
     cv, cu = int(np.median(vi)), int(np.median(ui))
     hole[cv - 4 : cv + 4, cu - 4 : cu + 4] = 0
-    band, band_hole = (_fit._observe(d, HIDDEN, 1.0).band for d in (clean, hole))
+    band, band_hole = (_observation.observe_depth(d, HIDDEN, 1.0).band for d in (clean, hole))
     np.testing.assert_array_equal(band_hole, band)
 
 
@@ -506,15 +515,15 @@ def test_enclosed_against_opencv_point_polygon_test():
     )
     for cam in (HIDDEN, distorted):
         x, y = (np.asarray(a, np.float64) for a in cam.pixel_rays())
-        got = _fit._enclosed(valid, x, y, cam)
+        got = _observation.enclosed_pixels(valid, x, y, cam)
         px = np.stack([float(cam.fx) * x + float(cam.cx), float(cam.fy) * y + float(cam.cy)], -1)
         hull = cv2.convexHull(px[valid].astype(np.float32))
         qi, qu = np.nonzero(~valid)
         dist = np.array(
             [cv2.pointPolygonTest(hull, (float(a), float(b)), True) for a, b in px[qi, qu]]
         )
-        clear = np.abs(dist - _fit._ENCLOSED_MARGIN_PX) > 1e-3
-        assert np.array_equal(got[qi, qu][clear], (dist >= _fit._ENCLOSED_MARGIN_PX)[clear])
+        clear = np.abs(dist - _observation.ENCLOSED_MARGIN_PX) > 1e-3
+        assert np.array_equal(got[qi, qu][clear], (dist >= _observation.ENCLOSED_MARGIN_PX)[clear])
         assert got[qi, qu].sum() >= 100 + 3 * 20  # the hole and the bar's inside part, at least
         assert not got[valid].any()
 
@@ -541,11 +550,11 @@ def test_repeated_depths_of_a_cone_are_not_a_background():
     z = rng.uniform(1.0, 1.2, (60, 60))
     z[:20] = 1.2
     valid = np.ones_like(z, bool)
-    _fit._check_background_value(z, valid)
-    _fit._check_background_value(np.full_like(z, 1.3), valid)
+    _observation.check_background_value(z, valid)
+    _observation.check_background_value(np.full_like(z, 1.3), valid)
     z[:20] = 12.0
     with pytest.raises(ValueError, match=r"at the same depth 12 m"):
-        _fit._check_background_value(z, valid)
+        _observation.check_background_value(z, valid)
 
 
 def test_range_image_passed_as_depth_is_refused_with_a_word():
@@ -628,9 +637,9 @@ def test_mesh_render_with_its_error_as_noise_converges(mesh_depth_hidden):
 def test_noise_as_a_0d_array():
     """A level computed with numpy or JAX (a 0-d array) is a number like any other."""
     for noise in (np.array(1e-3), np.float32(1e-3), jnp.asarray(1e-3)):
-        assert _fit._check_noise(noise) == pytest.approx(1e-3, rel=1e-7)
+        assert _options.check_noise(noise) == pytest.approx(1e-3, rel=1e-7)
     with pytest.raises(ValueError, match="`noise` must be None"):
-        _fit._check_noise(np.array([1e-3]))
+        _options.check_noise(np.array([1e-3]))
 
 
 @pytest.mark.parametrize("noise", [0, -1e-3, math.nan, math.inf, "1mm", True, [1e-3]])
@@ -640,7 +649,12 @@ def test_bad_noise(noise, mesh_depth_hidden):
 
 
 @pytest.mark.parametrize(
-    "free", [(True,) * 4, (False, True, True, True), (True, False, True, False)]
+    "free",
+    [
+        _model.Free(True, True, True, True),
+        _model.Free(base=False, axis=True, height=True, radius=True),
+        _model.Free(base=True, axis=False, height=False, radius=True),
+    ],
 )
 def test_rebased_jacobian_is_a_fresh_one(free):
     """`_rebased`: the Jacobian at a round's end, turned into the next round's coordinates
@@ -649,30 +663,30 @@ def test_rebased_jacobian_is_a_fresh_one(free):
     column's norm; allowed 1e-10), with the same residuals."""
     import jax.numpy as jnp
 
-    from conefit import _fit
-
     depth = depth_of(TRUTH, HIDDEN)
-    obs = _fit._observe(depth, HIDDEN, 1.0)
-    data = _fit._make_data(obs, HIDDEN, jnp.float64, None, True, 5e-5, 1.0)
+    obs = _observation.observe_depth(depth, HIDDEN, 1.0)
+    data = _depth_data.make_depth_data(obs, HIDDEN, jnp.float64, None, True, 5e-5, 1.0)
     start = perturbed(TRUTH)
-    old = _fit._Model(start, _fit._tangent_basis(start.direction), free)
+    old = _model.Model(start, _model.tangent_basis(start.direction), free)
     # A step away from the start, turning the axis by about 2 degrees where it is free.
     step = np.concatenate(
         [
-            [2e-3, -1e-3, 3e-3][: 3 * free[0]],
-            [0.03, -0.02][: 2 * free[1]],
-            [0.01][: free[2]],
-            [0.02][: free[3]],
+            [2e-3, -1e-3, 3e-3][: 3 * free.base],
+            [0.03, -0.02][: 2 * free.axis],
+            [0.01][: free.radius],
+            [0.02][: free.height],
         ]
     )
-    theta = _fit._initial_at(old, jnp.float64) + jnp.asarray(step)
-    lin = _fit._jacobian(old, data, theta)
-    end = _fit._cone_of(old, theta)
-    end = _fit._make_cone(end.base, end.axis, end.height, end.radius)
-    new = _fit._Model(end, _fit._tangent_basis(end.direction), free)
-    theta_new = _fit._initial_at(new, jnp.float64)
-    J, r, G, g = (np.asarray(x) for x in _fit._rebased(lin, old, theta, new, theta_new))
-    J_ref, r_ref, G_ref, g_ref = (np.asarray(x) for x in _fit._jacobian(new, data, theta_new))
+    theta = _programs.initial_at(old, jnp.float64) + jnp.asarray(step)
+    lin = _programs.linearise_depth(old, data, theta)
+    end = _programs.cone_of(old, theta)
+    end = _model.make_cone(end.base, end.axis, end.height, end.radius)
+    new = _model.Model(end, _model.tangent_basis(end.direction), free)
+    theta_new = _programs.initial_at(new, jnp.float64)
+    J, r, G, g = (np.asarray(x) for x in _linearise.rebased(lin, old, theta, new, theta_new))
+    J_ref, r_ref, G_ref, g_ref = (
+        np.asarray(x) for x in _programs.linearise_depth(new, data, theta_new)
+    )
     np.testing.assert_allclose(r, r_ref, rtol=0, atol=1e-12)
     assert np.all(np.linalg.norm(J_ref, axis=0) > 0)
     rel = np.linalg.norm(J - J_ref, axis=0) / np.linalg.norm(J_ref, axis=0)
@@ -684,8 +698,8 @@ def test_rebased_jacobian_is_a_fresh_one(free):
     assert np.all(np.abs(g - g_ref) <= 1e-10 * d * np.linalg.norm(r_ref)), (g, g_ref)
     np.testing.assert_allclose(G_ref, J_ref.T @ J_ref, rtol=0, atol=1e-12 * d.max() ** 2)
     # Not the identity: the axis columns do turn (else the test would not see a wrong A).
-    if free[1]:
-        axis = slice(3 * free[0], 3 * free[0] + 2)
+    if free.axis:
+        axis = slice(3 * free.base, 3 * free.base + 2)
         assert (
             np.linalg.norm(np.asarray(lin[0]) - J_ref, axis=0)[axis].max()
             > 1e-3 * np.linalg.norm(J_ref, axis=0)[axis].min()
@@ -694,7 +708,7 @@ def test_rebased_jacobian_is_a_fresh_one(free):
 
 def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
     """`_jacobian` on float32 residuals with a float64 theta (a float32 fit with x64 on) takes
-    its tangents from theta cast to float32 (`_fit._jacfwd_in`, for speed). It must still
+    its tangents from theta cast to float32 (`_solve.jacfwd_in`, for speed). It must still
     return theta's dtype, the residuals at theta, and the Jacobian that float64 tangents give
     (`jax.jacfwd` straight through the residuals, which cast theta to float32 themselves).
     Both push the same float32 tangents, so they differ only where XLA fuses differently:
@@ -706,15 +720,13 @@ def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
     (measured J^T J: 1.6e-5 relative)."""
     import jax.numpy as jnp
 
-    from conefit import _fit
-
     depth = depth_of(TRUTH, HIDDEN).astype(np.float32)
-    obs = _fit._observe(depth, HIDDEN, 1.0)
-    data = _fit._make_data(obs, HIDDEN, jnp.float32, None, True, 5e-5, 1.0)
+    obs = _observation.observe_depth(depth, HIDDEN, 1.0)
+    data = _depth_data.make_depth_data(obs, HIDDEN, jnp.float32, None, True, 5e-5, 1.0)
     start = perturbed(TRUTH)
-    model = _fit._Model(start, _fit._tangent_basis(start.direction), (True,) * 4)
-    theta = _fit._initial_at(model, jnp.float64)
-    J, r, G, g = _fit._jacobian(model, data, theta)
+    model = _model.Model(start, _model.tangent_basis(start.direction), _model.Free(True, True, True, True))
+    theta = _programs.initial_at(model, jnp.float64)
+    J, r, G, g = _programs.linearise_depth(model, data, theta)
     # J as the float32 residuals computed it (`_linearise_normal`); the rest in theta's dtype.
     assert J.dtype == jnp.float32 and r.dtype == G.dtype == g.dtype == theta.dtype == jnp.float64
     J64 = np.asarray(J, np.float64)
@@ -725,8 +737,10 @@ def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
     assert np.all(
         np.abs(np.asarray(g) - J64.T @ np.asarray(r)) <= 1e-10 * d * np.linalg.norm(np.asarray(r))
     )
-    J_ref = np.asarray(jax.jacfwd(lambda t: _fit._residuals(t, (model, data)))(theta))
-    r_ref = _fit._residuals_at(model, data, theta)
+    J_ref = np.asarray(
+        jax.jacfwd(lambda t: _depth_residuals.depth_residuals(t, (model, data)))(theta)
+    )
+    r_ref = _linearise.depth_residuals_at(model, data, theta)
     ulp = np.finfo(np.float32).eps * float(depth.max())
     np.testing.assert_allclose(np.asarray(r), r_ref, rtol=0, atol=8 * ulp)
     norms = np.linalg.norm(J_ref, axis=0)
@@ -891,13 +905,13 @@ def test_other_solvers_agree_with_lm(solver, hidden_fit):
 
 
 def test_pixel_rays_cached_by_intrinsics():
-    """`_fit._pixel_rays_host` keeps the last cameras' rays: the same arrays for a camera of
+    """`_observation.pixel_rays_host` keeps the last cameras' rays: the same arrays for a camera of
     the same intrinsics (another pose included: the rays are camera-frame), equal to
     `Camera.pixel_rays` in float64 (exactly: the same program, cast), read-only, and fresh
     rays for a camera that differs in its distortion alone or in its size."""
     pose = camera((1.0, 0.3, 0.2), 2.0)
-    a = _fit._pixel_rays_host(HIDDEN)
-    assert _fit._pixel_rays_host(pose) is a  # same intrinsics, another pose
+    a = _observation.pixel_rays_host(HIDDEN)
+    assert _observation.pixel_rays_host(pose) is a  # same intrinsics, another pose
     for got, ref in zip(a, HIDDEN.pixel_rays()):
         np.testing.assert_array_equal(got, np.asarray(ref, np.float64))
         assert got.dtype == np.float64 and not got.flags.writeable
@@ -912,17 +926,17 @@ def test_pixel_rays_cached_by_intrinsics():
         t=np.asarray(HIDDEN.t),
         dist=np.array([-0.15, 0.0, 0.0, 0.0, 0.0]),
     )
-    b = _fit._pixel_rays_host(distorted)
+    b = _observation.pixel_rays_host(distorted)
     assert b is not a and np.abs(b[0] - a[0]).max() > 1e-3
     np.testing.assert_array_equal(b[0], np.asarray(distorted.pixel_rays()[0], np.float64))
     small = camera((1.0, 0.3, 0.2), 2.0, size=(W // 2, H // 2))
-    assert _fit._pixel_rays_host(small)[0].shape == (H // 2, W // 2)
+    assert _observation.pixel_rays_host(small)[0].shape == (H // 2, W // 2)
     # Two entries: the first camera's rays were evicted by the last two.
-    assert _fit._pixel_rays_host(HIDDEN) is not a
+    assert _observation.pixel_rays_host(HIDDEN) is not a
 
 
 def test_gauss_newton_gain_against_lstsq():
-    """`_fit._gauss_newton_gain` (eigen-decomposition of the column-scaled normal matrix,
+    """`_linearise.gauss_newton_gain` (eigen-decomposition of the column-scaled normal matrix,
     from J^T J and J^T r) against LAPACK's least squares on J itself, |J d|^2 for
     d = lstsq(J, -r): full rank with columns
     scaled over seven decades, and rank-deficient (a column repeated, scaled: the null
@@ -934,15 +948,17 @@ def test_gauss_newton_gain_against_lstsq():
     for Jk in (J, np.column_stack([J[:, :3], 5 * J[:, 2], J[:, 4:]])):
         d = np.linalg.lstsq(Jk, -r, rcond=None)[0]
         np.testing.assert_allclose(
-            conefit._fit._gauss_newton_gain(Jk.T @ Jk, Jk.T @ r), np.sum((Jk @ d) ** 2), rtol=1e-8
+            conefit._linearise.gauss_newton_gain(Jk.T @ Jk, Jk.T @ r),
+            np.sum((Jk @ d) ** 2),
+            rtol=1e-8,
         )
     r_nan = np.where(np.arange(400) == 7, np.nan, r)
-    assert conefit._fit._gauss_newton_gain(J.T @ J, J.T @ r_nan) == math.inf
+    assert conefit._linearise.gauss_newton_gain(J.T @ J, J.T @ r_nan) == math.inf
 
 
 def test_round_skipped_where_gauss_newton_promises_nothing(monkeypatch):
     """A refinement round is skipped where a Gauss-Newton step from the last one's end would
-    lower the loss by less than the solver acts on (`_fit._MIN_REDUCTION`). Against the same
+    lower the loss by less than the solver acts on (`_options.MIN_REDUCTION`). Against the same
     fit with every such round run (the gain forced to infinity): fewer steps, and the same
     cone to 1e-2 of each field's std. The gain test bounds what it skips at 1e-4 of a
     standard deviation in the loss's own metric (float64), but the reported std of the
@@ -969,8 +985,8 @@ def test_round_skipped_where_gauss_newton_promises_nothing(monkeypatch):
 
 def test_polish_from_the_host_matches_the_jitted_loop():
     """`fit_depth` runs the float32 height polish's passes from the host through `_jacobian`
-    (`_fit._polished_jacobian`); `fit_depth_batch` runs them in one jit
-    (`_fit._polished_linearisation`). From the fit's end with log h moved 0.3 of its std
+    (`_linearise.polished_jacobian`); `fit_depth_batch` runs them in one jit
+    (`_polish.polished_linearisation`). From the fit's end with log h moved 0.3 of its std
     (along the solver's last parameter, the apex held), both must move it back by the same
     step and return the same linearisation. Tolerances: 1e-6 of the std of log h, and 1e-6
     relative on J and the residuals: two executables of one float32 arithmetic, which XLA may
@@ -985,19 +1001,19 @@ def test_polish_from_the_host_matches_the_jitted_loop():
         0,
     )
     fit = conefit.fit_depth(depth, HIDDEN)
-    obs = conefit._fit._observe(depth, HIDDEN, 1.0, True)
-    data = conefit._fit._make_data(obs, HIDDEN, jnp.float32, None, True, 5e-5, 1.0)
-    cone = conefit._fit._make_cone(
+    obs = conefit._observation.observe_depth(depth, HIDDEN, 1.0, True)
+    data = conefit._depth_data.make_depth_data(obs, HIDDEN, jnp.float32, None, True, 5e-5, 1.0)
+    cone = conefit._model.make_cone(
         *(
             jnp.asarray(getattr(fit.cone, f), jnp.float64)
             for f in ("base", "axis", "height", "radius")
         )
     )
-    model = conefit._fit._Model(cone, conefit._fit._tangent_basis(cone.direction), (True,) * 4)
+    model = conefit._model.Model(cone, conefit._model.tangent_basis(cone.direction), conefit._model.Free(True, True, True, True))
     sigma_logh = float(fit.std.height) / float(fit.cone.height)
     theta0 = model.initial(jnp.float64).at[-1].add(0.3 * sigma_logh)
-    host = conefit._fit._polished_jacobian(model, data, theta0)
-    jitted = jax.jit(conefit._fit._polished_linearisation)(model, data, theta0)
+    host = conefit._linearise.polished_jacobian(model, data, theta0)
+    jitted = jax.jit(conefit._polish.polished_linearisation)(model, data, theta0)
     moved = (float(host[0][-1]) - float(theta0[-1])) / sigma_logh
     assert -0.45 <= moved <= -0.15, moved  # back towards the fit's log h
     assert abs(float(host[0][-1]) - float(jitted[0][-1])) <= 1e-6 * sigma_logh
@@ -1009,7 +1025,7 @@ def test_polish_from_the_host_matches_the_jitted_loop():
 
 def test_polish_left_out_where_the_depth_sees_the_height(monkeypatch):
     """The float32 height polish runs only where the silhouette alone fixes the height
-    (`_fit._depth_sees_height`): with the cap in view the depth carries nearly all the
+    (`_polish.depth_sees_height`): with the cap in view the depth carries nearly all the
     information on log h (measured share 0.997 on bench_fit's scene; 1e-14 with the cap
     hidden), Levenberg-Marquardt's loss resolves h, and the polish's three Jacobians are left
     out. Checked: no polish pass with the cap visible and passes with it hidden, and the
@@ -1018,7 +1034,7 @@ def test_polish_left_out_where_the_depth_sees_the_height(monkeypatch):
     float32 against float64 fits of the same image)."""
     rng = np.random.default_rng(21)
     passes = []
-    update = conefit._fit._polish_update_at
+    update = conefit._programs.polish_update_at
     monkeypatch.setattr(
         conefit._fit, "_polish_update_at", lambda *a: passes.append(1) or update(*a)
     )
@@ -1046,8 +1062,6 @@ def test_regression_sandwich_covariance_of_a_noise_free_fit_is_finite():
     60-digit mpmath."""
     import mpmath as mp
 
-    from conefit import _fit
-
     rng = np.random.default_rng(3)
     nd, nb = 400, 60
     J = np.zeros((nd + nb, 3))
@@ -1063,8 +1077,10 @@ def test_regression_sandwich_covariance_of_a_noise_free_fit_is_finite():
     Jc = conefit.Cone.__new__(conefit.Cone)
     for name, rows in (("base", G[0:3]), ("axis", G[3:6]), ("height", G[6]), ("radius", G[7])):
         object.__setattr__(Jc, name, rows)
-    cone = _fit._make_cone(np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.4, 0.15)
-    std, unidentified = _fit._field_covariance(fisher, Jc, cone, (True, False, True, True), (A, B))
+    cone = _model.make_cone(np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.4, 0.15)
+    std, unidentified = _covariance.field_covariance(
+        fisher, Jc, cone, (True, False, True, True), (A, B)
+    )
     assert unidentified == ()
     mp.mp.dps = 60
     Am, Bm = mp.matrix(A.tolist()), mp.matrix(B.tolist())
@@ -1091,10 +1107,10 @@ def test_lone_pixel_left_out_of_the_covariance():
     real = np.ones(nd, bool)
     lev = np.einsum("ij,jk,ik->i", J[:nd], np.linalg.inv(J.T @ J), J[:nd])
     assert lev[17] > 0.9 and np.max(np.delete(lev, 17)) < 0.1
-    grams = _fit._row_grams(J, nd)
+    grams = _covariance.row_grams(J, nd)
     for G, rows in zip(grams, (slice(0, nd), slice(nd, 2 * nd), slice(2 * nd, None))):
         np.testing.assert_allclose(G, J[rows].T @ J[rows], rtol=1e-14, atol=0)
-    out, grams_out = _fit._without_lone_pixels(J, grams, nd, real)
+    out, grams_out = _covariance.without_lone_pixels(J, grams, nd, real)
     assert np.all(out[17] == 0) and np.all(out[nd + 17] == 0)
     np.testing.assert_array_equal(
         np.delete(out, [17, nd + 17], axis=0), np.delete(J, [17, nd + 17], axis=0)
@@ -1104,5 +1120,5 @@ def test_lone_pixel_left_out_of_the_covariance():
     assert grams_out[2] is grams[2]
     small = real.copy()
     small[299:] = False
-    out, grams_small = _fit._without_lone_pixels(J, grams, nd, small)
+    out, grams_small = _covariance.without_lone_pixels(J, grams, nd, small)
     assert out is J and grams_small is grams

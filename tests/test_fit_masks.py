@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 import conefit
-from conefit._fit_masks import _clean_mask, _edge_points
+from conefit._mask_observation import clean_mask, edge_points
 
 TRUTH = conefit.Cone(np.array([0.02, -0.01, 0.0]), np.array([0.1, 0.05, 1.0]), 0.4, 0.15)
 TARGET = np.array([0.0, 0.0, 0.15])
@@ -85,7 +85,7 @@ def test_three_views_no_guess(scene):
     cams, masks = scene
     r = conefit.fit_masks(masks, cams, dtype=jnp.float32)
     assert r.converged, r.message
-    assert r.unidentified == ()
+    assert r.unidentified_names == ()
     assert_within(r.cone, 1e-3)
     # A right fit leaves the edge points at the quantisation level (0.29 px nominal).
     assert r.rms < 0.5
@@ -130,7 +130,7 @@ def test_one_view_scale_is_reported_unidentified(scene):
     cams, masks = scene
     r = conefit.fit_masks(masks[:1], cams[:1], init=perturbed_init(), dtype=jnp.float32)
     assert not r.converged
-    assert {"base", "height", "radius"} <= set(r.unidentified), r.unidentified
+    assert {"base", "height", "radius"} <= set(r.unidentified_names), r.unidentified_names
     assert "fix 'height'" in r.message
     assert np.isinf(float(r.std.height))
 
@@ -175,9 +175,9 @@ def test_depth_noise_given(scene, monkeypatch):
 
     cams, masks = scene
     seen = []
-    observe = _fit_masks._observe
+    observe = _fit_masks.observe_depth
     monkeypatch.setattr(
-        _fit_masks, "_observe", lambda *a, **k: seen.append(k.get("noise")) or observe(*a, **k)
+        _fit_masks, "observe_depth", lambda *a, **k: seen.append(k.get("noise")) or observe(*a, **k)
     )
     rng = np.random.default_rng(2)
     depth = np.asarray(render_depth(TRUTH, cams[0]), np.float64)
@@ -194,6 +194,83 @@ def test_depth_noise_given(scene, monkeypatch):
     assert_within(r.cone, 1e-3)
     with pytest.raises(ValueError, match="`noise` must be None or the depth noise level"):
         conefit.fit_masks([None, masks[1], masks[2]], cams, depths=[depth, None, None], noise=0.0)
+
+
+class _Stop(Exception):
+    """Raised by a spy once it has seen what a test asks of it."""
+
+
+def _noisy_depth(cam):
+    rng = np.random.default_rng(2)
+    depth = np.asarray(render_depth(TRUTH, cam), np.float64)
+    return np.where(depth > 0, depth + 1e-3 * rng.standard_normal(depth.shape), 0.0)
+
+
+def test_float32_mask_fit_stops_at_float32_rounding(scene, monkeypatch):
+    """A float32 mask fit's solver stops on float32's stall threshold (a rejected step that
+    predicts less than 0.1 sigma of progress), not float64's: the options resolve once for
+    every fitter (`FitOptions.resolve`)."""
+    from conefit import _options, _solvers
+
+    cams, masks = scene
+    seen = []
+
+    def spy(linearise, theta0, lin0, n_real, solver, max_steps):
+        seen.append(solver.min_reduction)
+        raise _Stop
+
+    monkeypatch.setattr(_solvers, "levenberg_marquardt_on_host", spy)
+    with pytest.raises(_Stop):
+        conefit.fit_masks(masks, cams, init=TRUTH, dtype=jnp.float32)
+    assert seen == [_options.MIN_REDUCTION[True]]
+
+
+def test_open_cone_depth_view_starts_as_an_open_cone(scene, monkeypatch):
+    """A depth view's starting cones are derived for the cone asked for: `capped=False` reaches
+    them (an open cone's apex is found from the inner wall it shows)."""
+    from conefit import _mask_starts
+
+    cams, masks = scene
+    seen = []
+
+    def spy(obs, rng, capped=True):
+        seen.append(capped)
+        raise _Stop
+
+    monkeypatch.setattr(_mask_starts, "initial_candidates", spy)
+    with pytest.raises(_Stop):
+        conefit.fit_masks(
+            [None, masks[1], masks[2]], cams, depths=[_noisy_depth(cams[0]), None, None],
+            capped=False,
+        )  # fmt: skip
+    assert seen == [False]
+
+
+def test_mask_starts_are_distinct(scene):
+    """No start of a mask fit nearly repeats an earlier one (axes within 2 degrees, apices
+    within 2% of the height, heights and radii within 5%: `_starts.distinct_starts`), and there
+    are at most as many as the docstring of fit_masks says it tries."""
+    from conefit._fit_masks import MaskProblem
+    from conefit._mask_starts import MAX_MASK_STARTS, mask_starts
+    from conefit._options import FitOptions
+
+    cams, masks = scene
+    problem = MaskProblem.build(masks, cams, [None] * 3, None, FitOptions.resolve(dtype=None))
+    starts = mask_starts(problem, None)
+    assert 1 <= len(starts) <= MAX_MASK_STARTS
+    for k, a in enumerate(starts):
+        for b in starts[:k]:
+            ua, ub = np.asarray(a.direction), np.asarray(b.direction)
+            h = max(float(a.height), float(b.height))
+            twins = (
+                ua @ ub > math.cos(math.radians(2))
+                and np.linalg.norm(np.asarray(a.apex) - np.asarray(b.apex)) < 0.02 * h
+                and abs(float(a.height) / float(b.height) - 1) < 0.05
+                and abs(float(a.radius) / float(b.radius) - 1) < 0.05
+            )
+            assert not twins, (k, a, b)
+    words = {4: "four", 6: "six", 8: "eight"}
+    assert f"up to {words[MAX_MASK_STARTS]} distinct starts" in conefit.fit_masks.__doc__
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -242,7 +319,7 @@ def test_clean_mask_drops_specks_fills_holes_keeps_thin_tip():
     m[25, 20] = False  # a hole
     m[5, 5] = m[50, 75] = True  # specks
     m[0:3, 60:63] = True  # a blob at the border: dropped (not the largest region)
-    clean, dropped = _clean_mask(m)
+    clean, dropped = clean_mask(m)
     assert clean[30, 40:70].all()
     assert clean[25, 20]
     assert not clean[5, 5] and not clean[50, 75] and not clean[0:3, 60:63].any()
@@ -251,7 +328,7 @@ def test_clean_mask_drops_specks_fills_holes_keeps_thin_tip():
     ring = np.zeros((40, 40), bool)
     ring[5:35, 5:35] = True
     ring[15:25, 0:25] = False
-    assert not _clean_mask(ring)[0][20, 10]
+    assert not clean_mask(ring)[0][20, 10]
 
 
 def test_edge_points_are_within_half_a_pixel_of_the_true_edge():
@@ -262,7 +339,7 @@ def test_edge_points_are_within_half_a_pixel_of_the_true_edge():
     a = np.array([math.cos(0.3), math.sin(0.3)])
     b = 31.37
     mask = (a[0] * u + a[1] * v) < b
-    eu, ev = _edge_points(mask)
+    eu, ev = edge_points(mask)
     dist = np.abs(a[0] * eu + a[1] * ev - b)
     assert len(eu) > 50
     assert np.all(dist <= 0.5 + 1e-12)
@@ -298,7 +375,7 @@ def test_regression_apex_hidden_in_every_view_is_not_a_confident_mirror_image():
     masks = [np.asarray(render_mask(flat, c)) for c in cams]
     r = conefit.fit_masks(masks, cams, dtype=jnp.float32)
     assert not r.converged
-    assert {"axis", "height"} <= set(r.unidentified), r.message
+    assert {"axis", "height"} <= set(r.unidentified_names), r.message
     assert "ellipses" in r.message
     # What the ellipses do fix: the rim (base centre and radius), to the edge quantisation.
     assert np.linalg.norm(np.asarray(r.cone.base)) < 1e-3

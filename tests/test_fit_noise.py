@@ -201,7 +201,7 @@ def test_noise_reported_std_silhouette_determined(noise_draws):
     by their own variance, as if they were noise (they are the pixel grid's cut of the rim),
     and reported 1.7x / 5.6x / 11.5x the float64 spread of height / radius / base z; and
     float32 fits stopped anywhere in a slab along h that the float32 loss cannot resolve,
-    which made their spread 3.6x / 9.4x / 17x the float64 fits' (`_fit._polished_linearisation`)."""
+    which made their spread 3.6x / 9.4x / 17x the float64 fits' (`_polish.polished_linearisation`)."""
     rel = _std_vs_spread(noise_draws)
     pick = [2, 6, 7]
     assert np.all(np.abs(rel[pick]) <= 0.3), {STD_NAMES[i]: round(float(rel[i]), 3) for i in pick}
@@ -213,7 +213,7 @@ def test_float32_height_polished_to_float64(crb):
     height slide that its loss cannot resolve; on draw 26 of `noise_draws` its height came out
     95 um from the float64 fit of the same image, 2.7x the height's std (35 um). After the
     height polish (fifth session) the 50 draws' float32 heights were within 1.7 um rms (max
-    8 um) of the float64 fits'; in its one-Jacobian form (`_fit._polished_linearisation`,
+    8 um) of the float64 fits'; in its one-Jacobian form (`_polish.polished_linearisation`,
     seventh session) 11 of them are within 0.037 of the height's std rms (about 1.3 um).
     Tolerance: 0.25 of the float64 fit's reported std of height, which tests above check
     against the spread over draws."""
@@ -235,7 +235,7 @@ def test_regression_no_draw_reports_an_outlier_std(noise_draws):
     derivative in log h was 0.52 (at most 5e-7 for every other pixel): its ray grazed the
     model at the solution. Counted in the covariance, that one pixel "measured" the height,
     and the reported std of base z, height and radius came out 98x, 22x and 57x the other
-    draws' while the fitted cones were as close as theirs (`_fit._without_lone_pixels` now
+    draws' while the fitted cones were as close as theirs (`_covariance.without_lone_pixels` now
     leaves such pixels out). Over the other draws these stds range over 0.65-1.15x their
     median, so 2x is well clear of that and far below what the defect gave."""
     stds = noise_draws["stds"]

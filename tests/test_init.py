@@ -1,4 +1,4 @@
-"""`fit_depth`'s starting cones from the image alone (`conefit._fit._initial_candidates`): the
+"""`fit_depth`'s starting cones from the image alone (`conefit._starts.initial_candidates`): the
 methods added in the sixth session for bench_init's failures (the silhouette's width, the
 visible cap) and for an open cone seen into its open end (the RANSAC apex, the occluding
 rim's pixels), each against the true cone, and two of bench_init's failures end to end.
@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 import conefit
-from conefit import _fit
+from conefit import _observation, _robust, _starts
 
 from .test_adversarial import _needle_scene, assert_bench_init_success
 from .test_fit import HIDDEN, TRUTH, VISIBLE, depth_of, unit
@@ -46,8 +46,8 @@ def start_errors(candidate, cone, cam):
 
 
 def samples(depth, cam):
-    obs = _fit._observe(depth, cam, 1.0)
-    _, _, points, size = _fit._surface_samples(obs, np.random.default_rng(0))
+    obs = _observation.observe_depth(depth, cam, 1.0)
+    _, _, points, size = _starts.surface_samples(obs, np.random.default_rng(0))
     return obs, points, size
 
 
@@ -70,18 +70,18 @@ def test_cone_from_widths_reads_a_needle_seen_from_the_side():
     _, u_true = in_camera(cone, cam)
     u = u if u @ u_true > 0 else -u
     assert math.degrees(math.acos(float(u @ u_true))) > 3  # the start it corrects
-    err = start_errors(_fit._cone_from_widths(points, u, size), cone, cam)
+    err = start_errors(_starts.cone_from_widths(points, u, size), cone, cam)
     h = float(cone.height)
     assert err["axis"] < 1.0 and err["apex"] < 0.08 * h, err
     assert abs(err["height"]) < 0.08 and abs(err["radius"]) < 0.08, err
-    assert _fit._cone_from_widths(points, -u, size) is None
+    assert _starts.cone_from_widths(points, -u, size) is None
 
 
 def test_cone_from_widths_none_looking_along_the_axis():
     """Seen within asin(0.3) of the axis there is no width across it to read."""
     _, points, size = samples(depth_of(TRUTH, HIDDEN), HIDDEN)
     view = points.mean(0) / np.linalg.norm(points.mean(0))
-    assert _fit._cone_from_widths(points, view, size) is None
+    assert _starts.cone_from_widths(points, view, size) is None
 
 
 # ----------------------------------------------------------------------------- the cap
@@ -102,7 +102,7 @@ def test_cone_from_cap_on_a_visible_cap():
     for depth, tol in cases:
         obs, points, size = samples(depth, VISIBLE)
         err = start_errors(
-            _fit._cone_from_cap(points, obs.noise, size, np.random.default_rng(0)), TRUTH, VISIBLE
+            _starts.cone_from_cap(points, obs.noise, size, np.random.default_rng(0)), TRUTH, VISIBLE
         )
         assert err["axis"] < tol["axis"] and err["base"] < tol["base"], (err, tol)
         assert abs(err["height"]) < tol["height"] and abs(err["radius"]) < tol["radius"], (err, tol)
@@ -116,10 +116,10 @@ def test_regression_cone_from_cap_none_without_a_cap():
     clean = depth_of(TRUTH, HIDDEN)
     for depth in [clean] + [noisy(clean, seed) for seed in range(1, 6)]:
         obs, points, size = samples(depth, HIDDEN)
-        assert _fit._cone_from_cap(points, obs.noise, size, np.random.default_rng(0)) is None
+        assert _starts.cone_from_cap(points, obs.noise, size, np.random.default_rng(0)) is None
     disc = conefit.Cone(np.zeros(3), np.array([0.1, 0.0, 1.0]), 1e-3, 0.15)
     obs, points, size = samples(depth_of(disc, VISIBLE), VISIBLE)
-    assert _fit._cone_from_cap(points, obs.noise, size, np.random.default_rng(0)) is None
+    assert _starts.cone_from_cap(points, obs.noise, size, np.random.default_rng(0)) is None
 
 
 # ----------------------------------------------------------------------------- the apex
@@ -132,13 +132,13 @@ def test_apex_by_ransac_looking_into_an_open_end():
     The best-supported point of three-plane trials, refined, lands within 1 mm (measured);
     the cone built on it has its axis within 0.1 degree."""
     clean = depth_of(TRUTH, VISIBLE, capped=False)
-    obs = _fit._observe(clean, VISIBLE, 1.0)
-    p, n, points, size = _fit._surface_samples(obs, np.random.default_rng(0))
-    V = _fit._apex_by_ransac(p, n, size, np.random.default_rng(0))
+    obs = _observation.observe_depth(clean, VISIBLE, 1.0)
+    p, n, points, size = _starts.surface_samples(obs, np.random.default_rng(0))
+    V = _starts.apex_by_ransac(p, n, size, np.random.default_rng(0))
     b_true, u_true = in_camera(TRUTH, VISIBLE)
     apex_true = b_true + float(TRUTH.height) * u_true
     assert np.linalg.norm(V - apex_true) < 2e-3
-    err = start_errors(_fit._cone_from_apex(V, points, size), TRUTH, VISIBLE)
+    err = start_errors(_starts.cone_from_apex(V, points, size), TRUTH, VISIBLE)
     assert err["axis"] < 0.1, err
 
 
@@ -146,7 +146,7 @@ def test_apex_by_ransac_looking_into_an_open_end():
 
 
 def test_regression_occluding_pixels_only_inside_an_open_cone():
-    """`_fit._occluding` marks the pixels by the depth jump where an open cone's rim hides
+    """`_observation.occluding_pixels` marks the pixels by the depth jump where an open cone's rim hides
     its inner wall, and nothing on a capped cone (convex: no jump inside its silhouette; its
     limb steepens gradually), noise-free or with 1 mm noise. (`fit_depth` computes it for
     open cones only; it is called here on every view.)"""
@@ -156,8 +156,8 @@ def test_regression_occluding_pixels_only_inside_an_open_cone():
         (depth_of(TRUTH, HIDDEN), HIDDEN, False),
     ]:
         for depth in (cone_depth, noisy(cone_depth, 7)):
-            obs = _fit._observe(depth, cam, 1.0)
-            occluding = _fit._occluding(obs.depth, obs.valid, obs.noise)
+            obs = _observation.observe_depth(depth, cam, 1.0)
+            occluding = _observation.occluding_pixels(obs.depth, obs.valid, obs.noise)
             assert occluding.any() == expect, (cam is VISIBLE, expect, int(occluding.sum()))
             if expect:  # a band along the rim's near edge, a small share of the object
                 assert 0.02 < occluding.sum() / np.count_nonzero(depth) < 0.25
@@ -174,9 +174,9 @@ def test_distinct_starts_skips_twins_and_keeps_the_order():
     tilted = (np.zeros(3), tilt(3.0), 0.4, 0.1)
     longer = (np.zeros(3), u, 0.44, 0.1)
     flipped = (np.zeros(3), -u, 0.4, 0.1)
-    picked = list(_fit._distinct_starts([a, twin, tilted, longer, flipped], 3))
+    picked = list(_starts.distinct_starts([a, twin, tilted, longer, flipped], 3))
     assert [p is q for p, q in zip(picked, [a, tilted, longer])] == [True] * 3
-    assert len(list(_fit._distinct_starts([a, twin, tilted, longer, flipped], 9))) == 4
+    assert len(list(_starts.distinct_starts([a, twin, tilted, longer, flipped], 9))) == 4
 
 
 # ----------------------------------------------------------------------------- end to end
@@ -219,7 +219,7 @@ def test_regression_cap_visible_fitted_from_no_guess():
 
 
 def test_median_is_numpys():
-    """`_fit._median` (the robust weights' scale, 3x faster than `np.median`) returns the same
+    """`_robust.median` (the robust weights' scale, 3x faster than `np.median`) returns the same
     number as `np.median` bit for bit: odd and even lengths, ties, a single entry; NaN
     wherever numpy's is NaN (any NaN entry, or an empty array)."""
     rng = np.random.default_rng(5)
@@ -227,13 +227,13 @@ def test_median_is_numpys():
         for _ in range(20):
             a = np.abs(rng.standard_normal(n))
             a[rng.integers(0, n, n // 3)] = a[0]  # ties
-            assert _fit._median(a) == float(np.median(a)), n
-    assert math.isnan(_fit._median(np.array([1.0, np.nan, 2.0])))
-    assert math.isnan(_fit._median(np.array([])))
+            assert _robust.median(a) == float(np.median(a)), n
+    assert math.isnan(_robust.median(np.array([1.0, np.nan, 2.0])))
+    assert math.isnan(_robust.median(np.array([])))
 
 
 def test_weighted_lstsq_against_lapack():
-    """`_fit._weighted_lstsq` (2x2 normal equations, column by column) against LAPACK's lstsq
+    """`_starts.weighted_lstsq` (2x2 normal equations, column by column) against LAPACK's lstsq
     on the weighted system: 1e-9 relative (the columns' condition number here is about 10,
     squared by the normal equations: some 100 eps); NaN for a singular system."""
     rng = np.random.default_rng(6)
@@ -243,9 +243,9 @@ def test_weighted_lstsq_against_lapack():
         b = A @ rng.standard_normal(2) + 0.01 * rng.standard_normal(n)
         w = rng.uniform(0, 1, n)
         ref = np.linalg.lstsq(A * w[:, None], b * w, rcond=None)[0]
-        np.testing.assert_allclose(_fit._weighted_lstsq(A, b, w), ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(_starts.weighted_lstsq(A, b, w), ref, rtol=1e-9, atol=1e-12)
     A = np.stack([np.ones(50), np.ones(50)], 1)
-    assert np.all(np.isnan(_fit._weighted_lstsq(A, np.ones(50), np.ones(50))))
+    assert np.all(np.isnan(_starts.weighted_lstsq(A, np.ones(50), np.ones(50))))
 
 
 def test_regression_small_object_keeps_the_best_of_its_starts():

@@ -1,0 +1,225 @@
+"""Error bars and what the data determine: the fields' covariance from a fit's linearisation
+(`field_covariance`), the depth fit's sandwich covariance (`depth_covariance`) and the mask
+fit's block-scaled one (`block_covariance`)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._model import Free, flat_fields, make_cone
+from ._noise import MIN_CONVERGED_PIXELS
+from ._result import FIELDS, inf_fields
+
+# A band pixel "sees the rim" when its soft mask changes by more than this per unit of
+# log(height) (the rim then moves by a pixel or more per few percent of height); fewer than
+# _MIN_RIM_PIXELS such pixels and the height is not taken as determined.
+_RIM_SENSITIVITY = 1.0
+_MIN_RIM_PIXELS = 20
+
+
+def capped_hidden_slide(J, nd, silhouette_weight, G_depth) -> bool:
+    """Whether the depth residuals leave log h (the last parameter) to the silhouette and
+    fewer than _MIN_RIM_PIXELS band pixels respond to it. `G_depth`: J^T J of the depth and
+    gap rows (J[:2 nd]), whose diagonal holds their columns' squared norms."""
+    diag = np.maximum(np.diag(G_depth), 0)
+    depth_info = math.sqrt(diag[-1]) / max(math.sqrt(float(np.sum(diag[:-1]))), 1e-300)
+    sees_rim = np.abs(J[2 * nd :, -1]) / silhouette_weight > _RIM_SENSITIVITY
+    return depth_info < 1e-6 and int(sees_rim.sum()) < _MIN_RIM_PIXELS
+
+
+def _unit_diagonal_scale(M) -> np.ndarray:
+    """1 / sqrt(diag(M)), 0 where the diagonal is not positive: M * d[:, None] * d[None, :] has a
+    unit diagonal (where it carries anything)."""
+    a = np.diag(M)
+    return np.where(a > 0, 1 / np.sqrt(np.where(a > 0, a, 1)), 0.0)
+
+
+def field_covariance(fisher, Jc, cone, sandwich=None):
+    """Covariance of the Cone's fields from the parameters' Fisher information, and the
+    fields the data do not determine. `sandwich`: None, or (A, B) for the covariance
+    A^-1 B A^-1 on the determined subspace (see `depth_outcome`); `fisher` then decides only which
+    directions are determined.
+
+    A parameter direction is undetermined when it carries no information (a zero diagonal
+    entry) or is a linear combination of others (an eigenvalue of the correlation matrix,
+    the Fisher matrix scaled to unit diagonal, below eps^0.75), or when the standard
+    deviation it leaves a field exceeds a quarter of the cone's size (a quarter radian for
+    the axis). The correlation scaling matters: depth and silhouette carry information on
+    scales many orders apart, which is no sign of an undetermined direction.
+    """
+    size = float(cone.height) + float(cone.radius)
+    diag = np.diag(fisher)
+    info = diag > 0
+    d = _unit_diagonal_scale(fisher)
+    corr = fisher * d[:, None] * d[None, :]
+    evals, evecs = np.linalg.eigh(corr)
+    null = evals <= max(evals[-1], 1.0) * np.finfo(np.float64).eps ** 0.75
+    if sandwich is None:
+        inv = np.where(null, 0.0, 1 / np.where(null, 1, evals))
+        cov = (evecs * inv) @ evecs.T * d[:, None] * d[None, :]
+    else:
+        A, B = sandwich
+        if not null.any():
+            # Every direction determined: A^-1 B A^-1 outright, A inverted at unit diagonal
+            # (exact algebra). Through the Fisher-scaled basis below it is the same in exact
+            # arithmetic, but that basis weighs the depth rows by 1 / var_d and the band's by
+            # 1 / var_s where A weighs both by 1: on noise-free depth (var_d floored at 1e-30,
+            # var_s ~1e-10) Q^T A Q spans 20 orders of magnitude, is singular to rounding, and
+            # the std came out NaN for a fit that is exact (tests/test_adversarial.py::
+            # test_along_the_axis, once its fitted point moved by 1e-16 m).
+            j = _unit_diagonal_scale(A)
+            try:
+                inv_A = j[:, None] * np.linalg.inv(A * j[:, None] * j[None, :]) * j[None, :]
+            except np.linalg.LinAlgError:
+                inv_A = np.full_like(A, np.inf)
+            cov = inv_A @ B @ inv_A
+        else:
+            # theta = Q t over the determined directions (columns scaled to unit information).
+            Q = evecs[:, ~null] * d[:, None]
+            At = Q.T @ A @ Q
+            try:
+                inv_At = np.linalg.inv(At)
+            except np.linalg.LinAlgError:
+                inv_At = np.full_like(At, np.inf)
+            cov = Q @ (inv_At @ (Q.T @ B @ Q) @ inv_At) @ Q.T
+    null_dirs = [evecs[:, null] * d[:, None]] + [np.eye(len(diag))[:, ~info]]
+    null_dirs = np.concatenate(null_dirs, axis=1)
+    # Param -> field Jacobians (fields flattened: base 3, axis 3, height 1, radius 1).
+    G = flat_fields(Jc)
+    cov_f = G @ cov @ G.T
+    std = np.sqrt(np.maximum(np.diag(cov_f), 0))
+    # Null directions, mapped to the fields they move.
+    null_move = np.abs(G @ null_dirs)
+    slices = {
+        "base": slice(0, 3),
+        "axis": slice(3, 6),
+        "height": slice(6, 7),
+        "radius": slice(7, 8),
+    }
+    limits = {"base": 0.25 * size, "axis": 0.25, "height": 0.25 * size, "radius": 0.25 * size}
+    unidentified = []
+    for name, sl in slices.items():
+        moved = null_move.shape[1] > 0 and np.max(null_move[sl]) > 1e-6 * np.max(null_move)
+        if moved or np.max(std[sl]) > limits[name] or not np.all(np.isfinite(std[sl])):
+            unidentified.append(name)
+    std_fields = {name: std[sl] for name, sl in slices.items()}
+    for name in unidentified:
+        std_fields[name] = np.full_like(std_fields[name], np.inf)
+    std_cone = make_cone(
+        jnp.asarray(std_fields["base"]),
+        jnp.asarray(std_fields["axis"]),
+        jnp.asarray(std_fields["height"][0]),
+        jnp.asarray(std_fields["radius"][0]),
+    )
+    return std_cone, tuple(unidentified)
+
+
+# `without_lone_pixels`: a depth pixel whose leverage (its share of the information along some
+# direction, J_i (J^T J)^-1 J_i^T) exceeds this is left out of the covariance.
+_MAX_LEVERAGE = 0.5
+
+
+def row_grams(J, nd):
+    """J^T J of the depth rows, of the gap rows and of the rest (band, hinges): the products
+    the covariance combines (`depth_outcome`), one pass over J instead of four (the whole Gram,
+    the row-scaled copy and its Gram, the depth rows' Gram: 4 ms of a 640x480 fit)."""
+    return tuple(
+        J[rows].T @ J[rows] for rows in (slice(0, nd), slice(nd, 2 * nd), slice(2 * nd, None))
+    )
+
+
+def without_lone_pixels(J, grams, nd, real_d):
+    """(J, `row_grams(J, nd)`) with the depth and gap rows of lone pixels zeroed in J (and
+    their grams formed again from it; as given where there are none): pixels that alone carry more than
+    _MAX_LEVERAGE of the information along some direction. Not below MIN_CONVERGED_PIXELS
+    pixels, where every pixel's share is large.
+
+    Such a pixel is one whose ray grazes the model at the solution, or meets the rim: its
+    depth changes as fast as the inverse square root of its distance from tangency, so its
+    linearisation holds over a move far smaller than the fit's own uncertainty, and the pixel
+    changes surface part as soon as the model moves. Counted, it "measures" what the fit does
+    not: in one of tests/test_fit_noise.py's 50 draws (cap hidden, the height set by the
+    silhouette) one rim pixel's depth derivative in log h was 0.52 against at most 5e-7 for
+    every other, and the reported std of height, radius and base z came out 22x, 57x and 98x
+    those of the other draws, while the fitted cone itself was as close as theirs. The test's
+    Cramer-Rao bound leaves such pixels out the same way (those that change surface part
+    under a small perturbation)."""
+    if int(real_d.sum()) < MIN_CONVERGED_PIXELS:
+        return J, grams
+    A = sum(grams)
+    j = _unit_diagonal_scale(A)
+    inv = j[:, None] * np.linalg.pinv(A * j[:, None] * j[None, :], hermitian=True) * j[None, :]
+    Jd = J[:nd]
+    leverage = np.sum((Jd @ inv) * Jd, axis=1)
+    lone = real_d & (leverage > _MAX_LEVERAGE)
+    if not lone.any():
+        return J, grams
+    J = J.copy()
+    J[:nd][lone] = 0
+    J[nd : 2 * nd][lone] = 0
+    # Formed again, not less the lone rows: they dominated them.
+    return J, row_grams(J[: 2 * nd], nd)[:2] + grams[2:]
+
+
+def _is_finite(*trees) -> bool:
+    return all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(trees))
+
+
+def _all_unknown(free: Free, cone):
+    """Every free field unidentified, every std inf: a linearisation that is not finite."""
+    unidentified = tuple(f for f, is_free in zip(FIELDS, free) if is_free)
+    return jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone), unidentified
+
+
+def depth_covariance(J, res, Jc, cone, depth_w, band_w, nd, free: Free, silhouette_weight):
+    """(std, unidentified, finite, rms) of a depth fit from its linearisation at the solution
+    (J, res in the layout of `depth_residuals`; Jc, cone: `cone_jacobian` there).
+
+    The covariance is the sandwich A^-1 B A^-1, A = J^T J in the weights the solver minimised,
+    B = var_d J_d^T J_d with J_d the depth rows: noise enters through the observed depths
+    only. The band residuals are the pixel grid's deterministic cut of the rim (the mask of
+    valid pixels is exact), not noise: scaled by their own variance, as a plain Gauss-Newton
+    covariance would, they overstate the std of height, radius and base z several times
+    (tests/test_fit_noise.py). Which directions are determined is read from the Gauss-Newton
+    Fisher matrix with the band scaled to unit variance (`field_covariance`)."""
+    real_d = depth_w > 0
+    r_depth = res[:nd][real_d] / depth_w[real_d]
+    rms = float(np.sqrt(np.mean(r_depth**2)))
+    var_d = max(float(np.sum(res[: 2 * nd] ** 2)) / max(real_d.sum() - free.size, 1), 1e-30)
+    band = res[2 * nd : 2 * nd + len(band_w)][band_w]
+    var_s = max(float(np.mean(band**2)) if band_w.any() else 1.0, 1e-30)
+    J, (G_d, G_g, G_s) = without_lone_pixels(J, row_grams(J, nd), nd, real_d)
+    # J^T J with the depth and gap rows in units of var_d, the rest in units of var_s.
+    fisher = (G_d + G_g) / var_d + G_s / var_s
+    finite = _is_finite(fisher, Jc, cone) and math.isfinite(rms)
+    if not finite:
+        return *_all_unknown(free, cone), False, rms
+    std, unidentified = field_covariance(fisher, Jc, cone, (G_d + G_g + G_s, var_d * G_d))
+    if free.height and capped_hidden_slide(J, nd, silhouette_weight, G_d + G_g):
+        # The slide along the infinite cone is seen only through the rim, and (almost) no band
+        # pixel sees the rim (outside the image, or behind the cone): the silhouette's
+        # "information" on height is an artefact of where the model's rim grazes a few pixels.
+        slid = {f for f in ("base", "radius") if getattr(free, f)} | {"height"}
+        unidentified = tuple(sorted(set(unidentified) | slid, key=FIELDS.index))
+        std = inf_fields(std, unidentified)
+    return std, unidentified, True, rms
+
+
+def block_covariance(J, res, blocks, Jc, cone, free: Free):
+    """(std, unidentified, finite) from the Gauss-Newton covariance with each block of
+    residuals (`blocks`: (rows, live mask) pairs) scaled by its own residual variance."""
+    scale = np.zeros(len(res))
+    for rows, live in blocks:
+        r = res[rows][live]
+        var = max(float(np.sum(r**2)) / max(len(r) - free.size, 1), 1e-30)
+        scale[rows] = np.where(live, 1 / math.sqrt(var), 0)
+    Jw = J * scale[:, None]
+    fisher = Jw.T @ Jw
+    if not _is_finite(fisher, Jc, cone):
+        return *_all_unknown(free, cone), False
+    std, unidentified = field_covariance(fisher, Jc, cone)
+    return std, tuple(sorted(unidentified, key=FIELDS.index)), True

@@ -1,0 +1,138 @@
+"""A depth image made into a least-squares problem: `DepthProblem`, and the padded residual
+data (`DepthData`) for its pixels."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _jit_cache
+from ._camera import Camera
+from ._depth_residuals import DepthData
+from ._model import Model, tangent_basis
+from ._observation import Observation, ideal_px, observe_depth
+from ._options import FitOptions
+
+
+def count_real_host(data) -> int:
+    """`count_real` from the host, in numpy: eager jnp operations compile a kernel each on first
+    use (`count_real`'s three, 0.3-0.5 s of a first fit)."""
+    return int(np.sum(np.asarray(data.depth_w) > 0) + np.sum(np.asarray(data.band_w) > 0))
+
+
+def bucket(n: int) -> int:
+    """Round up to a size from a sparse ladder (powers of 2 and 1.5 times them), so that
+    images of different sizes share compilations."""
+    size = 256
+    while size < n:
+        size = int(size * 1.5) if (size & (size - 1)) == 0 else size * 4 // 3
+    return size
+
+
+def pad_rows(a, n, value=0):
+    a = np.asarray(a)
+    out = np.full((n,) + a.shape[1:], value, dtype=a.dtype)
+    out[: len(a)] = a
+    return out
+
+
+def make_depth_data(
+    obs, camera, dtype, weights, capped, silhouette_weight, sigma, stride=1
+) -> DepthData:
+    """Residual inputs for every valid pixel and band pixel, or every `stride`-th of them
+    (the coarse stage: the same least-squares problem on a uniform subsample)."""
+    vi, ui = np.nonzero(obs.valid)
+    w = np.ones(len(vi)) if weights is None else weights
+    w = w * ~obs.occluding[vi, ui]  # see `occluding_pixels` (none where capped)
+    vi, ui, w = vi[::stride], ui[::stride], w[::stride]
+    n = bucket(len(vi))
+    bi, bu = np.nonzero(obs.band)
+    bi, bu = bi[::stride], bu[::stride]
+    nb = bucket(len(bi))
+    px, py = ideal_px(camera, obs.ray_x, obs.ray_y, bi, bu).T
+    # Cast by numpy (the same rounding), then handed over: `jnp.asarray` of an array of another
+    # dtype dispatches a conversion for each (compiled on first use; 21 of them, 3 ms a call).
+    np_dtype = np.dtype(dtype)
+    arr = lambda a: jnp.asarray(np.asarray(a, np_dtype))
+    return DepthData(
+        camera=jax.tree.map(arr, camera),
+        depth_x=arr(pad_rows(obs.ray_x[vi, ui], n)),
+        depth_y=arr(pad_rows(obs.ray_y[vi, ui], n)),
+        depth_obs=arr(pad_rows(obs.depth[vi, ui], n)),
+        depth_w=arr(pad_rows(w, n)),
+        band_px=arr(pad_rows(px, nb)),
+        band_py=arr(pad_rows(py, nb)),
+        band_obs=arr(pad_rows(obs.valid[bi, bu].astype(np.float64), nb)),
+        band_w=arr(pad_rows(np.ones(len(bi)), nb)),
+        silhouette_weight=arr(silhouette_weight),
+        sigma=arr(sigma),
+        hull_n=arr(obs.hull_n),
+        hull_d=arr(obs.hull_d),
+        z_floor=arr(obs.z_floor),
+        touches=arr(float(obs.touches)),
+        capped=capped,
+    )
+
+
+# The coarse round and the start ranking run on about this many pixels, a uniform subsample.
+COARSE_PIXELS = 2000
+# Fewer valid pixels than this and a fit is refused.
+MIN_PIXELS = 20
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthProblem:
+    """One depth image, observed and made into residual data: what every stage of `fit_depth`
+    reads. `coarse` holds every `stride`-th pixel, `data` all of them."""
+
+    options: FitOptions
+    camera: Camera
+    obs: Observation
+    sigma: float
+    silhouette_weight: float
+    robust: str | None
+    n_valid: int
+    stride: int
+    coarse: DepthData
+    data: DepthData
+    coarse_real: int
+    n_real: int
+
+    @classmethod
+    def build(cls, depth, camera, options, *, sigma, silhouette_weight, robust, noise):
+        obs = observe_depth(depth, camera, sigma, options.capped, noise)
+        n_valid = int(obs.valid.sum())
+        if n_valid < MIN_PIXELS:
+            raise ValueError(
+                f"`depth` has {n_valid} valid pixels; a cone fit needs at least {MIN_PIXELS}."
+            )
+        stride = max(1, n_valid // COARSE_PIXELS)
+        make = lambda k: make_depth_data(
+            obs, camera, options.dtype, None, options.capped, silhouette_weight, sigma, k
+        )
+        coarse, data = make(stride), make(1)
+        _jit_cache.before_compiling(coarse, data)
+        return cls(
+            options, camera, obs, sigma, silhouette_weight, robust, n_valid, stride, coarse,
+            data, count_real_host(coarse), count_real_host(data),
+        )  # fmt: skip
+
+    def weighted(self, weights) -> DepthData:
+        """`data` with the depth residuals weighted by `weights` (robust fits)."""
+        o = self.options
+        return make_depth_data(
+            self.obs, self.camera, o.dtype, weights, o.capped, self.silhouette_weight, self.sigma
+        )
+
+    def real_count(self, data: DepthData) -> int:
+        """The non-padding residuals of `data` (counted once for `coarse` and `data`)."""
+        if data is self.coarse:
+            return self.coarse_real
+        return self.n_real if data is self.data else count_real_host(data)
+
+    def model(self, cone, free) -> Model:
+        """The parameterisation about `cone`, its axis's tangent plane as the axis's basis."""
+        return Model(cone, tangent_basis(cone.direction), free)

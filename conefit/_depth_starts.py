@@ -1,0 +1,108 @@
+"""Where `fit_depth` starts from: the disc's starts, then `init` or the image's ranked
+candidates (`depth_starts`), each a `Start`."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._depth_data import DepthProblem
+from ._disc import (
+    DISC_HEIGHT_FRACTION,
+    DISC_SLIVER_HEIGHT,
+    disc_height_bound,
+    disc_seen_alone,
+    disc_start,
+)
+from ._model import Free, make_cone
+from ._programs import initial_at, linearise_depth
+from ._result import AdvisedError
+from ._starts import MAX_STARTS, initial_candidates, rank_starts, to_world
+
+
+class Start(NamedTuple):
+    """A cone to refine from, and how.
+
+    - `free`: the fields the fit moves from it.
+    - `height_bound`: for the disc seen alone with its height held, the tallest cone that
+      hides the lateral surface (metres); None otherwise.
+    - `kind`: "disc", "sliver" (the disc's starts) or "usual".
+    - `coarse`: `linearise_depth` on the coarse pixels at this start, where the ranking formed
+      it (the coarse round begins from it); None otherwise.
+    """
+
+    cone: Any
+    free: Free
+    height_bound: float | None = None
+    kind: str = "usual"
+    coarse: tuple | None = None
+
+
+def depth_starts(problem: DepthProblem, init) -> Iterator[Start]:
+    """The disc's starts where the image is its base disc seen alone, then `init` or the
+    candidates ranked by the fit's own cost, formed only when asked for."""
+    yield from _disc_starts(problem, init)
+    free, dtype = problem.options.free, problem.options.param_dtype
+    if init is not None:
+        yield Start(jax.tree.map(lambda x: jnp.asarray(x, dtype), init), free)
+        return
+    yield from _ranked_candidates(problem)
+
+
+def _disc_starts(problem: DepthProblem, init) -> list[Start]:
+    """The base disc seen alone (see `disc_height_bound`): the disc with the height held below
+    what would show the lateral surface (the user's, if fixed), then, where that bound is
+    finite, a start with the height free just above it (a sliver of lateral surface seen past
+    the rim passes `is_planar`'s trimmed test and fixes the height a little above the bound).
+    Not for robust fits, which cannot tell a sliver's few pixels from outliers
+    (tests/test_adversarial.py)."""
+    o, camera, obs = problem.options, problem.camera, problem.obs
+    if not disc_seen_alone(obs, problem.n_valid, o.capped):
+        return []
+    base_c, u_c, r0 = disc_start(obs, camera, init)
+    if "axis" in o.fixed:
+        u_c = np.asarray(camera.R, np.float64) @ np.asarray(init.direction, np.float64)
+    bound = disc_height_bound(base_c, u_c, r0)
+    base_w, u_w = to_world(camera, base_c, u_c)
+    cone = lambda h: make_cone(*(jnp.asarray(x, o.param_dtype) for x in (base_w, u_w, h, r0)))
+    if "height" in o.fixed:
+        return [Start(cone(float(init.height)), o.free, None, "disc")]
+    h0 = min(r0 if init is None else float(init.height), DISC_HEIGHT_FRACTION * bound)
+    starts = [Start(cone(h0), o.free._replace(height=False), bound, "disc")]
+    if math.isfinite(bound) and problem.robust is None:
+        starts.append(Start(cone(DISC_SLIVER_HEIGHT * bound), o.free, None, "sliver"))
+    return starts
+
+
+def _ranked_candidates(problem: DepthProblem) -> list[Start]:
+    """The image's candidate cones ranked by the fit's cost at their start on the coarse
+    pixels (trimmed of the worst 10% of residuals for robust fits, so that outliers do not
+    choose the start), less near repeats, at most MAX_STARTS. The cost comes from
+    `linearise_depth`, which the coarse round compiles anyway (a residuals-only program would
+    be one more compile), and the winner's coarse round starts from it."""
+    o = problem.options
+    starts, costs = [], []
+    for base_c, u_c, h, r in initial_candidates(problem.obs, np.random.default_rng(0), o.capped):
+        base_w, u_w = to_world(problem.camera, base_c, u_c)
+        cand = make_cone(*(jnp.asarray(x, o.param_dtype) for x in (base_w, u_w, h, r)))
+        model = problem.model(cand, o.free)
+        lin = linearise_depth(model, problem.coarse, initial_at(model, o.param_dtype))
+        res = np.asarray(lin[1], np.float64)
+        if problem.robust is not None:
+            res = np.sort(res**2)[: int(0.9 * len(res))]
+        starts.append(Start(cand, o.free, coarse=lin))
+        costs.append(float(np.sum(res**2)))
+    ranked = rank_starts(
+        starts, costs, MAX_STARTS, lambda s: (s.cone.base, s.cone.direction, s.cone.height,
+                                              s.cone.radius)
+    )  # fmt: skip
+    if not ranked:
+        raise AdvisedError(
+            "`depth`: no starting cone could be derived from the image; {advice}.", "init"
+        )
+    return ranked

@@ -1,0 +1,164 @@
+"""Every compiled program the single-image fitters call from the host, in one place: the
+number of programs a fit compiles is the number of distinct entry points here that it calls
+(and their static arguments and padded sizes). `fit_depth_batch`'s are in `_batch_programs`.
+
+These are `jax.jit`, not `eqx.filter_jit`, where every leaf of their arguments is an array or a
+static field: the fitters call them from the host dozens of times a fit, and `jax.jit`'s
+dispatch is the cheaper.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._depth_residuals import count_real, depth_residual_parts, depth_residuals
+from ._mask_residuals import count_mask_real, mask_residuals
+from ._polish import depth_sees_height, polish_keeps, polish_update
+from ._render import _silhouette, render_mask
+from ._solve import jacfwd_in, linearise_normal, solve_scaled
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def initial_at(model, dtype):
+    """`model.initial(dtype)` from the host: one dispatch instead of a dozen eager operations
+    (0.3-0.5 ms against 4-5 ms a call, and a fit makes 10-20 calls). Equal to the eager value
+    to rounding (XLA may fuse the apex's base + h u into one multiply-add).
+
+    This and the other small programs `fit_depth` calls from the host are `jax.jit`, not
+    `eqx.filter_jit` (each leaf of a `Model`, a `DepthData` or a `Cone` is an array or a static
+    field): 0.02 against 0.08 ms of dispatch a call, alone. Some 24 such calls make a 640x480
+    fit: about 1.5 ms, which an A/B of whole fits (bench_fit's scene, 5 draws, alternated
+    processes) does not resolve from the machine's noise. (A profile had suggested 1 ms a
+    call; that was waiting on the Jacobian dispatched before.)"""
+    return model.initial(dtype)
+
+
+@eqx.filter_jit
+def solve_depth(solver, model, data, theta0, max_steps, linearised=None):
+    """`solve_scaled` on `depth_residuals`: `fit_depth_batch`'s solves (under `vmap`), and
+    `fit_depth`'s with a solver other than its Levenberg-Marquardt (which runs from the host
+    around `linearise_depth`, `_solvers.levenberg_marquardt_on_host`). `fit_depth` passes
+    `linearised` from `linearise_depth`, the executable that also serves the polish and the
+    covariance: each copy of the residual's tangent graph in an executable costs XLA about
+    4 s to compile (2 cores), and the solve then holds one (its steps') instead of two."""
+    n_real = count_real(data)
+    return solve_scaled(
+        depth_residuals,
+        solver,
+        model,
+        data,
+        theta0,
+        max_steps,
+        n_real,
+        linearised,
+        data.depth_obs.dtype,
+    )
+
+
+@jax.jit
+def depth_cost(model, data, theta):
+    r = depth_residuals(theta, (model, data))
+    return jnp.sum(r * r)
+
+
+@jax.jit
+def cone_of(model, theta):
+    return model.cone(theta, theta.dtype)
+
+
+@jax.jit
+def depth_residual_parts_at(model, data, theta):
+    return depth_residual_parts(theta, (model, data))
+
+
+# `jax.jit`, not `eqx.filter_jit` (every leaf of the model and the data is an array or a static
+# field): `fit_depth` calls it at every solver step from the host, and filter_jit's dispatch
+# took 0.7 ms more a call (640x480: 7.0 against 6.3 ms). Returns `linearise_normal`'s four.
+linearise_depth = jax.jit(linearise_normal)
+
+
+# J A for `rebased`, by XLA for the reason `linearise_normal` gives (a tiny program), in A's
+# dtype (J may be the residuals' float32).
+matmul_at = jax.jit(lambda J, A: J.astype(A.dtype) @ A)
+
+
+polish_update_at = jax.jit(polish_update)
+
+
+polish_keeps_at = jax.jit(polish_keeps)
+
+
+depth_sees_height_at = jax.jit(depth_sees_height)
+
+
+@jax.jit
+def cone_jacobian(model, theta):
+    dtype = theta.dtype
+    f = lambda th: model.cone(th, dtype)
+    return jax.jacfwd(f)(theta), f(theta)
+
+
+@jax.jit
+def pixel_rays_at(camera):
+    return camera.pixel_rays()
+
+
+render_mask_jit = jax.jit(render_mask, static_argnames="capped")
+
+
+@eqx.filter_jit
+def apex_outside_rim(cone, camera):
+    """How far (ideal pixels) the apex's image lies outside the rim's ellipse, max over
+    720 directions of n.a - h_E(n) (negative inside)."""
+    dtype = camera.fx.dtype
+    sil = _silhouette(cone, camera, dtype)
+    th = jnp.arange(720, dtype=dtype) * (2 * jnp.pi / 720)
+    n = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)
+    nSn = jnp.einsum("ki,ij,kj->k", n, sil["S"], n)
+    h_e = n @ sil["c"] + jnp.sqrt(jnp.maximum(nSn, 0))
+    return jnp.where(sil["in_front"], jnp.max(n @ sil["a"] - h_e), jnp.inf)
+
+
+# The mask fitter's (`fit_masks`).
+
+
+@eqx.filter_jit
+def solve_masks(solver, model, views, theta0, max_steps):
+    return solve_scaled(
+        mask_residuals,
+        solver,
+        model,
+        views,
+        theta0,
+        max_steps,
+        count_mask_real(views),
+        eval_dtype=views.edges[0].px.dtype,
+    )
+
+
+@jax.jit
+def mask_cost(model, views, theta):
+    r = mask_residuals(theta, (model, views))
+    return jnp.sum(r * r)
+
+
+@jax.jit
+def mask_residuals_at(model, views, theta):
+    # Compiled: evaluated eagerly, the residuals dispatch hundreds of small operations.
+    return mask_residuals(theta, (model, views))
+
+
+@jax.jit
+def linearise_masks(model, views, theta):
+    # One forward pass, in the residuals' dtype (see `_fit._jacfwd_in`).
+    return jacfwd_in(lambda t: mask_residuals(t, (model, views)), theta, views.edges[0].px.dtype)
+
+
+@eqx.filter_jit
+def ideal_pixels_at(camera, u, v):
+    x, y = camera.undistort(u, v)
+    return camera.fx * x + camera.cx, camera.fy * y + camera.cy

@@ -1,0 +1,501 @@
+"""Starting cones from a depth image (`initial_candidates`): tangent planes through the apex,
+axes from the normals and the points' principal directions, each completed from the normals
+and from the silhouette's width, and the largest round plane taken as the cap; and the ranking
+every fitter applies to its candidates (`rank_starts`, `distinct_starts`)."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from ._camera import Camera
+from ._robust import irls_weights
+
+if TYPE_CHECKING:
+    from ._observation import Observation
+
+
+# Starts tried, best first, until one ends with noise-like residuals: up to 6 of the ranked
+# candidates, skipping any that nearly repeat one already taken (`distinct_starts`). 6, up
+# from 4, since `cone_from_widths` and `cone_from_cap` doubled the candidates: on
+# bench_init's scene 3 the four best-ranked were all too short and ended in one wrong minimum.
+MAX_STARTS = 6
+
+
+# What `initial_candidates` can return: the two tangent-plane cones, 5 axes with both signs and two
+# methods each, and the cap's cone with its width-read twin (`fit_depth_batch` pads to it).
+MAX_CANDIDATES = 2 + 5 * 2 * 2 + 2
+
+
+_INIT_SMOOTH_PX = 2.0
+
+
+# The starts need only land in the right basin: 3000 samples, down from 6000 (fourteenth
+# session: the candidates of bench_fit's 640x480 scene 61-63 -> 43-44 ms; bench_init's
+# successes and failures unchanged by it).
+_INIT_SAMPLES = 3000
+
+
+_INIT_BASELINE_PX = 4
+
+
+# Reach of `surface_samples` past a valid pixel: GaussianBlur's kernel radius 4 sigma = 8 px at
+# _INIT_SMOOTH_PX, the erosion's 8 px, the medianBlur's 2 px; with room to spare.
+_INIT_CROP_MARGIN = 24
+
+
+# Surface normals needed to derive starting cones (the candidates fit planes and lines to them).
+_MIN_NORMALS = 10
+
+
+def surface_samples(obs: Observation, rng):
+    """Points and outward unit normals (camera frame) from a smoothed point map, plus every
+    valid point and the scene's extent."""
+    # A median against outliers, then a mask-normalised Gaussian against noise (noisy normals
+    # bias every fit below). Smoothing and baseline scale with the object's size in pixels: a
+    # 100-pixel-wide cone takes the full 2 px / 4 px, a small one keeps its few pixels.
+    # Everything below looks at most _INIT_CROP_MARGIN pixels past a valid pixel (the blurs'
+    # kernels, the erosion, the finite differences), so it runs on the valid pixels' bounding
+    # box grown by that margin: the same numbers as on the whole image, at a fraction of it.
+    rows, cols = np.nonzero(obs.valid.any(1))[0], np.nonzero(obs.valid.any(0))[0]
+    H, W = obs.valid.shape
+    m = _INIT_CROP_MARGIN
+    crop = np.s_[
+        max(rows[0] - m, 0) : min(rows[-1] + m + 1, H),
+        max(cols[0] - m, 0) : min(cols[-1] + m + 1, W),
+    ]
+    valid, depth, ray_x, ray_y = obs.valid[crop], obs.depth[crop], obs.ray_x[crop], obs.ray_y[crop]
+    z = depth.astype(np.float32)
+    zm = cv2.medianBlur(z, 5).astype(np.float64)
+    valid_f = valid.astype(np.float64)
+    smooth = float(np.clip(0.02 * math.sqrt(valid.sum()), 0.7, _INIT_SMOOTH_PX))
+    blur = lambda a: cv2.GaussianBlur(a, (0, 0), smooth)
+    zm = blur(zm * valid_f) / np.maximum(blur(valid_f), 1e-12)
+    k = max(1, round(_INIT_BASELINE_PX * smooth / _INIT_SMOOTH_PX))
+    erode = 2 * (k + int(2 * smooth)) + 1
+    inner = cv2.erode(valid.astype(np.uint8), np.ones((erode, erode), np.uint8)).astype(bool)
+    P = np.stack([zm * ray_x, zm * ray_y, zm], axis=-1)
+    Pu = np.zeros_like(P)
+    Pv = np.zeros_like(P)
+    Pu[:, k:-k] = P[:, 2 * k :] - P[:, : -2 * k]
+    Pv[k:-k, :] = P[2 * k :, :] - P[: -2 * k, :]
+    inner[:k] = inner[-k:] = False
+    inner[:, :k] = inner[:, -k:] = False
+    points_all = np.stack([depth * ray_x, depth * ray_y, depth], -1)[valid]
+    # The starts need only be rough (they are ranked, then refined on every pixel): a
+    # uniform subsample keeps the robust line and plane fits below at a few ms each.
+    if len(points_all) > _INIT_SAMPLES:
+        points_all = points_all[rng.choice(len(points_all), _INIT_SAMPLES, replace=False)]
+    vi, ui = np.nonzero(inner)
+    if len(vi) < 30:
+        vi, ui = np.nonzero(valid)
+    if len(vi) > _INIT_SAMPLES:
+        pick = rng.choice(len(vi), _INIT_SAMPLES, replace=False)
+        vi, ui = vi[pick], ui[pick]
+    p = P[vi, ui]
+    n = np.cross(Pu[vi, ui], Pv[vi, ui])
+    nn = np.linalg.norm(n, axis=1, keepdims=True)
+    ok = nn[:, 0] > 0
+    p, n = p[ok], n[ok] / nn[ok]
+    n = np.where(np.sum(n * p, 1, keepdims=True) > 0, -n, n)  # face the camera
+    size = float(np.linalg.norm(points_all.max(0) - points_all.min(0))) or 1.0
+    return p, n, points_all, size
+
+
+def _apex_from_tangent_planes(p, n, size, start=None):
+    """Every lateral point's tangent plane passes through the apex: n . V = n . p. Iteratively
+    reweighted least squares, from equal weights or from those of the point `start`."""
+    b = np.sum(n * p, 1)
+    w = np.ones(len(p)) if start is None else irls_weights(n @ start - b, 1e-4 * size)
+    for _ in range(8):
+        A = n * w[:, None]
+        V, *_ = np.linalg.lstsq(A.T @ n + 1e-9 * np.eye(3) * w.sum(), A.T @ b, rcond=None)
+        w = irls_weights(n @ V - b, 1e-4 * size)
+    return V
+
+
+_APEX_TRIALS = 256
+
+
+def apex_by_ransac(p, n, size, rng):
+    """The point most tangent planes pass through (three-plane trials, each scored by the
+    planes within 2e-3 of the scene's size of it), refined like `_apex_from_tangent_planes`
+    from there. Its least-squares start is pulled off by the normals that smoothing spoils
+    across a depth edge: looking into an open cone's open end, where the inner wall meets the
+    outer one, only 62% of them pass within a millimetre of the apex, and that fit ended
+    0.37 m from it (tests/test_fit.py::test_open_cone_open_end_visible)."""
+    if len(p) < 3:
+        return None
+    b = np.sum(n * p, 1)
+    k = rng.integers(0, len(p), (_APEX_TRIALS, 3))
+    A, rhs = n[k], b[k]
+    det = np.linalg.det(A)
+    ok = np.abs(det) > 1e-6
+    if not ok.any():
+        return None
+    V = np.linalg.solve(A[ok], rhs[ok][..., None])[..., 0]
+    score = (np.abs(V @ n.T - b) < 2e-3 * size).sum(1)
+    return _apex_from_tangent_planes(p, n, size, start=V[int(np.argmax(score))])
+
+
+def cone_from_apex(V, points_all, size):
+    """The cone with apex V: its axis from the generatrices, its opening their median angle,
+    its height the points' axial reach."""
+    u = _axis_from_generatrices(points_all, V)
+    g = points_all - V
+    cos_a = float(
+        np.clip(np.median(-(g @ u) / np.maximum(np.linalg.norm(g, axis=1), 1e-12)), 1e-3, 1 - 1e-6)
+    )
+    h = max(float(np.percentile(-(g @ u), 99.5)), 1e-3 * size)
+    return V - h * u, u, h, h * math.tan(math.acos(cos_a))
+
+
+def _axis_from_generatrices(points, V):
+    """From the apex, the unit vectors g to the points make a constant angle with the axis:
+    g . u = -cos(alpha), a plane fit on the unit sphere (the mean direction for a narrow
+    cone, whose directions crowd together)."""
+    g = points - V
+    g = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+    wg = np.ones(len(g))
+    u = -g.mean(0)
+    for _ in range(8):
+        mean = (wg[:, None] * g).sum(0) / wg.sum()
+        cov = ((g - mean) * wg[:, None]).T @ (g - mean) / wg.sum()
+        evals, evecs = np.linalg.eigh(cov)
+        cand = evecs[:, 0] if evals[1] >= 4 * evals[0] else -mean
+        u = cand if cand @ mean < 0 else -cand
+        u = u / np.linalg.norm(u)
+        cos_a = float(np.clip(-(g @ u) @ wg / wg.sum(), 1e-3, 1 - 1e-6))
+        wg = irls_weights(g @ u + cos_a, 1e-4)
+        if wg.sum() < 10:
+            wg = np.ones(len(g))
+    return u
+
+
+def weighted_lstsq(A, b, w):
+    """argmin_x sum (w (A x - b))^2 for a tall A of two columns, from the 2x2 normal equations
+    (LAPACK's SVD-based lstsq on a 6000 x 2 matrix costs 30x more and adds nothing at this
+    conditioning: the columns are a constant and an axial coordinate, or two unit-vector
+    components), formed column by column (a third faster than `A.T @ A` on the strided
+    matrix); a singular system gives NaN, which the callers' finiteness checks drop."""
+    w2 = w * w
+    a0, a1 = np.ascontiguousarray(A[:, 0]), np.ascontiguousarray(A[:, 1])
+    wa0, wa1 = w2 * a0, w2 * a1
+    m00, m01, m11 = wa0 @ a0, wa0 @ a1, wa1 @ a1
+    v0, v1 = wa0 @ b, wa1 @ b
+    det = m00 * m11 - m01 * m01
+    if not det > 1e-12 * abs(m00 * m11) or not det > 0:
+        return np.full(2, np.nan)
+    return np.array([m11 * v0 - m01 * v1, m00 * v1 - m01 * v0]) / det
+
+
+def _robust_lstsq(A, b, size, iterations=6):
+    """`weighted_lstsq` reweighted `iterations` times by Tukey weights of its residuals
+    A x - b (scale floored at 1e-4 of the scene's size); NaN once a system is singular."""
+    w = np.ones(len(b))
+    for _ in range(iterations):
+        x = weighted_lstsq(A, b, w)
+        if not np.all(np.isfinite(x)):
+            break
+        w = irls_weights(A @ x - b, 1e-4 * size)
+    return x
+
+
+def _cone_given_axis(p, n, points_all, u, size):
+    """The cone with axis direction u that best explains the points and normals, or None.
+
+    Seen along u, every normal line p + s n meets the axis (normals lie in meridian planes):
+    a 2-D least-squares point. Then the radius about that axis falls linearly with the axial
+    coordinate, rho = tan(alpha) (zeta_apex - zeta): a robust line fit gives alpha and the
+    apex. The height is the points' axial extent below the apex.
+    """
+    # An orthonormal pair across u (`tangent_basis` in numpy: no dispatches).
+    e1 = np.cross(u, (1.0, 0.0, 0.0) if abs(u[0]) < 0.9 else (0.0, 1.0, 0.0))
+    e1 = e1 / np.linalg.norm(e1)
+    e = np.stack([e1, np.cross(u, e1)], axis=1)
+    P2, N2 = p @ e, n @ e
+    nlen = np.linalg.norm(N2, axis=1)
+    keep = nlen > 0.1  # cap normals are along u: no meridian information
+    if keep.sum() < 10:
+        return None
+    perp = np.stack([-N2[keep, 1], N2[keep, 0]], 1) / nlen[keep, None]
+    c = _robust_lstsq(perp, np.sum(perp * P2[keep], 1), size)
+    q = points_all @ e - c
+    rho = np.linalg.norm(q, axis=1)
+    zeta = points_all @ u
+    a0, slope = _robust_lstsq(np.stack([np.ones_like(zeta), -zeta], 1), rho, size)
+    if not (slope > 1e-3 and np.isfinite(slope)):
+        return None
+    zeta_apex = a0 / slope
+    return _cone_below(e @ c + zeta_apex * u, u, zeta_apex, zeta, slope, size)
+
+
+def _cone_below(apex, u, zeta_apex, zeta, slope, size):
+    """The cone from `apex` down the axis u to the points' lowest axial coordinate (their
+    0.5th percentile of `zeta`), opening rho = slope * (zeta_apex - zeta); None if that height
+    is negligible against the scene's size."""
+    h = float(zeta_apex - np.percentile(zeta, 0.5))
+    if not (h > 1e-3 * size):
+        return None
+    return apex - h * u, u, h, h * slope
+
+
+_WIDTH_BIN_POINTS = 40
+
+
+_WIDTH_ITERATIONS = 3
+
+
+_WIDTH_MIN_SINE = 0.3
+
+
+def cone_from_widths(points, u, size):
+    """The cone about an axis near u read from the object's width, or None.
+
+    Across the axis and the line of sight (e_w = u x view), the visible points of a
+    cross-section span its whole diameter, whichever side of the cone is seen: in slices
+    along the axis, half the span is rho(zeta) = tan(alpha) (zeta_apex - zeta), a line fit
+    that gives the apex and the opening. The span's midpoint, and the depth of the points
+    near it put back on the section's circle, trace the axis: a line through them corrects
+    u and places the apex off the axis line. Unlike `_cone_given_axis` this needs no surface
+    normals, whose tilt against a needle's axis (its half-angle) drowns in their noise, and it
+    is not misled by a visible cap (the disc spans the base's diameter too). Views within
+    asin(_WIDTH_MIN_SINE) of the axis (widths undefined) give None.
+    """
+    view = points.mean(0)
+    view = view / np.linalg.norm(view)
+    for it in range(_WIDTH_ITERATIONS):
+        e_w = np.cross(u, view)
+        if not np.linalg.norm(e_w) > _WIDTH_MIN_SINE:
+            return None
+        e_w = e_w / np.linalg.norm(e_w)
+        e_d = np.cross(e_w, u)
+        e_d = e_d if e_d @ view > 0 else -e_d  # away from the camera
+        zeta, w, d = points @ u, points @ e_w, points @ e_d
+        # Slices of equal counts along the axis (a remainder of < nb points left out), each
+        # sorted across it: its span from the 1st to the 99th percentile (by rank).
+        nb = int(np.clip(len(points) // _WIDTH_BIN_POINTS, 6, 60))
+        m = len(points) // nb
+        order = np.argsort(zeta)[: nb * m].reshape(nb, m)
+        order = np.take_along_axis(order, np.argsort(w[order], axis=1), axis=1)
+        ws = w[order]
+        lo, hi = ws[:, int(0.01 * (m - 1))], ws[:, int(math.ceil(0.99 * (m - 1)))]
+        rho_b, mid_b = 0.5 * (hi - lo), 0.5 * (hi + lo)
+        s = (ws - mid_b[:, None]) / np.maximum(rho_b, 1e-300)[:, None]
+        # The axis's depth behind each point seen near the middle (|s| < 0.8), put back on
+        # the section's circle; NaN rows (no such point) are left out of the line fit below.
+        near = np.abs(s) < 0.8
+        behind = np.where(
+            near, d[order] + rho_b[:, None] * np.sqrt(np.maximum(1 - s**2, 0)), np.inf
+        )
+        behind.sort(axis=1)
+        count, rows = near.sum(1), np.arange(nb)
+        mid_rank = (
+            behind[rows, np.maximum(count - 1, 0) // 2] + behind[rows, count // 2 - (count == 0)]
+        )
+        d_b = np.where(count > 0, 0.5 * mid_rank, np.nan)  # the median of each row's finite ones
+        zb = np.median(zeta[order], axis=1)
+        a0, slope = _robust_lstsq(np.stack([np.ones_like(zb), -zb], 1), rho_b, size)
+        ok = np.isfinite(d_b)
+        if not (slope > 1e-3) or ok.sum() < 3:
+            return None
+        # The axis line: (mid, axis_d) = c0 + c1 zeta in the (e_w, e_d) plane.
+        c0, c1 = np.linalg.lstsq(
+            np.stack([np.ones(ok.sum()), zb[ok]], 1), np.stack([mid_b, d_b], 1)[ok], rcond=None
+        )[0]
+        if it == _WIDTH_ITERATIONS - 1:
+            break
+        u_new = u + c1[0] * e_w + c1[1] * e_d
+        u_new = u_new / np.linalg.norm(u_new)
+        if u_new @ u < math.cos(math.radians(20)):
+            break  # a correction this large is not one: keep the last axis
+        u = u_new
+    zeta_apex = a0 / slope
+    apex = (c0[0] + c1[0] * zeta_apex) * e_w + (c0[1] + c1[1] * zeta_apex) * e_d + zeta_apex * u
+    return _cone_below(apex, u, zeta_apex, zeta, slope, size)
+
+
+_CAP_TRIALS = 300
+
+
+_CAP_TRIAL_POINTS = 1500
+
+
+_CAP_MIN_FRACTION = 0.1
+
+
+_CAP_PLANES = 8
+
+
+_CAP_ROUNDNESS = 0.5
+
+
+def cone_from_cap(points, noise, size, rng):
+    """The cone whose visible base disc is the image's largest round plane, or None.
+
+    RANSAC for planes: three-point trials scored on a subsample; the best few, each refined
+    by a fit to its inliers, are taken in turn until one holds _CAP_MIN_FRACTION of the
+    points in a round patch (the two in-plane moments within _CAP_ROUNDNESS of each other:
+    a disc, not the strip along a generatrix where a tangent plane of the lateral surface
+    meets it). A cap seen faces the camera, so the axis points away from it; the disc's
+    centre and radius come from the inliers' area-weighted moments (`disc_moments`), and the
+    height from the other points, whose distance from the axis falls linearly from r at the
+    base plane to 0 at the apex.
+    """
+    if len(points) < 30:
+        return None
+    thr = max(3 * noise, 1e-4 * size)
+    sub = points[rng.choice(len(points), min(len(points), _CAP_TRIAL_POINTS), replace=False)]
+    a, b, c = (sub[rng.integers(0, len(sub), _CAP_TRIALS)] for _ in range(3))
+    nrm = np.cross(b - a, c - a)
+    ln = np.linalg.norm(nrm, axis=1)
+    a, nrm = a[ln > 0], nrm[ln > 0] / ln[ln > 0, None]
+    counts = (np.abs(sub @ nrm.T - np.sum(a * nrm, 1)) < thr).sum(0)
+    for k in np.argsort(-counts)[:_CAP_PLANES]:
+        centre, normal = a[k], nrm[k]
+        for _ in range(3):
+            inl = np.abs((points - centre) @ normal) < thr
+            if inl.sum() < max(_CAP_MIN_FRACTION * len(points), 20):
+                break
+            centre, normal, moments = plane_fit(points[inl])
+        else:
+            if moments[1] >= _CAP_ROUNDNESS * moments[2]:
+                return _cone_on_cap(points, inl, normal, thr, size)
+    return None
+
+
+def plane_fit(points):
+    """Centroid, unit normal and the three second moments (ascending) of `points`."""
+    centre = points.mean(0)
+    q = points - centre
+    moments, vecs = np.linalg.eigh(q.T @ q)
+    return centre, vecs[:, 0], moments
+
+
+def disc_moments(disc, u):
+    """Centre and radius of a uniform disc with unit normal `u` from its points (camera
+    frame), by area-weighted moments: E[rho^2] = r^2 / 2. A pixel's solid angle is cos^3 of
+    its ray's angle off the optical axis (over f^2); on a plane at distance d along its normal
+    n it covers |p|^2 / |n . p / |p|| of that, and with cos = z / |p| and n . p = d the area
+    is proportional to z^3."""
+    wts = disc[:, 2] ** 3
+    base = (wts[:, None] * disc).sum(0) / wts.sum()
+    q = disc - base
+    rho = np.linalg.norm(q - np.outer(q @ u, u), axis=1)
+    return base, float(np.sqrt(2 * np.sum(wts * rho**2) / wts.sum()))
+
+
+def _cone_on_cap(points, inl, normal, thr, size):
+    """`cone_from_cap`'s cone, given the cap's inliers and the plane's normal."""
+    # The lateral surface next to the rim lies within 3 noise levels of the plane too (40 of
+    # 860 inliers on tests/test_fit.py's visible cap, all on one side, moving the centroid
+    # 3% of r); the moments take the points within half that band, which keeps 87% of the
+    # cap's (a symmetric loss) and moves it 0.6% of r.
+    centre = points[inl].mean(0)
+    inl = np.abs((points - centre) @ normal) < 0.5 * thr
+    if inl.sum() < 20:
+        return None
+    centre, normal, _ = plane_fit(points[inl])
+    u = normal if normal @ centre > 0 else -normal
+    base, r = disc_moments(points[inl], u)
+    q = points - base
+    z = q @ u
+    rho = np.linalg.norm(q - np.outer(z, u), axis=1)
+    keep = z > thr  # off the cap
+    if keep.sum() < 10 or not r > 0:
+        return None
+    z, rho = z[keep], rho[keep]
+    w = np.ones(len(z))
+    for _ in range(6):  # rho = r - (r / h) z through (0, r)
+        slope = np.sum(w * z * (r - rho)) / np.sum(w * z * z)
+        w = irls_weights(r - slope * z - rho, 1e-4 * size)
+    if not (slope > 0 and np.isfinite(slope)):
+        return None
+    h = r / float(slope)
+    return (base, u, h, r) if h > 1e-3 * size else None
+
+
+def initial_candidates(obs: Observation, rng, capped: bool = True):
+    """Starting cones (camera frame) from the depth image alone, to be ranked by cost.
+
+    Axis candidates, each with both signs: the plane fit of the directions from the
+    tangent-plane apex; the normal of the plane the normals lie on (n . u = sin(alpha));
+    the points' principal directions. For each, `_cone_given_axis` (from the normals) and
+    `cone_from_widths` (from the silhouette's width) fill in the rest; the tangent-plane
+    apex with its axis is a candidate of its own, and so is the cone on the image's largest
+    plane taken as a visible cap (`cone_from_cap`).
+    """
+    p, n, points_all, size = surface_samples(obs, rng)
+    if len(p) < _MIN_NORMALS:
+        # A needle or a speck a pixel or two wide: no surface normals to start from (every
+        # candidate below needs them), rather than a LinAlgError from an empty covariance.
+        raise ValueError(
+            f"`depth`: only {len(p)} of its {int(obs.valid.sum())} valid pixels have a "
+            "measurable surface normal (the object is too thin or too small in the image) "
+            "to derive a starting cone from; pass `init`."
+        )
+    candidates = [cone_from_apex(_apex_from_tangent_planes(p, n, size), points_all, size)]
+    u_g = candidates[0][1]
+    # An open cone seen into its open end spoils the least-squares apex (`apex_by_ransac`).
+    # Only there: on capped cones the extra start changed which of two equally good ends a
+    # solve reached, and at one of them a single rim pixel's depth, on the cap, dominated the
+    # covariance (height std 23x the others' in one of tests/test_fit_noise.py's 50 draws).
+    V = None if capped else apex_by_ransac(p, n, size, rng)
+    if V is not None:
+        candidates.append(cone_from_apex(V, points_all, size))
+    axes = [u_g]
+    cov_n = np.cov(n.T)
+    axes.append(np.linalg.eigh(cov_n)[1][:, 0])
+    axes.append(n.mean(0) / max(np.linalg.norm(n.mean(0)), 1e-12))
+    evecs = np.linalg.eigh(np.cov(points_all.T))[1]
+    axes += [evecs[:, 2], evecs[:, 0]]
+    for a in axes:
+        for u in (a, -a):
+            u = u / np.linalg.norm(u)
+            candidates.append(_cone_given_axis(p, n, points_all, u, size))
+            # The same axis read from the silhouette's width instead of the normals: the
+            # start that finds needles seen from the side and cones seen past their cap.
+            candidates.append(cone_from_widths(points_all, u, size))
+    cap = cone_from_cap(points_all, obs.noise, size, rng)
+    if cap is not None:
+        candidates += [cap, cone_from_widths(points_all, cap[1], size)]
+    return [c for c in candidates if c is not None and all(np.all(np.isfinite(x)) for x in c)]
+
+
+def distinct_starts(ranked, n, fields=lambda c: c):
+    """The first `n` of `ranked` (best first; `fields(item)` gives `(base, axis, height,
+    radius)`) that do not nearly repeat an earlier pick: the axes within 2 degrees, the apices
+    within 2% of the height, heights and radii within 5%. Such twins (one axis found by two
+    of the candidates' methods) end in the same minimum, and each would cost a refinement."""
+    picked = []
+    for cone in ranked:
+        b, u, h, r = (np.asarray(x, np.float64) for x in fields(cone))
+        u = u / np.linalg.norm(u)
+        apex = b + h * u
+        if not any(
+            u @ u2 > math.cos(math.radians(2))
+            and np.linalg.norm(apex - a2) < 0.02 * max(h, h2)
+            and abs(h / h2 - 1) < 0.05
+            and abs(r / r2 - 1) < 0.05
+            for u2, a2, h2, r2 in picked
+        ):
+            picked.append((u, apex, float(h), float(r)))
+            yield cone
+            if len(picked) == n:
+                return
+
+
+def to_world(camera: Camera, base_c, u_c):
+    R = np.asarray(camera.R, np.float64)
+    t = np.asarray(camera.t, np.float64)
+    return R.T @ (base_c - t), R.T @ u_c
+
+
+def rank_starts(candidates, costs, n, fields=lambda c: c) -> list:
+    """The candidates with a finite cost, cheapest first (ties in their order), less near
+    repeats (`distinct_starts`), at most `n`: the starts every fitter tries in turn."""
+    ranked = sorted((c, k) for k, c in enumerate(costs) if math.isfinite(c))
+    return list(distinct_starts([candidates[k] for _, k in ranked], n, fields))
