@@ -1,6 +1,6 @@
 """Fitting a batch of depth images at once, spread over the visible devices.
 
-`fit_depth_batch` runs `fit_depth`'s algorithm (`conefit/_fit.py`) on B images in lock step:
+`fit_depth_batch` runs `fit_depth`'s stages on B images in lock step:
 
 - per image, on the host and in numpy: the observation (valid pixels, silhouette band, noise
   level) and the candidate starting cones, exactly as `fit_depth` derives them;
@@ -8,14 +8,14 @@
   the fit's own cost, every Levenberg-Marquardt round (the coarse round, then the rounds on
   every pixel), the residuals behind the misfit test, and the linearisation behind the
   covariance. Each maps the single-image computation over the batch (`jax.vmap`; for the
-  solver rounds on CPU devices `lax.map`, see `_over_batch`), jitted with its inputs and
+  solver rounds on CPU devices `lax.map`, see `_batch_programs`), jitted with its inputs and
   outputs sharded along the batch axis over a 1-D `Mesh` of the devices
   (`NamedSharding(mesh, PartitionSpec("batch"))`), so that XLA's partitioner gives each device
   its slice of the batch;
 - between those calls, on the host, the per-image decisions of `fit_depth`: accept a round's
   result, stop the rounds when one no longer lowers the cost, try the next start when the
   residuals are not noise-like or the rendered mask is unlike the valid pixels, and the
-  covariance and `unidentified` logic.
+  covariance and verdict (`_fit.depth_outcome`).
 
 So that the batch stacks, every image's pixel arrays are padded (with zero weight, the way
 `fit_depth` pads to its own bucket) to the largest bucket in the batch, and B is padded to a
@@ -64,7 +64,7 @@ def _stack_cones(cones, dtype) -> Cone:
 
 
 def _pad_data(data, n, nb):
-    """`make_depth_data`'s output padded (zero weight, as `make_depth_data` pads) to n depth and nb band
+    """`make_depth_data`'s output padded (zero weight, as it pads) to n depth and nb band
     entries, as numpy arrays."""
     grow = lambda a, m: np.concatenate(
         [np.asarray(a), np.zeros(m - a.shape[0], np.asarray(a).dtype)]
@@ -130,18 +130,19 @@ def _check_cameras(camera_or_cameras, batch, height, width) -> list[Camera]:
         cameras = list(camera_or_cameras)
         if len(cameras) != batch:
             raise ValueError(
-                f"`camera_or_cameras` holds {len(cameras)} cameras but `depths` holds {batch} images; "
-                "pass one camera for all or one per image."
+                f"`camera_or_cameras` holds {len(cameras)} cameras but `depths` holds {batch} "
+                "images; pass one camera for all or one per image."
             )
     else:
         raise ValueError(
-            f"`camera_or_cameras` must be a Camera or a sequence of Cameras, got {type(camera_or_cameras).__name__}."
+            "`camera_or_cameras` must be a Camera or a sequence of Cameras, got "
+            f"{type(camera_or_cameras).__name__}."
         )
     for i, cam in enumerate(cameras):
         if (cam.height, cam.width) != (height, width):
             raise ValueError(
-                f"`camera_or_cameras[{i}]` is {cam.width}x{cam.height} but the images in `depths` are "
-                f"{width}x{height} (width x height)."
+                f"`camera_or_cameras[{i}]` is {cam.width}x{cam.height} but the images in "
+                f"`depths` are {width}x{height} (width x height)."
             )
     return cameras
 
@@ -172,8 +173,8 @@ def _check_init(init, batch, dtype):
     ):
         return [tuple(f[i] for f in fields) for i in range(batch)]
     raise ValueError(
-        f"`init` must be one Cone (base (3,)) or one per image (base ({batch}, 3)), got base of shape "
-        f"{fields[0].shape} and height of shape {fields[2].shape}."
+        f"`init` must be one Cone (base (3,)) or one per image (base ({batch}, 3)), got base of "
+        f"shape {fields[0].shape} and height of shape {fields[2].shape}."
     )
 
 

@@ -28,13 +28,12 @@ def _over_batch(fn, mesh, sequential):
 
     `sequential` (CPU devices): each device runs its images one after another (`lax.map`), each
     image's solver loop for its own number of steps. Otherwise `vmap`: the whole slice in lock
-    step, which is what an accelerator wants, but on a CPU a whole fit took 3.2x the CPU time
-    of the sequential map (54.8 s against 17.1 s for 8 images at 640x480 float32, both after
-    compilation, `benchmarks/bench_batch.py`'s images): a vmapped solver loop runs the
+    step, which is what an accelerator wants, but on a CPU it costs several times the CPU time
+    of the sequential map (`benchmarks/bench_batch.py`): a vmapped solver loop runs the
     slowest image's steps for every image, and optimistix's accept/reject `cond` becomes a
     `select` that evaluates both branches (the Jacobian at every step). With several CPU
-    devices the batch is a `(devices, B / devices)` grid: vmap over the sharded first axis (one
-    row per device), `lax.map` along the second.
+    devices the batch is a `(devices, B / devices)` grid: vmap over the sharded first axis
+    (one row per device), `lax.map` along the second.
 
     (Not `jax.shard_map`: inside it, lineax's operator-structure checks in optimistix 0.1.0
     fail, "Incompatible linear operator structures".)
@@ -59,10 +58,12 @@ def _over_batch(fn, mesh, sequential):
 
 
 def _model(cone, free):
+    """The parameterisation about `cone`, as `DepthProblem.model` makes it."""
     return Model(cone, tangent_basis(cone.direction), free)
 
 
 def _next_cone(model, theta):
+    """The Cone of theta, built without `Cone.__init__` (`make_cone`) for the next stage."""
     c = model.cone(theta, theta.dtype)
     return make_cone(c.base, c.axis, c.height, c.radius)
 
@@ -110,5 +111,3 @@ def linearise_all(mesh, free, cones, data):
         return J, res, Jc, _next_cone(model, theta)
 
     return _over_batch(one, mesh, False)(cones, data)
-
-

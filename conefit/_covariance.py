@@ -41,8 +41,8 @@ def _unit_diagonal_scale(M) -> np.ndarray:
 def field_covariance(fisher, Jc, cone, sandwich=None):
     """Covariance of the Cone's fields from the parameters' Fisher information, and the
     fields the data do not determine. `sandwich`: None, or (A, B) for the covariance
-    A^-1 B A^-1 on the determined subspace (see `depth_outcome`); `fisher` then decides only which
-    directions are determined.
+    A^-1 B A^-1 on the determined subspace (see `depth_covariance`); `fisher` then decides
+    only which directions are determined.
 
     A parameter direction is undetermined when it carries no information (a zero diagonal
     entry) or is a linear combination of others (an eigenvalue of the correlation matrix,
@@ -69,8 +69,8 @@ def field_covariance(fisher, Jc, cone, sandwich=None):
             # arithmetic, but that basis weighs the depth rows by 1 / var_d and the band's by
             # 1 / var_s where A weighs both by 1: on noise-free depth (var_d floored at 1e-30,
             # var_s ~1e-10) Q^T A Q spans 20 orders of magnitude, is singular to rounding, and
-            # the std came out NaN for a fit that is exact (tests/test_adversarial.py::
-            # test_along_the_axis, once its fitted point moved by 1e-16 m).
+            # the std of an exact fit would be NaN (tests/test_fit.py::
+            # test_regression_sandwich_covariance_of_a_noise_free_fit_is_finite).
             j = _unit_diagonal_scale(A)
             try:
                 inv_A = j[:, None] * np.linalg.inv(A * j[:, None] * j[None, :]) * j[None, :]
@@ -125,8 +125,8 @@ _MAX_LEVERAGE = 0.5
 
 def row_grams(J, nd):
     """J^T J of the depth rows, of the gap rows and of the rest (band, hinges): the products
-    the covariance combines (`depth_outcome`), one pass over J instead of four (the whole Gram,
-    the row-scaled copy and its Gram, the depth rows' Gram: 4 ms of a 640x480 fit)."""
+    the covariance combines (`depth_covariance`), one pass over J instead of four (the whole
+    Gram, the row-scaled copy and its Gram, the depth rows' Gram)."""
     return tuple(
         J[rows].T @ J[rows] for rows in (slice(0, nd), slice(nd, 2 * nd), slice(2 * nd, None))
     )
@@ -134,20 +134,20 @@ def row_grams(J, nd):
 
 def without_lone_pixels(J, grams, nd, real_d):
     """(J, `row_grams(J, nd)`) with the depth and gap rows of lone pixels zeroed in J (and
-    their grams formed again from it; as given where there are none): pixels that alone carry more than
-    _MAX_LEVERAGE of the information along some direction. Not below MIN_CONVERGED_PIXELS
-    pixels, where every pixel's share is large.
+    their grams formed again from it; as given where there are none): pixels that alone carry
+    more than _MAX_LEVERAGE of the information along some direction. Not below
+    MIN_CONVERGED_PIXELS pixels, where every pixel's share is large
+    (tests/test_fit.py::test_lone_pixel_left_out_of_the_covariance).
 
     Such a pixel is one whose ray grazes the model at the solution, or meets the rim: its
     depth changes as fast as the inverse square root of its distance from tangency, so its
     linearisation holds over a move far smaller than the fit's own uncertainty, and the pixel
     changes surface part as soon as the model moves. Counted, it "measures" what the fit does
-    not: in one of tests/test_fit_noise.py's 50 draws (cap hidden, the height set by the
-    silhouette) one rim pixel's depth derivative in log h was 0.52 against at most 5e-7 for
-    every other, and the reported std of height, radius and base z came out 22x, 57x and 98x
-    those of the other draws, while the fitted cone itself was as close as theirs. The test's
-    Cramer-Rao bound leaves such pixels out the same way (those that change surface part
-    under a small perturbation)."""
+    not: with the cap hidden, one rim pixel can dominate the information on log h, and the
+    reported std of height, radius and base z come out many times too large while the fitted
+    cone is as close as ever (tests/test_fit_noise.py::
+    test_regression_no_draw_reports_an_outlier_std). The tests' Cramer-Rao bound leaves such
+    pixels out the same way (those that change surface part under a small perturbation)."""
     if int(real_d.sum()) < MIN_CONVERGED_PIXELS:
         return J, grams
     A = sum(grams)
@@ -166,6 +166,7 @@ def without_lone_pixels(J, grams, nd, real_d):
 
 
 def _is_finite(*trees) -> bool:
+    """Whether every leaf of `trees` is finite."""
     return all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(trees))
 
 

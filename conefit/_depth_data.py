@@ -19,7 +19,7 @@ from ._options import FitOptions
 
 def count_real_host(data) -> int:
     """`count_real` from the host, in numpy: eager jnp operations compile a kernel each on first
-    use (`count_real`'s three, 0.3-0.5 s of a first fit)."""
+    use."""
     return int(np.sum(np.asarray(data.depth_w) > 0) + np.sum(np.asarray(data.band_w) > 0))
 
 
@@ -33,6 +33,7 @@ def bucket(n: int) -> int:
 
 
 def pad_rows(a, n, value=0):
+    """`a` padded with `value` along its first axis to `n` rows."""
     a = np.asarray(a)
     out = np.full((n,) + a.shape[1:], value, dtype=a.dtype)
     out[: len(a)] = a
@@ -54,7 +55,7 @@ def make_depth_data(
     nb = bucket(len(bi))
     px, py = ideal_px(camera, obs.ray_x, obs.ray_y, bi, bu).T
     # Cast by numpy (the same rounding), then handed over: `jnp.asarray` of an array of another
-    # dtype dispatches a conversion for each (compiled on first use; 21 of them, 3 ms a call).
+    # dtype dispatches a conversion for each field, each compiled on first use.
     np_dtype = np.dtype(dtype)
     arr = lambda a: jnp.asarray(np.asarray(a, np_dtype))
     return DepthData(
@@ -103,6 +104,8 @@ class DepthProblem:
 
     @classmethod
     def build(cls, depth, camera, options, *, sigma, silhouette_weight, robust, noise):
+        """Observe `depth` (`observe_depth`) and make its coarse and full residual data; a
+        `ValueError` under MIN_PIXELS valid pixels."""
         obs = observe_depth(depth, camera, sigma, options.capped, noise)
         n_valid = int(obs.valid.sum())
         if n_valid < MIN_PIXELS:

@@ -2,12 +2,15 @@
 start (`disc_start`), the tallest cone that hides its lateral surface (`disc_height_bound`),
 and the plane that a needle seen from the side can also be (`planar_ambiguous`).
 
-A planar depth image of a capped cone is its base disc seen from past the base plane, the
-lateral surface hidden behind it. The disc fixes the base centre, the axis line and the
-radius; which way the axis points is fixed too, bar a cone flat to within the noise; the
-height is not fixed at all, except from above: a taller cone would show its lateral surface
-past the rim. Fitting all four lets the solver wander along that free height, so `fit_depth`
-fits the disc with the height held below the bound and says the height is not determined.
+A planar depth image of a capped cone (`is_planar`) is its base disc seen from past the base
+plane, the lateral surface hidden behind it. The disc fixes the base centre, the axis line and
+the radius; which way the axis points is fixed too, bar a cone flat to within the noise (one
+pointing at the camera would show its lateral surface, curved by its height); the height is
+not fixed at all, except from above: a taller cone would show its lateral surface past the rim
+(`disc_height_bound`). Fitting all four lets the solver wander along that free height into
+wrong minima, so `fit_depth` fits the disc with the height held below the bound and says the
+height is not determined (tests/test_adversarial.py::
+test_disc_seen_alone_fits_the_disc_not_the_height).
 """
 
 from __future__ import annotations
@@ -34,12 +37,13 @@ APEX_SEEN_PX = 2.0
 
 def planar_ambiguous(obs: Observation, cone, camera: Camera) -> bool:
     """Whether the image leaves a fitted cone's axis and height undetermined because its depth
-    is a plane (`is_planar`; see `depth_outcome`): a flat cone of small height and the cap of a tall one
-    fit such depth alike, and both outline the rim's ellipse. Not where the fitted cone's apex
-    is seen outside that ellipse (by more than APEX_SEEN_PX): the outline then has the apex's
-    vertex, which neither explains, and the silhouette fixes the axis and the height. A needle
-    seen from the side, 10 mm thick at 0.55 m (1125 pixels), is a plane to within its noise; so
-    is, open, the same needle (`capped=False`, where no disc start is tried at all)."""
+    is a plane (`is_planar`; see `_fit.depth_outcome`): a flat cone of small height and the
+    cap of a tall one fit such depth alike, and both outline the rim's ellipse. Not where the
+    fitted cone's apex is seen outside that ellipse (by more than APEX_SEEN_PX): the outline
+    then has the apex's vertex, which neither explains, and the silhouette fixes the axis and
+    the height. A thin needle seen from the side can be a plane to within its noise, capped
+    or open (`capped=False`, where no disc start is tried at all; tests/test_adversarial.py::
+    test_needle_seen_from_the_side_that_looks_planar_is_determined)."""
     if not is_planar(obs):
         return False
     seen = float(apex_outside_rim(cone, camera))
@@ -51,17 +55,6 @@ def disc_seen_alone(obs: Observation, n_valid: int, capped: bool) -> bool:
     MIN_CONVERGED_PIXELS valid pixels, and a plane by `is_planar`'s refitted test."""
     return capped and n_valid >= MIN_CONVERGED_PIXELS and is_planar(obs, refit=True)
 
-
-#
-# A planar depth image of a capped cone (`is_planar`) is its base disc seen from past the base
-# plane, the lateral surface hidden behind it. The disc fixes the base centre, the axis line
-# and the radius; which way the axis points is fixed too, bar a cone flat to within the noise
-# (one pointing at the camera would show its lateral surface, curved by its height); the height
-# is not fixed at all, except from above: a taller cone would show its lateral surface past the
-# rim (`disc_height_bound`). Fitting all four lets the solver wander along that free height
-# (bench_init: 21 of 200 scenes, 9 of them ended in wrong minima with the radius 7-180% off);
-# `fit_depth` fits the disc with the height held below the bound and says the height is not
-# determined.
 
 # The held height as a fraction of `disc_height_bound` (its lateral surface then stays hidden
 # with a margin), and at most the radius (a 45-degree cone) where the bound is far above it.
@@ -108,7 +101,7 @@ def disc_start(obs: Observation, camera: Camera, init):
         centre, normal, _ = plane_fit(points[keep])
         off = np.abs((points - centre) @ normal)
         kept = off < max(3 * obs.noise, 1e-6 * size)
-        # Until the plane is near the disc (outlier depths tilt the first fits), the 90%
+        # While the plane is far from the disc (outlier depths tilt the first fits), the 90%
         # nearest it, as in `is_planar`.
         keep = kept if kept.sum() >= 0.5 * len(points) else off <= np.quantile(off, 0.9)
     centre, normal, _ = plane_fit(points[keep])
@@ -118,12 +111,15 @@ def disc_start(obs: Observation, camera: Camera, init):
 
 
 def disc_message(unidentified, bound) -> str:
+    """The message of a disc seen alone: what the disc fixes, the heights it allows (below
+    `bound`), and the other fields in `unidentified`."""
     limit = "any height" if not math.isfinite(bound) else f"any height below {bound:.4g} m"
     others = [f for f in unidentified if f != "height"]
     also = f"; nor does it determine {', '.join(others)}" if others else ""
     return (
-        "the depth is a plane to within its noise: the camera sees the base disc alone, which fixes the base, "
-        f"the axis (pointing away from the camera) and the radius; it does not determine the height ({limit} "
-        "hides the lateral surface behind the disc; a cone pointing at the camera would have to be flat to within "
-        f"the noise){also}; pass `init` with fixed=('height',) to fit the rest at a known height"
+        "the depth is a plane to within its noise: the camera sees the base disc alone, which "
+        "fixes the base, the axis (pointing away from the camera) and the radius; it does not "
+        f"determine the height ({limit} hides the lateral surface behind the disc; a cone "
+        "pointing at the camera would have to be flat to within the noise)"
+        f"{also}; pass `init` with fixed=('height',) to fit the rest at a known height"
     )

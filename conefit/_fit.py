@@ -102,9 +102,9 @@ def fit_depth(
 
     **Returns:** a `FitResult`.
 
-    A capped cone whose depth image is a plane to within its noise (`_noise.is_planar`; from 300 valid
-    pixels up) is its base disc seen alone: the fit is then the disc's (base, the axis pointing
-    away from the camera, radius) with the height held below the tallest that keeps the
+    A capped cone whose depth image is a plane to within its noise (`_noise.is_planar`; from
+    300 valid pixels up) is its base disc seen alone: the fit is then the disc's (base, the axis
+    pointing away from the camera, radius) with the height held below the tallest that keeps the
     lateral surface hidden (`init`'s, if lower), and the height is unidentified; with
     `fixed=("height",)` the given height is used and the fit can converge. Where the disc does
     not explain the image, the cone's own starts follow; a planar image then leaves the axis

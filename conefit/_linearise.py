@@ -26,18 +26,17 @@ from ._programs import (
 
 def depth_residuals_at(model, data, theta) -> np.ndarray:
     """The residuals, compiled (evaluated eagerly they dispatch some hundreds of small
-    operations one by one, each compiled on first use, slower than the fit's own steps) and
-    joined on the host: XLA CPU runs a concatenation of the depth and gap residuals 3-4x
-    slower than computing them (640x480: 10.3 ms against 2.9 ms; the coarse pixels that rank
-    the starts: 1.5 ms against 0.7 ms). The values agree to float32 rounding (5e-7 m)."""
+    operations one by one, each compiled on first use) and joined on the host: XLA CPU runs
+    the concatenation of the depth and gap residuals slower than it computes them. The values
+    agree with `depth_residuals` to float32 rounding."""
     return np.concatenate([np.asarray(r) for r in depth_residual_parts_at(model, data, theta)])
 
 
 def polished_jacobian(model, data, theta, lin=None):
     """`polished_linearisation` on the host: its passes as calls of `linearise_depth`, the
-    executable the solves' starting linearisations use, instead of a compile of its own
-    (about 6 s on 2 cores, for the same arithmetic). `lin`: `linearise_depth` at theta, if the
-    caller has it."""
+    executable the solves' starting linearisations use, instead of a compile of its own for
+    the same arithmetic (tests/test_fit.py::test_polish_from_the_host_matches_the_jitted_loop).
+    `lin`: `linearise_depth` at theta, if the caller has it."""
     lin = linearise_depth(model, data, theta) if lin is None else lin
     if not polishes(data, model.free) or bool(depth_sees_height_at(lin[0], lin[1], data)):
         return (theta,) + tuple(lin[:2])
@@ -54,15 +53,15 @@ def polished_jacobian(model, data, theta, lin=None):
 
 
 def rebased(lin, old, theta_old, new, theta_new):
-    """`linearise_depth(new, data, theta_new)` from `lin = linearise_depth(old, data, theta_old)`, where
-    both parameter vectors give the same cone (a round's end and the next round's start,
-    re-based on the fitted axis): the residuals are the same, J_new = J_old A (and the
-    normal equations A^T J^T J A, A^T J^T r) with
-    A = d theta_old / d theta_new, from the two maps' Jacobians into the cone's fields (both
-    of full column rank). The residuals' Jacobian costs 6-10 ms at 640x480; this, three small
-    compiled calls (the two maps' Jacobians and J A). Equal to a fresh `linearise_depth` to
-    rounding: the apex, log(r / h) and log h columns are the same functions of the cone in
-    both, and only the axis's two tangent coordinates turn."""
+    """`linearise_depth(new, data, theta_new)` from `lin = linearise_depth(old, data,
+    theta_old)`, where both parameter vectors give the same cone (a round's end and the next
+    round's start, re-based on the fitted axis): the residuals are the same, J_new = J_old A
+    (and the normal equations A^T J^T J A, A^T J^T r) with A = d theta_old / d theta_new, from
+    the two maps' Jacobians into the cone's fields (both of full column rank). Three small
+    compiled calls (the two maps' Jacobians and J A) instead of a Jacobian of the residuals.
+    Equal to a fresh `linearise_depth` to rounding: the apex, log(r / h) and log h columns are
+    the same functions of the cone in both, and only the axis's two tangent coordinates
+    turn."""
     J_old, r, G, g = lin
     A = np.linalg.lstsq(
         flat_fields(cone_jacobian(old, theta_old)[0]),
@@ -84,8 +83,7 @@ def gauss_newton_gain(JtJ, Jtr) -> float:
     lower the sum of squares, |J d|^2 for d = argmin |res + J d|: the gradient in the model's
     own metric, 0 at a stationary point. Columns scaled to unit norm; directions below 1e-12
     of the largest eigenvalue of the scaled J^T J (none seen by the data) contribute nothing.
-    From `linearise_depth`'s products, not J: scaling and squaring the 640x480 J on the host took
-    3 ms a fit."""
+    From `linearise_depth`'s products, not J: no pass over the whole J on the host."""
     G, Jtr = np.asarray(JtJ, np.float64), np.asarray(Jtr, np.float64)
     if not (np.all(np.isfinite(G)) and np.all(np.isfinite(Jtr))):
         return math.inf

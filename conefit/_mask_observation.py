@@ -25,11 +25,11 @@ EDGE_SIGMA = 1 / math.sqrt(12)
 
 def mask_disagreement(cone, cameras, obs) -> int:
     """Pixels, over all views, where the fitted cone's rendered mask and the observed one
-    disagree more than 1.5 px away from the observed edge (`_fit._disagreement`, summed). The
-    edge residuals are one-sided (observed edge points to the model's silhouette) and
-    re-weighted, so a model whose silhouette sprouts a narrow spike (a flat cone's apex flipped
-    to the wrong side, poking out of the rim's ellipse) can fit them all but a few; the
-    rendered mask shows the spike."""
+    disagree more than 1.5 px away from the observed edge (`_verdict.silhouette_disagreement`,
+    summed). The edge residuals are one-sided (observed edge points to the model's
+    silhouette) and re-weighted, so a model whose silhouette sprouts a narrow spike (a flat
+    cone's apex flipped to the wrong side, poking out of the rim's ellipse) can fit them all
+    but a few; the rendered mask shows the spike."""
     return sum(_fit_disagreement(cone, cam, o.mask, True) for cam, o in zip(cameras, obs))
 
 
@@ -67,11 +67,14 @@ def edge_points(mask: np.ndarray):
 
 
 def _touches_borders(mask: np.ndarray) -> int:
+    """How many of the image's four borders the mask touches."""
     return int(mask[0].any()) + int(mask[-1].any()) + int(mask[:, 0].any()) + int(mask[:, -1].any())
 
 
 @dataclasses.dataclass
 class MaskObservation:
+    """What `observe_mask` reads from one view's mask."""
+
     mask: np.ndarray  # cleaned
     u: np.ndarray  # observed edge points, image pixels
     v: np.ndarray
@@ -81,6 +84,8 @@ class MaskObservation:
 
 
 def observe_mask(mask, camera: Camera, name: str) -> MaskObservation:
+    """The cleaned mask (`clean_mask`) and its edge points, in image and ideal pixels; a
+    `ValueError` naming `name` for a mask that is malformed, empty, out of view or too small."""
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise ValueError(f"`{name}` must be a 2-D (height, width) mask, got shape {mask.shape}.")
@@ -118,9 +123,12 @@ def observe_mask(mask, camera: Camera, name: str) -> MaskObservation:
     )
 
 
-def edge_views(obs: list[MaskObservation], cameras, dtype, weights=None) -> tuple[EdgeView, ...]:
+def edge_views(
+    obs: list[MaskObservation], cameras, dtype, weights=None
+) -> tuple[tuple[EdgeView, ...], list[int]]:
     """Edge residual inputs, one `EdgeView` for each image size, views padded to a common
-    bucket. Returns the views and, for each view in order, (group, slot, padded length)."""
+    bucket. Returns the `EdgeView`s and the indices of the views in the order their rows are
+    stacked (image size by image size)."""
     groups: dict[tuple[int, int], list[int]] = {}
     for k, cam in enumerate(cameras):
         groups.setdefault((cam.width, cam.height), []).append(k)
@@ -142,6 +150,7 @@ def edge_views(obs: list[MaskObservation], cameras, dtype, weights=None) -> tupl
 
 
 def depth_view(obs, camera, dtype) -> DepthView:
+    """A depth view's residual inputs: its valid pixels, weighted by 1 / its noise level."""
     vi, ui = np.nonzero(obs.valid)
     n = bucket(len(vi))
     # Noise-free images have a noise level of 0: floor it at a relative 1e-6 of the depth.

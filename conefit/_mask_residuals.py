@@ -31,6 +31,8 @@ class EdgeView(eqx.Module):
 
 
 class DepthView(eqx.Module):
+    """The valid pixels of one view's depth image."""
+
     camera: Camera
     x: Array  # ideal normalised ray coordinates of the valid pixels
     y: Array
@@ -39,18 +41,23 @@ class DepthView(eqx.Module):
 
 
 class Views(eqx.Module):
+    """What `mask_residuals` reads: the edge points of every view, and the depth views."""
+
     edges: tuple[EdgeView, ...]
     depths: tuple[DepthView, ...]
     capped: bool = eqx.field(static=True)
 
 
 def edge_residuals(cone, v: EdgeView, dtype):
+    """One view's weighted signed distances of the edge points to the cone's silhouette."""
     sil = _silhouette(cone, v.camera, dtype)
     sd = _signed_distance(sil, v.px, v.py)
     return jnp.where(sil["in_front"], sd, BEHIND) * v.w
 
 
 def mask_residuals(theta, args):
+    """Layout: each `EdgeView`'s points, view by view, then each depth view's depth and gap
+    residuals; in theta's dtype."""
     model, views = args
     dtype = views.edges[0].px.dtype
     cone = model.cone(theta, dtype)

@@ -34,6 +34,7 @@ def _rays_world(camera: Camera, px, py):
 
 
 def _centre(camera: Camera):
+    """The camera's centre in the world frame."""
     R = np.asarray(camera.R, np.float64)
     return -R.T @ np.asarray(camera.t, np.float64)
 
@@ -115,6 +116,7 @@ def visual_hull(cameras, obs):
 
 
 def _fibonacci_sphere(n):
+    """`n` unit vectors spread evenly over the sphere (a Fibonacci lattice)."""
     k = np.arange(n) + 0.5
     z = 1 - 2 * k / n
     phi = math.pi * (1 + math.sqrt(5)) * k

@@ -31,6 +31,7 @@ class Free(NamedTuple):
 
     @classmethod
     def without(cls, fixed) -> Free:
+        """Every field free but those named in `fixed`."""
         return cls(*(f not in fixed for f in ("base", "axis", "height", "radius")))
 
     @property
@@ -64,9 +65,11 @@ class Model(eqx.Module):
 
     @property
     def size(self) -> int:
+        """The length of the parameter vector."""
         return self.free.size
 
     def initial(self, dtype) -> Array:
+        """The parameter vector of `init`, in `dtype`."""
         c = self.init
         parts = []
         if self.free.base:
@@ -80,6 +83,7 @@ class Model(eqx.Module):
         return jnp.concatenate([jnp.asarray(p, dtype).reshape(-1) for p in parts])
 
     def cone(self, theta, dtype) -> Cone:
+        """The Cone of the parameter vector `theta`, computed in `dtype`."""
         c = jax.tree.map(lambda x: jnp.asarray(x, dtype), self.init)
         theta = theta.astype(dtype)
         i = 0

@@ -104,7 +104,7 @@ def depth_misfit(res, weights, noise) -> float:
 # cap of any cone, so neither the height nor which way the axis points is determined.
 _PLANE_MISFIT = 1.5
 # The plane tests read a uniform subsample of about this many valid pixels (`disc_start` four
-# times as many): enough to resolve a plane to well within the noise.
+# times as many): a plane's three parameters need no more.
 PLANE_SAMPLES = 6000
 
 

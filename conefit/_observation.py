@@ -132,8 +132,8 @@ def observe_depth(
     # background; read as either, they pull the fitted rim in. The valid pixels there go too,
     # or the band's inner half alone would pull the rim out
     # (tests/test_fit.py::test_regression_occluder_across_the_edge_biases_no_height).
-    # Dropouts inside the object do not meet the outside's invalid pixels: the band keeps
-    # their surroundings.
+    # Dropouts inside the object do not meet the outside's invalid pixels and take nothing
+    # more from the band.
     if enclosed.any():
         cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
         crossing = enclosed & cv2.dilate((~valid & ~enclosed).astype(np.uint8), cross).astype(bool)
@@ -150,11 +150,12 @@ def observe_depth(
     ).astype(bool)
     band &= ~near_cut
     # Floored at _NOISE_FLOOR of the depth: a plane rendered in float64 has second differences
-    # at rounding level, against which the silhouette's pull on a fitted disc would read as a
-    # wrong minimum. And at the rounding of depths stored on a grid of steps q (a 16-bit PNG:
-    # q = 1 / depth scale; a stereo sensor's disparity, see `depth_step`), whose error, uniform
-    # in [-q/2, q/2], is q / sqrt(12) rms: on a smooth surface most second differences of such
-    # depths are 0 (tests/test_fit.py::test_depth_rounded_to_a_grid_converges).
+    # at rounding level, and against so small a noise level the depth residuals that a disc's
+    # fit keeps (pulled by its silhouette) would read as a wrong minimum. And at the rounding
+    # of depths stored on a grid of steps q (a 16-bit PNG: q = 1 / depth scale; a stereo
+    # sensor's disparity, see `depth_step`), whose error, uniform in [-q/2, q/2], is
+    # q / sqrt(12) rms: on a smooth surface most second differences of such depths are 0
+    # (tests/test_fit.py::test_depth_rounded_to_a_grid_converges).
     given = noise is not None
     if not given:
         noise = max(

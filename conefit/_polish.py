@@ -16,11 +16,7 @@ from ._solve import linearise_traced
 # would go further is not next to the solve's minimum, and the solve is left as it is. The
 # curvature's first secant is taken over _POLISH_PROBE of that std.
 POLISH_STEPS = 2
-
-
 _POLISH_MAX_SIGMA = 0.5
-
-
 _POLISH_PROBE = 0.05
 
 
@@ -36,26 +32,23 @@ def polished_linearisation(model, data, theta):
 
     With the cap hidden only the silhouette band sees h, on a weight far below the depth's, so
     a move of h by its own standard deviation changes the loss by much less than its float32
-    rounding (~1e-2 noise variances; see `MIN_REDUCTION`): Levenberg-Marquardt cannot tell
-    such a step from no progress and stops anywhere in a slab along h (0.1 of the solver's
-    own std of h, which is set by that small weight). A Newton step needs no loss: it reads
+    rounding (see `_options.MIN_REDUCTION`): Levenberg-Marquardt cannot tell such a step from
+    no progress and stops anywhere in a slab along h. A Newton step needs no loss: it reads
     the gradient g = j.r (j: the residuals' derivative along log h, J's last column), whose
     rows are the band's and are computed to float32 precision relative to themselves.
     Newton, not Gauss-Newton: the band's residuals are not small (a soft mask against a
     binary one), r.k is about half of j.j (k: the second derivative), and Gauss-Newton steps
-    along h overshoot by that much and oscillate (measured: each step -0.5 times the
-    previous). On tests/test_fit_noise.py's scene float32 fits' height is within 0.04 of its
-    std (about 1.3 um) rms of the float64 fit of the same image (11 draws; the spread over the
-    draws is 3.5e-5 m, the float64 one, against 1.2e-4 m without the polish).
+    along h overshoot by that much and oscillate. A polished float32 fit's height lies well
+    within its std of the float64 fit's of the same image
+    (tests/test_fit_noise.py::test_float32_height_polished_to_float64).
 
     The curvature j.j + r.k is g's secant (first over a probe step of _POLISH_PROBE std, then
     between Newton iterates while they are at least half a probe apart), not `jax.jvp` of
     `jax.jvp`, and every point, the probe's and the iterates', is evaluated by the one
-    `jacfwd` in a loop whose last pass is also the linearisation returned. Each copy of the
-    residual's tangent graph costs XLA seconds to compile: the second-order polish and a
-    separate Jacobian took 14 s of a first fit's 33 s of XLA compiles, against about 5 s for
-    this loop (seventh session) and none for `polished_jacobian`, which reuses `linearise_depth`.
-    Where the steps stop depends on g alone; the curvature sets only how fast they get there.
+    `jacfwd` in a loop whose last pass is also the linearisation returned: each copy of the
+    residual's tangent graph costs XLA seconds to compile, and this loop holds one
+    (`polished_jacobian`, which reuses `linearise_depth`, none). Where the steps stop depends
+    on g alone; the curvature sets only how fast they get there.
     """
     lin = lambda t: linearise_traced(model, data, t)
     if not polishes(data, model.free):
@@ -80,10 +73,9 @@ def depth_sees_height(J, r, data):
     """Whether the depth rows carry at least _POLISH_DEPTH_SHARE of the Fisher information on
     log h (J's last column; each block of rows in units of its own residuals' variance): the
     cap is in view, Levenberg-Marquardt's loss resolves moves of h by its std (a loss change
-    of 1/4 and more against float32's rounding of about 1e-2), and the polish is left out
-    (three Jacobians, 27 ms of a 640x480 fit). Measured on bench_fit's scenes: a share of
-    0.997 with the cap visible, where the polish moved h by at most 0.01 of its std; 1e-14
-    with it hidden, where it moved h by up to 1.3 std."""
+    of 1/4 and more against float32's rounding of about 1e-2), and the polish, three more
+    Jacobians, is left out. The share is near 1 with the cap in view and near 0 with it
+    hidden (tests/test_fit.py::test_polish_left_out_where_the_depth_sees_the_height)."""
     nd = data.depth_obs.shape[0]
     nb = data.band_w.shape[0]
     j = J[:, -1].astype(r.dtype)

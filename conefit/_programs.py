@@ -24,16 +24,9 @@ from ._solve import jacfwd_in, linearise_normal, solve_scaled
 
 @functools.partial(jax.jit, static_argnums=1)
 def initial_at(model, dtype):
-    """`model.initial(dtype)` from the host: one dispatch instead of a dozen eager operations
-    (0.3-0.5 ms against 4-5 ms a call, and a fit makes 10-20 calls). Equal to the eager value
-    to rounding (XLA may fuse the apex's base + h u into one multiply-add).
-
-    This and the other small programs `fit_depth` calls from the host are `jax.jit`, not
-    `eqx.filter_jit` (each leaf of a `Model`, a `DepthData` or a `Cone` is an array or a static
-    field): 0.02 against 0.08 ms of dispatch a call, alone. Some 24 such calls make a 640x480
-    fit: about 1.5 ms, which an A/B of whole fits (bench_fit's scene, 5 draws, alternated
-    processes) does not resolve from the machine's noise. (A profile had suggested 1 ms a
-    call; that was waiting on the Jacobian dispatched before.)"""
+    """`model.initial(dtype)` from the host: one dispatch instead of a dozen eager operations,
+    and a fit makes many such calls. Equal to the eager value to rounding (XLA may fuse the
+    apex's base + h u into one multiply-add)."""
     return model.initial(dtype)
 
 
@@ -43,8 +36,8 @@ def solve_depth(solver, model, data, theta0, max_steps, linearised=None):
     `fit_depth`'s with a solver other than its Levenberg-Marquardt (which runs from the host
     around `linearise_depth`, `_solvers.levenberg_marquardt_on_host`). `fit_depth` passes
     `linearised` from `linearise_depth`, the executable that also serves the polish and the
-    covariance: each copy of the residual's tangent graph in an executable costs XLA about
-    4 s to compile (2 cores), and the solve then holds one (its steps') instead of two."""
+    covariance: each copy of the residual's tangent graph in an executable costs XLA seconds
+    to compile, and the solve then holds one (its steps') instead of two."""
     n_real = count_real(data)
     return solve_scaled(
         depth_residuals,
@@ -60,24 +53,19 @@ def solve_depth(solver, model, data, theta0, max_steps, linearised=None):
 
 
 @jax.jit
-def depth_cost(model, data, theta):
-    r = depth_residuals(theta, (model, data))
-    return jnp.sum(r * r)
-
-
-@jax.jit
 def cone_of(model, theta):
+    """`model.cone(theta)` from the host, in theta's dtype."""
     return model.cone(theta, theta.dtype)
 
 
 @jax.jit
 def depth_residual_parts_at(model, data, theta):
+    """`depth_residual_parts` from the host (`_linearise.depth_residuals_at` joins them)."""
     return depth_residual_parts(theta, (model, data))
 
 
-# `jax.jit`, not `eqx.filter_jit` (every leaf of the model and the data is an array or a static
-# field): `fit_depth` calls it at every solver step from the host, and filter_jit's dispatch
-# took 0.7 ms more a call (640x480: 7.0 against 6.3 ms). Returns `linearise_normal`'s four.
+# `linearise_normal` from the host, at every step of `fit_depth`'s solver: `jax.jit` for its
+# cheaper dispatch (see above). Returns `linearise_normal`'s four.
 linearise_depth = jax.jit(linearise_normal)
 
 
@@ -86,17 +74,15 @@ linearise_depth = jax.jit(linearise_normal)
 matmul_at = jax.jit(lambda J, A: J.astype(A.dtype) @ A)
 
 
+# The float32 height polish's steps, from the host (`_linearise.polished_jacobian`).
 polish_update_at = jax.jit(polish_update)
-
-
 polish_keeps_at = jax.jit(polish_keeps)
-
-
 depth_sees_height_at = jax.jit(depth_sees_height)
 
 
 @jax.jit
 def cone_jacobian(model, theta):
+    """(the Cone's fields' Jacobian in theta, as a Cone of Jacobians; the Cone) at theta."""
     dtype = theta.dtype
     f = lambda th: model.cone(th, dtype)
     return jax.jacfwd(f)(theta), f(theta)
@@ -104,9 +90,11 @@ def cone_jacobian(model, theta):
 
 @jax.jit
 def pixel_rays_at(camera):
+    """`camera.pixel_rays()`, compiled (`_observation.pixel_rays_host` caches the result)."""
     return camera.pixel_rays()
 
 
+# The rendered-mask check of every fit's result (`_verdict.silhouette_disagreement`).
 render_mask_jit = jax.jit(render_mask, static_argnames="capped")
 
 
@@ -123,11 +111,12 @@ def apex_outside_rim(cone, camera):
     return jnp.where(sil["in_front"], jnp.max(n @ sil["a"] - h_e), jnp.inf)
 
 
-# The mask fitter's (`fit_masks`).
+# The mask fitter's programs (`fit_masks`).
 
 
 @eqx.filter_jit
 def solve_masks(solver, model, views, theta0, max_steps):
+    """`solve_scaled` on `mask_residuals`, in the residuals' dtype."""
     return solve_scaled(
         mask_residuals,
         solver,
@@ -142,23 +131,27 @@ def solve_masks(solver, model, views, theta0, max_steps):
 
 @jax.jit
 def mask_cost(model, views, theta):
+    """The mask fit's sum of squares at theta (the starts' ranking)."""
     r = mask_residuals(theta, (model, views))
     return jnp.sum(r * r)
 
 
 @jax.jit
 def mask_residuals_at(model, views, theta):
-    # Compiled: evaluated eagerly, the residuals dispatch hundreds of small operations.
+    """`mask_residuals` from the host, compiled: evaluated eagerly, they dispatch hundreds of
+    small operations."""
     return mask_residuals(theta, (model, views))
 
 
 @jax.jit
 def linearise_masks(model, views, theta):
-    # One forward pass, in the residuals' dtype (see `_fit._jacfwd_in`).
+    """(J, residuals) of `mask_residuals` from one forward pass, in the residuals' dtype
+    (`jacfwd_in`)."""
     return jacfwd_in(lambda t: mask_residuals(t, (model, views)), theta, views.edges[0].px.dtype)
 
 
 @eqx.filter_jit
 def ideal_pixels_at(camera, u, v):
+    """Ideal (undistorted) pixel coordinates of the image pixels (u, v)."""
     x, y = camera.undistort(u, v)
     return camera.fx * x + camera.cx, camera.fy * y + camera.cy

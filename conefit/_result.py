@@ -226,7 +226,10 @@ def _describe(fit: FitResult, words: Mapping[str, str]) -> str:
     what = "the views" if d.views else "the image"
     if item == RESULTS.converged:
         if d.dropped_pixels:
-            return f"converged ({d.dropped_pixels} mask pixels outside the largest region were ignored)"
+            return (
+                f"converged ({d.dropped_pixels} mask pixels outside the largest region were "
+                "ignored)"
+            )
         return "converged"
     if item == RESULTS.unidentified:
         message = f"{what} do not determine " if d.views else f"{what} does not determine "

@@ -61,8 +61,8 @@ def solve_scaled(
         dphi, _ = tangents
         model, data, theta0, scale, rms0, J0, r0 = args
         # The solver's first step linearises at phi = 0, where (J, r) are known already: one
-        # Jacobian fewer per solve (6.6 ms at 640x480 float32). A `cond` runs one branch
-        # (under `vmap`, as in `fit_depth_batch`, both, with the same result).
+        # Jacobian fewer per solve. A `cond` runs one branch (under `vmap`, as in
+        # `fit_depth_batch`, both, with the same result).
         at = lambda p: jacfwd_in(
             lambda t: residuals(t, (model, data)), theta0 + scale * p, eval_dtype
         )
@@ -95,7 +95,8 @@ def jacfwd_in(residuals, theta, eval_dtype):
     `fit_depth`'s `dtype`) but evaluates the residuals in float32, which `residuals` casts
     theta to first: the Jacobian's tangents are then float32 either way, and taking them from
     a float32 theta leaves XLA one cast of J instead of a float64 copy of every piece and
-    their concatenation (640x480: 9.0 -> 6.6 ms a Jacobian, to rounding the same J)."""
+    their concatenation, for the same J to rounding
+    (tests/test_fit.py::test_float32_jacobian_under_x64_is_the_float64_tangents_one)."""
     J, r = _jacfwd_eval(residuals, theta, eval_dtype)
     return J.astype(theta.dtype), r.astype(theta.dtype)
 
@@ -113,24 +114,23 @@ def _jacfwd_eval(residuals, theta, eval_dtype):
 def linearise_traced(model, data, theta):
     """(J, residuals) at theta, from one forward pass: the residuals as `jacfwd`'s aux, not
     a second evaluation (whose concatenation of the depth and gap residuals XLA CPU runs
-    3-4x slower than the pieces: 10 ms at 640x480), in the residuals' dtype (`jacfwd_in`)."""
+    slower than the pieces), in the residuals' dtype (`jacfwd_in`)."""
     return jacfwd_in(lambda t: depth_residuals(t, (model, data)), theta, data.depth_obs.dtype)
 
 
 def linearise_normal(model, data, theta):
-    """`linearise_traced` and its normal equations: (J, residuals, J^T J, J^T residuals), J in the
-    residuals' dtype and the other three in theta's.
+    """`linearise_traced` and its normal equations: (J, residuals, J^T J, J^T residuals), J in
+    the residuals' dtype and the other three in theta's.
 
     The host-driven solver (`_solvers.levenberg_marquardt_on_host`) needs the products at
-    every step. Formed by numpy they ran on OpenBLAS's threads, which spin for a while after
-    each call and took the 2 cores from XLA's next Jacobian: 1280x960 float64, 62 against
-    37 ms a Jacobian with OPENBLAS_NUM_THREADS=1 (a fit 2.6 -> 3.8 s). Here XLA forms them,
-    on its own threads, for 0.4 ms (640x480) to 4 ms (1280x960 float64) a call.
+    every step. XLA forms them here, on its own threads: formed by numpy they would run on
+    OpenBLAS's threads, which spin for a while after each call and take the cores from XLA's
+    next Jacobian.
 
     J itself is returned as the residuals computed it (float32 for a float32 fit under x64):
-    the solver's steps read only the products, and writing out a float64 copy of J took
-    0.9 ms of the 8.5 ms a 640x480 float32 call costs (the products are formed from J in
-    theta's dtype, the same numbers either way). Whoever reads J casts it."""
+    the solver's steps read only the products, and a float64 copy of J would be written out
+    for nothing (the products are formed from J in theta's dtype, the same numbers either
+    way). Whoever reads J casts it."""
     J_eval, r = _jacfwd_eval(
         lambda t: depth_residuals(t, (model, data)), theta, data.depth_obs.dtype
     )

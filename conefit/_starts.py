@@ -19,9 +19,9 @@ if TYPE_CHECKING:
 
 
 # Starts tried, best first, until one ends with noise-like residuals: up to 6 of the ranked
-# candidates, skipping any that nearly repeat one already taken (`distinct_starts`). 6, up
-# from 4, since `cone_from_widths` and `cone_from_cap` doubled the candidates: on
-# bench_init's scene 3 the four best-ranked were all too short and ended in one wrong minimum.
+# candidates, skipping any that nearly repeat one already taken (`distinct_starts`). Each axis
+# gives two candidates (`_cone_given_axis`, `cone_from_widths`), and the few best-ranked can
+# all be too short and end in one wrong minimum.
 MAX_STARTS = 6
 
 
@@ -30,15 +30,17 @@ MAX_STARTS = 6
 MAX_CANDIDATES = 2 + 5 * 2 * 2 + 2
 
 
+# `surface_samples`' smoothing (a Gaussian's sigma), pixels, for an object some 100 pixels
+# wide; a smaller one takes less (and a shorter baseline).
 _INIT_SMOOTH_PX = 2.0
 
 
-# The starts need only land in the right basin: 3000 samples, down from 6000 (fourteenth
-# session: the candidates of bench_fit's 640x480 scene 61-63 -> 43-44 ms; bench_init's
-# successes and failures unchanged by it).
+# The starts need only land in the right basin: the robust fits read a uniform subsample of
+# this many points, and of this many normals.
 _INIT_SAMPLES = 3000
 
 
+# The baseline of `surface_samples`' finite differences, pixels, at _INIT_SMOOTH_PX.
 _INIT_BASELINE_PX = 4
 
 
@@ -86,7 +88,7 @@ def surface_samples(obs: Observation, rng):
     inner[:, :k] = inner[:, -k:] = False
     points_all = np.stack([depth * ray_x, depth * ray_y, depth], -1)[valid]
     # The starts need only be rough (they are ranked, then refined on every pixel): a
-    # uniform subsample keeps the robust line and plane fits below at a few ms each.
+    # uniform subsample bounds the cost of the robust line and plane fits below.
     if len(points_all) > _INIT_SAMPLES:
         points_all = points_all[rng.choice(len(points_all), _INIT_SAMPLES, replace=False)]
     vi, ui = np.nonzero(inner)
@@ -117,6 +119,7 @@ def _apex_from_tangent_planes(p, n, size, start=None):
     return V
 
 
+# `apex_by_ransac`'s three-plane trials.
 _APEX_TRIALS = 256
 
 
@@ -125,8 +128,8 @@ def apex_by_ransac(p, n, size, rng):
     planes within 2e-3 of the scene's size of it), refined like `_apex_from_tangent_planes`
     from there. Its least-squares start is pulled off by the normals that smoothing spoils
     across a depth edge: looking into an open cone's open end, where the inner wall meets the
-    outer one, only 62% of them pass within a millimetre of the apex, and that fit ended
-    0.37 m from it (tests/test_fit.py::test_open_cone_open_end_visible)."""
+    outer one, many of them pass far from the apex, and the least-squares apex lands far off
+    (tests/test_init.py::test_apex_by_ransac_looking_into_an_open_end)."""
     if len(p) < 3:
         return None
     b = np.sum(n * p, 1)
@@ -177,10 +180,11 @@ def _axis_from_generatrices(points, V):
 
 def weighted_lstsq(A, b, w):
     """argmin_x sum (w (A x - b))^2 for a tall A of two columns, from the 2x2 normal equations
-    (LAPACK's SVD-based lstsq on a 6000 x 2 matrix costs 30x more and adds nothing at this
-    conditioning: the columns are a constant and an axial coordinate, or two unit-vector
-    components), formed column by column (a third faster than `A.T @ A` on the strided
-    matrix); a singular system gives NaN, which the callers' finiteness checks drop."""
+    (LAPACK's SVD-based lstsq costs far more and adds nothing at this conditioning: the
+    columns are a constant and an axial coordinate, or two unit-vector components), formed
+    from contiguous copies of the columns rather than `A.T @ A` on the strided matrix; a
+    singular system gives NaN, which the callers' finiteness checks drop
+    (tests/test_init.py::test_weighted_lstsq_against_lapack)."""
     w2 = w * w
     a0, a1 = np.ascontiguousarray(A[:, 0]), np.ascontiguousarray(A[:, 1])
     wa0, wa1 = w2 * a0, w2 * a1
@@ -243,12 +247,10 @@ def _cone_below(apex, u, zeta_apex, zeta, slope, size):
     return apex - h * u, u, h, h * slope
 
 
+# `cone_from_widths`: about this many points a slice along the axis, the passes that correct
+# the axis, and the least sine of the angle between the axis and the view.
 _WIDTH_BIN_POINTS = 40
-
-
 _WIDTH_ITERATIONS = 3
-
-
 _WIDTH_MIN_SINE = 0.3
 
 
@@ -318,18 +320,13 @@ def cone_from_widths(points, u, size):
     return _cone_below(apex, u, zeta_apex, zeta, slope, size)
 
 
+# `cone_from_cap`: the RANSAC trials and the subsample that scores them, the least share of
+# the points a cap holds, the best-scored planes tried, and the least ratio of the two
+# in-plane moments (a round patch, not a strip along a generatrix).
 _CAP_TRIALS = 300
-
-
 _CAP_TRIAL_POINTS = 1500
-
-
 _CAP_MIN_FRACTION = 0.1
-
-
 _CAP_PLANES = 8
-
-
 _CAP_ROUNDNESS = 0.5
 
 
@@ -390,10 +387,10 @@ def disc_moments(disc, u):
 
 def _cone_on_cap(points, inl, normal, thr, size):
     """`cone_from_cap`'s cone, given the cap's inliers and the plane's normal."""
-    # The lateral surface next to the rim lies within 3 noise levels of the plane too (40 of
-    # 860 inliers on tests/test_fit.py's visible cap, all on one side, moving the centroid
-    # 3% of r); the moments take the points within half that band, which keeps 87% of the
-    # cap's (a symmetric loss) and moves it 0.6% of r.
+    # The lateral surface next to the rim lies within 3 noise levels of the plane too, all on
+    # one side, and moves the centroid; the moments take the points within half that band,
+    # which loses cap points on every side alike
+    # (tests/test_init.py::test_cone_from_cap_on_a_visible_cap).
     centre = points[inl].mean(0)
     inl = np.abs((points - centre) @ normal) < 0.5 * thr
     if inl.sum() < 20:
@@ -440,9 +437,9 @@ def initial_candidates(obs: Observation, rng, capped: bool = True):
     candidates = [cone_from_apex(_apex_from_tangent_planes(p, n, size), points_all, size)]
     u_g = candidates[0][1]
     # An open cone seen into its open end spoils the least-squares apex (`apex_by_ransac`).
-    # Only there: on capped cones the extra start changed which of two equally good ends a
-    # solve reached, and at one of them a single rim pixel's depth, on the cap, dominated the
-    # covariance (height std 23x the others' in one of tests/test_fit_noise.py's 50 draws).
+    # Only there: on capped cones the extra start can change which of two equally good ends a
+    # solve reaches, and at one of them a single rim pixel's depth, on the cap, dominates the
+    # covariance (tests/test_fit_noise.py::test_regression_no_draw_reports_an_outlier_std).
     V = None if capped else apex_by_ransac(p, n, size, rng)
     if V is not None:
         candidates.append(cone_from_apex(V, points_all, size))
@@ -489,6 +486,7 @@ def distinct_starts(ranked, n, fields=lambda c: c):
 
 
 def to_world(camera: Camera, base_c, u_c):
+    """A start's base point and axis direction from `camera`'s frame to the world frame."""
     R = np.asarray(camera.R, np.float64)
     t = np.asarray(camera.t, np.float64)
     return R.T @ (base_c - t), R.T @ u_c

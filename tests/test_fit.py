@@ -724,7 +724,9 @@ def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
     obs = _observation.observe_depth(depth, HIDDEN, 1.0)
     data = _depth_data.make_depth_data(obs, HIDDEN, jnp.float32, None, True, 5e-5, 1.0)
     start = perturbed(TRUTH)
-    model = _model.Model(start, _model.tangent_basis(start.direction), _model.Free(True, True, True, True))
+    model = _model.Model(
+        start, _model.tangent_basis(start.direction), _model.Free(True, True, True, True)
+    )
     theta = _programs.initial_at(model, jnp.float64)
     J, r, G, g = _programs.linearise_depth(model, data, theta)
     # J as the float32 residuals computed it (`_linearise_normal`); the rest in theta's dtype.
@@ -974,7 +976,7 @@ def test_round_skipped_where_gauss_newton_promises_nothing(monkeypatch):
     depth0 = depth_of(TRUTH, HIDDEN)
     noisy = np.where(depth0 > 0, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
     skipped = conefit.fit_depth(noisy, HIDDEN)
-    monkeypatch.setattr(conefit._fit, "_gauss_newton_gain", lambda J, r: math.inf)
+    monkeypatch.setattr(conefit._rounds, "gauss_newton_gain", lambda J, r: math.inf)
     every = conefit.fit_depth(noisy, HIDDEN)
     assert skipped.converged and every.converged, (skipped.message, every.message)
     assert skipped.steps < every.steps, (skipped.steps, every.steps)
@@ -1009,7 +1011,11 @@ def test_polish_from_the_host_matches_the_jitted_loop():
             for f in ("base", "axis", "height", "radius")
         )
     )
-    model = conefit._model.Model(cone, conefit._model.tangent_basis(cone.direction), conefit._model.Free(True, True, True, True))
+    model = conefit._model.Model(
+        cone,
+        conefit._model.tangent_basis(cone.direction),
+        conefit._model.Free(True, True, True, True),
+    )
     sigma_logh = float(fit.std.height) / float(fit.cone.height)
     theta0 = model.initial(jnp.float64).at[-1].add(0.3 * sigma_logh)
     host = conefit._linearise.polished_jacobian(model, data, theta0)
@@ -1052,7 +1058,7 @@ def test_polish_left_out_where_the_depth_sees_the_height(monkeypatch):
 
 
 def test_regression_sandwich_covariance_of_a_noise_free_fit_is_finite():
-    """`_field_covariance`'s sandwich A^-1 B A^-1 where the depth's variance is floored (noise-
+    """`_covariance.field_covariance`'s sandwich A^-1 B A^-1 where the depth's variance is floored (noise-
     free depth: var_d = 1e-30) and the band's is not (1e-10): the Fisher-scaled basis the
     sandwich was inverted in then spans 20 orders of magnitude, Q^T A Q was singular to
     float64 rounding and the std NaN, which `_outcome` reads as "the image does not determine
@@ -1078,9 +1084,7 @@ def test_regression_sandwich_covariance_of_a_noise_free_fit_is_finite():
     for name, rows in (("base", G[0:3]), ("axis", G[3:6]), ("height", G[6]), ("radius", G[7])):
         object.__setattr__(Jc, name, rows)
     cone = _model.make_cone(np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.4, 0.15)
-    std, unidentified = _covariance.field_covariance(
-        fisher, Jc, cone, (True, False, True, True), (A, B)
-    )
+    std, unidentified = _covariance.field_covariance(fisher, Jc, cone, (A, B))
     assert unidentified == ()
     mp.mp.dps = 60
     Am, Bm = mp.matrix(A.tolist()), mp.matrix(B.tolist())
