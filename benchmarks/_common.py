@@ -74,15 +74,17 @@ def machine_lines():
     except OSError:
         pass
     try:
-        load = "%.2f %.2f %.2f" % os.getloadavg()
+        load = "{:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
     except OSError:
         load = "n/a"
     import jaxlib
 
     lines = [
-        f"- CPU: {model}, {os.cpu_count()} logical cores visible; load average before the run {load}",
-        f"- Python {platform.python_version()}, jax {jax.__version__}, jaxlib {jaxlib.__version__}, "
-        f"numpy {np.__version__}, backend {jax.default_backend()} ({jax.devices()[0].device_kind})",
+        f"- CPU: {model}, {os.cpu_count()} logical cores visible; "
+        f"load average before the run {load}",
+        f"- Python {platform.python_version()}, jax {jax.__version__}, "
+        f"jaxlib {jaxlib.__version__}, numpy {np.__version__}, "
+        f"backend {jax.default_backend()} ({jax.devices()[0].device_kind})",
         f"- XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}",
         f"- command: `{' '.join([os.path.basename(sys.executable)] + sys.argv)}`",
         f"- date: {time.strftime('%Y-%m-%d %H:%M %Z')}",

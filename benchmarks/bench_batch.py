@@ -25,7 +25,7 @@ Images per second are given for wall time and for CPU time (user + system of thi
 the machine is shared, and under load wall time measures the other jobs as much as this one.
 
 Run: `python benchmarks/bench_batch.py [--sizes 1 8 64] [--loop 8] [--repeats 2]
-[--devices 2] [--sizes-devices 8] [--memory-batch 64] [--results benchmarks/RESULTS_batch.md]`.
+[--devices 2] [--sizes-devices 8] [--memory-batch 64] [--results benchmarks/RESULTS.md]`.
 """
 
 from __future__ import annotations
@@ -134,7 +134,7 @@ def run_batches(sizes, loop, repeats, seed, with_loop=True):
         fit = conefit.fit_depth_batch(depths[:b], cam)  # compile + run
         jax.block_until_ready(fit.cone)
         w1, c1 = clock()
-        runs = timed(lambda: conefit.fit_depth_batch(depths[:b], cam).cone, repeats)
+        runs = timed(lambda b=b: conefit.fit_depth_batch(depths[:b], cam).cone, repeats)
         med_w = statistics.median(r[0] for r in runs)
         med_c = statistics.median(r[1] for r in runs)
         fit_cones = [
@@ -196,7 +196,7 @@ def main():
     ap.add_argument(
         "--memory-batch", type=int, default=64, help="batch size of the peak-memory child (0: none)"
     )
-    ap.add_argument("--results", default=os.path.join(HERE, "RESULTS_batch.md"))
+    ap.add_argument("--results", default=os.path.join(HERE, "RESULTS.md"))
     ap.add_argument("--child-json", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--probe-memory", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -277,9 +277,12 @@ def main():
             "",
             *header,
             "",
-            f"{RES} float32 depth, 1 mm noise, each image's cone moved slightly (see the script's docstring); "
-            f'median of {args.repeats} timed runs after warm-up. "vs loop": seconds per image of the loop over '
-            'those of the row (above 1: faster than the loop). "first call": the batch\'s first call, '
+            f"{RES} float32 depth, 1 mm noise, each image's cone moved slightly "
+            "(see the script's docstring); "
+            f'median of {args.repeats} timed runs after warm-up. "vs loop": '
+            "seconds per image of the loop over "
+            'those of the row (above 1: faster than the loop). "first call": '
+            "the batch's first call, "
             "compilation included.",
             "",
             table(
@@ -301,9 +304,12 @@ def main():
             ),
             "",
             (
-                f"Peak memory of a process fitting one batch of {args.memory_batch} {RES} float32 images (its "
-                f"programs loaded from the compilation cache the run above filled, so the compiler's own peak "
-                f"is not in it): {memory[0]:.0f} MiB (VmHWM; ru_maxrss {memory[1]:.0f} MiB, which Linux "
+                f"Peak memory of a process fitting one batch of {args.memory_batch} {RES} "
+                "float32 images (its "
+                "programs loaded from the compilation cache the run above filled, "
+                "so the compiler's own peak "
+                f"is not in it): {memory[0]:.0f} MiB (VmHWM; ru_maxrss {memory[1]:.0f} MiB, "
+                "which Linux "
                 "carries over from the parent)."
                 if memory
                 else ""

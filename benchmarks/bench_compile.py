@@ -65,8 +65,10 @@ def main(argv=None):
             times.append(time.perf_counter() - t0)
             steps.append(int(fit.steps))
         print(
-            f"{dtype.__name__}: first fit {first:.1f} s, XLA compile {sum(compiles.values()):.1f} s "
-            f"({', '.join(f'{k} {v:.1f}' for k, v in top)}); fit median {1e3 * statistics.median(times):.0f} ms, "
+            f"{dtype.__name__}: first fit {first:.1f} s, "
+            f"XLA compile {sum(compiles.values()):.1f} s "
+            f"({', '.join(f'{k} {v:.1f}' for k, v in top)}); "
+            f"fit median {1e3 * statistics.median(times):.0f} ms, "
             f"min {1e3 * min(times):.0f} ms, steps {steps}",
             flush=True,
         )

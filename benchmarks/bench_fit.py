@@ -20,9 +20,10 @@ fitter then evaluates its residuals in float32):
   seen. The bound is J^T J / sigma^2 inverted, J the Jacobian of `render_depth` (float64,
   `jax.jacfwd`) with respect to (apex, axis tangent (2), opening angle, height), over the
   pixels whose part (miss, lateral, cap: `conefit.intersect`) stays the same under +-1e-4
-  perturbations of every parameter (m or rad; about 0.05 pixel), grazing limb pixels included. With the cap hidden no such pixel sees
-  the height (the silhouette alone fixes it), so height and radius errors are reported in
-  units of the pixel footprint at the base centre's depth (z / f) instead.
+  perturbations of every parameter (m or rad; about 0.05 pixel), grazing limb pixels
+  included. With the cap hidden no such pixel sees the height (the silhouette alone fixes
+  it), so height and radius errors are reported in units of the pixel footprint at the base
+  centre's depth (z / f) instead.
 
 Variants at 640x480 float32: solver "lm" (default), "gauss-newton", "dogleg"; rtol = atol =
 1e-2, 1e-3 (the float32 default), 1e-5. Baseline in the same run: a hand-written
@@ -37,7 +38,7 @@ Pareto plot (`benchmarks/pareto.png`, matplotlib optional) of time against apex 
 with its data as CSV.
 
 Run: `python benchmarks/bench_fit.py [--draws 20] [--draws-large 6] [--cap hidden]
-[--results benchmarks/RESULTS_fit.md]`.
+[--results benchmarks/RESULTS.md]`.
 """
 
 from __future__ import annotations
@@ -240,8 +241,10 @@ def run_config(name, depths, cam, cone, bound, footprint, **kw):
         row[f"{p}_ratio"] = row[f"{p}_rms"] / bound[p] if bound[p] else float("nan")
         row[f"{p}_px"] = row[f"{p}_rms"] / footprint
     print(
-        f"  {name}: compile {row['compile_s']:.1f} s, fit {row['time_ms']:.0f} ms, steps {row['steps']}, "
-        f"apex {row['apex_ratio']:.2f}x CRB, h {row['height_px']:.3f} px, {row['converged']} converged",
+        f"  {name}: compile {row['compile_s']:.1f} s, fit {row['time_ms']:.0f} ms, "
+        f"steps {row['steps']}, "
+        f"apex {row['apex_ratio']:.2f}x CRB, h {row['height_px']:.3f} px, "
+        f"{row['converged']} converged",
         flush=True,
     )
     return row
@@ -355,7 +358,8 @@ def run_scipy(name, depths, cam, cone, bound, start, loss="linear", seed=0):
     for p in ("height", "radius"):
         row[f"{p}_rms"] = row[f"{p}_ratio"] = row[f"{p}_px"] = float("nan")
     print(
-        f"  {name}: fit {row['time_ms']:.0f} ms, {row['steps']} evaluations, apex {row['apex_ratio']:.2f}x CRB",
+        f"  {name}: fit {row['time_ms']:.0f} ms, {row['steps']} evaluations, "
+        f"apex {row['apex_ratio']:.2f}x CRB",
         flush=True,
     )
     return row
@@ -366,7 +370,7 @@ def run_scipy(name, depths, cam, cone, bound, start, loss="linear", seed=0):
 
 def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
     """The starting cone `fit_depth(depth, cam)` would use (a copy of its candidate ranking,
-    through private helpers of `conefit._fit`: a diagnostic that breaks loudly if they move)."""
+    through private helpers of conefit: a diagnostic that breaks loudly if they move)."""
     from conefit import _depth_data, _model, _observation, _programs, _starts
 
     t0 = time.perf_counter()
@@ -383,7 +387,9 @@ def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
     for base_c, u_c, h, r in cands:
         base_w, u_w = _starts.to_world(cam, base_c, u_c)
         cand = _model.make_cone(*(jnp.asarray(x, jnp.float64) for x in (base_w, u_w, h, r)))
-        model = _model.Model(cand, _model.tangent_basis(cand.direction), _model.Free(True, True, True, True))
+        model = _model.Model(
+            cand, _model.tangent_basis(cand.direction), _model.Free(True, True, True, True)
+        )
         res = np.asarray(
             _programs.linearise_depth(model, coarse, _programs.initial_at(model, jnp.float64))[1],
             np.float64,
@@ -419,7 +425,9 @@ def breakdown(depth, cam, repeats=5):
     tims = tims[1:]
     med = lambda k: statistics.median(t[k] for t in tims)
     data, start, obs = tims[0]["data"], tims[0]["start"], tims[0]["obs"]
-    model = _model.Model(start, _model.tangent_basis(start.direction), _model.Free(True, True, True, True))
+    model = _model.Model(
+        start, _model.tangent_basis(start.direction), _model.Free(True, True, True, True)
+    )
     theta = model.initial(jnp.float64)
     res_j = jax.jit(_depth_residuals.depth_residuals)
     jac_j = jax.jit(jax.jacfwd(_depth_residuals.depth_residuals))
@@ -431,7 +439,7 @@ def breakdown(depth, cam, repeats=5):
     rays_cached = jax.jit(lambda c: c.pixel_rays())
     jax.block_until_ready(rays_cached(cam))
     t_rays_cached = tm(lambda: jax.block_until_ready(rays_cached(cam)))
-    # What `_observe` does on every call: a fresh `jax.jit(lambda ...)`, traced and lowered anew.
+    # A fresh `jax.jit(lambda ...)` on every call: traced, lowered and compiled anew each time.
     t_rays_fresh = tm(lambda: jax.block_until_ready(jax.jit(lambda c: c.pixel_rays())(cam)))
     fit = conefit.fit_depth(d, cam)
     t_fit = tm(lambda: jax.block_until_ready(conefit.fit_depth(d, cam).cone))
@@ -633,7 +641,7 @@ def main(argv=None):
     ap.add_argument(
         "--results",
         default=None,
-        help="markdown file to write the section into (e.g. benchmarks/RESULTS_fit.md)",
+        help="markdown file to write the section into (e.g. benchmarks/RESULTS.md)",
     )
     ap.add_argument(
         "--plot", default=os.path.join(HERE, "pareto.png"), help="Pareto plot path (CSV beside it)"
@@ -641,7 +649,8 @@ def main(argv=None):
     ap.add_argument(
         "--from-raw",
         default=None,
-        help="rebuild the report (plot, memory probes) from the raw JSON a run leaves in the temp dir",
+        help="rebuild the report (plot, memory probes) from the raw JSON a run leaves in the "
+        "temp dir",
     )
     ap.add_argument("--probe-memory", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -658,7 +667,7 @@ def main(argv=None):
         rows, bounds, bd = raw["rows"], raw["bounds"], raw["breakdown"]
         lines = raw["lines"] + [
             f"- report (and memory probes) completed with `python {' '.join(argv_s)}`, "
-            f"load average then {'%.2f %.2f %.2f' % os.getloadavg()}"
+            f"load average then {'{:.2f} {:.2f} {:.2f}'.format(*os.getloadavg())}"
         ]
         mem = raw.get("memory") or (
             {}
@@ -683,8 +692,10 @@ def main(argv=None):
         footprint = float(np.asarray(cam.world_to_camera(cone.base))[2]) / float(cam.fx)
         bound["footprint"] = footprint
         print(
-            f"{res}: {bound['hits']} cone pixels, {bound['pixels']} stable; CRB apex {1e3 * bound['apex']:.4f} mm, "
-            f"axis {math.degrees(bound['axis']):.5f} deg, opening {math.degrees(bound['alpha']):.5f} deg; "
+            f"{res}: {bound['hits']} cone pixels, {bound['pixels']} stable; "
+            f"CRB apex {1e3 * bound['apex']:.4f} mm, "
+            f"axis {math.degrees(bound['axis']):.5f} deg, "
+            f"opening {math.degrees(bound['alpha']):.5f} deg; "
             f"footprint {1e3 * footprint:.2f} mm",
             flush=True,
         )
@@ -752,15 +763,20 @@ def report(rows, bounds, bd, mem, lines, args, wall, have_plot):
     cap = args.cap
     out = [f"## Fit speed and accuracy (cap {cap}), `benchmarks/bench_fit.py`", ""]
     out += lines + [
-        f"- total wall time {wall / 60:.1f} min; draws {args.draws} (1280x960: {args.draws_large}), seed {args.seed}",
+        f"- total wall time {wall / 60:.1f} min; draws {args.draws} "
+        f"(1280x960: {args.draws_large}), seed {args.seed}",
         "",
     ]
     out += [
         "Scene: base (0, 0.12, 1.0) m, height 0.4 m, radius 0.15 m, axis "
-        f"{tuple(AXES[cap].tolist())} (normalised), camera at the origin, same field of view at every resolution, "
-        "1 mm noise. Fit time: median wall time of `fit_depth(depth, camera)` from no guess, after a first "
-        "(compiling) call on the same data. Compile = first call - median. Errors: RMS over the draws, divided "
-        "by the Cramer-Rao bound from the depth Jacobian (stable pixels only); height and radius also in pixel "
+        f"{tuple(AXES[cap].tolist())} (normalised), camera at the origin, "
+        "same field of view at every resolution, "
+        "1 mm noise. Fit time: median wall time of `fit_depth(depth, camera)` from no guess, "
+        "after a first "
+        "(compiling) call on the same data. Compile = first call - median. "
+        "Errors: RMS over the draws, divided "
+        "by the Cramer-Rao bound from the depth Jacobian (stable pixels only); "
+        "height and radius also in pixel "
         "footprints (z_base / f) at each resolution.",
         "",
     ]
@@ -796,8 +812,10 @@ def report(rows, bounds, bd, mem, lines, args, wall, have_plot):
     out += [rows_table(rows, cap), ""]
     if cap == "hidden":
         out += [
-            "With the cap hidden the depth Jacobian has no height column on stable pixels: height and radius are "
-            "fixed by the silhouette alone, so they are given in pixel footprints (target: <= 0.25 px).",
+            "With the cap hidden the depth Jacobian has no height column on stable pixels: "
+            "height and radius are "
+            "fixed by the silhouette alone, so they are given in pixel footprints "
+            "(target: <= 0.25 px).",
             "",
         ]
     if bd:
@@ -808,29 +826,36 @@ def report(rows, bounds, bd, mem, lines, args, wall, have_plot):
                 ["piece", "ms"],
                 [
                     [
-                        "`_observe` (validity, distance transforms for the silhouette band, pixel rays)",
+                        "`_observation.observe_depth` (validity, distance transforms for the "
+                        "silhouette band, pixel rays)",
                         f"{1e3 * bd['observe']:.1f}",
                     ],
                     [
-                        "`pixel_rays` through a fresh `jax.jit(lambda ...)` each call (what `_observe` did up to 133e9e3: "
-                        "retraced and recompiled on every fit)",
+                        "`pixel_rays` through a fresh `jax.jit(lambda ...)` each call "
+                        "(retraced and recompiled on every call)",
                         f"{1e3 * bd['rays_fresh']:.1f}",
                     ],
                     [
-                        "`pixel_rays` through a jit compiled once (what it does now)",
+                        "`pixel_rays` through a jit compiled once (`_programs.pixel_rays_at`)",
                         f"{1e3 * bd['rays_cached']:.1f}",
                     ],
-                    ["`_make_data` (gather, pad, to device)", f"{1e3 * bd['make_data']:.1f}"],
                     [
-                        "initial candidates (`_initial_candidates`, numpy/OpenCV)",
+                        "`_depth_data.make_depth_data` (gather, pad, to device)",
+                        f"{1e3 * bd['make_data']:.1f}",
+                    ],
+                    [
+                        "initial candidates (`_starts.initial_candidates`, numpy/OpenCV)",
                         f"{1e3 * bd['candidates']:.1f}",
                     ],
                     [
-                        f"ranking {bd['n_candidates']} candidates by the fit's cost on the coarse pixels (one coarse `_jacobian` each, for its residuals)",
+                        f"ranking {bd['n_candidates']} candidates by the fit's cost on the "
+                        "coarse pixels (one coarse `_programs.linearise_depth` each, "
+                        "for its residuals)",
                         f"{1e3 * bd['ranking']:.1f}",
                     ],
                     [
-                        f"one residual evaluation ({bd['n_depth']} padded depth pixels for {bd['n_valid']}, "
+                        f"one residual evaluation ({bd['n_depth']} padded depth pixels "
+                        f"for {bd['n_valid']}, "
                         f"{bd['n_band']} band for {bd['n_band_real']})",
                         f"{1e3 * bd['residual']:.1f}",
                     ],
@@ -840,7 +865,8 @@ def report(rows, bounds, bd, mem, lines, args, wall, have_plot):
                         f"{1e3 * bd['fit']:.1f}",
                     ],
                     [
-                        f"`fit_depth` from that start as `init` ({bd['steps_from_start']} steps): solve + covariance",
+                        f"`fit_depth` from that start as `init` ({bd['steps_from_start']} steps): "
+                        "solve + covariance",
                         f"{1e3 * bd['fit_from_start']:.1f}",
                     ],
                 ],
@@ -858,28 +884,34 @@ def report(rows, bounds, bd, mem, lines, args, wall, have_plot):
                 ],
             ),
             "",
-            "Peak memory: `VmHWM` (peak resident set) from `/proc/self/status` at the end of a separate process "
+            "Peak memory: `VmHWM` (peak resident set) from `/proc/self/status` "
+            "at the end of a separate process "
             "(not `ru_maxrss`, which Linux carries over from the forking parent).",
             "",
         ]
     if have_plot:
         out += [
-            "Pareto plot: `benchmarks/pareto.png` (time against apex error / CRB), data in `benchmarks/pareto.csv`.",
+            "Pareto plot: `benchmarks/pareto.png` (time against apex error / CRB), "
+            "data in `benchmarks/pareto.csv`.",
             "",
         ]
     base = next((r for r in rows if r["config"] == "640x480 float32 lm"), None)
     if base:
         t_ok = base["time_ms"] <= 50
         c_ok = base["compile_s"] <= 10
+        depth_ok = max(base["apex_ratio"], base["axis_ratio"], base["alpha_ratio"]) <= 1.5
         out += [
             "### Targets",
             "",
-            f"- 640x480 float32 fit from no guess <= 50 ms after compile: **{'met' if t_ok else 'not met'}** "
-            f"({base['time_ms']:.0f} ms median, {base['time_min_ms']:.0f} ms best, {base['steps']:.0f} steps).",
+            "- 640x480 float32 fit from no guess <= 50 ms after compile: "
+            f"**{'met' if t_ok else 'not met'}** "
+            f"({base['time_ms']:.0f} ms median, {base['time_min_ms']:.0f} ms best, "
+            f"{base['steps']:.0f} steps).",
             f"- compile <= 10 s: **{'met' if c_ok else 'not met'}** ({base['compile_s']:.1f} s).",
-            f"- depth-determined parameters within 1.5x CRB (640x480): apex {base['apex_ratio']:.2f}x, axis "
+            "- depth-determined parameters within 1.5x CRB (640x480): "
+            f"apex {base['apex_ratio']:.2f}x, axis "
             f"{base['axis_ratio']:.2f}x, opening {base['alpha_ratio']:.2f}x "
-            f"(**{'met' if max(base['apex_ratio'], base['axis_ratio'], base['alpha_ratio']) <= 1.5 else 'not met'}**, "
+            f"(**{'met' if depth_ok else 'not met'}**, "
             f"{base['draws']} draws).",
             "",
         ]

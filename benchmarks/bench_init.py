@@ -50,15 +50,15 @@ ladder of sizes); the timing table separates those calls from the warm ones.
 
 Every new padded problem size compiles (about a minute on a loaded 2-core machine; 200 scenes
 have ~46 sizes) and leaves an executable, and its memory mappings, in the process: one process
-died at scene 52 on vm.max_map_count (LLVM "Unable to allocate section memory"). So the
-scenes run in child processes of `--chunk` scenes each (a child that dies hands the scenes it
-did not finish to the next one); `--cache DIR` (JAX's persistent
-compilation cache) lets later children load what earlier ones compiled; `--jsonl` keeps every
-scene's record, `--resume` skips scenes already in such files, `--from-jsonl` rebuilds the
-report without fitting.
+fitting them all runs out of vm.max_map_count after about 50 scenes (LLVM "Unable to allocate
+section memory"). So the scenes run in child processes of `--chunk` scenes each (a child
+that dies hands the scenes it did not finish to the next one); `--cache DIR` (JAX's
+persistent compilation cache) lets later children load what earlier ones compiled; `--jsonl`
+keeps every scene's record, `--resume` skips scenes already in such files, `--from-jsonl`
+rebuilds the report without fitting.
 
 Run: `python benchmarks/bench_init.py [--n 200] [--seed 0] [--cache /tmp/jaxcache]
-[--jsonl scenes.jsonl] [--results benchmarks/RESULTS_fit.md]`; one scene, verbose:
+[--jsonl scenes.jsonl] [--results benchmarks/RESULTS.md]`; one scene, verbose:
 `python benchmarks/bench_init.py --scene 17`.
 """
 
@@ -378,7 +378,7 @@ def machine_lines(argv):
     except (OSError, StopIteration):
         pass
     v = lambda p: md.version(p) if _installed(p) else "n/a"
-    load = "%.2f %.2f %.2f" % os.getloadavg()
+    load = "{:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
     try:
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         git = lambda *a: subprocess.run(
@@ -401,10 +401,13 @@ def machine_lines(argv):
     except OSError:
         commit = "unknown"
     return [
-        f"- CPU: {model}, {os.cpu_count()} logical cores (shared with other jobs; load average at start {load})",
+        f"- CPU: {model}, {os.cpu_count()} logical cores "
+        f"(shared with other jobs; load average at start {load})",
         f"- Python {platform.python_version()}, jax {jax.__version__}, jaxlib {v('jaxlib')}, "
-        f"optimistix {v('optimistix')}, equinox {v('equinox')}, lineax {v('lineax')}, numpy {np.__version__}, "
-        f"scipy {v('scipy')}, backend {jax.default_backend()}, x64 {'on' if jax.config.jax_enable_x64 else 'off'}",
+        f"optimistix {v('optimistix')}, equinox {v('equinox')}, lineax {v('lineax')}, "
+        f"numpy {np.__version__}, "
+        f"scipy {v('scipy')}, backend {jax.default_backend()}, "
+        f"x64 {'on' if jax.config.jax_enable_x64 else 'off'}",
         f"- conefit commit {commit}; date: {time.strftime('%Y-%m-%d %H:%M %Z')}",
         f"- command: `python {' '.join(argv)}`",
     ]
@@ -456,7 +459,8 @@ def lateral_margin_deg(p):
 
 
 def _percent(k, n):
-    """k / n in percent, truncated (not rounded) to 2 decimals: 189 of 191 is 98.95%, not 99.0%."""
+    """k / n in percent, truncated (not rounded) to 2 decimals: 189 of 191 is 98.95%,
+    not 99.0%."""
     return f"{math.floor(10000 * k / max(n, 1)) / 100:.2f}%"
 
 
@@ -493,9 +497,12 @@ def report(rows, args, argv, lines_machine, wall):
         + [""]
     )
     out += [
-        "Scenes and the success test: see the docstring of `benchmarks/bench_init.py` (h 0.1-0.6 m, "
-        "r/h 0.05-3 log-uniform, random axis, camera 0.6-3 m away, cap visible/hidden 50/50, 640x480 f=500, "
-        "1 mm noise, float32). Success: apex error < max(5 mm, 1% of the camera-apex distance), axis "
+        "Scenes and the success test: see the docstring of `benchmarks/bench_init.py` "
+        "(h 0.1-0.6 m, "
+        "r/h 0.05-3 log-uniform, random axis, camera 0.6-3 m away, cap visible/hidden 50/50, "
+        "640x480 f=500, "
+        "1 mm noise, float32). Success: apex error < max(5 mm, 1% of the camera-apex distance), "
+        "axis "
         "< 1 deg, height and radius within 5%.",
         "",
         table(
@@ -549,22 +556,33 @@ def report(rows, args, argv, lines_machine, wall):
     ok_i = sum(r["ok"] for r in ident)
     refused = sum(not r["converged"] for r in disc)
     out += [
-        f"Scenes whose camera sees the base disc only (the eye inside the cone continued past the base: the "
-        f"lateral surface is hidden behind the cap, so nothing in the image fixes the apex or the height): "
-        f"{len(disc)}; the fit said so (converged=False) on {refused} of them, and on {disc_ok} of them it "
-        f"recovered the disc (base within max(5 mm, 1% of the distance), axis within 1 deg, radius within 5%) "
-        f"and named the height unidentified (`disc_recovered` in bench_init.py; no strict success is possible "
-        f"there). Over the other {len(ident)} scenes: success {ok_i} ({100 * ok_i / max(len(ident), 1):.1f}%), "
-        f"false convergence {sum(r['false_conv'] for r in ident)}. Success, or the disc recovered on a disc-only "
+        "Scenes whose camera sees the base disc only "
+        "(the eye inside the cone continued past the base: the "
+        "lateral surface is hidden behind the cap, "
+        "so nothing in the image fixes the apex or the height): "
+        f"{len(disc)}; the fit said so (converged=False) on {refused} of them, "
+        f"and on {disc_ok} of them it "
+        "recovered the disc (base within max(5 mm, 1% of the distance), axis within 1 deg, "
+        "radius within 5%) "
+        "and named the height unidentified (`disc_recovered` in bench_init.py; "
+        "no strict success is possible "
+        f"there). Over the other {len(ident)} scenes: success {ok_i} "
+        f"({100 * ok_i / max(len(ident), 1):.1f}%), "
+        f"false convergence {sum(r['false_conv'] for r in ident)}. "
+        "Success, or the disc recovered on a disc-only "
         f"scene: {n_either} of {n} ({100 * n_either / n:.1f}%).",
         "",
     ]
     if with_oracle:
         out += [
-            f"**Against a perfect start.** Each scene is fitted a second time with `init` the true cone "
-            f"(`oracle_fit`): the estimator's answer where the start is perfect. That fit passes the success "
-            f"test, or recovers the disc on a disc-only scene, on {len(o_ok)} of {len(with_oracle)} scenes; from no "
-            f"guess the fit does so on **{len(got)} of those {len(o_ok)} ({_percent(len(got), len(o_ok))})**"
+            "**Against a perfect start.** Each scene is fitted a second time "
+            "with `init` the true cone "
+            "(`oracle_fit`): the estimator's answer where the start is perfect. "
+            "That fit passes the success "
+            "test, or recovers the disc on a disc-only scene, "
+            f"on {len(o_ok)} of {len(with_oracle)} scenes; from no "
+            f"guess the fit does so on **{len(got)} of those {len(o_ok)} "
+            f"({_percent(len(got), len(o_ok))})**"
             + (
                 f" (missed: scene{'s' * (len(missed) > 1)} {', '.join(map(str, missed))})"
                 if missed
@@ -573,10 +591,12 @@ def report(rows, args, argv, lines_machine, wall):
             + f". On the other {len(beyond)} scenes ("
             + ", ".join(map(str, beyond))
             + ") the fit from the truth fails "
-            "the test too: no start passes it there, because the image does not determine the cone to the test's "
+            "the test too: no start passes it there, "
+            "because the image does not determine the cone to the test's "
             "tolerances (few pixels under 1 mm noise, a lateral surface seen edge-on)"
             + (
-                f"; the fit from no guess passed on {len(lucky)} of them ({', '.join(map(str, lucky))})"
+                f"; the fit from no guess passed on {len(lucky)} of them "
+                f"({', '.join(map(str, lucky))})"
                 if lucky
                 else ""
             )
@@ -626,7 +646,8 @@ def report(rows, args, argv, lines_machine, wall):
                     md([max(warm)]) if warm else "n/a",
                 ],
                 [
-                    "first call of a problem size in its process (compile, or a load from the persistent cache)",
+                    "first call of a problem size in its process "
+                    "(compile, or a load from the persistent cache)",
                     len(cold),
                     md(cold),
                     md([min(cold)]) if cold else "n/a",
@@ -636,8 +657,9 @@ def report(rows, args, argv, lines_machine, wall):
         ),
         "",
         f"Solver steps (all rounds): median {statistics.median(steps):.0f}, max {max(steps)}; "
-        f"{len(seen)} distinct padded problem sizes (each compiles once per process; the persistent cache, when "
-        f"given, serves later processes)."
+        f"{len(seen)} distinct padded problem sizes "
+        "(each compiles once per process; the persistent cache, when "
+        "given, serves later processes)."
         if steps
         else "",
         "",
@@ -645,7 +667,8 @@ def report(rows, args, argv, lines_machine, wall):
     fails = [r for r in rows if not r["ok"]]
     if fails:
         out += [
-            f"### Failures ({len(fails)}); rebuild one with `python benchmarks/bench_init.py --seed {args.seed} --scene INDEX`",
+            f"### Failures ({len(fails)}); rebuild one with "
+            f"`python benchmarks/bench_init.py --seed {args.seed} --scene INDEX`",
             "",
         ]
         hdr = [
@@ -726,7 +749,8 @@ def report(rows, args, argv, lines_machine, wall):
             )
         out += [table(hdr, trs), ""]
         out += [
-            "Scene parameters of each failure (axis, base, eye, up in world metres; camera looks at the origin):",
+            "Scene parameters of each failure "
+            "(axis, base, eye, up in world metres; camera looks at the origin):",
             "",
             "```",
         ]
@@ -781,7 +805,7 @@ def main(argv=None):
     ap.add_argument(
         "--results",
         default=None,
-        help="markdown file to write the section into (e.g. benchmarks/RESULTS_fit.md)",
+        help="markdown file to write the section into (e.g. benchmarks/RESULTS.md)",
     )
     ap.add_argument(
         "--jsonl", default=None, help="write one JSON line per scene here as it finishes"
@@ -790,9 +814,11 @@ def main(argv=None):
         "--chunk",
         type=int,
         default=25,
-        help="fit this many scenes per child process (default 25; 0: all in this process). Every new "
+        help="fit this many scenes per child process (default 25; 0: all in this process). "
+        "Every new "
         "padded problem size leaves a compiled executable and its memory mappings behind; one "
-        "process hit vm.max_map_count (LLVM 'Unable to allocate section memory') after ~50 scenes",
+        "process runs out of vm.max_map_count (LLVM 'Unable to allocate section memory') after "
+        "~50 scenes",
     )
     ap.add_argument(
         "--resume",
@@ -811,12 +837,14 @@ def main(argv=None):
         "--from-jsonl",
         default=None,
         nargs="+",
-        help="rebuild the report from a --jsonl file of an earlier (possibly interrupted) run, fitting nothing",
+        help="rebuild the report from a --jsonl file of an earlier (possibly interrupted) run, "
+        "fitting nothing",
     )
     ap.add_argument(
         "--cache",
         default=None,
-        help="JAX persistent compilation cache directory (speeds up reruns; compile times then drop)",
+        help="JAX persistent compilation cache directory "
+        "(speeds up reruns; compile times then drop)",
     )
     args = ap.parse_args(argv)
     conefit.clear_when_maps_run_out()  # many problem sizes in one process
@@ -853,7 +881,8 @@ def main(argv=None):
             )
         else:
             lines_machine.append(
-                f"- report rebuilt from `{args.from_jsonl}`; the lines above describe the rebuild, not the run"
+                f"- report rebuilt from `{args.from_jsonl}`; "
+                "the lines above describe the rebuild, not the run"
             )
         args.n = len(rows)
         text = report(rows, args, argv_s, lines_machine, float("nan"))
@@ -937,8 +966,10 @@ def main(argv=None):
         print(
             f"[scene {i}] {'ok  ' if r['ok'] else 'FAIL'} h={p['height']:.3f} r/h={p['ratio']:.2f} "
             f"D={p['distance']:.2f} cap={'vis' if p['cap_visible'] else 'hid'} px={p['pixels']} "
-            f"apex={e.get('apex_mm', float('nan')):.2f}mm axis={e.get('axis_deg', float('nan')):.3f}deg "
-            f"h={100 * e.get('height_rel', float('nan')):.2f}% r={100 * e.get('radius_rel', float('nan')):.2f}% "
+            f"apex={e.get('apex_mm', float('nan')):.2f}mm "
+            f"axis={e.get('axis_deg', float('nan')):.3f}deg "
+            f"h={100 * e.get('height_rel', float('nan')):.2f}% "
+            f"r={100 * e.get('radius_rel', float('nan')):.2f}% "
             f"conv={r['converged']} t={r['seconds']:.2f}s {r.get('error', '')}",
             flush=True,
         )

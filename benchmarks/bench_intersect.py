@@ -13,9 +13,10 @@ cone about 1 m away (base (0, 0.12, 1), axis (0.2, -0.9, 0.4) normalised, height
 - the depth error of each float32 path against conefit float64 (max and RMS of
   |z - z_64| / z_64 over the pixels both hit), and the number of pixels whose hit/miss differs;
 - a far-camera row: the same cone 300 cone-sizes (h + r) further down the optical axis, the
-  focal length scaled so that it fills the image the same way, float32 RMS and max depth error relative to the cone's size.
+  focal length scaled so that it fills the image the same way, float32 RMS and max depth
+  error relative to the cone's size.
 
-Targets (issue): intersect float32 >= 5x the numpy float32 path's rays/s; float32 RMS depth
+Targets: intersect float32 >= 5x the numpy float32 path's rays/s; float32 RMS depth
 error <= 1e-6 of the distance; at 300 sizes float32 RMS <= 1e-4 of the size.
 
 Run: `python benchmarks/bench_intersect.py [--repeats 20] [--width 640 --height 480]`.
@@ -119,7 +120,7 @@ def main(argv=None):
         depth[("intersect", name)] = np.asarray(f_t(cone, oj, dj))
         depth[("render", name)] = np.asarray(f_r(cone, camera)).reshape(-1)
 
-        np_fn = lambda: textbook_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d)  # noqa: E731
+        np_fn = lambda o=o, d=d: textbook_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d)  # noqa: E731
         med, rate, best = summary(run_times(np_fn, repeats=max(3, args.repeats // 4), warmup=1), n)
         numpy_rate[name] = rate
         rows.append(
@@ -222,11 +223,14 @@ def main(argv=None):
     out += [
         "",
         "Targets:",
-        f"- intersect float32 >= 5x numpy float32 rays/s: full Hit {ratio:.1f}x -> {'met' if ratio >= 5 else 'NOT met'}; "
+        f"- intersect float32 >= 5x numpy float32 rays/s: full Hit {ratio:.1f}x -> "
+        f"{'met' if ratio >= 5 else 'NOT met'}; "
         f"t only (what numpy computes) {ratio_t:.1f}x -> {'met' if ratio_t >= 5 else 'NOT met'}; "
         f"render_depth {ratio_r:.1f}x -> {'met' if ratio_r >= 5 else 'NOT met'}",
-        f"- float32 RMS depth error <= 1e-6 of the distance: {rms32:.2e} -> {'met' if rms32 <= 1e-6 else 'NOT met'}",
-        f"- far camera float32 RMS <= 1e-4 of the size: {far32:.2e} -> {'met' if far32 <= 1e-4 else 'NOT met'}",
+        f"- float32 RMS depth error <= 1e-6 of the distance: {rms32:.2e} -> "
+        f"{'met' if rms32 <= 1e-6 else 'NOT met'}",
+        f"- far camera float32 RMS <= 1e-4 of the size: {far32:.2e} -> "
+        f"{'met' if far32 <= 1e-4 else 'NOT met'}",
     ]
     print("\n".join(out))
     return 0

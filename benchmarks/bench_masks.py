@@ -19,13 +19,13 @@ Scenes (scene `i` of seed `s` is drawn from `numpy.random.default_rng([s, i])`):
 A fit **succeeds** when the apex and base centre are within max(3 mm, 0.2% of D) of the
 truth, the axis within 0.5 degrees, and height and radius within 2%, or, for cones too small,
 thin or far for the masks' pixels to reach those, every field within 5 of the fit's own
-standard deviations (the issue's "converges":
-a fit in the right basin is far inside these, a wrong basin far outside). Where the apex's
-image lies inside the rim's image in every view, the masks are ellipses that say nothing of the
-apex: such a scene counts as right when the fit says so (`converged=False`, the axis or height
-in `.unidentified`). Reported beside
-it: the `converged` flag and false convergences (`converged` true but not a success).
-Writes its sections into `benchmarks/RESULTS.md` (`--out`), between `<!-- bench_masks_... -->` markers.
+standard deviations (a fit in the right basin is far inside these, a wrong basin far
+outside). Where the apex's image lies inside the rim's image in every view, the masks are
+ellipses that say nothing of the apex: such a scene counts as right when the fit says so
+(`converged=False`, the axis or height in `.unidentified`). Reported beside it: the
+`converged` flag and false convergences (`converged` true but not a success).
+Writes its sections into `benchmarks/RESULTS.md` (`--out`), between
+`<!-- bench_masks_... -->` markers.
 """
 
 from __future__ import annotations
@@ -226,10 +226,12 @@ def run_scenes(args):
         es = (
             ""
             if e is None
-            else f"apex {e['apex'] * 1e3:7.3f} mm axis {e['axis']:7.3f} deg h {e['height']:.2%} r {e['radius']:.2%}"
+            else f"apex {e['apex'] * 1e3:7.3f} mm axis {e['axis']:7.3f} deg "
+            f"h {e['height']:.2%} r {e['radius']:.2%}"
         )
         print(
-            f"scene {i:3d} {flag} conv={conv!s:5} {dt:6.1f} s D={D:.2f} r/h={rows[-1]['rh']:.2f} {es} {msg[:60]}",
+            f"scene {i:3d} {flag} conv={conv!s:5} {dt:6.1f} s D={D:.2f} "
+            f"r/h={rows[-1]['rh']:.2f} {es} {msg[:60]}",
             flush=True,
         )
     n = len(rows)
@@ -241,33 +243,44 @@ def run_scenes(args):
     flagged = sum((not r["converged"]) for r in rows)
     warm = sorted(r["time"] for r in rows)
     lines = [
-        f"### Convergence from no guess: {n} scenes (seed {args.seed}, scenes {args.first}-{args.first + n - 1}, "
+        f"### Convergence from no guess: {n} scenes "
+        f"(seed {args.seed}, scenes {args.first}-{args.first + n - 1}, "
         f"{args.flip:.0%} flipped)",
         "",
-        f"`python benchmarks/bench_masks.py --scenes {args.scenes} --first {args.first} --flip {args.flip}`",
+        f"`python benchmarks/bench_masks.py --scenes {args.scenes} --first {args.first} "
+        f"--flip {args.flip}`",
         "",
-        f"- scenes where some view shows the apex: {len(seen)}; succeeded (apex/base within max(3 mm, 0.2% D), "
-        f"axis 0.5 deg, h and r 2%, or every field within 5 std): **{n_ok_seen}/{len(seen)} = {n_ok_seen / max(len(seen), 1):.1%}**",
-        f"- scenes whose apex image lies inside the rim's image in every view (silhouettes are ellipses "
+        f"- scenes where some view shows the apex: {len(seen)}; "
+        "succeeded (apex/base within max(3 mm, 0.2% D), "
+        "axis 0.5 deg, h and r 2%, or every field within 5 std): "
+        f"**{n_ok_seen}/{len(seen)} = {n_ok_seen / max(len(seen), 1):.1%}**",
+        "- scenes whose apex image lies inside the rim's image in every view "
+        "(silhouettes are ellipses "
         f"only, so axis sign and height are not determined): {len(hidden)}; reported as such "
-        f"(`converged=False`, axis or height in `unidentified`): {sum(r['ok'] for r in hidden)}/{len(hidden)}",
-        f"- all scenes, each counted right when it succeeded or, apex hidden, was flagged: {n_ok}/{n} = {n_ok / n:.1%}",
-        f"- `converged=False` (flagged): {flagged}; false convergences (converged but wrong): {len(false_conv)}"
+        "(`converged=False`, axis or height in `unidentified`): "
+        f"{sum(r['ok'] for r in hidden)}/{len(hidden)}",
+        "- all scenes, each counted right when it succeeded or, apex hidden, was flagged: "
+        f"{n_ok}/{n} = {n_ok / n:.1%}",
+        f"- `converged=False` (flagged): {flagged}; "
+        f"false convergences (converged but wrong): {len(false_conv)}"
         + (f" (scenes {', '.join(str(r['i']) for r in false_conv)})" if false_conv else ""),
-        f"- fit time per scene, compiles included: median {warm[n // 2]:.1f} s, min {warm[0]:.1f} s, max {warm[-1]:.1f} s",
+        f"- fit time per scene, compiles included: median {warm[n // 2]:.1f} s, "
+        f"min {warm[0]:.1f} s, max {warm[-1]:.1f} s",
         "",
     ]
     bad = [r for r in rows if not r["ok"]]
     if bad:
         lines += [
-            "| scene | D (m) | r/h | h (m) | converged | apex err (mm) | axis err (deg) | message |",
+            "| scene | D (m) | r/h | h (m) | converged | apex err (mm) | axis err (deg) "
+            "| message |",
             "|---|---|---|---|---|---|---|---|",
         ]
         for r in bad:
             e = r["e"] or {}
             lines.append(
                 f"| {r['i']} | {r['D']:.2f} | {r['rh']:.2f} | {r['h']:.2f} | {r['converged']} | "
-                f"{e.get('apex', float('nan')) * 1e3:.2f} | {e.get('axis', float('nan')):.2f} | {r['msg'][:70]} |"
+                f"{e.get('apex', float('nan')) * 1e3:.2f} | {e.get('axis', float('nan')):.2f} | "
+                f"{r['msg'][:70]} |"
             )
         lines.append("")
     return lines
@@ -301,14 +314,17 @@ def run_table(args):
     lines = [
         "### Time and error against views and resolution",
         "",
-        "The issue's scene (0.4 m cone, cameras 1.2 m away, evenly spaced azimuths, 27 deg above the "
-        "base plane), clean masks, no guess (one view: `fixed=('height',)` from a start 2 cm and 5 deg "
+        "The reference scene (0.4 m cone, cameras 1.2 m away, evenly spaced azimuths, "
+        "27 deg above the "
+        "base plane), clean masks, no guess "
+        "(one view: `fixed=('height',)` from a start 2 cm and 5 deg "
         f"off), float32. Fit time: median of {args.repeats} fits after the first (which compiles); "
         "compile: the first call minus a warm one.",
         "",
         f"`python benchmarks/bench_masks.py --table --repeats {args.repeats}`",
         "",
-        "| views | resolution | f (px) | edge points | fit (s) | first call (s) | steps | apex err (mm) | axis err (deg) | height err (mm) | radius err (mm) |",
+        "| views | resolution | f (px) | edge points | fit (s) | first call (s) | steps "
+        "| apex err (mm) | axis err (deg) | height err (mm) | radius err (mm) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     configs = [(v, (640, 480), 500.0) for v in (1, 2, 3, 4, 6)] + [
@@ -340,8 +356,10 @@ def run_table(args):
         n_edges = sum(int(np.sum(m[:, 1:] != m[:, :-1]) + np.sum(m[1:] != m[:-1])) for m in masks)
         med = float(np.median(times))
         lines.append(
-            f"| {views} | {size[0]}x{size[1]} | {f:g} | {n_edges} | {med:.2f} | {first:.1f} | {int(res.steps)} | "
-            f"{e['apex'] * 1e3:.3f} | {e['axis']:.4f} | {e['height'] * 0.4e3:.3f} | {e['radius'] * 0.15e3:.3f} |"
+            f"| {views} | {size[0]}x{size[1]} | {f:g} | {n_edges} | {med:.2f} | {first:.1f} | "
+            f"{int(res.steps)} | "
+            f"{e['apex'] * 1e3:.3f} | {e['axis']:.4f} | {e['height'] * 0.4e3:.3f} | "
+            f"{e['radius'] * 0.15e3:.3f} |"
         )
         print(lines[-1], flush=True)
     lines.append("")
@@ -363,7 +381,8 @@ def main():
     p.add_argument(
         "--out",
         default=os.path.join(os.path.dirname(__file__), "RESULTS.md"),
-        help="markdown file whose bench_masks sections are replaced (default benchmarks/RESULTS.md)",
+        help="markdown file whose bench_masks sections are replaced "
+        "(default benchmarks/RESULTS.md)",
     )
     args = p.parse_args()
     if args.scene is not None:

@@ -8,9 +8,10 @@ through pixel centres by OpenCV's convention) it renders them; otherwise the flo
 ray-triangle test of `tests/helpers.py` (`mesh_depth`) does (the renderer is named in the
 output). The two build the same kind of mesh but start the polygon at other angles about the
 axis, so their images differ where the facets' edges fall (20 facets: 23 and 109 pixels of
-the silhouette, depths by up to 12 and 29 mm at grazing pixels; 256 facets: no pixel, 0.3 mm). The facets depart from the cone by up to
-delta = r (1 - cos(pi / N)) (1.85 mm for N = 20, r = 0.15 m), smoothly within each facet, so
-the image's own noise estimate (second differences) sees none of it.
+the silhouette, depths by up to 12 and 29 mm at grazing pixels; 256 facets: no pixel,
+0.3 mm). The facets depart from the cone by up to delta = r (1 - cos(pi / N)) (1.85 mm for
+N = 20, r = 0.15 m), smoothly within each facet, so the image's own noise estimate (second
+differences) sees none of it.
 
 With Open3D, the 1024-facet meshes are also cast through the rays of Open3D's own
 `create_rays_pinhole`, which centres pixel u at u + 0.5, and fitted with the same K and with
@@ -223,8 +224,10 @@ def main(argv=None):
         "",
     ]
     lines += [
-        "Scenes, meshes and noise: the docstring of `benchmarks/bench_mesh.py`. delta = r (1 - cos(pi / N)), the "
-        "facets' largest departure from the cone; `noise` is what the fit is judged against (estimated: "
+        "Scenes, meshes and noise: the docstring of `benchmarks/bench_mesh.py`. "
+        "delta = r (1 - cos(pi / N)), the "
+        "facets' largest departure from the cone; `noise` is what the fit is judged against "
+        "(estimated: "
         "from the image's second differences). Errors against the true cone, mm (axis: degrees).",
         "",
     ]
@@ -252,7 +255,8 @@ def main(argv=None):
         lines += [
             "",
             "Pixel centres: the 1024-facet meshes, noise-free, through the rays of Open3D's own "
-            "`RaycastingScene.create_rays_pinhole(K, I, 640, 480)`, which centres pixel u at u + 0.5 "
+            "`RaycastingScene.create_rays_pinhole(K, I, 640, 480)`, "
+            "which centres pixel u at u + 0.5 "
             "(OpenCV and conefit: at u), fitted with that K and with cx, cy - 0.5:",
             "",
         ]

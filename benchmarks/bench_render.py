@@ -15,9 +15,10 @@ view). Reported, all in the same run:
   rays/s, and the depth error against conefit float64 on pixels both hit, plus the number of
   pixels whose hit/miss differs (the polygonal silhouette).
 
-Targets (issue): conefit float32 render_depth at 640x480 more rays/s than Open3D's best
-configuration at 1024 segments, with lower depth error than Open3D at 4096 segments; later,
-render_depth float32 >= 8x the numpy float32 path.
+Targets: conefit float32 render_depth at 640x480 more rays/s than Open3D's best
+configuration at 1024 segments, with lower depth error than Open3D at 4096 segments;
+render_depth float32 >= 8x the numpy float32 path; render_soft_mask float32 >= 8x the
+numpy + OpenCV soft mask.
 
 Run: `python benchmarks/bench_render.py [--repeats 20] [--no-open3d]`.
 """
@@ -75,7 +76,8 @@ def make_scene(W, H, dtype):
 
 
 def depth_errors(z, z_ref):
-    """(RMS m, max m, RMS relative to depth, pixels whose hit/miss differs); z = 0 or inf is a miss."""
+    """(RMS m, max m, RMS relative to depth, pixels whose hit/miss differs); z = 0 or inf is a
+    miss."""
     hit = np.isfinite(z) & (z > 0)
     hit_ref = np.isfinite(z_ref) & (z_ref > 0)
     both = hit & hit_ref
@@ -118,7 +120,7 @@ def open3d_rows(directions, z_ref, repeats):
         z = scene.cast_rays(rays_t)["t_hit"].numpy()  # builds the BVH
         setup = time.perf_counter() - t0
         times = run_times(
-            lambda: scene.cast_rays(rays_t)["t_hit"].numpy(), repeats=repeats, warmup=1
+            lambda scene=scene: scene.cast_rays(rays_t)["t_hit"].numpy(), repeats=repeats, warmup=1
         )
         med, rate, best = summary(times, rays.shape[0])
         rms, mx, rel, flips = depth_errors(z, z_ref)
@@ -139,7 +141,8 @@ def open3d_rows(directions, z_ref, repeats):
         )
     return (
         rows,
-        f"Open3D {o3d.__version__} (its own thread pool; all {len(__import__('os').sched_getaffinity(0))} cores).",
+        f"Open3D {o3d.__version__} (its own thread pool; "
+        f"all {len(__import__('os').sched_getaffinity(0))} cores).",
     )
 
 
@@ -186,7 +189,7 @@ def main(argv=None):
         # The numpy baseline on the same rays (float32).
         d = pixel_directions(W, H, f, np.float32)
         o = np.zeros_like(d)
-        np_fn = lambda: textbook_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d)  # noqa: E731
+        np_fn = lambda o=o, d=d: textbook_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d)  # noqa: E731
         med, rate, best = summary(run_times(np_fn, repeats=max(3, args.repeats // 4), warmup=1), n)
         numpy_rate[W] = rate
         rows.append(
@@ -204,7 +207,7 @@ def main(argv=None):
         if W == 640:
             # The soft mask as numpy + OpenCV code would make it: the textbook hard mask, its
             # signed distance from two distance transforms, a sigmoid (sigma = 1 px).
-            def np_soft():
+            def np_soft(o=o, d=d, H=H, W=W):
                 hit = (
                     np.isfinite(textbook_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d))
                     .reshape(H, W)
@@ -290,7 +293,8 @@ def main(argv=None):
     )
     out += [
         "",
-        "Depth errors are against conefit.render_depth float64 at the same size, on pixels both hit.",
+        "Depth errors are against conefit.render_depth float64 at the same size, "
+        "on pixels both hit.",
         "",
     ]
 
@@ -300,7 +304,8 @@ def main(argv=None):
     ratio = r32["rate"] / numpy_rate[640]
     out.append("Targets:")
     out.append(
-        f"- render_depth float32 640x480 >= 8x numpy float32: {ratio:.1f}x -> {'met' if ratio >= 8 else 'NOT met'}"
+        f"- render_depth float32 640x480 >= 8x numpy float32: {ratio:.1f}x -> "
+        f"{'met' if ratio >= 8 else 'NOT met'}"
     )
     s32 = next(
         r
@@ -319,8 +324,10 @@ def main(argv=None):
         r4096 = next(r for r in o3d_rows if "resolution 4096" in r["label"])
         faster = r32["rate"] > best1024["rate"]
         out.append(
-            f"- render_depth float32 rays/s > Open3D's best at 1024 segments ({fmt_rate(best1024['rate'])}): "
-            f"{fmt_rate(r32['rate'])} -> {'met' if faster else 'NOT met'} ({r32['rate'] / best1024['rate']:.2f}x)"
+            "- render_depth float32 rays/s > Open3D's best at 1024 segments "
+            f"({fmt_rate(best1024['rate'])}): "
+            f"{fmt_rate(r32['rate'])} -> {'met' if faster else 'NOT met'} "
+            f"({r32['rate'] / best1024['rate']:.2f}x)"
         )
         better = r32["rms"] < r4096["rms"]
         out.append(

@@ -39,7 +39,7 @@ from bench_init import machine_lines, replace_section, table  # noqa: E402
 from numpy_reference import textbook_intersect  # noqa: E402
 
 import conefit  # noqa: E402
-from conefit import (
+from conefit import (  # noqa: E402
     _depth_data,
     _linearise,
     _model,
@@ -81,7 +81,9 @@ def main(argv=None):
     # conefit: the fit's own residual function and Jacobian, compiled, data on the device.
     obs = _observation.observe_depth(depth, cam, 1.0)
     data = _depth_data.make_depth_data(obs, cam, jnp.float32, None, True, 5e-5, 1.0)
-    model = _model.Model(cone, _model.tangent_basis(cone.direction), _model.Free(True, True, True, True))
+    model = _model.Model(
+        cone, _model.tangent_basis(cone.direction), _model.Free(True, True, True, True)
+    )
     theta = model.initial(jnp.float64)
     res = lambda: jax.block_until_ready(_linearise.depth_residuals_at(model, data, theta))
     jac = lambda: jax.block_until_ready(_programs.linearise_depth(model, data, theta))
@@ -156,7 +158,7 @@ def main(argv=None):
     nd, nb = int(valid.sum()), int(band.sum())
     rows.append(
         [
-            "conefit residuals (`_residuals_at`, float32)",
+            "conefit residuals (`_linearise.depth_residuals_at`, float32)",
             f"{1e3 * m_res:.2f}",
             f"{1e3 * b_res:.2f}",
             f"{m_nres / m_res:.1f}x",
@@ -164,7 +166,7 @@ def main(argv=None):
     )
     rows.append(
         [
-            "conefit residuals + Jacobian (`_jacobian`, jacfwd, 7 columns)",
+            "conefit residuals + Jacobian (`_programs.linearise_depth`, jacfwd, 7 columns)",
             f"{1e3 * m_jac:.2f}",
             f"{1e3 * b_jac:.2f}",
             f"{m_njac / m_jac:.1f}x",
@@ -183,15 +185,18 @@ def main(argv=None):
     )
     text = "\n".join(
         [
-            "## The fit's residual evaluation against numpy + OpenCV (`benchmarks/bench_residual.py`)",
+            "## The fit's residual evaluation against numpy + OpenCV "
+            "(`benchmarks/bench_residual.py`)",
             "",
         ]
         + lines
         + [
             "",
             f"640x480 float32, {nd} valid pixels ({len(data.depth_obs)} padded), {nb} band pixels "
-            f"({len(data.band_obs)} padded), band crop {r1 - r0}x{c1 - c0}; conefit compile (residuals and Jacobian) "
-            f"{compile_s:.1f} s; medians of {args.repeats} calls (numpy: {n_rep}) after one warm-up. "
+            f"({len(data.band_obs)} padded), band crop {r1 - r0}x{c1 - c0}; "
+            "conefit compile (residuals and Jacobian) "
+            f"{compile_s:.1f} s; medians of {args.repeats} calls (numpy: {n_rep}) "
+            "after one warm-up. "
             "\"vs numpy\": the numpy row's median over this row's.",
             "",
         ]

@@ -284,11 +284,13 @@ def _camera_table(title, cam_rows):
     conv = sum(r["converged"] for r in cam_rows)
     false_conv = sum(r["converged"] and not r["ok"] for r in cam_rows)
     lines = [
-        f"### {title}: {len(cam_rows)} scenes; success {ok}, converged flag {conv}, false convergence {false_conv}",
+        f"### {title}: {len(cam_rows)} scenes; success {ok}, converged flag {conv}, "
+        f"false convergence {false_conv}",
         "",
     ]
     lines += [
-        "| scene | camera | f px | k1 | cap | r/h | pixels | apex err mm | axis err deg | h err % | r err % | success | converged | s | message |",
+        "| scene | camera | f px | k1 | cap | r/h | pixels | apex err mm | axis err deg "
+        "| h err % | r err % | success | converged | s | message |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in cam_rows:
@@ -327,14 +329,16 @@ def _sensor_table(sensor_rows):
     lines = [
         "### Sensor-like depth, bench_fit's 640x480 scenes",
         "",
-        "| cap | depth | robust | converged | apex err mm | axis err deg | h err mm | h std mm | r err mm | message |",
+        "| cap | depth | robust | converged | apex err mm | axis err deg | h err mm | h std mm "
+        "| r err mm | message |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sensor_rows:
         msg = r["message"] if len(r["message"]) < 90 else r["message"][:87] + "..."
         lines.append(
             f"| {r['cap']} | {r['case']} | {r['robust']} | {'yes' if r['converged'] else 'no'} | "
-            f"{r['apex_mm']:.3f} | {r['axis_deg']:.3f} | {r['height_mm']:+.3f} | {r['std_height_mm']:.3f} | "
+            f"{r['apex_mm']:.3f} | {r['axis_deg']:.3f} | {r['height_mm']:+.3f} | "
+            f"{r['std_height_mm']:.3f} | "
             f"{r['radius_mm']:+.3f} | {msg} |"
         )
     return lines

@@ -10,9 +10,12 @@ Sections (640x480, the scene of `bench_intersect.py`, float32 unless said):
    `Camera.pixel_rays` / `_undistort`), and against a pixel grid whose no-distortion branch
    skips the implicit-function correction term; XLA's cost analysis (flops, bytes per pixel).
 2. intersect: the full `Hit`, `.t` only, `(t, part)`, the three normal components unstacked,
-   the parts materialised by a run-time `lax.cond` before stacking, and the same work split into two executables (t and part packed into one signed array by
-   the first, normals from the hit point by the second).
-3. render_soft_mask with its direction-search loop unrolled (written for the 256+2-direction search of 5520740 and before; it now follows `_N_DIRECTIONS`, 32 since a77e6e0, and leaves out the ellipse normals and Newton steps of `_render._signed_distance`).
+   the parts materialised by a run-time `lax.cond` before stacking, and the same work split
+   into two executables (t and part packed into one signed array by the first, normals from
+   the hit point by the second).
+3. render_soft_mask with its direction-search loop unrolled (over `_render._N_DIRECTIONS`
+   sampled directions and the two tangents; it leaves out the ellipse normals and Newton
+   steps of `_render._signed_distance`).
 4. Threads and XLA flags: section 1's two main rows re-run in subprocesses pinned to one core
    (`taskset -c 0`) and with `XLA_FLAGS` variants.
 
@@ -35,7 +38,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import (
+from _common import (  # noqa: E402
     AXIS,
     BASE,
     FOCAL,
@@ -45,7 +48,7 @@ from _common import (
     pixel_directions,
     run_times,
     table,
-)  # noqa: E402
+)
 
 import conefit  # noqa: E402
 from conefit._camera import _undistort  # noqa: E402
@@ -181,8 +184,9 @@ def experiment_two_executables(cone, o, d):
 
 
 def experiment_soft_mask(unroll):
-    """render_soft_mask with `_signed_distance`'s 258-step `fori_loop` unrolled `unroll`
-    times (the library's loop is `unroll=1`): each step reads and writes two image-sized
+    """render_soft_mask with a reduced `_signed_distance` (the `_N_DIRECTIONS` sampled
+    directions and the two tangents, no ellipse normals or Newton steps) whose search
+    `fori_loop` is unrolled `unroll` times: each step reads and writes two image-sized
     arrays, so the rolled loop is memory-bound; unrolled, XLA fuses `unroll` steps per pass."""
 
     def signed_distance(sil, px, py):
@@ -339,10 +343,10 @@ def section_soft(repeats):
         cone, camera = scene(dtype)
         ref = np.asarray(jax.jit(conefit.render_soft_mask)(cone, camera))
         for label, fn in (
-            ("conefit.render_soft_mask (library, unroll 1)", conefit.render_soft_mask),
+            ("conefit.render_soft_mask (library)", conefit.render_soft_mask),
             ("EXPERIMENT: search loop unroll=8", experiment_soft_mask(8)),
             (
-                "EXPERIMENT: search loop fully unrolled (258)",
+                f"EXPERIMENT: search loop fully unrolled ({_N_DIRECTIONS + 2})",
                 experiment_soft_mask(_N_DIRECTIONS + 2),
             ),
         ):
@@ -439,7 +443,8 @@ def main(argv=None):
         "",
         tab,
         "",
-        f"Two-executable normals differ from the library's by at most {dn:.1e} (float32; from the rounded hit point).",
+        f"Two-executable normals differ from the library's by at most {dn:.1e} "
+        "(float32; from the rounded hit point).",
         "",
     ]
     out += ["### 3. render_soft_mask: the search loop", "", section_soft(args.repeats), ""]

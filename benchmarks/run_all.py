@@ -1,7 +1,8 @@
 """Regenerate the measured sections of `benchmarks/RESULTS.md` with one command.
 
     python benchmarks/run_all.py            # everything (hours on 2 cores: the 200-scene runs)
-    python benchmarks/run_all.py --quick    # fewer repeats and draws, no 200-scene runs or bench_unseen (~20 min)
+    python benchmarks/run_all.py --quick    # fewer repeats and draws, no 200-scene runs
+                                            # or bench_unseen (~20 min)
     python benchmarks/run_all.py --only fit masks_table   # some steps
 
 Each step runs one benchmark script in a child process (so that compiled programs and their

@@ -12,9 +12,10 @@ import numpy as np
 from . import _jit_cache
 from ._camera import Camera
 from ._depth_residuals import DepthData
-from ._model import Model, tangent_basis
+from ._model import Model
 from ._observation import Observation, ideal_px, observe_depth
 from ._options import FitOptions
+from ._programs import tangent_basis_at
 
 
 def count_real_host(data) -> int:
@@ -138,4 +139,4 @@ class DepthProblem:
 
     def model(self, cone, free) -> Model:
         """The parameterisation about `cone`, its axis's tangent plane as the axis's basis."""
-        return Model(cone, tangent_basis(cone.direction), free)
+        return Model(cone, tangent_basis_at(cone.direction), free)

@@ -96,7 +96,8 @@ def hull_hinge(sil, data, dtype):
     # Where the object touches the image border, a point past it may lie anywhere: the hull's
     # half-planes, extended beyond the image, cut into the part the image does not show, and
     # would shrink a fitted disc cut by the border
-    # (tests/test_adversarial.py::test_disc_cut_by_the_border).
+    # (tests/test_adversarial.py::
+    # test_regression_disc_cut_by_the_border_is_fitted_from_its_visible_arc).
     W, H = data.camera.width, data.camera.height
     beyond = (
         (points[:, 0] < -0.5)

@@ -49,7 +49,7 @@ from ._mask_observation import (
 )
 from ._mask_residuals import Views, count_mask_real
 from ._mask_starts import mask_starts
-from ._model import Model, tangent_basis
+from ._model import Model
 from ._observation import Observation, observe_depth
 from ._options import FitOptions, check_camera, check_init, check_noise
 from ._programs import (
@@ -59,6 +59,7 @@ from ._programs import (
     linearise_masks,
     mask_residuals_at,
     solve_masks,
+    tangent_basis_at,
 )
 from ._result import FIELDS, FitResult, details, fit_result, inf_fields
 from ._robust import TUKEY_EFFICIENT, median, robust_scale, tukey
@@ -207,7 +208,7 @@ class MaskProblem:
         return Views(edges, dv, self.options.capped)
 
     def model(self, cone) -> Model:
-        return Model(cone, tangent_basis(cone.direction), self.options.free)
+        return Model(cone, tangent_basis_at(cone.direction), self.options.free)
 
     def edge_residuals(self, cone) -> list[np.ndarray]:
         """Signed distances (pixels) of each view's edge points to the silhouette of `cone`."""

@@ -40,7 +40,6 @@ class Free(NamedTuple):
         return 3 * self.base + 2 * self.axis + self.height + self.radius
 
 
-@jax.jit
 def tangent_basis(u):
     """Two unit vectors orthogonal to the unit vector `u` and to each other."""
     helper = jnp.where(

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 
 from ._depth_residuals import count_real, depth_residual_parts, depth_residuals
 from ._mask_residuals import count_mask_real, mask_residuals
+from ._model import tangent_basis
 from ._polish import depth_sees_height, polish_keeps, polish_update
 from ._render import _silhouette, render_mask
 from ._solve import jacfwd_in, linearise_normal, solve_scaled
@@ -155,3 +156,7 @@ def ideal_pixels_at(camera, u, v):
     """Ideal (undistorted) pixel coordinates of the image pixels (u, v)."""
     x, y = camera.undistort(u, v)
     return camera.fx * x + camera.cx, camera.fy * y + camera.cy
+
+
+# The parameterisation's axis basis, from the host (each new start and round builds a `Model`).
+tangent_basis_at = jax.jit(tangent_basis)

@@ -42,7 +42,8 @@ def cameras_around(target, n, distance=1.2, width=640, height=480, f=500.0):
 
 
 def report(result, truth):
-    print(f"  {result.message}; {int(result.steps)} solver steps, edge rms {float(result.rms):.3f} px")
+    steps, rms = int(result.steps), float(result.rms)
+    print(f"  {result.message}; {steps} solver steps, edge rms {rms:.3f} px")
     for name in ("base", "axis", "height", "radius"):
         fit = np.atleast_1d(np.asarray(getattr(result.cone, name)))
         std = np.atleast_1d(np.asarray(getattr(result.std, name)))

@@ -52,7 +52,8 @@ def main():
 
     result = conefit.fit_depth(noisy, camera)
     print(f"{width}x{height}, noise {args.noise * 1e3:g} mm, {int((noisy > 0).sum())} valid pixels")
-    print(f"{result.message}; {int(result.steps)} solver steps, depth rms {float(result.rms) * 1e3:.3f} mm")
+    steps, rms = int(result.steps), float(result.rms)
+    print(f"{result.message}; {steps} solver steps, depth rms {rms * 1e3:.3f} mm")
     for name in ("base", "axis", "height", "radius"):
         fit = np.atleast_1d(np.asarray(getattr(result.cone, name)))
         std = np.atleast_1d(np.asarray(getattr(result.std, name)))

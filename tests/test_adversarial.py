@@ -135,9 +135,9 @@ def test_thirty_percent_outliers(robust):
 def test_two_cones():
     """Two cones in one image (2678 pixels between them): no single cone explains it. (The
     background between them lies inside the hull of their pixels and is taken as lost depth,
-    `_observation.enclosed_pixels`, so the band holds 1353 pixels, not the 2875 of both silhouettes' edges:
-    2259 until the fifteenth session, which also leaves out the band's pixels near where that
-    lost depth meets the background outside the hull.)"""
+    `_observation.enclosed_pixels`, and the band leaves out its pixels near where that lost
+    depth meets the background outside the hull, so it holds 1353 pixels, not the 2875 of both
+    silhouettes' edges.)"""
     cam = camera((1.0, 0.3, 0.8), 1.6)
     other = conefit.Cone(np.array([0.0, 0.45, 0.0]), np.array([0.0, 0.0, 1.0]), 0.3, 0.1)
     d1, d2 = depth_of(TRUTH, cam), depth_of(other, cam)
@@ -150,8 +150,8 @@ def test_two_cones():
 
 def test_needle():
     """r / h = 1e-3 (0.4 m by 0.4 mm) from 0.3 m: 80 pixels one or two wide, with no
-    measurable surface normal: refused with a ValueError naming `depth` (it used to escape as
-    numpy's LinAlgError from an empty covariance)."""
+    measurable surface normal: refused with a ValueError naming `depth` (not numpy's
+    LinAlgError from an empty covariance)."""
     needle = conefit.Cone(np.zeros(3), np.array([0.1, 0.0, 1.0]), 0.4, 4e-4)
     cam = camera((1.0, 0.3, 0.8), 0.3)
     depth = depth_of(needle, cam)
@@ -179,8 +179,9 @@ def test_along_the_axis():
 
 
 def _needle_scene():
-    """benchmarks/bench_init.py scene 37 (seed 0), its numbers rounded to 6 digits: a needle
-    (r/h 0.098, 685 pixels) 2 m from a 640x480 f = 500 camera, the cap hidden."""
+    """A scene of benchmarks/bench_init.py's generator (seed 0; its index, 37, seeds the noise
+    here), its numbers rounded to 6 digits: a needle (r/h 0.098, 685 pixels) 2 m from a
+    640x480 f = 500 camera, the cap hidden."""
     axis = np.array([-0.310433, -0.353135, -0.882569])
     cone = conefit.Cone(
         np.array([0.050279, 0.057195, 0.142944]), axis / np.linalg.norm(axis), 0.323926, 0.031779
@@ -203,10 +204,12 @@ def _needle_scene():
 
 
 def test_regression_hinges_zero_at_truth_and_positive_past_the_silhouette():
-    """The containment hinges of fit_depth's residual (`_depth_residuals.hull_hinge`, `_depth_residuals.front_hinge`)
-    are exactly 0 for the true cone, so they bias nothing, and positive for the two wrong
-    models bench_init found converged: the needle four times too long (apex beyond the
-    observed tip) and one reaching behind the camera."""
+    """The containment hinges are 0 at the true cone and positive past the observed silhouette.
+
+    `_depth_residuals.hull_hinge` and `_depth_residuals.front_hinge`, terms of fit_depth's
+    residual, are exactly 0 for the true cone, so they bias nothing, and positive for two wrong
+    models that the depth residuals alone would accept as converged: the needle four times too
+    long (apex beyond the observed tip) and one reaching behind the camera."""
     import jax.numpy as jnp
 
     from conefit import _depth_data, _depth_residuals, _model, _observation, _render
@@ -245,12 +248,13 @@ def test_regression_hinges_zero_at_truth_and_positive_past_the_silhouette():
 
 
 def test_regression_far_needle_fitted_right():
-    """Regression: this needle (bench_init scene 37) came out converged=True with the apex
-    1.2 m off and the height 377% too long (the model reached behind the camera, where it has
-    no silhouette residual); once the hinges and the rendered-mask check refused that, it came
-    out not converged, every start being in a wrong basin (the normals cannot place a
-    needle's apex). `_starts.cone_from_widths` now gives a start in the right one: the fit must
-    pass bench_init's success test (apex 5 mm, axis 1 degree, height and radius 5%) and say
+    """A needle 2 m away is fitted from no guess and converged: its width gives the start.
+
+    The normals cannot place a needle's apex, so every start from them lies in a wrong basin
+    (one reaching behind the camera, where the model has no silhouette residual, ends with the
+    apex 1.2 m off and the height 377% too long, which the hinges and the rendered-mask check
+    refuse); `_starts.cone_from_widths` gives a start in the right one. Tolerance:
+    bench_init's success test (apex 5 mm, axis 1 degree, height and radius 5%), and
     converged."""
     cone, cam, depth = _needle_scene()
     assert_bench_init_success(conefit.fit_depth(depth, cam), cone)
@@ -275,8 +279,9 @@ def assert_bench_init_success(fit, cone):
 
 
 def _disc_scene():
-    """bench_init scene 17's shape: a flat cone (r/h = 1.81) seen from 66 degrees below its
-    base plane, which shows only its cap: (cone, camera, noise-free depth, depth with 1 mm noise)."""
+    """A flat cone (r/h = 1.81) seen from 66 degrees below its base plane, which shows only its
+    cap, as in many of bench_init's scenes: (cone, camera, noise-free depth, depth with 1 mm
+    noise)."""
     flat = conefit.Cone(np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.28, 0.507)
     e = math.radians(-66.0)
     cam = camera((math.cos(e), 0.3 * math.cos(e), math.sin(e)), 3.0, target=(0.0, 0.0, 0.14))
@@ -300,12 +305,12 @@ def _disc_errors(fit, truth):
 
 
 def test_disc_seen_alone_fits_the_disc_not_the_height():
-    """Regression (bench_init scenes 17, 51, 78 and 18 more): the camera sees the base disc
-    alone, a plane to within the 1 mm noise. One fit reported converged with the axis reversed
-    and h ~ 3e-6 m (a flat cone pointing the other way explains a disc too); after that was
-    caught, fits over all four fields wandered along the free height and ended with the radius
-    7-180% off. Now the disc is fitted with the height held: base, axis and radius come out
-    right, the height is named unidentified (std inf), and converged is False.
+    """A disc seen alone is fitted with its height held: the height unidentified, not converged.
+
+    The camera sees the base disc alone, a plane to within the 1 mm noise. A flat cone pointing
+    the other way (axis reversed, h ~ 3e-6 m) explains a disc too, and fits over all four
+    fields wander along the free height (the radius 7-180% off). With the height held, base,
+    axis and radius come out right and the height is named unidentified (std inf).
 
     Tolerances: the axis is the plane's normal, fixed by the depth: 5 of its reported std. The
     disc's centre and radius in its plane are fixed by the silhouette alone, which the pixel
@@ -314,7 +319,10 @@ def test_disc_seen_alone_fits_the_disc_not_the_height():
     flat, cam, _, depth = _disc_scene()
     assert is_planar(observe_depth(depth, cam, 1.0))
     fit = conefit.fit_depth(depth, cam)
-    assert not fit.converged and fit.unidentified_names == ("height",), (fit.unidentified_names, fit.message)
+    assert not fit.converged and fit.unidentified_names == ("height",), (
+        fit.unidentified_names,
+        fit.message,
+    )
     assert "does not determine the height" in fit.message, fit.message
     assert math.isinf(float(fit.std.height))
     err = _disc_errors(fit, flat)
@@ -323,19 +331,19 @@ def test_disc_seen_alone_fits_the_disc_not_the_height():
     assert err["base"] <= 0.25 * fp and err["radius"] <= 0.25 * fp, (err, fp)
 
 
-def test_disc_seen_alone_with_outliers_robust():
-    """Regression: the disc scene with 5% of its pixels replaced by random depths (2-4 m; issue
-    4's outlier test). `is_planar` fits one least-squares plane, which the outliers tilt, so
-    the disc went unnoticed; once it was refitted to the 90% nearest (`refit=True`, the test
-    `fit_depth` takes the disc's start on; the cone's own starts follow where the disc does
-    not explain the image), the disc's start was
-    right but an unweighted first round dragged it 7000 pixels off, and the second start (a
-    sliver of lateral surface) then "converged" on a cone 6x too tall. Now the start's own
-    residuals weigh the first round and robust fits take no sliver start: huber recovers the
-    disc like the clean fit, to a quarter of a pixel's footprint (as in
-    `test_disc_seen_alone_fits_the_disc_not_the_height`), and names the height unidentified.
-    (Cauchy takes the same path with other weights: on a float32 version of this scene, base
-    0.68 mm off against huber's 0.66 mm, measured once; it is left out to keep the suite's time.)"""
+def test_regression_disc_seen_alone_with_outliers_is_fitted_as_a_disc():
+    """A disc seen alone with 5% outliers is fitted as the disc by a robust fit, height held.
+
+    The disc scene with 5% of its pixels replaced by random depths (2-4 m; issue 4's outlier
+    test). The outliers tilt `is_planar`'s one least-squares plane; its refit to the 90%
+    nearest (`refit=True`) is the test on which `fit_depth` takes the disc's start (the cone's
+    own starts follow where the disc does not explain the image). The start's own residuals
+    weigh the first round (unweighted, it drags the disc 7000 pixels off), and robust fits
+    take no sliver start (a sliver of lateral surface "converges" on a cone 6x too tall).
+    Tolerances: a quarter of a pixel's footprint for base and radius, as in
+    `test_disc_seen_alone_fits_the_disc_not_the_height`; the axis within 1e-3 rad. (Cauchy
+    takes the same path with other weights: on a float32 version of this scene, base 0.68 mm
+    off against huber's 0.66 mm, measured once; it is left out to keep the suite's time.)"""
     flat, cam, clean, depth = _disc_scene()
     rng = np.random.default_rng(5)
     idx = np.flatnonzero(clean > 0)
@@ -358,14 +366,16 @@ def test_disc_seen_alone_with_outliers_robust():
         )
 
 
-def test_disc_cut_by_the_border():
-    """Regression: the disc scene's base seen from 1 m with the bottom of the disc past the
-    image border (196 border pixels). The containment hinge (`_depth_residuals.hull_hinge`) tested rim
-    points past the border against the observed hull's half-planes extended beyond the image;
-    one such point lay 6 px "outside" at the truth, and the fit shrank the disc to match:
-    radius 10.7 mm and base 13.8 mm off (2.1 and 2.7 pixel footprints), with a radius std of
-    0.015 mm. Points past the border of an object that touches it are now left out of the
-    hinge: the visible arc fixes the disc to a quarter of a pixel's footprint, as uncut."""
+def test_regression_disc_cut_by_the_border_is_fitted_from_its_visible_arc():
+    """A disc cut by the image border is fitted from its visible arc, as well as uncut.
+
+    The disc scene's base seen from 1 m with the bottom of the disc past the image border (196
+    border pixels). The containment hinge (`_depth_residuals.hull_hinge`) leaves out rim points
+    past the border of an object that touches it: tested against the observed hull's
+    half-planes extended beyond the image, one such point lies 6 px "outside" at the truth,
+    and the fit shrinks the disc to match (radius 10.7 mm and base 13.8 mm off, 2.1 and 2.7
+    pixel footprints, with a radius std of 0.015 mm). Tolerances: a quarter of a pixel's
+    footprint for base and radius, as uncut; the axis within 1e-3 rad."""
     flat, _, _, _ = _disc_scene()
     e = math.radians(-66.0)
     cam = camera((math.cos(e), 0.3 * math.cos(e), math.sin(e)), 1.0, target=(0.6, 0.2, 0.0))
@@ -432,12 +442,14 @@ def test_planar_check_passes_a_cone():
 
 
 def test_small_needle_that_looks_planar_is_not_fitted_as_a_disc():
-    """Regression (bench_init scene 112, float32, 1 mm noise): a needle (r/h = 0.07) 2.8 m away
-    covers 87 pixels, too few for the second-difference noise estimate to be anything but the
-    surface's curvature, and `is_planar` takes its depth for a plane (for every noise draw tried).
-    Fitted as a disc seen alone, its axis came out 93 degrees off. Below 300 pixels (the
-    small-object rule) the disc route is not taken: the cone's own starts give the axis to
-    within 2 degrees (measured 0.75; the fit still says not converged, being this small)."""
+    """A small needle whose depth looks planar is not fitted as a disc: below 300 pixels, no disc.
+
+    A needle (r/h = 0.07) 2.8 m away (float32, 1 mm noise) covers 87 pixels, too few for the
+    second-difference noise estimate to be anything but the surface's curvature, and
+    `is_planar` takes its depth for a plane (for every noise draw tried); fitted as a disc seen
+    alone, its axis would come out 93 degrees off. Below 300 pixels (the small-object rule) the
+    disc route is not taken. Tolerance: the cone's own starts give the axis to within 2 degrees
+    (measured 0.75); the fit says not converged, being this small."""
     axis = unit((-0.724116, -0.540495, -0.428394))
     h, r = 0.20156358162146534, 0.014387899525071914
     f = lambda x: np.asarray(x, np.float32)
@@ -464,15 +476,16 @@ def test_small_needle_that_looks_planar_is_not_fitted_as_a_disc():
 
 @pytest.mark.parametrize("capped", [True, False], ids=["capped", "open"])
 def test_needle_seen_from_the_side_that_looks_planar_is_determined(capped):
-    """Regression (bench_unseen's scene 6 before the fix, the probe of bench_init-like scenes
-    through other cameras; float32, 1 mm noise): a needle 10 mm in radius and 164 mm long,
-    0.55 m away and seen from the side (1125 pixels), passes `is_planar` (its depth relief across
-    the pixels is a few noise levels, and the plane test drops the worst 10%). Capped, the
-    disc's starts were tried first and rejected by their outlines; open, none are tried. Either
-    way the cone's own start then explained the image, but because the depth was "planar" the
-    fit reported the axis and height unidentified, converged=False, with a disc's message. The
-    apex is seen far outside the rim's ellipse, and the silhouette determines both: the fit must
-    converge with nothing unidentified (`_planar_ambiguous`).
+    """A side-on needle whose depth looks planar converges with nothing unidentified.
+
+    A needle 10 mm in radius and 164 mm long, 0.55 m away and seen from the side (1125 pixels;
+    float32, 1 mm noise; a scene of bench_unseen's kind, bench_init-like scenes through other
+    cameras), passes `is_planar` (its depth relief across the pixels is a few noise levels,
+    and the plane test drops the worst 10%). Capped, the disc's starts are tried first and
+    rejected by their outlines; open, none are tried; either way the cone's own start explains
+    the image. Planar depth alone does not make axis and height unidentified: the apex is seen
+    far outside the rim's ellipse, and the silhouette determines both
+    (`_disc.planar_ambiguous`).
 
     Tolerances: axis within 5 reported std (its angle against the norm of the axis std; this
     draw 0.086 degrees, 1.0 std); radius and base, which the depth determines, within 5

@@ -121,7 +121,12 @@ def test_output_shapes(per_camera):
     for tree in (fit.cone, fit.std):
         assert np.shape(tree.base) == (2, 3) and np.shape(tree.axis) == (2, 3)
         assert np.shape(tree.height) == (2,) and np.shape(tree.radius) == (2,)
-    for name, shape in (("converged", (2,)), ("steps", (2,)), ("rms", (2,)), ("unidentified", (2, 4))):
+    for name, shape in (
+        ("converged", (2,)),
+        ("steps", (2,)),
+        ("rms", (2,)),
+        ("unidentified", (2, 4)),
+    ):
         assert np.shape(getattr(fit, name)) == shape, name
     assert isinstance(fit.message, tuple) and len(fit.message) == 2
     assert np.asarray(fit.converged).tolist() == [True, True], fit.message
@@ -307,15 +312,17 @@ def test_two_host_devices(scenes, init_fit, tmp_path):
         import numpy as np, conefit
         assert len(jax.devices()) == 2, jax.devices()
         z = np.load({str(tmp_path / "in.npz")!r})
-        cams = [conefit.Camera(z[f"fx_{{k}}"], z[f"fy_{{k}}"], z[f"cx_{{k}}"], z[f"cy_{{k}}"], {W}, {H},
-                               R=z[f"R_{{k}}"], t=z[f"t_{{k}}"]) for k in range(2)]
+        cams = [conefit.Camera(z[f"fx_{{k}}"], z[f"fy_{{k}}"], z[f"cx_{{k}}"], z[f"cy_{{k}}"],
+                               {W}, {H}, R=z[f"R_{{k}}"], t=z[f"t_{{k}}"]) for k in range(2)]
         init = jax.tree.map(np.asarray, conefit.Cone(*(z[f"init_{{f}}"] for f in {FIELDS})))
         fit = conefit.fit_depth_batch(z["depths"], cams, init=init)
         base = fit.cone.base
         assert base.sharding.device_set == set(jax.devices()), base.sharding
         shards = base.addressable_shards
-        assert len({{s.device for s in shards}}) == 2 and [s.data.shape for s in shards] == [(1, 3), (1, 3)], shards
-        one = conefit.fit_depth_batch(z["depths"][:1], cams[:1], init=jax.tree.map(lambda x: x[:1], init))
+        assert len({{s.device for s in shards}}) == 2, shards
+        assert [s.data.shape for s in shards] == [(1, 3), (1, 3)], shards
+        first = jax.tree.map(lambda x: x[:1], init)
+        one = conefit.fit_depth_batch(z["depths"][:1], cams[:1], init=first)
         assert np.shape(one.cone.base) == (1, 3) and len(one.message) == 1
         out = {{}}
         for name, r in (("two", fit), ("one", one)):

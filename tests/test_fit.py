@@ -210,16 +210,16 @@ def test_fixed_unknown_field():
 
 
 def test_open_cone_open_end_visible():
-    """VISIBLE looks into the open end (the inner wall shows through it). Fitted with
-    `capped=False` and no init; the rim is seen only where the pixel grid cuts it, so height
-    and radius are held to 0.1 of a footprint, the rest to 1e-6 relative.
+    """An open cone seen into its open end is fitted from no init to issue 4's targets.
 
-    Regression: a strict xfail until the sixth session. Every start was far off (apex
-    0.37-0.95 m: the least-squares tangent-plane apex is pulled off by the normals smoothing
-    spoils where the rim hides the inner wall; now `_starts.apex_by_ransac`), and from the
-    truth's basin the solve still stopped 0.5 mm off with residuals 45x the noise (pixels by
-    that depth jump flip between the walls as the rim moves; `_observation.occluding_pixels` now leaves
-    them to the silhouette)."""
+    VISIBLE looks into the open end (the inner wall shows through it); the fit has
+    `capped=False`. The rim is seen only where the pixel grid cuts it, so height and radius are
+    held to 0.1 of a footprint, the rest to 1e-6 relative. Two parts of the fit serve this view:
+    the starts' apex comes from `_starts.apex_by_ransac` (the least-squares tangent-plane apex
+    lands 0.37-0.95 m off, pulled by the normals that smoothing spoils where the rim hides the
+    inner wall), and the pixels by that depth jump, which flip between the walls as the rim
+    moves, are left to the silhouette (`_observation.occluding_pixels`; fitted as depth they
+    stop the solve 0.5 mm off with residuals 45x the noise)."""
     depth = depth_of(TRUTH, VISIBLE, capped=False)
     assert np.any(depth != depth_of(TRUTH, VISIBLE))  # the open end is in view
     fit = conefit.fit_depth(depth, VISIBLE, capped=False)
@@ -233,12 +233,12 @@ def test_open_cone_open_end_visible():
 
 
 def test_open_cone_depth_extension_is_continuous_at_the_rim():
-    """Regression: the fit's depth prediction for pixels the model just misses (`_extended_depth`)
-    must meet the rendered depth across the silhouette. Looking into an open end it took the
-    lower nappe's hit past the rim, up to 0.33 m from the depth of the hit pixel next to it;
-    now the base plane, as for a capped cone. Bound: the largest such step of the capped cone
-    in the same view, +10% (both are set where the limb is seen at grazing incidence, 0.034 m
-    there; measured 0.035 m open)."""
+    """The depth predicted for pixels an open cone just misses meets the render across the rim.
+
+    `_render._extended_depth` continues an open cone past its rim with the base plane, as for a
+    capped cone (the lower nappe's hit there lies up to 0.33 m from the depth of the hit pixel
+    next to it). Bound: the largest such step of the capped cone in the same view, +10% (both
+    are set where the limb is seen at grazing incidence: 0.034 m capped, 0.035 m open)."""
     from conefit._render import _camera_frame, _extended_depth
 
     x, y = (jnp.asarray(a) for a in _programs.pixel_rays_at(VISIBLE))
@@ -258,13 +258,15 @@ def test_open_cone_depth_extension_is_continuous_at_the_rim():
     )
 
 
-def test_open_cone_open_end_visible_with_noise():
-    """Regression: the open cone of `test_open_cone_open_end_visible` with 1 mm noise (float64,
-    draw 2): the solve came within 1.4 mm of the apex but pixels on the rim's silhouette, their
-    depth predicted from the far side of the continued surface (see the test above), left
-    residuals 8.4x the noise level and the fit refused. Tolerances: depth residuals of the
-    noise's rms within 10%; the axis within 5 reported std; height and radius within a quarter
-    of a pixel's footprint (issue 4's target under noise; measured 0.05 and 0.007)."""
+def test_regression_open_end_with_noise_converges_at_the_noise_level():
+    """The open end seen with 1 mm noise converges, its depth residuals at the noise level.
+
+    The scene of `test_open_cone_open_end_visible`, float64, seeded. The rim's silhouette
+    pixels take their predicted depth from the base plane (see the test above); from the far
+    side of the continued surface they would leave residuals 8.4x the noise level and the fit
+    would be refused. Tolerances: depth residuals of the noise's rms within 10%; the axis
+    within 5 reported std; height and radius within a quarter of a pixel's footprint (the
+    fitting target under noise)."""
     clean = depth_of(TRUTH, VISIBLE, capped=False)
     rng = np.random.default_rng(2)
     depth = np.where(clean > 0, clean + SIGMA * rng.standard_normal(clean.shape), 0)
@@ -383,13 +385,14 @@ def check_rounded_depth_fit(fit, rounding_rms):
 
 
 def test_depth_rounded_to_a_grid_converges():
-    """Regression: the noise-free cap-hidden render rounded to 2 mm steps (a 16-bit PNG at a
-    depth scale of 500 units per metre), read as float32. On a smooth surface most second
-    differences of rounded depths can be 0 (here all but a few: at 2 mm, not at 1 mm; on
-    bench_fit's 640x480 scene at 1 mm): the image's noise was estimated at the 1e-9 floor,
-    and a fit to within 0.03 mm of the true apex was refused as depth residuals hundreds of
-    thousands of times the noise level. The rounding's own noise, step / sqrt(12), is now the
-    least the estimate can be (`depth_step`).
+    """Depth rounded to a grid converges: the noise estimate is at least the rounding's own.
+
+    The noise-free cap-hidden render rounded to 2 mm steps (a 16-bit PNG at a depth scale of
+    500 units per metre), read as float32. On a smooth surface most second differences of
+    rounded depths can be 0 (here all but a few: at 2 mm, not at 1 mm; on bench_fit's 640x480
+    scene at 1 mm), which alone would put the noise at the 1e-9 floor and refuse a fit within
+    0.03 mm of the true apex as residuals hundreds of thousands of times the noise level. The
+    rounding's own noise, step / sqrt(12), is the least the estimate can be (`depth_step`).
 
     Tolerances: depth residuals of that rms within 10% (measured 0.2% under); the axis, which
     the depth determines, within 5 reported std (measured 0.3); apex, base, height and radius
@@ -402,11 +405,13 @@ def test_depth_rounded_to_a_grid_converges():
 
 
 def test_depth_from_rounded_disparity_converges():
-    """Regression: the noise-free cap-hidden render as a stereo sensor stores it, its disparity
-    f B / z (f = 250 px, baseline 0.1 m) rounded to 1/32 px: depth steps of z^2 / (k f B),
-    1.8 mm here, not uniform, so the depth grid test found none; the second differences gave a
-    noise level of 3e-5 m against the rounding's 0.5 mm, and a right fit was refused as 16x
-    the noise. The step is now read from the inverse depths' grid.
+    """Depth from a rounded stereo disparity converges: the step is read from 1 / depth's grid.
+
+    The noise-free cap-hidden render as a stereo sensor stores it, its disparity f B / z
+    (f = 250 px, baseline 0.1 m) rounded to 1/32 px: depth steps of z^2 / (k f B), 1.8 mm here,
+    not uniform, so the depths themselves lie on no grid. The second differences alone give a
+    noise level of 3e-5 m against the rounding's 0.5 mm, which would refuse a right fit as 16x
+    the noise; `depth_step` reads the step from the inverse depths' grid.
 
     Tolerances: depth residuals within 10% of the rounding's own rms (computed here from the
     render); the axis within 5 reported std; apex, base, height and radius within 0.1 of a
@@ -423,18 +428,17 @@ def test_depth_from_rounded_disparity_converges():
 
 @pytest.mark.parametrize("occluder", ["hole", "bar"])
 def test_lost_depth_inside_the_object_is_not_background(occluder):
-    """Regression (twelfth session): invalid pixels enclosed by valid ones (a sensor's dropout,
-    a specular spot, an occluder the caller masked out) were taken as background. A 12x12
-    hole in the middle of the noise-free cap-hidden image (144 pixels; the disagreement test
-    allows 28 here), or a 5-pixel bar across it, had a right fit refused ("the fitted cone's
-    silhouette and the valid pixels disagree on N pixels"), and the hole's edge put band
-    pixels where the rim is not. On bench_fit's 640x480 scenes: a 32x32 hole refused both,
-    16x16 the cap-visible one. A cone's silhouette is convex (`_observation.enclosed_pixels`), so a pixel
-    inside the valid pixels' hull sees the cone: it is now in neither the band nor the test.
+    """Invalid pixels enclosed by valid ones are lost depth on the cone, not background.
+
+    A 12x12 hole in the middle of the noise-free cap-hidden image (144 pixels), or a 5-pixel
+    bar across it: a sensor's dropout, a specular spot, an occluder the caller masked out. A
+    cone's silhouette is convex (`_observation.enclosed_pixels`), so a pixel inside the valid
+    pixels' hull sees the cone and is in neither the band nor the silhouette disagreement test
+    (which allows 28 pixels here: read as background, the hole alone would refuse the fit).
 
     Tolerances: those of test_noise_free_cap_hidden (the depth determines apex, axis and
     opening to 1e-6 relative on noise-free data; height and radius within 0.1 of a pixel's
-    footprint), which the fit now meets on the rest of the pixels."""
+    footprint), met on the rest of the pixels."""
     depth = depth_of(TRUTH, HIDDEN).copy()
     vi, ui = np.nonzero(depth > 0)
     cv, cu = int(np.median(vi)), int(np.median(ui))
@@ -452,18 +456,16 @@ def test_lost_depth_inside_the_object_is_not_background(occluder):
 
 @pytest.mark.parametrize("bar", ["vertical", "horizontal"])
 def test_regression_occluder_across_the_edge_biases_no_height(bar):
-    """Regression (fifteenth session): lost depth that crosses the silhouette's edge (an
-    occluder masked out) leaves the valid pixels' hull a chord there, inside the cone's
-    curved edge; the invalid pixels past it were read as background by the band and pulled
-    the fitted rim in. On the noise-free cap-hidden scene with a 12-pixel bar across, a
-    quarter of the object from its middle: height 0.26 (vertical) and 0.15 (horizontal)
-    pixel footprints short, over the issue's 0.1 (bench_fit's 640x480 scene: 0.78 mm short
-    for a 40 px bar; with 1 mm noise and a 20 px bar 4x the height's std, converged). The
-    band now leaves out the pixels within its width of where the lost depth meets the
-    outside (`_observation.observe_depth`); measured after: 0.010 and 0.044 footprints. Tolerance: that of
-    test_noise_free_cap_hidden (0.1 footprint for height and radius, pixel quantisation of
-    the rim), and the depth-determined fields as there. And lost depth wholly inside the
-    object (a hole: no crossing) leaves the band as it is without the hole."""
+    """Lost depth across the silhouette's edge biases no height; a hole leaves the band as it is.
+
+    A 12-pixel bar across the noise-free cap-hidden scene, a quarter of the object from its
+    middle (an occluder masked out), leaves the valid pixels' hull a chord there, inside the
+    cone's curved edge. The band leaves out the pixels within its width of where the lost depth
+    meets the outside (`_observation.observe_depth`); read as background, the invalid pixels
+    past the chord pull the fitted rim in (0.26 and 0.15 footprints short here). Tolerance:
+    that of test_noise_free_cap_hidden (0.1 footprint for height and radius, pixel
+    quantisation of the rim; measured 0.010 and 0.044), the depth-determined fields as there.
+    Lost depth wholly inside the object (a hole: no crossing) leaves the band unchanged."""
     depth = depth_of(TRUTH, HIDDEN).copy()
     vi, ui = np.nonzero(depth > 0)
     if bar == "vertical":
@@ -490,11 +492,11 @@ def test_regression_occluder_across_the_edge_biases_no_height(bar):
 
 
 def test_enclosed_against_opencv_point_polygon_test():
-    """`_enclosed` against OpenCV's pointPolygonTest on the hull of the valid pixels' ideal
-    positions (no distortion: ideal = pixel coordinates; with distortion, the ideal positions
-    from the camera's own undistortion): the invalid pixels more than 0.01 px inside it, and
-    no others (0.01 px: `_ENCLOSED_MARGIN_PX`; points within 1e-3 px of that margin are left
-    out of the comparison, where float32 rounding of OpenCV's test decides)."""
+    """`_observation.enclosed_pixels` against OpenCV's pointPolygonTest on the hull of the valid
+    pixels' ideal positions (no distortion: ideal = pixel coordinates; with distortion, the
+    ideal positions from the camera's own undistortion): the invalid pixels more than 0.01 px
+    inside it, and no others (0.01 px: `ENCLOSED_MARGIN_PX`; points within 1e-3 px of that
+    margin are left out of the comparison, where float32 rounding of OpenCV's test decides)."""
     import cv2
 
     valid = (depth_of(TRUTH, HIDDEN) > 0).copy()
@@ -530,13 +532,16 @@ def test_enclosed_against_opencv_point_polygon_test():
 
 @pytest.mark.parametrize("background", [1e10, 65.535])
 def test_background_value_left_in_is_refused(background):
-    """A renderer's or sensor's background value left in the image (Blender's Z pass: 1e10 m;
-    a 16-bit image's 65535 at 1000 units per metre: 65.535 m) made every background pixel a
-    cone pixel, and the fit failed with "a wrong local minimum". Now a ValueError names it."""
+    """A background value left in the image is refused with a ValueError that names it.
+
+    A renderer's or sensor's background value (Blender's Z pass: 1e10 m; a 16-bit image's
+    65535 at 1000 units per metre: 65.535 m) makes every background pixel a cone pixel, and
+    no cone explains the image."""
     depth = np.where(depth_of(TRUTH, HIDDEN) > 0, depth_of(TRUTH, HIDDEN), background)
     with pytest.raises(
         ValueError,
-        match=r"`depth` has \d+ valid pixels \(\d+%\) at the same depth .* a background or no-data value\?",
+        match=r"`depth` has \d+ valid pixels \(\d+%\) at the same depth "
+        r".* a background or no-data value\?",
     ):
         conefit.fit_depth(depth, HIDDEN)
 
@@ -598,14 +603,13 @@ def mesh_depth_hidden():
 
 
 def test_mesh_render_is_refused_with_a_word_on_noise(mesh_depth_hidden):
-    """Regression (twelfth session): a noise-free render of a triangle mesh, what another
-    renderer (Open3D, Blender) gives, has second differences of 0 inside its flat facets, so
-    the image's noise estimate is far below the facets' departure from any cone, and the fit
-    is refused (142x the estimate here; 180x for bench_fit's cone as a 64-facet Open3D mesh
-    at 640x480). The refusal stands (the depth is not a cone to within its pixel-to-pixel
-    noise), but its message said only "a wrong local minimum, outliers or pixels that are not
-    on the cone"; it now gives the level and names `noise` as the way to state the error to
-    accept."""
+    """A mesh render is refused with a message that gives the noise level and names `noise`.
+
+    A noise-free render of a triangle mesh, what another renderer (Open3D, Blender) gives, has
+    second differences of 0 inside its flat facets, so the image's noise estimate is far below
+    the facets' departure from any cone (142x the estimate here; 180x for bench_fit's cone as
+    a 64-facet Open3D mesh at 640x480). The refusal is right (the depth is not a cone to within
+    its pixel-to-pixel noise); the message says so and how to state the error to accept."""
     depth, _ = mesh_depth_hidden
     fit = conefit.fit_depth(depth, HIDDEN)
     assert not fit.converged
@@ -657,10 +661,10 @@ def test_bad_noise(noise, mesh_depth_hidden):
     ],
 )
 def test_rebased_jacobian_is_a_fresh_one(free):
-    """`_rebased`: the Jacobian at a round's end, turned into the next round's coordinates
-    (the tangent basis re-based on the fitted axis) instead of formed again, is the one
-    `_jacobian` forms there: to float64 rounding on float64 residuals (measured 3e-13 of a
-    column's norm; allowed 1e-10), with the same residuals."""
+    """`_linearise.rebased`: the Jacobian at a round's end, turned into the next round's
+    coordinates (the tangent basis re-based on the fitted axis) instead of formed again, is the
+    one `_programs.linearise_depth` forms there: to float64 rounding on float64 residuals
+    (measured 3e-13 of a column's norm; allowed 1e-10), with the same residuals."""
     import jax.numpy as jnp
 
     depth = depth_of(TRUTH, HIDDEN)
@@ -707,17 +711,17 @@ def test_rebased_jacobian_is_a_fresh_one(free):
 
 
 def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
-    """`_jacobian` on float32 residuals with a float64 theta (a float32 fit with x64 on) takes
-    its tangents from theta cast to float32 (`_solve.jacfwd_in`, for speed). It must still
-    return theta's dtype, the residuals at theta, and the Jacobian that float64 tangents give
-    (`jax.jacfwd` straight through the residuals, which cast theta to float32 themselves).
-    Both push the same float32 tangents, so they differ only where XLA fuses differently:
-    the residuals by a few float32 ulps of the depth (measured 4.6; allowed 8), the Jacobian's
-    rows by 2e-6 of each column's norm (about 30 float32 eps) except at pixels the perturbed
-    start just misses, where the extended depth's square root near tangency amplifies rounding
-    (measured: 65 of 9227 rows, up to 6.5e-5; allowed 2% of the rows, 1e-4), and the
-    Gauss-Newton step both give, what the solver takes from them, to 1e-4 of its length
-    (measured J^T J: 1.6e-5 relative)."""
+    """`_programs.linearise_depth` on float32 residuals with a float64 theta (a float32 fit with
+    x64 on) takes its tangents from theta cast to float32 (`_solve.jacfwd_in`, for speed). It
+    must still return theta's dtype, the residuals at theta, and the Jacobian that float64
+    tangents give (`jax.jacfwd` straight through the residuals, which cast theta to float32
+    themselves). Both push the same float32 tangents, so they differ only where XLA fuses
+    differently: the residuals by a few float32 ulps of the depth (measured 4.6; allowed 8),
+    the Jacobian's rows by 2e-6 of each column's norm (about 30 float32 eps) except at pixels
+    the perturbed start just misses, where the extended depth's square root near tangency
+    amplifies rounding (measured: 65 of 9227 rows, up to 6.5e-5; allowed 2% of the rows,
+    1e-4), and the Gauss-Newton step both give, what the solver takes from them, to 1e-4 of
+    its length (measured J^T J: 1.6e-5 relative)."""
     import jax.numpy as jnp
 
     depth = depth_of(TRUTH, HIDDEN).astype(np.float32)
@@ -729,7 +733,8 @@ def test_float32_jacobian_under_x64_is_the_float64_tangents_one():
     )
     theta = _programs.initial_at(model, jnp.float64)
     J, r, G, g = _programs.linearise_depth(model, data, theta)
-    # J as the float32 residuals computed it (`_linearise_normal`); the rest in theta's dtype.
+    # J as the float32 residuals computed it (`_solve.linearise_normal`); the rest in theta's
+    # dtype.
     assert J.dtype == jnp.float32 and r.dtype == G.dtype == g.dtype == theta.dtype == jnp.float64
     J64 = np.asarray(J, np.float64)
     # The products from that J in float64, to the rounding of float64 sums of 1e4 terms (1e-10
@@ -772,7 +777,8 @@ _X64_OFF_SCRIPT = textwrap.dedent(
     c = fit.cone
     print(json.dumps(dict(
         depth_dtype=str(depth.dtype), dtype=str(c.base.dtype), converged=bool(fit.converged),
-        apex=np.asarray(c.apex, np.float64).tolist(), axis=np.asarray(c.direction, np.float64).tolist(),
+        apex=np.asarray(c.apex, np.float64).tolist(),
+        axis=np.asarray(c.direction, np.float64).tolist(),
         height=float(c.height), radius=float(c.radius))))
     """
 )
@@ -849,9 +855,9 @@ def _check_outliers(keys, rms, messages):
 
 
 def test_huber_with_outliers_no_init():
-    """Issue 4's outlier target as users meet it: no init, `robust="huber"`. A strict xfail
-    until the fit gained its containment hinges and rendered-mask check (2 of these 4 draws
-    failed: one diverged to a degenerate cone, one ended 1.5e11 m tall)."""
+    """Issue 4's outlier target as users meet it: no init, `robust="huber"`. Two of these four
+    draws need the containment hinges and the rendered-mask check (without them one diverges
+    to a degenerate cone and one ends 1.5e11 m tall)."""
     _check_outliers(*_outlier_errors("huber", None, plain=False))
 
 
@@ -903,7 +909,7 @@ def test_other_solvers_agree_with_lm(solver, hidden_fit):
         assert err["radius"] <= 0.1 * fp, (err, fp)
 
 
-# ----------------------------------------------------------------------------- 10. rounds and the polish
+# ------------------------------------------------------------------------ 10. rounds and the polish
 
 
 def test_pixel_rays_cached_by_intrinsics():
@@ -966,12 +972,11 @@ def test_round_skipped_where_gauss_newton_promises_nothing(monkeypatch):
     standard deviation in the loss's own metric (float64), but the reported std of the
     silhouette-determined fields (base z, height) is the sandwich's, smaller than that
     metric's, and the float64 solve stops anywhere in a slab along log h set by the rounding
-    of its normal equations: two builds of the same solver (J^T J summed by numpy or by XLA)
-    stopped 17 and 16 steps in, 5e-8 apart in log h, and the extra round then moved base z
-    by 5.6e-4 and 1.1e-3 of its std. 1e-2 std allows 10x that spread. Measured now: 16 steps
-    against 19. Regression test for the rounds' stopping rule: it fails if the skip is
-    removed (equal steps) or skips a round that would have moved the fit (by a tenth of a
-    std and more, what a skipped full round would be)."""
+    of its normal equations: with J^T J summed by numpy or by XLA the same solver stops 17 and
+    16 steps in, 5e-8 apart in log h, and the extra round then moves base z by 5.6e-4 and
+    1.1e-3 of its std. 1e-2 std allows 10x that spread (measured: 16 steps against 19). The
+    test fails if the skip is removed (equal steps) or skips a round that would have moved
+    the fit (by a tenth of a std and more, what a skipped full round would be)."""
     rng = np.random.default_rng(11)
     depth0 = depth_of(TRUTH, HIDDEN)
     noisy = np.where(depth0 > 0, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
@@ -986,7 +991,7 @@ def test_round_skipped_where_gauss_newton_promises_nothing(monkeypatch):
 
 
 def test_polish_from_the_host_matches_the_jitted_loop():
-    """`fit_depth` runs the float32 height polish's passes from the host through `_jacobian`
+    """`fit_depth` runs the float32 height polish's passes from the host
     (`_linearise.polished_jacobian`); `fit_depth_batch` runs them in one jit
     (`_polish.polished_linearisation`). From the fit's end with log h moved 0.3 of its std
     (along the solver's last parameter, the apex held), both must move it back by the same
@@ -1042,7 +1047,7 @@ def test_polish_left_out_where_the_depth_sees_the_height(monkeypatch):
     passes = []
     update = conefit._programs.polish_update_at
     monkeypatch.setattr(
-        conefit._fit, "_polish_update_at", lambda *a: passes.append(1) or update(*a)
+        conefit._linearise, "polish_update_at", lambda *a: passes.append(1) or update(*a)
     )
     for cam, polished in ((VISIBLE, False), (HIDDEN, True)):
         depth0 = depth_of(TRUTH, cam)
@@ -1058,12 +1063,14 @@ def test_polish_left_out_where_the_depth_sees_the_height(monkeypatch):
 
 
 def test_regression_sandwich_covariance_of_a_noise_free_fit_is_finite():
-    """`_covariance.field_covariance`'s sandwich A^-1 B A^-1 where the depth's variance is floored (noise-
-    free depth: var_d = 1e-30) and the band's is not (1e-10): the Fisher-scaled basis the
-    sandwich was inverted in then spans 20 orders of magnitude, Q^T A Q was singular to
-    float64 rounding and the std NaN, which `_outcome` reads as "the image does not determine
-    base, axis, height, radius" (tests/test_adversarial.py::test_along_the_axis, an exact fit,
-    refused so once its solution moved by 1e-16 m). A small problem of that shape: three
+    """A noise-free fit's sandwich covariance is finite: against a 60-digit mpmath sandwich.
+
+    `_covariance.field_covariance`'s sandwich A^-1 B A^-1 where the depth's variance is floored
+    (noise-free depth: var_d = 1e-30) and the band's is not (1e-10). Through the Fisher-scaled
+    basis Q^T A Q would span 20 orders of magnitude, be singular to float64 rounding and leave
+    the std NaN, which the verdict reads as "the image does not determine base, axis, height,
+    radius" (the exact fit of test_adversarial.py's test_along_the_axis); with every direction
+    determined A is inverted at unit diagonal instead. A small problem of that shape: three
     parameters, the third seen by the band rows only; the reference is the same sandwich in
     60-digit mpmath."""
     import mpmath as mp
@@ -1077,7 +1084,8 @@ def test_regression_sandwich_covariance_of_a_noise_free_fit_is_finite():
     w = np.r_[np.full(nd, 1 / var_d), np.full(nb, 1 / var_s)]
     fisher = (J * w[:, None]).T @ J
     A, B = J.T @ J, var_d * (J[:nd].T @ J[:nd])
-    # Param -> fields: base from the first two, height and radius from the third (any full-rank map).
+    # Parameters -> fields: base from the first two, height and radius from the third (any
+    # full-rank map).
     G = np.zeros((8, 3))
     G[0, 0], G[1, 1], G[6, 2], G[7, 2] = 1.0, 1.0, 1.0, 0.5
     Jc = conefit.Cone.__new__(conefit.Cone)
@@ -1093,12 +1101,13 @@ def test_regression_sandwich_covariance_of_a_noise_free_fit_is_finite():
     Gm = mp.matrix(G.tolist())
     ref = [float(mp.sqrt((Gm * cov * Gm.T)[i, i])) for i in range(8)]
     got = np.r_[np.asarray(std.base), np.asarray(std.axis), float(std.height), float(std.radius)]
-    # float64 inversion of a 3x3 at unit diagonal (condition number ~1e2): 1e-12 relative.
+    # float64 inversion of a 3x3 at unit diagonal (condition number ~1e2) rounds at about 1e-12
+    # relative; 1e-10 allows 100x that.
     np.testing.assert_allclose(got, ref, rtol=1e-10, atol=0)
 
 
 def test_lone_pixel_left_out_of_the_covariance():
-    """`_without_lone_pixels`: a depth row that alone carries the information along a
+    """`_covariance.without_lone_pixels`: a depth row that alone carries the information along a
     direction (leverage near 1) is zeroed, with its gap row; rows whose leverage is the
     ordinary p / n are kept; below 300 valid pixels nothing is touched (every share is large
     there). Leverages checked against their definition, J_i (J^T J)^-1 J_i^T."""

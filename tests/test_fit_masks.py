@@ -349,10 +349,12 @@ def test_edge_points_are_within_half_a_pixel_of_the_true_edge():
 
 
 def test_regression_apex_hidden_in_every_view_is_not_a_confident_mirror_image():
-    """A flat cone seen from below its base by every camera: its apex's image lies inside the
+    """Masks that hide the apex in every view give axis and height unidentified, not converged.
+
+    A flat cone seen from below its base by every camera: its apex's image lies inside the
     rim's, so each mask is an ellipse, and the apex could be on either side of the base at any
-    height that keeps it hidden. Before the fix, fit_masks returned converged=True with the
-    apex mirrored through the base (bench_masks scene 68: height 100% off)."""
+    height that keeps it hidden (mirrored through the base, the height is 100% off). What the
+    ellipses do fix, the rim's centre and radius, is held to 1 mm, the issue's mask target."""
     flat = conefit.Cone(np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.1, 0.17)
     cams = []
     for az in (0, 120, 240):

@@ -2,9 +2,9 @@
 50 draws of 1 mm noise on a 640x480 image, the RMS error of each depth-determined parameter
 against its bound, and the reported std against the observed spread.
 
-Split from tests/test_fit.py (whose module docstring states the scenes and tolerances) so that
-the test run's two worker processes (pytest-xdist, one file a worker) share the fitting tests'
-compile time evenly: this file's 50 fits are about a third of it.
+Kept apart from tests/test_fit.py (whose module docstring states the scenes and tolerances)
+so that the test run's two worker processes (pytest-xdist, one file a worker) share the
+fitting tests' compile time evenly: this file's 50 fits are about a third of it.
 """
 
 from __future__ import annotations
@@ -197,11 +197,11 @@ def test_noise_reported_std_depth_determined(noise_draws):
 def test_noise_reported_std_silhouette_determined(noise_draws):
     """As above for base z, height and radius, which the silhouette sets (same 30%).
 
-    Regression test for two defects (fifth session): the covariance scaled the band residuals
-    by their own variance, as if they were noise (they are the pixel grid's cut of the rim),
-    and reported 1.7x / 5.6x / 11.5x the float64 spread of height / radius / base z; and
-    float32 fits stopped anywhere in a slab along h that the float32 loss cannot resolve,
-    which made their spread 3.6x / 9.4x / 17x the float64 fits' (`_polish.polished_linearisation`)."""
+    Two parts of the fit meet it. The covariance takes the band residuals as the pixel grid's
+    cut of the rim, not as noise (scaled by their own variance they give 1.7x / 5.6x / 11.5x
+    the float64 spread of height / radius / base z). And float32 fits are polished along h
+    (`_polish.polished_linearisation`): unpolished, they stop anywhere in a slab along h that
+    the float32 loss cannot resolve, a spread 3.6x / 9.4x / 17x the float64 fits'."""
     rel = _std_vs_spread(noise_draws)
     pick = [2, 6, 7]
     assert np.all(np.abs(rel[pick]) <= 0.3), {STD_NAMES[i]: round(float(rel[i]), 3) for i in pick}
@@ -209,14 +209,14 @@ def test_noise_reported_std_silhouette_determined(noise_draws):
 
 @pytest.mark.slow
 def test_float32_height_polished_to_float64(crb):
-    """Regression test (fifth session): a float32 fit stopped anywhere in a slab along the
-    height slide that its loss cannot resolve; on draw 26 of `noise_draws` its height came out
-    95 um from the float64 fit of the same image, 2.7x the height's std (35 um). After the
-    height polish (fifth session) the 50 draws' float32 heights were within 1.7 um rms (max
-    8 um) of the float64 fits'; in its one-Jacobian form (`_polish.polished_linearisation`,
-    seventh session) 11 of them are within 0.037 of the height's std rms (about 1.3 um).
-    Tolerance: 0.25 of the float64 fit's reported std of height, which tests above check
-    against the spread over draws."""
+    """A float32 fit's height is polished to within 0.25 std of the float64 fit of the image.
+
+    Unpolished, a float32 fit stops anywhere in a slab along the height slide that its loss
+    cannot resolve: on draw 26 of `noise_draws` 95 um from the float64 fit of the same image,
+    2.7x the height's std (35 um). Polished (`_polish.polished_linearisation`), the gap
+    measured over 11 of the draws is 0.037 of the height's std rms (about 1.3 um). Tolerance:
+    0.25 of the float64 fit's reported std of height, which the tests above check against the
+    spread over draws."""
     depth0 = crb["depth"]
     hit = depth0 > 0
     rng = np.random.default_rng(20240604)  # noise_draws' generator: draw 26
@@ -231,13 +231,15 @@ def test_float32_height_polished_to_float64(crb):
 
 @pytest.mark.slow
 def test_regression_no_draw_reports_an_outlier_std(noise_draws):
-    """Regression (fourteenth session): in draws 40 and 49 of the 50, one rim pixel's depth
-    derivative in log h was 0.52 (at most 5e-7 for every other pixel): its ray grazed the
-    model at the solution. Counted in the covariance, that one pixel "measured" the height,
-    and the reported std of base z, height and radius came out 98x, 22x and 57x the other
-    draws' while the fitted cones were as close as theirs (`_covariance.without_lone_pixels` now
-    leaves such pixels out). Over the other draws these stds range over 0.65-1.15x their
-    median, so 2x is well clear of that and far below what the defect gave."""
+    """No draw reports a std of base z, height or radius over twice the draws' median.
+
+    In draws 40 and 49 of the 50 one rim pixel's ray grazes the model at the solution: its
+    depth derivative in log h is 0.52 (at most 5e-7 for every other pixel). Counted in the
+    covariance, that one pixel would "measure" the height, and the std of base z, height and
+    radius would be 98x, 22x and 57x the other draws' while the fitted cones are as close as
+    theirs; `_covariance.without_lone_pixels` leaves such pixels out. Over the other draws
+    these stds range over 0.65-1.15x their median, so 2x is well clear of that and far below
+    22x."""
     stds = noise_draws["stds"]
     for i in (2, 6, 7):
         ratio = stds[:, i] / np.median(stds[:, i])

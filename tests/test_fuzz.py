@@ -33,11 +33,11 @@ Properties, for every ray:
    `cos e + sin u` turns into a length error of that size, plus the roundings of the
    normalisation and of the sum (2 eps); outward: within `BOUND * eps * L / rho + 8 eps`
    radians of the surface's outward normal at the meridian through the point,
-   (h e_rho + r u) / slant, for lateral hits, of -u for cap hits: the point's own error BOUND * eps * L turns the radial direction by at
-   most that over rho.
+   (h e_rho + r u) / slant, for lateral hits, of -u for cap hits: the point's own error
+   BOUND * eps * L turns the radial direction by at most that over rho.
 4. **No false misses.** A ray from outside the solid cone aimed at a point inside it, both
-   farther than 4 BOUND eps L from the surface, hits it, with `t |d|` at most the distance to that point
-   (plus the bound).
+   farther than 4 BOUND eps L from the surface, hits it, with `t |d|` at most the distance to
+   that point (plus the bound).
 5. **Gradients.** `jax.grad` with respect to the cone of the sum of the finite `t` is finite
    in every field.
 """
@@ -293,8 +293,9 @@ CORNERS = [
     (17, -4, 0, 2),
     (18, 0, 4, 0),
 ]
-# Corner 12, a flat disc, found the float32 false-hit defect fixed in `_intersect` (the rim
-# check on lateral roots); its regression tests are below.
+# Corner 12, a flat disc, is where float32 lateral roots need `_intersect`'s rim check (a root
+# of the ill-conditioned quadratic can pass the axial test outside the rim); its regression
+# tests are below.
 FLAT_DISC = (12, -4, 4, -3)
 
 
@@ -320,12 +321,14 @@ def test_intersect_properties_float64(seed, log_h, log_ratio, log_base):
     _check(seed, log_h, log_ratio, log_base, np.float64)
 
 
-def test_regression_flat_disc_far_from_origin_float32():
-    """A disc (h = 1e-4, r = 1) 100 m from the origin, met by rays at a grazing angle, got
-    lateral hits 1e3 eps L off its surface in float32 where the exact answer (50-digit mpmath,
-    and float64) is a miss: roots of the ill-conditioned quadratic whose points passed the
-    axial test -h <= p_par <= 0 but lay outside the rim. Found by the fuzzing's corner scenes
-    (seed 2, log_h -4, log_ratio 4, log_base 2); fixed by the rim check on lateral roots."""
+def test_regression_far_flat_disc_gets_no_false_hit_past_its_rim_float32():
+    """Grazing rays at a flat disc 100 m out get no float32 hit off its surface past the rim.
+
+    A disc (h = 1e-4, r = 1) 100 m from the origin (the fuzzing's scene seed 2, log_h -4,
+    log_ratio 4, log_base 2), where the exact answer (50-digit mpmath, and float64) is a miss.
+    Roots of the ill-conditioned quadratic whose points pass the axial test -h <= p_par <= 0
+    but lie outside the rim, 1e3 eps L off the surface, are rejected by the rim check on
+    lateral roots. Tolerance: a hit only within the backward-error bound, BOUND eps L."""
     f = lambda v: np.asarray(v, np.float32)
     cone = conefit.Cone(
         f([27.29806900024414, -75.4814453125, -59.6436653137207]),
@@ -360,9 +363,11 @@ def test_regression_flat_disc_far_from_origin_float32():
             assert exact <= BOUND * eps * L[i], (i, exact / (eps * L[i]))
 
 
-def test_regression_flat_disc_corner_float32():
-    """The disc h = 1e-4, r = 1 near the origin (corner scene 12) got hits up to 1.7e3 eps L
-    off its surface on grazing rays in float32 (the same defect as above)."""
+def test_regression_flat_disc_corner_keeps_every_property_float32():
+    """The flat disc corner (h = 1e-4, r = 1 near the origin) keeps every property in float32.
+
+    Without the rim check on lateral roots its grazing rays get hits up to 1.7e3 eps L off the
+    surface (as above); the tolerances are those of the property tests."""
     _check(*FLAT_DISC, np.float32)
 
 

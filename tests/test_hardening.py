@@ -100,11 +100,11 @@ import pytest
 
 import conefit
 from conefit._cli import main
-from conefit._fit import _observe
 from conefit._io import InputError
 from conefit._io_camera import read_camera, write_camera
 from conefit._io_cone import read_cone, write_json
 from conefit._io_images import read_depth, read_mask, write_depth
+from conefit._observation import observe_depth
 
 # A small camera and images: nothing here renders or fits, so nothing compiles but the
 # pixel-ray grid of this one camera size.
@@ -254,11 +254,11 @@ def test_invalid_markers_are_honoured():
     depth = _blob_depth()
     holes = depth == 0
     holes[18, 20:28] = True  # holes inside the object too
-    reference = _observe(np.where(holes, 0.0, depth), CAMERA, 1.0)
+    reference = observe_depth(np.where(holes, 0.0, depth), CAMERA, 1.0)
     for marker in (np.nan, np.inf, -np.inf):
         marked = np.where(holes, marker, depth)
         kept = marked.copy()
-        obs = _observe(marked, CAMERA, 1.0)
+        obs = observe_depth(marked, CAMERA, 1.0)
         np.testing.assert_array_equal(obs.valid, reference.valid)
         np.testing.assert_array_equal(obs.depth, reference.depth)
         np.testing.assert_array_equal(obs.band, reference.band)

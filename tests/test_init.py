@@ -1,13 +1,13 @@
 """`fit_depth`'s starting cones from the image alone (`conefit._starts.initial_candidates`): the
-methods added in the sixth session for bench_init's failures (the silhouette's width, the
-visible cap) and for an open cone seen into its open end (the RANSAC apex, the occluding
-rim's pixels), each against the true cone, and two of bench_init's failures end to end.
+methods for scenes the surface normals alone mislead (a needle, from the silhouette's width; a
+visible cap, from its plane) and for an open cone seen into its open end (the RANSAC apex, the
+occluding rim's pixels), each against the true cone, and two such hard scenes end to end.
 
 The candidates are starts, not fits: they need only land in the basin from which the
-refinement reaches the truth. Their tolerances are about twice what was measured on the
-scenes below (measured figures in each test), so that the defects they replaced fail them:
-`_cone_given_axis` on the needle's principal axis puts its apex 1.2 m off (the tilt of a
-needle's normals against its axis, its half-angle, drowns in their noise), and the cap's
+refinement reaches the truth. Their tolerances are about twice what each method gives on the
+scenes below (measured figures in each test), tight enough that simpler methods fail them:
+`_starts._cone_given_axis` on the needle's principal axis puts its apex 1.2 m off (the tilt of
+a needle's normals against its axis, its half-angle, drowns in their noise), and the cap's
 moments with z^2 weights or from the whole 3-sigma band put the height 12% and 7.5% short.
 """
 
@@ -60,8 +60,8 @@ def noisy(depth, seed, sigma=1e-3):
 
 
 def test_cone_from_widths_reads_a_needle_seen_from_the_side():
-    """bench_init scene 37 (r/h 0.098, 685 pixels, 2 m away, seen nearly side on): from the
-    points' principal axis (4.4 degrees off), the silhouette's width gives the cone to
+    """The needle of `_needle_scene` (r/h 0.098, 685 pixels, 2 m away, seen nearly side on): from
+    the points' principal axis (4.4 degrees off), the silhouette's width gives the cone to
     0.4 degrees, apex 12 mm (3.7% of h), height +3%, radius -4% (measured). The axis pointing
     the wrong way (the width grows towards the apex) gives no cone."""
     cone, cam, depth = _needle_scene()
@@ -109,10 +109,12 @@ def test_cone_from_cap_on_a_visible_cap():
 
 
 def test_regression_cone_from_cap_none_without_a_cap():
-    """Regression: with the cap hidden, RANSAC's largest plane was a tangent plane of the
-    lateral surface, the strip along a generatrix where it touches (noise draw 1: a 'cap'
-    110 degrees off). Such a strip is not round: no cap, for any of five draws. A disc seen
-    alone has a cap but nothing off it to give a height: no cone either."""
+    """`cone_from_cap` takes no tangent strip of the lateral surface for a cap, nor a disc alone.
+
+    With the cap hidden, RANSAC's largest plane is a tangent plane of the lateral surface, the
+    strip along a generatrix where it touches (noise draw 1: a 'cap' 110 degrees off). Such a
+    strip is not round: no cap, noise-free or for any of five draws. A disc seen alone has a
+    cap but nothing off it to give a height: no cone either."""
     clean = depth_of(TRUTH, HIDDEN)
     for depth in [clean] + [noisy(clean, seed) for seed in range(1, 6)]:
         obs, points, size = samples(depth, HIDDEN)
@@ -146,10 +148,13 @@ def test_apex_by_ransac_looking_into_an_open_end():
 
 
 def test_regression_occluding_pixels_only_inside_an_open_cone():
-    """`_observation.occluding_pixels` marks the pixels by the depth jump where an open cone's rim hides
-    its inner wall, and nothing on a capped cone (convex: no jump inside its silhouette; its
-    limb steepens gradually), noise-free or with 1 mm noise. (`fit_depth` computes it for
-    open cones only; it is called here on every view.)"""
+    """Occluding pixels are marked inside an open cone's rim and nowhere on a capped cone.
+
+    `_observation.occluding_pixels` marks the pixels by the depth jump where an open cone's rim
+    hides its inner wall, and nothing on a capped cone (convex: no jump inside its silhouette;
+    its limb steepens gradually), noise-free or with 1 mm noise; on the open cone, 2-25% of the
+    object (a band along the rim's near edge). (`fit_depth` computes it for open cones only; it
+    is called here on every view.)"""
     for cone_depth, cam, expect in [
         (depth_of(TRUTH, VISIBLE, capped=False), VISIBLE, True),
         (depth_of(TRUTH, VISIBLE), VISIBLE, False),
@@ -183,9 +188,9 @@ def test_distinct_starts_skips_twins_and_keeps_the_order():
 
 
 def _cap_scene():
-    """benchmarks/bench_init.py scene 34 (seed 0), its numbers rounded to 6 digits: r/h 0.23,
-    1189 pixels, 2.8 m from a 640x480 f = 500 camera that sees the cap 61 degrees below the
-    base plane."""
+    """A scene of benchmarks/bench_init.py's generator (seed 0; its index, 34, seeds the noise
+    here), its numbers rounded to 6 digits: r/h 0.23, 1189 pixels, 2.8 m from a 640x480
+    f = 500 camera that sees the cap 61 degrees below the base plane."""
     axis = np.array([0.756271, 0.35149, -0.551823])
     cone = conefit.Cone(
         np.array([-0.161031, -0.074842, 0.117499]), axis / np.linalg.norm(axis), 0.425856, 0.096016
@@ -207,10 +212,11 @@ def _cap_scene():
 
 
 def test_regression_cap_visible_fitted_from_no_guess():
-    """Regression (bench_init scene 34): every start was 120-170 degrees off (the cap's normals
-    read as lateral ones) and the fit ended 451 mm off, not converged. The cap's plane now
-    gives the start; the fit must pass bench_init's success test (apex 5 mm, axis 1 degree,
-    height and radius 5%) and say converged."""
+    """A cone seen with its cap in view is fitted from no guess: the cap's plane gives the start.
+
+    In `_cap_scene` every start from the normals alone is 120-170 degrees off (the cap's
+    normals read as lateral ones). Tolerance: bench_init's success test (apex 5 mm, axis 1
+    degree, height and radius 5%), and converged."""
     cone, cam, depth = _cap_scene()
     assert_bench_init_success(conefit.fit_depth(depth, cam), cone)
 
@@ -249,14 +255,15 @@ def test_weighted_lstsq_against_lapack():
 
 
 def test_regression_small_object_keeps_the_best_of_its_starts():
-    """Regression: under 300 pixels (the small-object rule) the misfit test cannot tell a
-    wrong minimum from noise, and the first start whose fit passed it was kept. bench_init
-    scene 137's cone (122 pixels, 2.4 m away, the cap visible), with three noise draws of
-    this test's own: from no guess the fit's depth rms was 1.067x, 1.020x and 1.128x that of
-    the fit started at the true cone (draw 2: apex 8 mm off, outside bench_init's test). Every
-    start is now refined and the least cost kept: the same minimum as the fit from the
-    truth, to 0.1% of the rms (measured equal to 4 digits; distinct minima here differ by 2%
-    or more)."""
+    """A small object's fit keeps its least-cost start: the minimum the fit from the truth finds.
+
+    Under 300 pixels (the small-object rule) the misfit test cannot tell a wrong minimum from
+    noise, so every start is refined and the least cost kept. A cone of bench_init's kind
+    (122 pixels, 2.4 m away, the cap visible) with three noise draws: keeping the first start
+    whose fit passes the misfit test would give a depth rms 1.067x, 1.020x and 1.128x that of
+    the fit started at the true cone (draw 2: apex 8 mm off). Tolerance: the same minimum as
+    the fit from the truth, to 0.1% of the rms (measured equal to 4 digits; distinct minima
+    here differ by 2% or more)."""
     axis = unit((-0.64706, -0.760062, 0.060157))
     h, r = 0.10569568183723424, 0.02854923826900106
     f = lambda x: np.asarray(x, np.float32)
