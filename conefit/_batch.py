@@ -49,7 +49,7 @@ from ._fit import depth_outcome, fit_depth
 from ._model import make_cone
 from ._noise import MIN_CONVERGED_PIXELS, depth_misfit
 from ._options import WARM_STEP_SIZE, FitOptions, check_noise, positive_number
-from ._result import FIELDS, AdvisedError, FitResult, details, fit_result
+from ._result import FIELDS, AdvisedError, FitResult, details, fit_result, stacked
 from ._starts import MAX_CANDIDATES, MAX_STARTS, initial_candidates, rank_starts, to_world
 from ._verdict import DEPTH, is_bad, silhouette_disagreement
 
@@ -351,7 +351,7 @@ def _with_discs_alone(depths, cameras, inits, noises, discs, grid, kwargs) -> Fi
             devices=list(grid.mesh.devices.flat), noise=[noises[i] for i in rest], **kwargs,
         )  # fmt: skip
         results |= {i: sub[j] for j, i in enumerate(rest)}
-    merged = jax.tree.map(lambda *xs: jnp.stack(xs), *(results[i] for i in range(batch)))
+    merged = stacked([results[i] for i in range(batch)])
     if len(grid.rows) == batch:
         merged = eqx.tree_at(lambda r: r.cone, merged, jax.device_put(merged.cone, grid.sharding))
     return merged
@@ -517,7 +517,7 @@ def _outcome(problems, grid, full, best_last, steps) -> FitResult:
         results.append(
             fit_result(pick(cone_all), std, result, steps[i], rms, unidentified, fit_details)
         )
-    out = jax.tree.map(lambda *xs: jnp.stack(xs), *results)
+    out = stacked(results)
     cone = lin[3] if len(grid.rows) == batch else jax.tree.map(lambda x: x[:batch], lin[3])
     return eqx.tree_at(
         lambda r: r.cone, out, make_cone(cone.base, cone.axis, cone.height, cone.radius)

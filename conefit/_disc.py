@@ -108,18 +108,3 @@ def disc_start(obs: Observation, camera: Camera, init):
     u = normal if normal @ centre > 0 else -normal
     base, r = disc_moments(points[keep], u)
     return base, u, r
-
-
-def disc_message(unidentified, bound) -> str:
-    """The message of a disc seen alone: what the disc fixes, the heights it allows (below
-    `bound`), and the other fields in `unidentified`."""
-    limit = "any height" if not math.isfinite(bound) else f"any height below {bound:.4g} m"
-    others = [f for f in unidentified if f != "height"]
-    also = f"; nor does it determine {', '.join(others)}" if others else ""
-    return (
-        "the depth is a plane to within its noise: the camera sees the base disc alone, which "
-        "fixes the base, the axis (pointing away from the camera) and the radius; it does not "
-        f"determine the height ({limit} hides the lateral surface behind the disc; a cone "
-        "pointing at the camera would have to be flat to within the noise)"
-        f"{also}; pass `init` with fixed=('height',) to fit the rest at a known height"
-    )

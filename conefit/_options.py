@@ -64,7 +64,9 @@ class FitOptions:
         dtype = jnp.dtype(dtype)
         if dtype == jnp.float64 and not jax.config.jax_enable_x64:
             dtype = jnp.dtype(jnp.float32)
-        single = bool(dtype == jnp.float32)
+        # Tolerances for any dtype narrower than float64; the stall threshold is float32's
+        # rounding (`MIN_REDUCTION`).
+        single = bool(dtype != jnp.float64)
         tol = _TOLERANCE[single]
         rtol, atol = tol if rtol is None else rtol, tol if atol is None else atol
         return cls(
@@ -77,7 +79,7 @@ class FitOptions:
             max_steps=int(max_steps),
             max_rounds=int(max_rounds),
             progress=_PROGRESS[single],
-            min_reduction=MIN_REDUCTION[single],
+            min_reduction=MIN_REDUCTION[bool(dtype == jnp.float32)],
         )
 
 

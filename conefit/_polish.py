@@ -131,4 +131,4 @@ def polish_keeps(theta, state, r):
 
 def polishes(data, free) -> bool:
     """Whether a solve ends with the height polish: float32 residuals, h free (static)."""
-    return data.depth_obs.dtype == jnp.float32 and free[3]
+    return data.depth_obs.dtype == jnp.float32 and free.height

@@ -192,19 +192,27 @@ class FitResult(eqx.Module):
 
 
 def fit_result(cone, std, result, steps, rms, unidentified, fit_details) -> FitResult:
-    """A single fit's FitResult; `unidentified`: field names. Converged where `result` is."""
+    """A single fit's FitResult; `unidentified`: field names. Converged where `result` is.
+    The outcome's figures stay numpy float64 (host values: no float32 rounding without x64)."""
     mask = np.array([f in unidentified for f in FIELDS])
     fields = (cone.base, cone.axis, cone.height, cone.radius)
     return FitResult(
         cone=make_cone(*(jnp.asarray(x) for x in fields)),
         std=std,
         result=result,
-        converged=jnp.asarray(result == RESULTS.converged),
-        steps=jnp.asarray(steps, jnp.int32),
-        rms=jnp.asarray(rms),
-        unidentified=jnp.asarray(mask),
-        details=jax.tree.map(jnp.asarray, fit_details),
+        converged=np.asarray(bool(result == RESULTS.converged)),
+        steps=np.asarray(steps, np.int64),
+        rms=np.asarray(rms, np.float64),
+        unidentified=mask,
+        details=fit_details,
     )
+
+
+def stacked(results) -> FitResult:
+    """One batch FitResult from single ones: every leaf stacked on a new leading axis (numpy
+    leaves as numpy, JAX arrays as JAX arrays)."""
+    stack = lambda *xs: np.stack(xs) if isinstance(xs[0], np.ndarray) else jnp.stack(xs)
+    return jax.tree.map(stack, *results)
 
 
 def inf_fields(std: Cone, names) -> Cone:

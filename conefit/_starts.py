@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from ._camera import Camera
+from ._result import AdvisedError
 from ._robust import irls_weights
 
 if TYPE_CHECKING:
@@ -429,10 +430,11 @@ def initial_candidates(obs: Observation, rng, capped: bool = True):
     if len(p) < _MIN_NORMALS:
         # A needle or a speck a pixel or two wide: no surface normals to start from (every
         # candidate below needs them), rather than a LinAlgError from an empty covariance.
-        raise ValueError(
+        raise AdvisedError(
             f"`depth`: only {len(p)} of its {int(obs.valid.sum())} valid pixels have a "
             "measurable surface normal (the object is too thin or too small in the image) "
-            "to derive a starting cone from; pass `init`."
+            "to derive a starting cone from; {advice}.",
+            "init",
         )
     candidates = [cone_from_apex(_apex_from_tangent_planes(p, n, size), points_all, size)]
     u_g = candidates[0][1]

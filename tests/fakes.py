@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from conefit import FIELDS, RESULTS, FitResult
 from conefit._model import make_cone
 from conefit._result import details
+from conefit._result import stacked as _stacked
 
 
 def fake_result(cone, std, *, converged=True, steps=9, rms=0.0015, unidentified=()):
@@ -17,17 +17,17 @@ def fake_result(cone, std, *, converged=True, steps=9, rms=0.0015, unidentified=
         cone=cone,
         std=make_cone(*(jnp.asarray(std[f], jnp.float64) for f in FIELDS)),
         result=RESULTS.converged if converged else RESULTS.max_steps_reached,
-        converged=jnp.asarray(converged),
-        steps=jnp.asarray(steps, jnp.int32),
-        rms=jnp.asarray(rms, jnp.float64),
-        unidentified=jnp.asarray([f in unidentified for f in FIELDS]),
-        details=jax.tree.map(jnp.asarray, details()),
+        converged=np.asarray(converged),
+        steps=np.asarray(steps, np.int64),
+        rms=np.asarray(rms, np.float64),
+        unidentified=np.asarray([f in unidentified for f in FIELDS]),
+        details=details(),
     )
 
 
 def stacked(results):
     """A batch FitResult of single ones."""
-    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *results)
+    return _stacked(results)
 
 
 MAX_STEPS_MESSAGE = "solver stopped: the maximum number of steps was reached"

@@ -180,7 +180,8 @@ def test_one_camera_for_all_equals_one_per_image(scenes, one_camera):
         np.testing.assert_array_equal(
             np.asarray(getattr(both.cone, f)), np.asarray(getattr(one_camera.cone, f))
         )
-    assert both.message == one_camera.message and both.steps == one_camera.steps
+    assert both.message == one_camera.message
+    np.testing.assert_array_equal(np.asarray(both.steps), np.asarray(one_camera.steps))
     check_close(*pick(one_camera, 0), singles[0])
     check_close(*pick(one_camera, 1), singles[2])
 
@@ -261,7 +262,7 @@ def test_noise_per_image(scenes):
     (within the batch's own rounding: see the module docstring)."""
     depths, cams, singles = scenes
     fit = conefit.fit_depth_batch(np.stack(depths[:2]), cams[:2], noise=[1e-5, None])
-    assert fit.converged == (False, True)
+    assert np.asarray(fit.converged).tolist() == [False, True], fit.message
     assert "x the given noise level (0.01 mm)" in fit.message[0], fit.message[0]
     check_close(*pick(fit, 1), singles[1])
 

@@ -1034,6 +1034,21 @@ def test_polish_from_the_host_matches_the_jitted_loop():
         )
 
 
+def test_polish_runs_where_the_height_is_free_not_the_radius():
+    """The float32 height polish moves log h, the last parameter: it runs where the height is
+    free, whatever the radius, and never where the height is held (the disc seen alone)."""
+    from types import SimpleNamespace
+
+    from conefit._polish import polishes
+
+    f32 = SimpleNamespace(depth_obs=np.zeros(1, np.float32))
+    f64 = SimpleNamespace(depth_obs=np.zeros(1, np.float64))
+    held = _model.Free(base=True, axis=True, height=False, radius=True)
+    free = _model.Free(base=True, axis=True, height=True, radius=False)
+    assert polishes(f32, free) and not polishes(f32, held)
+    assert not polishes(f64, free)
+
+
 def test_polish_left_out_where_the_depth_sees_the_height(monkeypatch):
     """The float32 height polish runs only where the silhouette alone fixes the height
     (`_polish.depth_sees_height`): with the cap in view the depth carries nearly all the
