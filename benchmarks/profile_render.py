@@ -15,7 +15,7 @@ Sections (640x480, the scene of `bench_intersect.py`, float32 unless said):
    the hit point by the second).
 3. render_soft_mask with its direction-search loop unrolled (over `_render._N_DIRECTIONS`
    sampled directions and the two tangents; it leaves out the ellipse normals and Newton
-   steps of `_render._signed_distance`).
+   steps of `_render.signed_distance`).
 4. Threads and XLA flags: section 1's two main rows re-run in subprocesses pinned to one core
    (`taskset -c 0`) and with `XLA_FLAGS` variants.
 
@@ -57,15 +57,17 @@ from conefit._intersect import (  # noqa: E402
     LATERAL,
     MISS,
     _add,
-    _cone_frame,
-    _dot,
-    _intersect_soa,
     _normalise,
     _scale,
     _split,
     _sub,
 )
-from conefit._render import _N_DIRECTIONS, _camera_frame, _hits_along, _silhouette, _support  # noqa: E402
+from conefit._intersect import cone_frame as _cone_frame  # noqa: E402
+from conefit._intersect import dot as _dot  # noqa: E402
+from conefit._intersect import intersect_soa as _intersect_soa  # noqa: E402
+from conefit._render import _N_DIRECTIONS, _hits_along, _support  # noqa: E402
+from conefit._render import camera_frame as _camera_frame  # noqa: E402
+from conefit._render import silhouette as _silhouette  # noqa: E402
 
 W, H = 640, 480
 

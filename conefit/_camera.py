@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._cone import _float_dtype, _is_concrete
+from ._cone import float_dtype, is_concrete
 
 # OpenCV's (k1, k2, p1, p2, k3, k4, k5, k6) model; `dist` is stored padded to this length.
 _NUM_DIST = 8
@@ -85,7 +85,7 @@ class Camera(eqx.Module):
             if value is None and name in ("R", "t", "dist"):
                 continue
             given[name] = _as_numeric(name, value)
-        dtype = _float_dtype(*given.values())
+        dtype = float_dtype(*given.values())
         arrays = {k: jnp.asarray(v, dtype=dtype) for k, v in given.items()}
         if "R" not in arrays:
             arrays["R"] = jnp.eye(3, dtype=dtype)
@@ -93,7 +93,7 @@ class Camera(eqx.Module):
             arrays["t"] = jnp.zeros(3, dtype=dtype)
         arrays["dist"] = _pad_dist(arrays.get("dist", jnp.zeros(0, dtype=dtype)))
         _check_shapes(arrays)
-        if all(_is_concrete(v) for v in arrays.values()):
+        if all(is_concrete(v) for v in arrays.values()):
             _check_values(arrays)
         self.fx = arrays["fx"]
         self.fy = arrays["fy"]
@@ -136,7 +136,7 @@ class Camera(eqx.Module):
         K = _as_numeric("K", K)
         if jnp.shape(K) != (3, 3):
             raise ValueError(f"`K` must have shape (3, 3), got {jnp.shape(K)}.")
-        if _is_concrete(K):
+        if is_concrete(K):
             K_np = np.asarray(K, dtype=np.float64)
             off = [K_np[0, 1], K_np[1, 0], K_np[2, 0], K_np[2, 1]]
             if any(v != 0 for v in off) or K_np[2, 2] != 1:
@@ -150,7 +150,7 @@ class Camera(eqx.Module):
             rvec = _as_numeric("rvec", rvec)
             if jnp.size(rvec) != 3:
                 raise ValueError(f"`rvec` must have 3 elements, got shape {jnp.shape(rvec)}.")
-            if _is_concrete(rvec):
+            if is_concrete(rvec):
                 rvec_np = np.asarray(rvec)
                 if not np.all(np.isfinite(rvec_np)):
                     raise ValueError(f"`rvec` must be finite, got {rvec_np.tolist()}.")
@@ -200,11 +200,11 @@ class Camera(eqx.Module):
         for name, value in (("eye", eye), ("target", target), ("up", up)):
             if jnp.shape(value) != (3,):
                 raise ValueError(f"`{name}` must have shape (3,), got {jnp.shape(value)}.")
-        dtype = _float_dtype(eye, target, up, fx, fy, cx, cy)
+        dtype = float_dtype(eye, target, up, fx, fy, cx, cy)
         eye, target, up = (jnp.asarray(v, dtype=dtype) for v in (eye, target, up))
         forward = target - eye
         right = jnp.cross(forward, up)
-        if _is_concrete(forward) and _is_concrete(right):
+        if is_concrete(forward) and is_concrete(right):
             scale = np.linalg.norm(np.asarray(forward, dtype=np.float64))
             if not scale > 0:
                 raise ValueError("`target` must differ from `eye`.")

@@ -9,11 +9,11 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 
-def _is_concrete(x) -> bool:
+def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def _float_dtype(*xs):
+def float_dtype(*xs):
     dtype = jnp.result_type(*xs)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(dtype, float)
@@ -63,10 +63,10 @@ class Cone(eqx.Module):
                     raise ValueError(f"`{name}` must be numeric, got {value!r}.") from None
             elif isinstance(value, (str, bytes)) or value is None:
                 raise ValueError(f"`{name}` must be numeric, got {value!r}.")
-        dtype = _float_dtype(*fields.values())
+        dtype = float_dtype(*fields.values())
         arrays = {k: jnp.asarray(v, dtype=dtype) for k, v in fields.items()}
         _check_shapes(arrays)
-        if all(_is_concrete(v) for v in arrays.values()):
+        if all(is_concrete(v) for v in arrays.values()):
             _check_values(arrays)
         self.base = arrays["base"]
         self.axis = arrays["axis"]

@@ -1,7 +1,7 @@
 """The depth fit's residuals, traced (`depth_residuals`), and the data they read (`DepthData`).
 
 For every valid pixel, the depth of the model's surfaces continued past their edges
-(`_render._extended_depth`) minus the observed depth: continuous where the model's rim crosses
+(`_render.extended_depth`) minus the observed depth: continuous where the model's rim crosses
 a pixel, so no pixel flips between "hit" and "miss" and stalls the solver. For the pixels in a
 band around the observed silhouette, a small weight times (soft mask - observed mask): the only
 information along the slide of the base along the infinite cone, weighted low so that it
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from ._camera import Camera
-from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette
+from ._render import camera_frame, extended_depth, signed_distance, silhouette
 
 
 class DepthData(eqx.Module):
@@ -62,7 +62,7 @@ def front_hinge(frame, data):
     still), so when the object lies wholly inside the image no point of the cone is nearer
     than the least observed depth, up to where the pixels sample it: FRONT_FLOOR of it
     leaves room for a needle pointing at the camera, whose tip no pixel ray meets. A model
-    reaching behind the camera has no silhouette (`_render._silhouette`), so neither the band
+    reaching behind the camera has no silhouette (`_render.silhouette`), so neither the band
     nor `hull_hinge` could pull it back (tests/test_adversarial.py::
     test_regression_hinges_zero_at_truth_and_positive_past_the_silhouette)."""
     u, base, r = frame["u"], frame["base"], frame["r"]
@@ -114,12 +114,12 @@ def depth_residual_parts(theta, args):
     model, data = args
     dtype = data.depth_obs.dtype
     cone = model.cone(theta, dtype)
-    frame = _camera_frame(cone, data.camera, dtype)
-    depth, gap = _extended_depth(frame, data.depth_x, data.depth_y, data.capped)
+    frame = camera_frame(cone, data.camera, dtype)
+    depth, gap = extended_depth(frame, data.depth_x, data.depth_y, data.capped)
     r_depth = (depth - data.depth_obs) * data.depth_w
     r_gap = gap * data.depth_w
-    sil = _silhouette(cone, data.camera, dtype)
-    sd = _signed_distance(sil, data.band_px, data.band_py)
+    sil = silhouette(cone, data.camera, dtype)
+    sd = signed_distance(sil, data.band_px, data.band_py)
     soft = jax.nn.sigmoid(-sd / data.sigma)
     # A cone reaching behind the camera has no closed-form silhouette: no silhouette residual
     # (and no gradient) until the depth residuals bring it back in front.

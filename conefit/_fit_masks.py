@@ -4,8 +4,8 @@ is some.
 The residual for a mask is geometric: for every observed edge point (the midpoint between a
 pixel inside the mask and its 4-neighbour outside it) the signed distance, in ideal pixels, to
 the model's silhouette. The silhouette of a cone wholly in front of the camera is the convex
-hull of its rim's image and its apex's image (`_render._silhouette`), the same shape for open
-and capped cones, and its signed distance is exact and differentiable (`_render._signed_distance`).
+hull of its rim's image and its apex's image (`_render.silhouette`), the same shape for open
+and capped cones, and its signed distance is exact and differentiable (`_render.signed_distance`).
 Unlike a soft-mask residual it is linear in how far the model's edge is from the observed one,
 so its basin is as wide as the image: a rough start from the visual hull converges.
 
@@ -21,7 +21,7 @@ view needs a known height or radius (`fixed=`) or depth; otherwise the scale dir
 reported in `.unidentified` (base, height, radius), or, without an `init`, refused.
 
 Depth images given for some views (`depths=`) add `fit_depth`'s residuals for those views (the
-surface continued past its edges, `_render._extended_depth`), in units of each image's own
+surface continued past its edges, `_render.extended_depth`), in units of each image's own
 noise level, in the same least-squares problem.
 """
 

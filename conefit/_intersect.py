@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from ._cone import Cone, _float_dtype
+from ._cone import Cone, float_dtype
 
 MISS, LATERAL, CAP = 0, 1, 2
 
@@ -51,7 +51,7 @@ class Hit(eqx.Module):
 # --- structure-of-arrays vector helpers -------------------------------------------------------
 
 
-def _dot(a, b):
+def dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
@@ -82,7 +82,7 @@ def _safe_sqrt(x, ok):
 
 
 def _normalise(v, fallback):
-    n2 = _dot(v, v)
+    n2 = dot(v, v)
     ok = n2 > 0
     inv = _safe_div(1, _safe_sqrt(n2, ok), ok)
     return tuple(jnp.where(ok, vi * inv, fi) for vi, fi in zip(v, fallback))
@@ -91,13 +91,13 @@ def _normalise(v, fallback):
 # --- the core, on structure-of-arrays inputs --------------------------------------------------
 
 
-def _cone_frame(base, axis, height, radius):
+def cone_frame(base, axis, height, radius):
     """Per-cone quantities shared by all rays: unit axis, base, apex, cos and sin of alpha.
 
     `base` and `axis` are `(*batch, 3)` arrays, `height` and `radius` `*batch`.
     """
     u = _split(axis)
-    u = _scale(1 / jnp.sqrt(_dot(u, u)), u)
+    u = _scale(1 / jnp.sqrt(dot(u, u)), u)
     h, r = height, radius
     base = _split(base)
     apex = _add(base, _scale(h, u))
@@ -105,7 +105,7 @@ def _cone_frame(base, axis, height, radius):
     return dict(u=u, h=h, r=r, base=base, apex=apex, cos=h / slant, sin=r / slant)
 
 
-def _intersect_soa(frame, origin, direction, capped: bool, extended: bool = False):
+def intersect_soa(frame, origin, direction, capped: bool, extended: bool = False):
     """The nearest hit of rays `origin + t direction` (SoA tuples) with the cone of `frame`.
 
     Returns `(t, normal, part)` with `normal` an SoA tuple. With `extended=True` the lateral
@@ -118,7 +118,7 @@ def _intersect_soa(frame, origin, direction, capped: bool, extended: bool = Fals
     eps = jnp.finfo(dtype).eps
 
     # Unit directions: t is then a length, and the thresholds below have a scale.
-    dlen2 = _dot(direction, direction)
+    dlen2 = dot(direction, direction)
     dlen_ok = dlen2 > 0
     dlen = _safe_sqrt(dlen2, dlen_ok)
     d = _scale(_safe_div(1, dlen, dlen_ok), direction)
@@ -128,8 +128,8 @@ def _intersect_soa(frame, origin, direction, capped: bool, extended: bool = Fals
     # the axis, so for a needle the discriminant keeps its digits (from the segment's middle
     # it would be O(h) and cancel down to rounding noise).
     w0 = _sub(origin, frame["base"])
-    d_par = _dot(d, u)
-    w_u, w_d = _dot(w0, u), _dot(w0, d)
+    d_par = dot(d, u)
+    w_u, w_d = dot(w0, u), dot(w0, d)
     den = 1 - d_par * d_par
     par = den <= eps  # a ray along the axis: any point of the segment will do
     tau = jnp.where(par, h / 2, _safe_div(w_u - d_par * w_d, den, ~par))
@@ -141,14 +141,14 @@ def _intersect_soa(frame, origin, direction, capped: bool, extended: bool = Fals
     # Lateral surface, apex frame.
     d_perp = _sub(d, _scale(d_par, u))
     cos2, sin2 = cos * cos, sin * sin
-    qa = cos2 * _dot(d_perp, d_perp) - sin2 * d_par * d_par
+    qa = cos2 * dot(d_perp, d_perp) - sin2 * d_par * d_par
 
     def coefficients(o):
         p = _sub(o, frame["apex"])
-        p_par = _dot(p, u)
+        p_par = dot(p, u)
         p_perp = _sub(p, _scale(p_par, u))
-        qb = cos2 * _dot(d_perp, p_perp) - sin2 * d_par * p_par  # half the seed's b
-        qc = cos2 * _dot(p_perp, p_perp) - sin2 * p_par * p_par
+        qb = cos2 * dot(d_perp, p_perp) - sin2 * d_par * p_par  # half the seed's b
+        qc = cos2 * dot(p_perp, p_perp) - sin2 * p_par * p_par
         return p_par, p_perp, qb, qc
 
     p_par, p_perp, qb, qc = coefficients(o)
@@ -190,7 +190,7 @@ def _intersect_soa(frame, origin, direction, capped: bool, extended: bool = Fals
         inside = (along <= 0) if extended else ((along <= 0) & (along >= -h))
         if not extended:
             radial = _add(p_perp, _scale(s, d_perp))
-            inside = inside & (_dot(radial, radial) <= rim_slack * rim_slack)
+            inside = inside & (dot(radial, radial) <= rim_slack * rim_slack)
         return ok & real & inside & (shift + s > t_min)
 
     ok1 = lateral_ok(s1, q_ok)
@@ -204,10 +204,10 @@ def _intersect_soa(frame, origin, direction, capped: bool, extended: bool = Fals
     s_best, part = s_lat, jnp.where(lat_hit, LATERAL, MISS)
     if capped and not extended:
         w = _sub(o, frame["base"])
-        w_par = _dot(w, u)
+        w_par = dot(w, u)
         cap_ok = d_par != 0
         s_cap = _safe_div(-w_par, d_par, cap_ok)
-        on_disc = _dot(_add(w, _scale(s_cap, d)), _add(w, _scale(s_cap, d))) <= r * r
+        on_disc = dot(_add(w, _scale(s_cap, d)), _add(w, _scale(s_cap, d))) <= r * r
         cap_hit = cap_ok & on_disc & (shift + s_cap > t_min)
         s_cap = jnp.where(cap_hit, s_cap, inf)
         use_cap = cap_hit & (s_cap < s_lat)
@@ -223,7 +223,7 @@ def _intersect_soa(frame, origin, direction, capped: bool, extended: bool = Fals
     radial = _add(p_perp, _scale(s_safe, d_perp))
     e_perp = _normalise(radial, (0.0, 0.0, 0.0))
     n_lat = _add(_scale(cos, e_perp), _scale(sin, u))
-    at_apex = _dot(radial, radial) == 0
+    at_apex = dot(radial, radial) == 0
     n_lat = tuple(jnp.where(at_apex, ui, ni) for ui, ni in zip(u, n_lat))
     zero = jnp.zeros_like(t)
     normal = tuple(
@@ -262,7 +262,7 @@ def intersect(
     tangent (grazing) ray `dt/d(angle)` is unbounded; it is returned finite. The computation
     runs in the promoted dtype of the cone and the rays (float32 stays float32).
     """
-    dtype = _float_dtype(cone.base, origins, directions)
+    dtype = float_dtype(cone.base, origins, directions)
     origins = jnp.asarray(origins, dtype)
     directions = jnp.asarray(directions, dtype)
     for name, x in (("origins", origins), ("directions", directions)):
@@ -270,8 +270,8 @@ def intersect(
             raise ValueError(f"`{name}` must have shape (*batch, 3), got {x.shape}.")
     # A tree map, not Cone(...): the fields may be tracers or cotangent-like values.
     cone = jax.tree.map(lambda x: jnp.asarray(x, dtype), cone)
-    frame = _cone_frame(cone.base, cone.axis, cone.height, cone.radius)
-    t, normal, part = _intersect_soa(frame, _split(origins), _split(directions), capped)
+    frame = cone_frame(cone.base, cone.axis, cone.height, cone.radius)
+    t, normal, part = intersect_soa(frame, _split(origins), _split(directions), capped)
     # Assemble (..., 3) as a sum of the components times unit vectors, not jnp.stack: XLA's
     # CPU backend fuses a stack (a concatenate) with the whole intersection and recomputes it
     # per component in an unvectorised loop, several times slower.

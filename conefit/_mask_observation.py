@@ -66,7 +66,7 @@ def edge_points(mask: np.ndarray):
     return u, v
 
 
-def _touches_borders(mask: np.ndarray) -> int:
+def touches_borders(mask: np.ndarray) -> int:
     """How many of the image's four borders the mask touches."""
     return int(mask[0].any()) + int(mask[-1].any()) + int(mask[:, 0].any()) + int(mask[:, -1].any())
 
@@ -102,7 +102,7 @@ def observe_mask(mask, camera: Camera, name: str) -> MaskObservation:
     if not mask.any():
         raise ValueError(f"`{name}` is empty: no pixel is inside the silhouette.")
     clean, dropped = clean_mask(mask)
-    if _touches_borders(clean) == 4:
+    if touches_borders(clean) == 4:
         raise ValueError(
             f"`{name}` touches all four image borders: the cone's silhouette is not in view."
         )

@@ -1,7 +1,7 @@
 """The mask fit's residuals, traced (`mask_residuals`), and the data they read (`Views`).
 
 For every observed edge point, the signed distance in ideal pixels to the model's silhouette
-(`_render._signed_distance`, exact and differentiable); for the views with depth, the depth
+(`_render.signed_distance`, exact and differentiable); for the views with depth, the depth
 fit's residuals in units of each image's noise level.
 """
 
@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from ._camera import Camera
-from ._render import _camera_frame, _extended_depth, _signed_distance, _silhouette
+from ._render import camera_frame, extended_depth, signed_distance, silhouette
 
 # Residual, in nominal units, of an edge point of a view that the model reaches behind: a
 # constant (no gradient) that makes such a step costly, so the solver steps back.
@@ -50,8 +50,8 @@ class Views(eqx.Module):
 
 def edge_residuals(cone, v: EdgeView, dtype):
     """One view's weighted signed distances of the edge points to the cone's silhouette."""
-    sil = _silhouette(cone, v.camera, dtype)
-    sd = _signed_distance(sil, v.px, v.py)
+    sil = silhouette(cone, v.camera, dtype)
+    sd = signed_distance(sil, v.px, v.py)
     return jnp.where(sil["in_front"], sd, BEHIND) * v.w
 
 
@@ -65,8 +65,8 @@ def mask_residuals(theta, args):
     for v in views.edges:
         out.append(jax.vmap(edge_residuals, in_axes=(None, 0, None))(cone, v, dtype).reshape(-1))
     for d in views.depths:
-        frame = _camera_frame(cone, d.camera, dtype)
-        depth, gap = _extended_depth(frame, d.x, d.y, views.capped)
+        frame = camera_frame(cone, d.camera, dtype)
+        depth, gap = extended_depth(frame, d.x, d.y, views.capped)
         out += [(depth - d.obs) * d.w, gap * d.w]
     return jnp.concatenate(out).astype(theta.dtype)
 

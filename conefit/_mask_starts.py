@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._camera import Camera
-from ._mask_observation import MaskObservation, _touches_borders
+from ._mask_observation import MaskObservation, touches_borders
 from ._model import make_cone
 from ._programs import ideal_pixels_at, initial_at, mask_cost
 from ._result import AdvisedError
@@ -81,7 +81,7 @@ def _carve(cameras, masks, lo, hi, n):
         iu = np.rint(uv[:, 0]).astype(np.int64)
         iv = np.rint(uv[:, 1]).astype(np.int64)
         inside_img = (iu >= 0) & (iu < cam.width) & (iv >= 0) & (iv < cam.height)
-        outside = _touches_borders(m) > 0
+        outside = touches_borders(m) > 0
         ok = np.where(
             inside_img, m[np.clip(iv, 0, cam.height - 1), np.clip(iu, 0, cam.width - 1)], outside
         )

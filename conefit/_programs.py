@@ -19,7 +19,7 @@ from ._depth_residuals import count_real, depth_residual_parts, depth_residuals
 from ._mask_residuals import count_mask_real, mask_residuals
 from ._model import tangent_basis
 from ._polish import depth_sees_height, polish_keeps, polish_update
-from ._render import _silhouette, render_mask
+from ._render import render_mask, silhouette
 from ._solve import jacfwd_in, linearise_normal, solve_scaled
 
 
@@ -104,7 +104,7 @@ def apex_outside_rim(cone, camera):
     """How far (ideal pixels) the apex's image lies outside the rim's ellipse, max over
     720 directions of n.a - h_E(n) (negative inside)."""
     dtype = camera.fx.dtype
-    sil = _silhouette(cone, camera, dtype)
+    sil = silhouette(cone, camera, dtype)
     th = jnp.arange(720, dtype=dtype) * (2 * jnp.pi / 720)
     n = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)
     nSn = jnp.einsum("ki,ij,kj->k", n, sil["S"], n)

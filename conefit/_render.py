@@ -18,11 +18,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from ._camera import Camera
-from ._cone import Cone, _float_dtype
-from ._intersect import _cone_frame, _dot, _intersect_soa
+from ._cone import Cone, float_dtype
+from ._intersect import cone_frame, dot, intersect_soa
 
 # Sampled support directions (the two exact tangent lines from the apex are added to these),
-# then Newton steps from the best of them (`_signed_distance`).
+# then Newton steps from the best of them (`signed_distance`).
 _N_DIRECTIONS = 32
 _N_ELLIPSE_NORMALS = 32
 _NEWTON_STEPS = 3
@@ -31,23 +31,23 @@ _VECTORISED_SEARCH_LIMIT = 1 << 22
 
 
 def _common_dtype(cone: Cone, camera: Camera):
-    return _float_dtype(cone.base, camera.fx)
+    return float_dtype(cone.base, camera.fx)
 
 
-def _camera_frame(cone: Cone, camera: Camera, dtype):
+def camera_frame(cone: Cone, camera: Camera, dtype):
     """The cone's frame quantities in the camera frame (x right, y down, z forward)."""
     cone = jax.tree.map(lambda a: jnp.asarray(a, dtype), cone)
     camera = jax.tree.map(lambda a: jnp.asarray(a, dtype), camera)
     base = camera.world_to_camera(cone.base)
     axis = camera.rotate_to_camera(cone.axis)
-    return _cone_frame(base, axis, cone.height, cone.radius)
+    return cone_frame(base, axis, cone.height, cone.radius)
 
 
 def _hits_along(frame, x, y, capped, extended=False):
     """Intersect camera rays (x, y, 1) with the cone: (depth z, normal, part)."""
     zero = jnp.zeros((), x.dtype)
     one = jnp.ones((), x.dtype)
-    return _intersect_soa(frame, (zero, zero, zero), (x, y, one), capped, extended)
+    return intersect_soa(frame, (zero, zero, zero), (x, y, one), capped, extended)
 
 
 def render_depth(
@@ -66,7 +66,7 @@ def render_depth(
     the cone and camera where the pixel stays on the same surface part.
     """
     dtype = _common_dtype(cone, camera)
-    frame = _camera_frame(cone, camera, dtype)
+    frame = camera_frame(cone, camera, dtype)
     x, y = camera.pixel_rays(dtype)
     t, _, part = _hits_along(frame, x, y, capped)
     return jnp.where(part > 0, t, 0)
@@ -77,13 +77,13 @@ def render_mask(cone: Cone, camera: Camera, *, capped: bool = True) -> Bool[Arra
     pixel centre's ray hits the cone. Its derivative is zero almost everywhere: for fitting,
     use `render_soft_mask`."""
     dtype = _common_dtype(cone, camera)
-    frame = _camera_frame(cone, camera, dtype)
+    frame = camera_frame(cone, camera, dtype)
     x, y = camera.pixel_rays(dtype)
     _, _, part = _hits_along(frame, x, y, capped)
     return part > 0
 
 
-def _silhouette(cone: Cone, camera: Camera, dtype):
+def silhouette(cone: Cone, camera: Camera, dtype):
     """The silhouette's pieces in ideal (undistorted) pixel coordinates.
 
     Returns a dict with the rim ellipse's centre `c` (2,), shape `S` (2, 2) (support
@@ -162,7 +162,7 @@ def _support_xy(sil, nx, ny):
     return jnp.maximum(h_e, nx * a[0] + ny * a[1])
 
 
-def _signed_distance(sil, px, py):
+def signed_distance(sil, px, py):
     """Signed distance (pixels, negative inside) from ideal pixel coordinates to the
     silhouette, for pixel arrays of any shape.
 
@@ -310,17 +310,17 @@ def render_soft_mask(
     zero derivative.
     """
     dtype = _common_dtype(cone, camera)
-    sil = _silhouette(cone, camera, dtype)
+    sil = silhouette(cone, camera, dtype)
     x, y = camera.pixel_rays(dtype)
     cam = jax.tree.map(lambda v: jnp.asarray(v, dtype), camera)
     px, py = cam.fx * x + cam.cx, cam.fy * y + cam.cy
-    sd = _signed_distance(sil, px, py)
+    sd = signed_distance(sil, px, py)
     soft = jax.nn.sigmoid(-sd / sigma)
     hard = render_mask(cone, camera).astype(dtype)
     return jnp.where(sil["in_front"], soft, hard)
 
 
-def _extended_depth(frame, x, y, capped: bool):
+def extended_depth(frame, x, y, capped: bool):
     """Depth of camera rays (x, y, 1) on the cone's surfaces continued past their edges.
 
     The fitter's depth residual needs a prediction for every observed pixel, also those the
@@ -353,24 +353,24 @@ def _extended_depth(frame, x, y, capped: bool):
     d = (x, y, jnp.ones_like(x))
     lat = part > 0
     t_lat = jnp.where(lat, t, 0)
-    along = _dot((t_lat * x - apex[0], t_lat * y - apex[1], t_lat - apex[2]), u)
+    along = dot((t_lat * x - apex[0], t_lat * y - apex[1], t_lat - apex[2]), u)
     # The base plane: (t (x, y, 1) - base) . u = 0.
-    d_u = _dot(d, u)
+    d_u = dot(d, u)
     facing = d_u > 0  # the cap's outward normal -u faces the camera
-    t_plane = _dot(base, u) / jnp.where(facing, d_u, 1)
+    t_plane = dot(base, u) / jnp.where(facing, d_u, 1)
     use_plane = facing & (t_plane > 0) & lat & (along < -h)
     # The vertex of the lateral quadratic, for rays that miss (origin 0, apex frame).
-    v_par = _dot(apex, u)
+    v_par = dot(apex, u)
     d_perp = (x - d_u * u[0], y - d_u * u[1], 1 - d_u * u[2])
     v_perp = (apex[0] - v_par * u[0], apex[1] - v_par * u[1], apex[2] - v_par * u[2])
-    qa = cos * cos * _dot(d_perp, d_perp) - sin * sin * d_u * d_u
-    qb = -(cos * cos * _dot(d_perp, v_perp) - sin * sin * d_u * v_par)
+    qa = cos * cos * dot(d_perp, d_perp) - sin * sin * d_u * d_u
+    qb = -(cos * cos * dot(d_perp, v_perp) - sin * sin * d_u * v_par)
     bowl = qa > 0  # otherwise the quadratic has no minimum: take the ray's point at the apex depth
     s_vertex = jnp.where(bowl, -qb / jnp.where(bowl, qa, 1), apex[2])
     s_vertex = jnp.maximum(s_vertex, 0)
     zeta = s_vertex * d_u - v_par
     perp = tuple(s_vertex * di - vi for di, vi in zip(d_perp, v_perp))
-    rho2 = _dot(perp, perp)
+    rho2 = dot(perp, perp)
     rho = jnp.where(rho2 > 0, jnp.sqrt(jnp.where(rho2 > 0, rho2, 1)), 0)
     gap = jnp.maximum(rho * cos + zeta * sin, 0)
     real = part_real > 0

@@ -222,8 +222,8 @@ def test_regression_hinges_zero_at_truth_and_positive_past_the_silhouette():
         c = _model.make_cone(
             *(jnp.asarray(x, jnp.float64) for x in (c.base, c.axis, c.height, c.radius))
         )
-        sil = _render._silhouette(c, data.camera, jnp.float64)
-        frame = _render._camera_frame(c, data.camera, jnp.float64)
+        sil = _render.silhouette(c, data.camera, jnp.float64)
+        frame = _render.camera_frame(c, data.camera, jnp.float64)
         return np.asarray(_depth_residuals.hull_hinge(sil, data, jnp.float64)), np.asarray(
             _depth_residuals.front_hinge(frame, data)
         )
@@ -242,7 +242,7 @@ def test_regression_hinges_zero_at_truth_and_positive_past_the_silhouette():
         1.5 * float(np.linalg.norm(to_eye)),
         float(cone.radius),
     )
-    assert np.any(_render._camera_frame(behind, cam, jnp.float64)["apex"][2] < 0)
+    assert np.any(_render.camera_frame(behind, cam, jnp.float64)["apex"][2] < 0)
     _, front = hinges(behind)
     assert front[0] > 0.5, front  # metres
 

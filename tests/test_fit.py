@@ -235,11 +235,12 @@ def test_open_cone_open_end_visible():
 def test_open_cone_depth_extension_is_continuous_at_the_rim():
     """The depth predicted for pixels an open cone just misses meets the render across the rim.
 
-    `_render._extended_depth` continues an open cone past its rim with the base plane, as for a
+    `_render.extended_depth` continues an open cone past its rim with the base plane, as for a
     capped cone (the lower nappe's hit there lies up to 0.33 m from the depth of the hit pixel
     next to it). Bound: the largest such step of the capped cone in the same view, +10% (both
     are set where the limb is seen at grazing incidence: 0.034 m capped, 0.035 m open)."""
-    from conefit._render import _camera_frame, _extended_depth
+    from conefit._render import camera_frame as _camera_frame
+    from conefit._render import extended_depth as _extended_depth
 
     x, y = (jnp.asarray(a) for a in _programs.pixel_rays_at(VISIBLE))
 

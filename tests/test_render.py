@@ -30,7 +30,8 @@ import numpy as np
 import pytest
 
 import conefit
-from conefit._render import _signed_distance, _silhouette
+from conefit._render import signed_distance as _signed_distance
+from conefit._render import silhouette as _silhouette
 
 from .helpers import DTYPES, EPS, central_jvp, reference_intersect
 
@@ -42,7 +43,7 @@ DIST = np.array([-0.2, 0.05, 1e-3, -1e-3])
 TIGHT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-15)
 # The bounds below hold for a support search over 256 evenly spaced directions. conefit's
 # search also takes the ellipse's own normals and refines its best direction by Newton steps
-# (conefit._render._signed_distance), so its error lies well inside them; the direct check of
+# (conefit._render.signed_distance), so its error lies well inside them; the direct check of
 # that error is test_signed_distance_of_a_nearly_flat_rim (1e-3 px against OpenCV).
 N_DIRECTIONS = 256
 # A hit/miss disagreement with the reference is accepted only for a pixel whose reference
