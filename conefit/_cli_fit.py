@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from ._cli_fitters import call_fitter, fit_record, load_fit_depth, load_fit_masks
 from ._cli_many import fit_many
 from ._cli_options import UsageError, parse_fix, plural, positive
-from ._cli_report import fit_summary, grid_note
+from ._cli_report import fit_summary
 from ._io import InputError, check_outputs, write_all
 from ._io_camera import read_camera, read_cameras
 from ._io_cone import read_cone, write_json
@@ -110,9 +110,6 @@ def _fit_one(args, path: str, camera_path: str, scale: float, fixed) -> int:
     write_all(writers)
     if not args.quiet:
         print("\n".join(fit_summary(record)))
-        note = None if "height" in record["unidentified"] else grid_note(result.cone, camera)
-        if note is not None:
-            print(note)
     if not record["converged"]:
         print(f"conefit fit: did not converge: {record['message']}", file=sys.stderr)
         return 1

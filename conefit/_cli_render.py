@@ -10,7 +10,7 @@ import conefit
 
 from ._cli_fitters import fit_record, load_fit_depth
 from ._cli_options import FIELDS, UsageError, non_negative, positive
-from ._cli_report import fit_summary, format_value, grid_note
+from ._cli_report import fit_summary, format_value
 from ._io import check_outputs, write_all
 from ._io_camera import read_camera
 from ._io_cone import cone_to_dict, read_cone
@@ -127,9 +127,6 @@ def cmd_demo(args) -> int:
             std = f" ± {format_value(record['std'][name])}" if name in record["std"] else ""
             print(f"{name:<7}{format_value(true[name]):<{width}}{format_value(record[name])}{std}")
         print(fit_summary(record)[-1])
-        note = grid_note(result.cone, camera)
-        if note is not None:
-            print(note)
         if args.overlay is not None:
             print(f"overlay -> {args.overlay}")
     if not record["converged"]:

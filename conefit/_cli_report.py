@@ -3,7 +3,6 @@ on what the standard deviations leave out."""
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
 from ._cli_options import FIELDS
@@ -42,26 +41,3 @@ def fit_summary(record: dict, rms_unit: str = "m") -> list[str]:
     if record["unidentified"]:
         lines.append(f"unidentified: {', '.join(record['unidentified'])}")
     return lines
-
-
-def grid_note(cone, camera) -> str | None:
-    """A line on what the ± leaves out, for a fit whose cap the camera does not see: height,
-    radius and the base along the axis then come from the silhouette alone, and where the pixel
-    grid cuts the rim is a fixed error (the same in every noise draw) that `FitResult.std` does
-    not cover: up to ~0.1 of a pixel's footprint at the base, as tests/test_fit.py's
-    noise-free fits show. Pinned by tests/test_cli.py::test_demo_grid_note."""
-    base = np.asarray(cone.base, np.float64)
-    axis = np.asarray(cone.axis, np.float64)
-    centre = np.asarray(camera.center, np.float64)
-    if not (centre - base) @ axis > 0:  # the camera is on the base's side: the cap is seen
-        return None
-    z = float(np.asarray(camera.world_to_camera(jnp.asarray(base)))[2])
-    if not z > 0:
-        return None
-    footprint = z / float(camera.fx)
-    return (
-        f"(± is the spread the depth noise leaves. The cap is hidden: height, radius and the base "
-        f"along the axis come from the silhouette, and where the pixel grid cuts the rim adds a "
-        f"fixed error of up to ~0.1 px, {0.1 * footprint * 1e3:.2g} mm here, "
-        "that ± does not include.)"
-    )

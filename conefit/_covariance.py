@@ -176,7 +176,57 @@ def _all_unknown(free: Free, cone):
     return jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone), unidentified
 
 
-def depth_covariance(J, res, Jc, cone, depth_w, band_w, nd, free: Free, silhouette_weight):
+def _fibonacci_lattice(n: int, m: int) -> np.ndarray:
+    """The rank-1 lattice of `n` points (k / n, frac(k m / n)) over the unit square, centred
+    on the origin: for consecutive Fibonacci numbers m < n the most even cover of the square
+    by n points, so that a mean over it is close to the mean over the square."""
+    k = np.arange(n)
+    return np.stack([(k + 0.5) / n, ((k * m) % n + 0.5) / n], axis=1) - 0.5
+
+
+# The pixel grid's placements the grid term averages over (`_programs.grid_forces`).
+GRID_SHIFTS = _fibonacci_lattice(34, 21)
+
+
+def _sigmoid(x):
+    return 0.5 * (1 + np.tanh(0.5 * x))
+
+
+def depth_grid_forces(J_band, sd, nx, ny, sigma, band_w, silhouette_weight, shifts=GRID_SHIFTS):
+    """The band's pull J_s^T r_s on the parameters with the pixel grid moved by each of
+    `shifts` (K, 2), the fitted cone taken as the truth: (K, p).
+
+    The valid mask samples the silhouette at pixel centres. Under the right cone a band pixel
+    at signed distance d from its edge has the residual soft(d) - [d < 0] (soft: the model's
+    sigmoid of width `sigma`), a fixed function of where the grid cuts the edge; moving the
+    grid by s moves d to d + n.s (n = (nx, ny) the distance's gradient, exact for a straight
+    edge and to s^2 / (2 R) for one of curvature radius R), and scales the pixel's row of the
+    Jacobian by the sigmoid's slope at d + n.s over its slope at d (the rest of the row, the
+    distance's derivative in the parameters, changes with the nearest edge point, not with a
+    sub-pixel move). `J_band`, `sd`, ...: the band rows of J (in the solver's weights) and
+    `_programs.band_distances` at the solution."""
+    sd, nx, ny = (np.asarray(a, np.float64) for a in (sd, nx, ny))
+    moved = sd[None] + shifts[:, :1] * nx[None] + shifts[:, 1:] * ny[None]
+    soft, soft0 = _sigmoid(-moved / sigma), _sigmoid(-sd / sigma)
+    slope, slope0 = soft * (1 - soft), soft0 * (1 - soft0)
+    r = (soft - (moved < 0)) * (band_w * silhouette_weight)[None]
+    return (r * slope / np.where(slope0 > 0, slope0, 1)) @ J_band
+
+
+def grid_term(forces) -> np.ndarray:
+    """B's share from the pixel grid: the mean of g g^T over the grid's placements, g the
+    band's pull J_s^T r_s at each (`_programs.grid_forces`). The valid mask samples the
+    silhouette at pixel centres, so the band residuals of the right cone are not zero but a
+    fixed function of where the grid cuts its edge; over the placements a scene can have
+    (uniform within a pixel) they are the error the fit inherits, in the same units as
+    var_d J_d^T J_d."""
+    forces = np.asarray(forces, np.float64)
+    return forces.T @ forces / max(len(forces), 1)
+
+
+def depth_covariance(
+    J, res, Jc, cone, depth_w, band_w, nd, free: Free, silhouette_weight, grid=None
+):
     """(std, unidentified, finite, rms) of a depth fit from its linearisation at the solution
     (J, res in the layout of `depth_residuals`; Jc, cone: `cone_jacobian` there).
 
@@ -199,7 +249,8 @@ def depth_covariance(J, res, Jc, cone, depth_w, band_w, nd, free: Free, silhouet
     finite = _is_finite(fisher, Jc, cone) and math.isfinite(rms)
     if not finite:
         return *_all_unknown(free, cone), False, rms
-    std, unidentified = field_covariance(fisher, Jc, cone, (G_d + G_g + G_s, var_d * G_d))
+    B = var_d * G_d if grid is None else var_d * G_d + grid
+    std, unidentified = field_covariance(fisher, Jc, cone, (G_d + G_g + G_s, B))
     if free.height and capped_hidden_slide(J, nd, silhouette_weight, G_d + G_g):
         # The slide along the infinite cone is seen only through the rim, and (almost) no band
         # pixel sees the rim (outside the image, or behind the cone): the silhouette's
@@ -210,17 +261,36 @@ def depth_covariance(J, res, Jc, cone, depth_w, band_w, nd, free: Free, silhouet
     return std, unidentified, True, rms
 
 
-def block_covariance(J, res, blocks, Jc, cone, free: Free):
-    """(std, unidentified, finite) from the Gauss-Newton covariance with each block of
-    residuals (`blocks`: (rows, live mask) pairs) scaled by its own residual variance."""
+def block_covariance(J, res, blocks, Jc, cone, free: Free, grids=None):
+    """(std, unidentified, finite) of a fit from its linearisation (J, res in the weights the
+    solver minimised). Which directions are determined is read from the Gauss-Newton Fisher
+    matrix with each block of residuals (`blocks`: (rows, live mask) pairs) scaled by its own
+    residual variance; without `grids` that is also the covariance.
+
+    `grids`, one per block: None, or (B_grid, var_grid), the pixel grid's share of the block's
+    errors (`grid_term` of its pulls over the grid's placements, and the mean square residual
+    it leaves). The covariance is then the sandwich A^-1 B A^-1, A = J^T J, B the sum over the
+    blocks of B_grid + max(var - var_grid, 0) J_b^T J_b: the grid's error, coherent along an
+    edge, and what the residuals show beyond it (flipped pixels, segmentation noise, depth
+    noise) as independent noise."""
     scale = np.zeros(len(res))
+    variances = []
     for rows, live in blocks:
         r = res[rows][live]
         var = max(float(np.sum(r**2)) / max(len(r) - free.size, 1), 1e-30)
         scale[rows] = np.where(live, 1 / math.sqrt(var), 0)
+        variances.append(var)
     Jw = J * scale[:, None]
     fisher = Jw.T @ Jw
     if not _is_finite(fisher, Jc, cone):
         return *_all_unknown(free, cone), False
-    std, unidentified = field_covariance(fisher, Jc, cone)
+    sandwich = None
+    if grids is not None:
+        B = np.zeros_like(fisher)
+        for (rows, live), var, grid in zip(blocks, variances, grids):
+            Jb = J[rows][live]
+            B_grid, var_grid = grid if grid is not None else (0.0, 0.0)
+            B = B + B_grid + max(var - var_grid, 0.0) * Jb.T @ Jb
+        sandwich = (J.T @ J, B)
+    std, unidentified = field_covariance(fisher, Jc, cone, sandwich)
     return std, tuple(sorted(unidentified, key=FIELDS.index)), True

@@ -16,14 +16,14 @@ import numpy as np
 
 from ._camera import Camera
 from ._cone import Cone
-from ._covariance import depth_covariance
+from ._covariance import depth_covariance, depth_grid_forces, grid_term
 from ._depth_data import DepthProblem
 from ._depth_starts import Start, depth_starts
 from ._disc import disc_height_bound, planar_ambiguous
 from ._linearise import polished_jacobian
 from ._noise import MIN_CONVERGED_PIXELS, depth_misfit
 from ._options import FitOptions, check_camera, check_init, check_noise, positive_number
-from ._programs import cone_jacobian, cone_of, initial_at
+from ._programs import band_distances, cone_jacobian, cone_of, initial_at
 from ._result import RESULTS, FitResult, details, fit_result, inf_fields
 from ._rounds import Attempt, depth_rounds, depth_weights, run_attempts
 from ._verdict import DEPTH, is_bad, silhouette_disagreement, verdict
@@ -182,8 +182,9 @@ def _outcome(problem: DepthProblem, s: _Solution, steps: int) -> FitResult:
     """The FitResult at the best attempt: covariance, unidentified fields and the verdict."""
     Jc, cone = cone_jacobian(s.model, s.theta)
     std, unidentified, result, rms, bound = depth_outcome(
-        problem, s.J, s.res, Jc, cone, s.data, s.start, s.result, s.misfit, s.wrong
-    )
+        problem, s.model, s.theta, s.J, s.res, Jc, cone, s.data, s.start, s.result, s.misfit,
+        s.wrong,
+    )  # fmt: skip
     obs = problem.obs
     fit_details = details(
         misfit=s.misfit, noise=obs.noise, noise_given=obs.noise_given, wrong_pixels=s.wrong,
@@ -192,8 +193,8 @@ def _outcome(problem: DepthProblem, s: _Solution, steps: int) -> FitResult:
     return fit_result(cone, std, result, steps, rms, unidentified, fit_details)
 
 
-def depth_outcome(problem: DepthProblem, J, res, Jc, cone, data, start: Start, solver_result,
-                  misfit, wrong):  # fmt: skip
+def depth_outcome(problem: DepthProblem, model, theta, J, res, Jc, cone, data, start: Start,
+                  solver_result, misfit, wrong):  # fmt: skip
     """(std, unidentified, result, rms, height bound) of one image's fit at `cone` (also
     `fit_depth_batch`'s).
 
@@ -206,8 +207,15 @@ def depth_outcome(problem: DepthProblem, J, res, Jc, cone, data, start: Start, s
     nd = len(data.depth_obs)
     depth_w = np.asarray(data.depth_w, np.float64)
     band_w = np.asarray(data.band_w) > 0
+    sd, nx, ny, in_front = (np.asarray(x, np.float64) for x in band_distances(model, data, theta))
+    nb = len(band_w)
+    band = band_w * float(in_front)
+    forces = depth_grid_forces(
+        J[2 * nd : 2 * nd + nb], sd, nx, ny, float(data.sigma), band, problem.silhouette_weight
+    )
+    grid = grid_term(forces)
     std, unidentified, finite, rms = depth_covariance(
-        J, res, Jc, cone, depth_w, band_w, nd, free, problem.silhouette_weight
+        J, res, Jc, cone, depth_w, band_w, nd, free, problem.silhouette_weight, grid
     )
     unidentified, planar, bound = set(unidentified), False, np.nan
     flat = {f for f in ("axis", "height") if getattr(free, f)}

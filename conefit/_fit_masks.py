@@ -12,8 +12,10 @@ so its basin is as wide as the image: a rough start from the visual hull converg
 Edge points of a binary mask are quantised: the true edge crosses the segment between the two
 pixel centres somewhere within half a pixel of the midpoint, an error uniform on [-1/2, 1/2]
 along the segment, of standard deviation 1/sqrt(12) = 0.29 px (less along the edge normal).
-That is the residuals' nominal scale; the covariance rescales each block by its own residual
-variance, as for depth.
+That is the residuals' nominal scale. The errors of neighbouring points are not independent:
+along a straight edge they are one sawtooth in where the grid cuts it, so the covariance
+takes them from the fitted silhouette cut by the grid at many placements
+(`_programs.mask_grid_forces`).
 
 What one view cannot give: scaling the cone about the camera centre
 changes no pixel of its mask, so one mask leaves the scale along the camera ray free. A single
@@ -37,13 +39,15 @@ import optimistix as optx
 from . import _jit_cache, _solvers
 from ._camera import Camera
 from ._cone import Cone
-from ._covariance import block_covariance
+from ._covariance import GRID_SHIFTS, block_covariance, grid_term
 from ._disc import APEX_SEEN_PX
 from ._mask_observation import (
     EDGE_SIGMA,
+    GridPairs,
     MaskObservation,
     depth_view,
     edge_views,
+    grid_pairs,
     mask_disagreement,
     observe_mask,
 )
@@ -57,6 +61,7 @@ from ._programs import (
     cone_jacobian,
     initial_at,
     linearise_masks,
+    mask_grid_forces,
     mask_residuals_at,
     solve_masks,
     tangent_basis_at,
@@ -113,9 +118,10 @@ def fit_masks(
 
     **Returns:** a `FitResult`. `rms` is the root-mean-square distance from the observed edge
     points to the fitted silhouette, in pixels (about 0.3 for a right fit to a clean binary
-    mask, the quantisation). `std` comes from the Gauss-Newton covariance with each view
-    block scaled by its own residual variance; edge points of neighbouring pixels are not
-    independent, so treat it as a guide rather than a calibrated error bar.
+    mask, the quantisation). `std` is a sandwich covariance whose edge errors are the pixel
+    grid's cut of each view's edge, averaged over where the grid may lie (one error along a
+    whole edge, not independent points: `_covariance.block_covariance`), plus what the edge
+    residuals show beyond it (flipped pixels, segmentation noise) as independent noise.
 
     Raises `ValueError` naming the argument for masks and cameras in different numbers, a
     mask of the wrong size, an empty mask or one that touches all four borders, and for one
@@ -173,6 +179,7 @@ class MaskProblem:
     views: Views
     view_order: list[int]
     scale_free: bool
+    grid_pairs: list[GridPairs]
 
     @classmethod
     def build(cls, masks, cameras, depths, noise, options: FitOptions) -> MaskProblem:
@@ -195,7 +202,8 @@ class MaskProblem:
         sets_scale = set(options.fixed) & {"base", "height", "radius"}
         scale_free = len(mask_obs) == 1 and not depth_obs and not sets_scale
         _, order = edge_views(mask_obs, cameras, options.dtype)
-        problem = cls(options, cameras, mask_obs, depth_obs, None, order, scale_free)
+        pairs = [grid_pairs(o, cam, options.dtype) for o, cam in zip(mask_obs, cameras)]
+        problem = cls(options, cameras, mask_obs, depth_obs, None, order, scale_free, pairs)
         problem = dataclasses.replace(problem, views=problem.weighted(None))
         _jit_cache.before_compiling(problem.views)
         return problem
@@ -292,8 +300,23 @@ def _covariance(problem: MaskProblem, cone, weights):
         live = np.asarray(d.w) > 0
         blocks.append((slice(i, i + 2 * len(d.x)), np.concatenate([live, live])))
         i += 2 * len(d.x)
+    grids = [_edge_grid(problem, model, theta)] + [None] * len(views.depths)
     Jc, cone_out = cone_jacobian(model, theta)
-    return cone_out, *block_covariance(J, res, blocks, Jc, cone_out, problem.options.free)
+    return cone_out, *block_covariance(J, res, blocks, Jc, cone_out, problem.options.free, grids)
+
+
+def _edge_grid(problem: MaskProblem, model, theta):
+    """(B_grid, var_grid) of the edge points (`block_covariance`): the pulls of every view's
+    edge over the pixel grid's placements (`mask_grid_forces`, independent across views)
+    and the mean square edge residual they leave."""
+    B, square, count = 0.0, 0.0, 0
+    for pairs in problem.grid_pairs:
+        g, r2, n = (
+            np.asarray(x, np.float64) for x in mask_grid_forces(model, pairs, theta, GRID_SHIFTS)
+        )
+        B = B + grid_term(g)
+        square, count = square + r2.mean(), count + n.mean()
+    return B, square / max(count, 1)
 
 
 def _attempt(problem: MaskProblem, start, index: int) -> Attempt:

@@ -125,11 +125,10 @@ class FitResult(eqx.Module):
     - `cone`: the fitted `Cone` (world frame, metres; `axis` of unit length).
     - `std`: a Cone-shaped pytree of standard deviations of each field (metres; for `axis`,
       of each component of the unit axis), from the linearisation at the solution, 0 for
-      fixed fields, `inf` for fields the data do not determine. `fit_depth`: the spread that
-      the depth noise leaves each field, a sandwich covariance in which the silhouette
-      steers but adds no noise; it does not cover where the pixel grid cuts the rim (a bias
-      of up to ~0.1 of a pixel's footprint in height and radius when only the silhouette
-      sets them). `fit_masks`: each view's edge residuals scaled by their own variance.
+      fixed fields, `inf` for fields the data do not determine: the spread that the data's
+      noise and the pixel grid's cut of the silhouette leave each field, over where the grid
+      may lie (a sandwich covariance; `fit_depth`: the depth noise and the band's grid error,
+      `fit_masks`: each edge's grid error and the edge residuals' excess over it).
     - `result`: a `RESULTS` item, how the fit ended.
     - `converged`: bool array; the solver met its tolerances and every free field is
       determined by the data. Never true for an answer the data do not support.

@@ -25,8 +25,6 @@ import conefit
 from conefit import _cli
 from conefit._cli import main
 from conefit._cli_fitters import CLI_ADVICE
-from conefit._cli_render import _demo_scene
-from conefit._cli_report import grid_note
 from conefit._io_camera import write_camera
 from conefit._io_cone import read_cone, write_json
 from conefit._io_images import read_depth
@@ -675,18 +673,3 @@ def test_demo(capsys, fake_fit, tmp_path):
     ((depth, camera, kwargs),) = fake_fit.calls
     assert kwargs == {} and depth.shape == (120, 160) and (depth > 0).sum() > 1000
     assert _read_png(overlay).shape == (120, 160, 3)
-
-
-def test_demo_grid_note():
-    """The demo says what its ± leaves out when the cap is hidden: the pixel grid's cut of the
-    rim, up to ~0.1 px footprint at the base (0.1 x ~0.8 m / 160 px = ~0.5 mm for the demo
-    scene). No note when the camera sees the cap (the same cone with its axis reversed)."""
-    camera, cone = _demo_scene()
-    note = grid_note(cone, camera)
-    assert note is not None and "pixel grid" in note
-    z = float(np.asarray(camera.world_to_camera(cone.base))[2])
-    assert f"{0.1 * z / 160 * 1e3:.2g} mm" in note
-    flipped = conefit.Cone(
-        base=cone.apex, axis=-np.asarray(cone.axis), height=cone.height, radius=cone.radius
-    )
-    assert grid_note(flipped, camera) is None

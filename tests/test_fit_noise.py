@@ -9,6 +9,8 @@ fitting tests' compile time evenly: this file's 50 fits are about a third of it.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,6 +22,11 @@ from .test_fit import SIGMA, TRUTH, camera, footprint, opening_angle, unit
 
 CRB_CAMERA = camera((1.0, 0.3, 0.6), 1.0, f=500.0, size=(640, 480))  # 18533 cone pixels
 N_DRAWS = 50
+_render = jax.jit(conefit.render_depth)
+
+
+def render_at(cone, cam):
+    return np.asarray(_render(cone, cam))
 
 
 def _tangent_basis(u):
@@ -94,19 +101,27 @@ def crb():
 
 @pytest.fixture(scope="module")
 def noise_draws(crb):
-    """50 seeded draws of 1 mm noise on CRB_CAMERA's image (cap hidden), each fitted with no
-    init. Per draw: apex (3), axis components along the truth's tangent basis (2), opening
-    angle, height, radius, base (3), unit axis (3); and the reported std of base (3), axis
-    (3), height and radius."""
-    depth0, basis = crb["depth"], crb["basis"]
-    hit = depth0 > 0
+    """50 seeded draws of 1 mm noise on CRB_CAMERA's image (cap hidden), each with the pixel
+    grid placed anew (the principal point moved by up to half a pixel each way, in the camera
+    that renders and the one that fits: the same cone, cut by the grid elsewhere), each
+    fitted with no init. Per draw: apex (3), axis components along the truth's tangent basis
+    (2), opening angle, height, radius, base (3), unit axis (3); and the reported std of base
+    (3), axis (3), height and radius. (The bound, computed at the unmoved grid, changes by
+    far less than the tests' tolerances under a half-pixel move.)"""
+    basis = crb["basis"]
     rng = np.random.default_rng(20240604)
+    placement = np.random.default_rng(20261220).uniform(-0.5, 0.5, (N_DRAWS, 2))
     rows, stds, failed = [], [], []
     for k in range(N_DRAWS):
+        cam = dataclasses.replace(
+            CRB_CAMERA, cx=CRB_CAMERA.cx + placement[k, 0], cy=CRB_CAMERA.cy + placement[k, 1]
+        )
+        depth0 = render_at(TRUTH, cam)
+        hit = depth0 > 0
         noisy = np.where(hit, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
         # float32, as a sensor delivers it (and twice as fast): its rounding, ~6e-8 m at 1 m,
         # is 1e-4 of the noise, far below what the bound comparison can see.
-        fit = conefit.fit_depth(noisy.astype(np.float32), CRB_CAMERA)
+        fit = conefit.fit_depth(noisy.astype(np.float32), cam)
         if not fit.converged:
             failed.append((k, fit.message))
         c = fit.cone
@@ -195,11 +210,14 @@ def test_noise_reported_std_depth_determined(noise_draws):
 
 @pytest.mark.slow
 def test_noise_reported_std_silhouette_determined(noise_draws):
-    """As above for base z, height and radius, which the silhouette sets (same 30%).
+    """As above for base z, height and radius, which the silhouette sets (same 30%), against
+    their spread over the noise and the grid's placement.
 
-    Two parts of the fit meet it. The covariance takes the band residuals as the pixel grid's
-    cut of the rim, not as noise (scaled by their own variance they give 1.7x / 5.6x / 11.5x
-    the float64 spread of height / radius / base z). And float32 fits are polished along h
+    Three parts of the fit meet it. The covariance counts the band residuals' error as the
+    pixel grid's cut of the rim (`_covariance.grid_term`), not as noise of their own variance
+    (which gives 1.7x / 5.6x / 11.5x the spread of height / radius / base z over noise draws),
+    nor as nothing (the depth noise alone: a std of height 0.6x and of radius 0.1x the spread
+    over placements). And float32 fits are polished along h
     (`_polish.polished_linearisation`): unpolished, they stop anywhere in a slab along h that
     the float32 loss cannot resolve, a spread 3.6x / 9.4x / 17x the float64 fits'."""
     rel = _std_vs_spread(noise_draws)

@@ -1,0 +1,126 @@
+"""The reported std covers the error: coverage of |error / std| on a small seeded set of scenes
+(`benchmarks/bench_coverage.py` measures it over many random ones).
+
+Each scene is one cone seen from one direction, the camera rolled about its line of sight by a
+random angle and its principal point moved by up to half a pixel each way: the pixel grid cuts
+the silhouette at another angle and place in every scene, while the padded problem sizes stay
+the same (one compilation for the set). For a calibrated std, |z| = |error / std| of a
+component is within 2 with probability 0.954 and within 3 with 0.997.
+
+Tolerances: the fraction within 2 over n components has a binomial spread of
+sqrt(0.954 * 0.046 / n); the components of one fit are correlated (base, height and radius move
+together along the slide), so n is taken as half the count, and the bound is three of those
+spreads below 0.954. The RMS of z is at least 1 / 1.5 (the issue's "no more than 1.5x what the
+spread calls for") less three of its own sampling spreads, 1 / sqrt(2 n). No |z| above 6.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import conefit
+
+from .test_fit import SIGMA, TRUTH, unit
+
+_render_depth = jax.jit(conefit.render_depth)
+_render_mask = jax.jit(conefit.render_mask)
+SIZE, FOCAL, DISTANCE = (320, 240), 300.0, 1.0
+
+
+def rolled_camera(view, roll, shift, distance=DISTANCE):
+    """A camera `distance` from the origin along `view`, looking at it, rolled by `roll`
+    radians about its line of sight, its principal point moved by `shift` pixels."""
+    d = unit(view)
+    a = unit(np.cross(d, [0.0, 0.0, 1.0]))
+    b = np.cross(d, a)
+    up = math.cos(roll) * b + math.sin(roll) * a
+    w, h = SIZE
+    return conefit.Camera.look_at(
+        distance * d, np.zeros(3), up, FOCAL, FOCAL,
+        (w - 1) / 2 + shift[0], (h - 1) / 2 + shift[1], w, h,
+    )  # fmt: skip
+
+
+def components(fit, truth):
+    """z = (fit - truth) / std for every component of base, unit axis, height and radius that
+    the fit reports determined."""
+    z = []
+    for name in ("base", "axis", "height", "radius"):
+        get = lambda c, std=False, name=name: np.atleast_1d(
+            np.asarray(c.direction if name == "axis" and not std else getattr(c, name), float)
+        )
+        err, s = get(fit.cone) - get(truth), get(fit.std, std=True)
+        z.extend((err / s)[np.isfinite(s) & (s > 0)])
+    return np.asarray(z)
+
+
+def assert_covers(z):
+    n = len(z)
+    n_eff = n / 2
+    within2 = float(np.mean(np.abs(z) <= 2))
+    rms = float(np.sqrt(np.mean(z**2)))
+    floor2 = 0.954 - 3 * math.sqrt(0.954 * 0.046 / n_eff)
+    floor_rms = 1 / 1.5 - 3 / math.sqrt(2 * n_eff)
+    summary = dict(n=n, within2=within2, rms=rms, max=float(np.abs(z).max()))
+    assert within2 >= floor2, (summary, floor2)
+    assert rms >= floor_rms, (summary, floor_rms)
+    assert np.abs(z).max() <= 6, summary
+
+
+@pytest.mark.parametrize(
+    "view", [(1.0, 0.3, 0.6), (1.0, 0.3, -0.5)], ids=["cap_hidden", "cap_in_view"]
+)
+def test_depth_std_covers_the_error_over_rolls_and_placements(view):
+    """fit_depth, 1 mm noise, 8 rolls and placements of one view: the std covers the error,
+    with the cap hidden too, where the pixel grid's cut of the rim sets height, radius and the
+    base along the axis (without `_covariance.grid_term`, 55% of these components are within
+    2 std and the worst is at 14)."""
+    rng = np.random.default_rng(20261220)
+    z = []
+    for _ in range(8):
+        cam = rolled_camera(view, rng.uniform(0, 2 * math.pi), rng.uniform(-0.5, 0.5, 2))
+        clean = np.asarray(_render_depth(TRUTH, cam))
+        hit = clean > 0
+        depth = np.where(hit, clean + SIGMA * rng.standard_normal(clean.shape), 0)
+        fit = conefit.fit_depth(depth.astype(np.float32), cam)
+        assert fit.converged, fit.message
+        z.append(components(fit, TRUTH))
+    assert_covers(np.concatenate(z))
+
+
+def test_mask_std_covers_the_error_over_rolls_and_placements():
+    """fit_masks, two clean views 100 degrees apart, 6 rolls and placements of each: the std
+    covers the error, with the grid's cut of each edge counted as one error along the whole
+    edge (`_programs.mask_grid_forces`), not as independent edge points."""
+    rng = np.random.default_rng(20261221)
+    z = []
+    for _ in range(6):
+        cams = [
+            rolled_camera(v, rng.uniform(0, 2 * math.pi), rng.uniform(-0.5, 0.5, 2))
+            for v in ((1.0, 0.3, 0.6), (-0.4, 1.0, 0.3))
+        ]
+        masks = [np.asarray(_render_mask(TRUTH, c)) for c in cams]
+        fit = conefit.fit_masks(masks, cams, dtype=jnp.float32)
+        assert fit.converged, fit.message
+        z.append(components(fit, TRUTH))
+    assert_covers(np.concatenate(z))
+
+
+def test_demo_shows_the_truth_within_its_error_bars():
+    """`conefit demo`'s scene (cap hidden, 160x120, 2 mm noise, seed 0, as the command runs it):
+    every component of the fit within 3 of its reported std of the truth. Before the grid's
+    error was in the std, the base was 0.2 mm off along z at 3 of its std (0.07 mm)."""
+    from conefit._cli_render import _add_noise, _demo_scene
+    from conefit._overlay import render_images
+
+    camera, truth = _demo_scene()
+    depth, _ = render_images(truth, camera, capped=True)
+    fit = conefit.fit_depth(_add_noise(depth, 2e-3, 0).astype(np.float32), camera)
+    assert fit.converged, fit.message
+    z = components(fit, truth)
+    assert len(z) == 8 and np.abs(z).max() <= 3, z
