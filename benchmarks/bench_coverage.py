@@ -126,6 +126,9 @@ def run_batch(args, out):
     scenes = [
         bench_init.draw_scene(args.seed, i) for i in range(args.first, args.first + args.scenes)
     ]
+    # fit_depth_batch refuses a batch with an image under 20 valid pixels (fit_depth's
+    # minimum): those scenes are left out, as run_depth's refusals are.
+    scenes = [s for s in scenes if int((s[2] > 0).sum()) >= 20]
     for k in range(0, len(scenes), 8):
         chunk = scenes[k : k + 8]
         depths, cams, truths = [], [], []

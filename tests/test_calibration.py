@@ -78,8 +78,8 @@ def assert_covers(z):
 def test_depth_std_covers_the_error_over_rolls_and_placements(view):
     """fit_depth, 1 mm noise, 8 rolls and placements of one view: the std covers the error,
     with the cap hidden too, where the pixel grid's cut of the rim sets height, radius and the
-    base along the axis (without `_covariance.grid_term`, 55% of these components are within
-    2 std and the worst is at 14)."""
+    base along the axis (without the grid's error in the std, 83% of the cap-hidden
+    components were within 2 std, the RMS of z 2.4 and the worst at 11)."""
     rng = np.random.default_rng(20261220)
     z = []
     for _ in range(8):
@@ -113,8 +113,8 @@ def test_mask_std_covers_the_error_over_rolls_and_placements():
 
 def test_demo_shows_the_truth_within_its_error_bars():
     """`conefit demo`'s scene (cap hidden, 160x120, 2 mm noise, seed 0, as the command runs it):
-    every component of the fit within 3 of its reported std of the truth. Before the grid's
-    error was in the std, the base was 0.2 mm off along z at 3 of its std (0.07 mm)."""
+    every component of the fit within 2 of its reported std of the truth. Before the grid's
+    error was in the std, the base was 0.2 mm off along z at 2.9 of its std (0.07 mm)."""
     from conefit._cli_render import _add_noise, _demo_scene
     from conefit._overlay import render_images
 
@@ -123,4 +123,58 @@ def test_demo_shows_the_truth_within_its_error_bars():
     fit = conefit.fit_depth(_add_noise(depth, 2e-3, 0).astype(np.float32), camera)
     assert fit.converged, fit.message
     z = components(fit, truth)
-    assert len(z) == 8 and np.abs(z).max() <= 3, z
+    assert len(z) == 8 and np.abs(z).max() <= 2, z
+
+
+def test_grid_forces_match_the_grid_moved_exactly(monkeypatch):
+    """`_covariance.depth_grid_forces` moves each band pixel's signed distance along the edge
+    normal and rescales its Jacobian row by the sigmoid's slope; the reference moves the band
+    pixels themselves, measures their exact signed distances to the fitted silhouette, and
+    differentiates the band's cost there (`jax.grad`). The first-order move is exact for a
+    straight edge and off by s^2 / (2 R) px for an edge of curvature radius R px (here R > 20
+    px, s < 0.71 px: under 0.013 px), so the grid terms they give should agree closely; measured
+    here, the std each implies per parameter within 0.8% and the matrices within 1.0%
+    (Frobenius); the tolerances, 5% and 10%, leave room for other scenes' curvature."""
+    from conefit import _covariance, _fit
+    from conefit._render import signed_distance, silhouette
+
+    seen = {}
+    band_distances, grid_forces = _fit.band_distances, _fit.depth_grid_forces
+
+    def spy_distances(model, data, theta):
+        seen.update(model=model, data=data, theta=theta)
+        return band_distances(model, data, theta)
+
+    def spy_forces(*args, **kwargs):
+        seen["forces"] = grid_forces(*args, **kwargs)
+        return seen["forces"]
+
+    monkeypatch.setattr(_fit, "band_distances", spy_distances)
+    monkeypatch.setattr(_fit, "depth_grid_forces", spy_forces)
+    cam = rolled_camera((1.0, 0.3, 0.6), 0.3, (0.2, -0.1))
+    clean = np.asarray(_render_depth(TRUTH, cam))
+    noise = SIGMA * np.random.default_rng(5).standard_normal(clean.shape)
+    conefit.fit_depth(np.where(clean > 0, clean + noise, 0), cam)
+    model, data, theta = seen["model"], seen["data"], seen["theta"]
+
+    @jax.jit
+    def exact(shift):
+        px, py = data.band_px + shift[0], data.band_py + shift[1]
+
+        def half_cost(th):
+            sil = silhouette(model.cone(th, th.dtype), data.camera, th.dtype)
+            sd = signed_distance(sil, px, py)
+            observed = jax.lax.stop_gradient(sd < 0).astype(sd.dtype)
+            r = (jax.nn.sigmoid(-sd / data.sigma) - observed) * data.band_w
+            return 0.5 * jnp.sum((r * data.silhouette_weight) ** 2)
+
+        return jax.grad(half_cost)(theta)
+
+    reference = np.stack([np.asarray(exact(s)) for s in _covariance.GRID_SHIFTS])
+    got = np.asarray(seen["forces"])
+    B, B_ref = _covariance.grid_term(got), _covariance.grid_term(reference)
+    # The std each parameter's pulls imply, and the whole matrix.
+    ratio = np.sqrt(np.diag(B) / np.diag(B_ref))
+    frobenius = np.linalg.norm(B - B_ref) / np.linalg.norm(B_ref)
+    print("std ratio", ratio, "relative Frobenius", frobenius)
+    assert np.all(np.abs(ratio - 1) <= 0.05) and frobenius <= 0.1, (ratio, frobenius)
