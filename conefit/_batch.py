@@ -49,7 +49,6 @@ from ._fit import depth_outcome, fit_depth
 from ._model import make_cone
 from ._noise import MIN_CONVERGED_PIXELS, depth_misfit
 from ._options import WARM_STEP_SIZE, FitOptions, check_noise, positive_number
-from ._programs import initial_at
 from ._result import FIELDS, AdvisedError, FitResult, details, fit_result, stacked
 from ._starts import MAX_CANDIDATES, MAX_STARTS, initial_candidates, rank_starts, to_world
 from ._verdict import DEPTH, is_bad, silhouette_disagreement
@@ -507,11 +506,9 @@ def _outcome(problems, grid, full, best_last, steps) -> FitResult:
         data = pick(full)
         _, _, _, _, solver_result, misfit, wrong = best[i]
         J, res = J_all[i].astype(np.float64), res_all[i].astype(np.float64)
-        model = pb.model(pick(cone_all), o.free)  # the parameterisation J is in (`linearise_all`)
-        theta = initial_at(model, o.param_dtype)
         std, unidentified, result, rms, _ = depth_outcome(
-            pb, model, theta, J, res, pick(Jc_all), pick(cone_all), data, Start(None, o.free),
-            solver_result, misfit, wrong,
+            pb, J, res, pick(Jc_all), pick(cone_all), data, Start(None, o.free), solver_result,
+            misfit, wrong,
         )  # fmt: skip
         fit_details = details(
             misfit=misfit, noise=pb.obs.noise, noise_given=pb.obs.noise_given,

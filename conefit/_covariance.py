@@ -192,6 +192,37 @@ def _sigmoid(x):
     return 0.5 * (1 + np.tanh(0.5 * x))
 
 
+def band_distances(res_band, observed, rows, cols, shape, sigma, silhouette_weight):
+    """The band pixels' signed distances (pixels) to the fitted silhouette, read back from
+    their residuals (res = (sigmoid(-d / sigma) - observed) * silhouette_weight), and the
+    unit normals of the edge (the distances' gradient), by central differences between
+    neighbouring band pixels (one-sided at the band's border): (d, nx, ny). `rows`, `cols`:
+    the band pixels' places in the image, in the residuals' order."""
+    n = len(rows)
+    soft = np.clip(res_band[:n] / silhouette_weight + observed[:n], 1e-12, 1 - 1e-12)
+    d = -sigma * np.log(soft / (1 - soft))
+    field = np.full((shape[0] + 2, shape[1] + 2), np.nan)
+    field[rows + 1, cols + 1] = d
+    normal = []
+    for dv, du in ((0, 1), (1, 0)):
+        ahead = field[rows + 1 + dv, cols + 1 + du]
+        behind = field[rows + 1 - dv, cols + 1 - du]
+        both = np.isfinite(ahead) & np.isfinite(behind)
+        g = np.where(both, (ahead - behind) / 2, np.nan)
+        g = np.where(np.isfinite(g), g, np.where(np.isfinite(ahead), ahead - d, behind))
+        g = np.where(np.isfinite(g), g, d - behind)
+        normal.append(np.where(np.isfinite(g), g, 0.0))
+    nx, ny = normal
+    length = np.hypot(nx, ny)
+    unit = length > 0
+    pad = lambda a: np.concatenate([a, np.zeros(len(res_band) - n)])
+    return (
+        pad(d),
+        pad(np.where(unit, nx / np.where(unit, length, 1), 0)),
+        pad(np.where(unit, ny / np.where(unit, length, 1), 0)),
+    )
+
+
 def depth_grid_forces(J_band, sd, nx, ny, sigma, band_w, silhouette_weight, shifts=GRID_SHIFTS):
     """The band's pull J_s^T r_s on the parameters with the pixel grid moved by each of
     `shifts` (K, 2), the fitted cone taken as the truth: (K, p).
@@ -204,13 +235,46 @@ def depth_grid_forces(J_band, sd, nx, ny, sigma, band_w, silhouette_weight, shif
     Jacobian by the sigmoid's slope at d + n.s over its slope at d (the rest of the row, the
     distance's derivative in the parameters, changes with the nearest edge point, not with a
     sub-pixel move). `J_band`, `sd`, ...: the band rows of J (in the solver's weights) and
-    `_programs.band_distances` at the solution."""
+    `band_distances` at the solution."""
     sd, nx, ny = (np.asarray(a, np.float64) for a in (sd, nx, ny))
     moved = sd[None] + shifts[:, :1] * nx[None] + shifts[:, 1:] * ny[None]
     soft, soft0 = _sigmoid(-moved / sigma), _sigmoid(-sd / sigma)
     slope, slope0 = soft * (1 - soft), soft0 * (1 - soft0)
-    r = (soft - (moved < 0)) * (band_w * silhouette_weight)[None]
-    return (r * slope / np.where(slope0 > 0, slope0, 1)) @ J_band
+    ratio = slope / np.where(slope0 > 0, slope0, 1)
+    miss = soft - (moved < 0)
+    r = miss * (band_w * silhouette_weight)[None]
+    # The band cost's curvature along each row over J_i J_i^T: 1 + (soft - observed) soft'' /
+    # soft'^2 (soft'' / soft'^2 = (1 - 2 soft) / (soft (1 - soft)) for the sigmoid), the
+    # Gauss-Newton term's share of the Hessian and the residual's own curvature; at
+    # residuals of order 0.5, as a binary mask's are, the latter is not small.
+    curvature = (1 + miss * (1 - 2 * soft) / np.maximum(slope, 1e-300)) * ratio**2
+    # Averaged over the placements: the expected cost's curvature, not negative where it is
+    # minimised (a guard: single placements can leave a misclassified pixel's term below 0).
+    return (r * ratio) @ J_band, np.maximum(np.mean(curvature, axis=0), 0) * (band_w > 0)
+
+
+def mask_grid_forces(J_edge, weights, sd, nx, ny, horizontal, shifts=GRID_SHIFTS):
+    """One view's edge points' pull J_e^T r_e on the parameters with the pixel grid moved by
+    each of `shifts` (K, 2), the fitted cone taken as the truth: (K, p), and the mean square
+    residual (in the solver's weights) at each.
+
+    An edge point is the midpoint of a pixel pair (horizontal or vertical) that the edge
+    crosses; its residual is its signed distance to the edge. Moving the grid by s moves the
+    crossing along the pair's axis a by (d + n.s) / n_a pixels (d the point's distance at the
+    solution, n its edge normal), and the point steps by whole pixels with it, so the
+    residual becomes n_a wrap((d + n.s) / n_a), wrap(x) = x - round(x): the sawtooth that one
+    placement of the grid cuts along a whole edge, the same for every point of a straight one.
+    The Jacobian rows stay those of the points (the distance's derivative in the parameters
+    depends on the point through its edge normal only). `J_edge`, `weights`: the view's rows of
+    J and their weights (1 / EDGE_SIGMA times the robust weight; 0 on padding); `sd`, `nx`,
+    `ny`: `_programs.edge_normals` at the solution; `horizontal`: the pairs' axes."""
+    sd, nx, ny, w = (np.asarray(a, np.float64) for a in (sd, nx, ny, weights))
+    n_a = np.where(horizontal, nx, ny)
+    n_a = np.where(np.abs(n_a) > 1e-9, n_a, 1e-9)
+    t = (sd[None] + shifts[:, :1] * nx[None] + shifts[:, 1:] * ny[None]) / n_a[None]
+    r = n_a[None] * (t - np.round(t)) * w[None]
+    live = max(int(np.sum(w > 0)), 1)
+    return r @ J_edge, np.sum(r * r, axis=1) / live
 
 
 def grid_term(forces) -> np.ndarray:
@@ -249,8 +313,13 @@ def depth_covariance(
     finite = _is_finite(fisher, Jc, cone) and math.isfinite(rms)
     if not finite:
         return *_all_unknown(free, cone), False, rms
-    B = var_d * G_d if grid is None else var_d * G_d + grid
-    std, unidentified = field_covariance(fisher, Jc, cone, (G_d + G_g + G_s, B))
+    A, B = G_d + G_g + G_s, var_d * G_d
+    if grid is not None:
+        B_grid, curvature = grid
+        Jb = J[2 * nd : 2 * nd + len(curvature)]
+        A = A + (Jb * (curvature - 1)[:, None]).T @ Jb
+        B = B + B_grid
+    std, unidentified = field_covariance(fisher, Jc, cone, (A, B))
     if free.height and capped_hidden_slide(J, nd, silhouette_weight, G_d + G_g):
         # The slide along the infinite cone is seen only through the rim, and (almost) no band
         # pixel sees the rim (outside the image, or behind the cone): the silhouette's

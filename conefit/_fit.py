@@ -16,14 +16,14 @@ import numpy as np
 
 from ._camera import Camera
 from ._cone import Cone
-from ._covariance import depth_covariance, depth_grid_forces, grid_term
+from ._covariance import band_distances, depth_covariance, depth_grid_forces, grid_term
 from ._depth_data import DepthProblem
 from ._depth_starts import Start, depth_starts
 from ._disc import disc_height_bound, planar_ambiguous
 from ._linearise import polished_jacobian
 from ._noise import MIN_CONVERGED_PIXELS, depth_misfit
 from ._options import FitOptions, check_camera, check_init, check_noise, positive_number
-from ._programs import band_distances, cone_jacobian, cone_of, initial_at
+from ._programs import cone_jacobian, cone_of, initial_at
 from ._result import RESULTS, FitResult, details, fit_result, inf_fields
 from ._rounds import Attempt, depth_rounds, depth_weights, run_attempts
 from ._verdict import DEPTH, is_bad, silhouette_disagreement, verdict
@@ -182,9 +182,8 @@ def _outcome(problem: DepthProblem, s: _Solution, steps: int) -> FitResult:
     """The FitResult at the best attempt: covariance, unidentified fields and the verdict."""
     Jc, cone = cone_jacobian(s.model, s.theta)
     std, unidentified, result, rms, bound = depth_outcome(
-        problem, s.model, s.theta, s.J, s.res, Jc, cone, s.data, s.start, s.result, s.misfit,
-        s.wrong,
-    )  # fmt: skip
+        problem, s.J, s.res, Jc, cone, s.data, s.start, s.result, s.misfit, s.wrong
+    )
     obs = problem.obs
     fit_details = details(
         misfit=s.misfit, noise=obs.noise, noise_given=obs.noise_given, wrong_pixels=s.wrong,
@@ -193,8 +192,8 @@ def _outcome(problem: DepthProblem, s: _Solution, steps: int) -> FitResult:
     return fit_result(cone, std, result, steps, rms, unidentified, fit_details)
 
 
-def depth_outcome(problem: DepthProblem, model, theta, J, res, Jc, cone, data, start: Start,
-                  solver_result, misfit, wrong):  # fmt: skip
+def depth_outcome(problem: DepthProblem, J, res, Jc, cone, data, start: Start, solver_result,
+                  misfit, wrong):  # fmt: skip
     """(std, unidentified, result, rms, height bound) of one image's fit at `cone` (also
     `fit_depth_batch`'s).
 
@@ -207,13 +206,18 @@ def depth_outcome(problem: DepthProblem, model, theta, J, res, Jc, cone, data, s
     nd = len(data.depth_obs)
     depth_w = np.asarray(data.depth_w, np.float64)
     band_w = np.asarray(data.band_w) > 0
-    sd, nx, ny, in_front = (np.asarray(x, np.float64) for x in band_distances(model, data, theta))
-    nb = len(band_w)
-    band = band_w * float(in_front)
-    forces = depth_grid_forces(
-        J[2 * nd : 2 * nd + nb], sd, nx, ny, float(data.sigma), band, problem.silhouette_weight
-    )
-    grid = grid_term(forces)
+    nb, sigma, weight = len(band_w), float(data.sigma), problem.silhouette_weight
+    rows, cols = np.nonzero(problem.obs.band)  # the band's order in `make_depth_data`
+    band_res = res[2 * nd : 2 * nd + nb]
+    grid = None
+    if len(rows) == int(band_w.sum()):  # every band pixel (not a coarse subsample)
+        observed = np.asarray(data.band_obs, np.float64)
+        shape = problem.obs.band.shape
+        sd, nx, ny = band_distances(band_res, observed, rows, cols, shape, sigma, weight)
+        live = band_w * (band_res != 0)  # 0 where the model reaches behind the camera
+        Jb = J[2 * nd : 2 * nd + nb]
+        forces, curvature = depth_grid_forces(Jb, sd, nx, ny, sigma, live, weight)
+        grid = grid_term(forces), curvature
     std, unidentified, finite, rms = depth_covariance(
         J, res, Jc, cone, depth_w, band_w, nd, free, problem.silhouette_weight, grid
     )

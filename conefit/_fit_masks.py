@@ -39,15 +39,13 @@ import optimistix as optx
 from . import _jit_cache, _solvers
 from ._camera import Camera
 from ._cone import Cone
-from ._covariance import GRID_SHIFTS, block_covariance, grid_term
+from ._covariance import block_covariance, grid_term, mask_grid_forces
 from ._disc import APEX_SEEN_PX
 from ._mask_observation import (
     EDGE_SIGMA,
-    GridPairs,
     MaskObservation,
     depth_view,
     edge_views,
-    grid_pairs,
     mask_disagreement,
     observe_mask,
 )
@@ -59,9 +57,9 @@ from ._options import FitOptions, check_camera, check_init, check_noise
 from ._programs import (
     apex_outside_rim,
     cone_jacobian,
+    edge_normals,
     initial_at,
     linearise_masks,
-    mask_grid_forces,
     mask_residuals_at,
     solve_masks,
     tangent_basis_at,
@@ -179,7 +177,6 @@ class MaskProblem:
     views: Views
     view_order: list[int]
     scale_free: bool
-    grid_pairs: list[GridPairs]
 
     @classmethod
     def build(cls, masks, cameras, depths, noise, options: FitOptions) -> MaskProblem:
@@ -202,8 +199,7 @@ class MaskProblem:
         sets_scale = set(options.fixed) & {"base", "height", "radius"}
         scale_free = len(mask_obs) == 1 and not depth_obs and not sets_scale
         _, order = edge_views(mask_obs, cameras, options.dtype)
-        pairs = [grid_pairs(o, cam, options.dtype) for o, cam in zip(mask_obs, cameras)]
-        problem = cls(options, cameras, mask_obs, depth_obs, None, order, scale_free, pairs)
+        problem = cls(options, cameras, mask_obs, depth_obs, None, order, scale_free)
         problem = dataclasses.replace(problem, views=problem.weighted(None))
         _jit_cache.before_compiling(problem.views)
         return problem
@@ -300,22 +296,27 @@ def _covariance(problem: MaskProblem, cone, weights):
         live = np.asarray(d.w) > 0
         blocks.append((slice(i, i + 2 * len(d.x)), np.concatenate([live, live])))
         i += 2 * len(d.x)
-    grids = [_edge_grid(problem, model, theta)] + [None] * len(views.depths)
+    grids = [_edge_grid(problem, model, views, theta, J)] + [None] * len(views.depths)
     Jc, cone_out = cone_jacobian(model, theta)
     return cone_out, *block_covariance(J, res, blocks, Jc, cone_out, problem.options.free, grids)
 
 
-def _edge_grid(problem: MaskProblem, model, theta):
-    """(B_grid, var_grid) of the edge points (`block_covariance`): the pulls of every view's
-    edge over the pixel grid's placements (`mask_grid_forces`, independent across views)
-    and the mean square edge residual they leave."""
-    B, square, count = 0.0, 0.0, 0
-    for pairs in problem.grid_pairs:
-        g, r2, n = (
-            np.asarray(x, np.float64) for x in mask_grid_forces(model, pairs, theta, GRID_SHIFTS)
-        )
-        B = B + grid_term(g)
-        square, count = square + r2.mean(), count + n.mean()
+def _edge_grid(problem: MaskProblem, model, views, theta, J):
+    """(B_grid, var_grid) of the edge points (`block_covariance`): each view's pulls over the
+    pixel grid's placements (`_covariance.mask_grid_forces`; the views' placements
+    independent, so their terms add) and the mean square edge residual they leave."""
+    B, square, count, row, k = 0.0, 0.0, 0, 0, 0
+    for v, normals in zip(views.edges, edge_normals(model, views.edges, theta)):
+        sd, nx, ny = (np.asarray(x, np.float64) for x in normals)
+        w = np.asarray(v.w, np.float64)
+        for j in range(v.px.shape[0]):
+            obs, n = problem.masks[problem.view_order[k]], v.px.shape[1]
+            horizontal = np.zeros(n, bool)
+            horizontal[: len(obs.u)] = obs.u % 1 != 0  # (u + 1/2, v): a pair along x
+            g, r2 = mask_grid_forces(J[row : row + n], w[j], sd[j], nx[j], ny[j], horizontal)
+            live = int(np.sum(w[j] > 0))
+            B, square, count = B + grid_term(g), square + r2.mean() * live, count + live
+            row, k = row + n, k + 1
     return B, square / max(count, 1)
 
 

@@ -8,11 +8,9 @@ import dataclasses
 import math
 
 import cv2
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array
 
 from ._camera import Camera
 from ._depth_data import bucket, pad_rows
@@ -36,10 +34,17 @@ def mask_disagreement(cone, cameras, obs) -> int:
 
 
 def clean_mask(mask: np.ndarray) -> tuple[np.ndarray, int]:
-    """The largest 8-connected region of the mask with its holes filled (background regions
-    that do not reach the image border): isolated flipped pixels and specks of segmentation
-    noise go, thin parts of the silhouette (a needle's tip) stay. Returns the mask and the
-    number of pixels of other regions dropped."""
+    """The largest 8-connected region of the mask with its holes filled (background regions,
+    8-connected, that do not reach the image border): isolated flipped pixels and specks of
+    segmentation noise go, thin parts of the silhouette (a needle's tip) stay. Returns the mask
+    and the number of pixels of other regions dropped.
+
+    Both regions are taken 8-connected so that the edge's noise is cleaned alike on both sides:
+    a background pixel flipped on just outside the edge touches the region at a corner and
+    stays, and so does one flipped off just inside, which touches the background at a corner
+    (with 4-connected holes it was filled, and masks with flipped edge pixels grew outward by
+    0.16 px per flipped pixel: tests/test_fit_masks.py::
+    test_regression_flipped_edge_pixels_do_not_grow_the_mask)."""
     m = mask.astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
     if n <= 1:
@@ -49,7 +54,7 @@ def clean_mask(mask: np.ndarray) -> tuple[np.ndarray, int]:
     out = labels == keep
     dropped = int(areas.sum() - areas[keep - 1])
     nb, blabels, bstats, _ = cv2.connectedComponentsWithStats(
-        (~out).astype(np.uint8), connectivity=4
+        (~out).astype(np.uint8), connectivity=8
     )
     h, w = out.shape
     for k in range(1, nb):
@@ -149,57 +154,6 @@ def edge_views(
             )
         )
     return tuple(out), [m for members in groups.values() for m in members]
-
-
-class GridPairs(eqx.Module):
-    """One view's pixel pairs that the edge of a silhouette near the observed one can cross
-    (`grid_pairs`): the pixel centres of a band about the observed edge, and the horizontal
-    and vertical neighbours among them, in ideal pixels (padded; `w` 0 on padding)."""
-
-    camera: Camera
-    px: Array  # (n,) band pixel centres
-    py: Array
-    i: Array  # (m,) int32: the pairs' pixels, indices into px
-    j: Array
-    mx: Array  # (m,) the pairs' midpoints, where an edge point would be
-    my: Array
-    w: Array  # (m,) 1 / EDGE_SIGMA, 0 for padding
-
-
-# How far (pixels) from the observed edge `grid_pairs` looks: the edge of the fitted cone lies
-# within about a pixel of the observed one, and a move of the grid by up to half a pixel moves
-# it by as much again.
-_GRID_BAND_PX = 2
-
-
-def grid_pairs(obs: MaskObservation, camera: Camera, dtype) -> GridPairs:
-    """The pixel pairs about `obs`'s edge (`GridPairs`), for `_programs.mask_grid_forces`."""
-    m = obs.mask.astype(np.uint8)
-    kernel = np.ones((3, 3), np.uint8)
-    edge = cv2.dilate(m, kernel) != cv2.erode(m, kernel)
-    band = cv2.dilate(edge.astype(np.uint8), kernel, iterations=_GRID_BAND_PX).astype(bool)
-    index = np.full(band.shape, -1)
-    v, u = np.nonzero(band)
-    index[v, u] = np.arange(len(v))
-    pairs = []
-    for a, b in ((index[:, :-1], index[:, 1:]), (index[:-1, :], index[1:, :])):
-        both = (a >= 0) & (b >= 0)
-        pairs.append((a[both], b[both]))
-    i = np.concatenate([p[0] for p in pairs])
-    j = np.concatenate([p[1] for p in pairs])
-    n, k = bucket(len(v)), bucket(len(i))
-    pad = lambda a, size: jnp.asarray(pad_rows(a, size))
-    px, py = ideal_pixels_at(camera, pad(u.astype(np.float64), n), pad(v.astype(np.float64), n))
-    mu, mv = (u[i] + u[j]) / 2, (v[i] + v[j]) / 2
-    mx, my = ideal_pixels_at(camera, pad(mu, k), pad(mv, k))
-    arr = lambda a: jnp.asarray(np.asarray(a, np.float64), dtype)
-    return GridPairs(
-        camera=jax.tree.map(arr, camera),
-        px=arr(px), py=arr(py),
-        i=jnp.asarray(pad_rows(i, k), jnp.int32), j=jnp.asarray(pad_rows(j, k), jnp.int32),
-        mx=arr(mx), my=arr(my),
-        w=arr(pad_rows(np.full(len(i), 1 / EDGE_SIGMA), k)),
-    )  # fmt: skip
 
 
 def depth_view(obs, camera, dtype) -> DepthView:

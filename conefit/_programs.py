@@ -19,7 +19,7 @@ from ._depth_residuals import count_real, depth_residual_parts, depth_residuals
 from ._mask_residuals import count_mask_real, mask_residuals
 from ._model import tangent_basis
 from ._polish import depth_sees_height, polish_keeps, polish_update
-from ._render import render_mask, signed_distance, silhouette
+from ._render import render_mask, signed_distance_and_normal, silhouette
 from ._solve import jacfwd_in, linearise_normal, solve_scaled
 
 
@@ -82,43 +82,16 @@ depth_sees_height_at = jax.jit(depth_sees_height)
 
 
 @jax.jit
-def band_distances(model, data, theta):
-    """The band pixels' signed distances to the silhouette of theta's cone (ideal pixels) and
-    the distances' gradients in the pixel's coordinates (the unit normal of the nearest
-    edge): how each pixel's distance moves when the pixel grid moves
-    (`_covariance.depth_grid_forces`). With `in_front`."""
-    dtype = data.depth_obs.dtype
-    sil = silhouette(model.cone(theta, dtype), data.camera, dtype)
-    total = lambda x, y: jnp.sum(signed_distance(sil, x, y))
-    sd = signed_distance(sil, data.band_px, data.band_py)
-    nx, ny = jax.grad(total, argnums=(0, 1))(data.band_px, data.band_py)
-    return sd, nx, ny, sil["in_front"]
+def edge_normals(model, edges, theta):
+    """For each `EdgeView` (views stacked), the unit normals of the fitted silhouette's edge
+    nearest each edge point, and the points' signed distances (`_covariance.mask_grid_forces`)."""
 
+    def one(v):
+        dtype = v.px.dtype
+        sil = silhouette(model.cone(theta, dtype), v.camera, dtype)
+        return signed_distance_and_normal(sil, v.px, v.py)
 
-@jax.jit
-def mask_grid_forces(model, pairs, theta, shifts):
-    """For one view's mask (`_mask_observation.GridPairs`): the edge points' pull J_e^T r_e
-    with the pixel grid moved by each of `shifts` under the cone of theta,
-    the edge points being the midpoints of the pairs whose pixels the moved silhouette
-    parts; with the sum of r_e^2 and the number of edge points at each."""
-    dtype = pairs.px.dtype
-
-    def sd(th, x, y):
-        sil = silhouette(model.cone(th, dtype), pairs.camera, dtype)
-        return signed_distance(sil, x, y)
-
-    def force(shift):
-        inside = jax.lax.stop_gradient(sd(theta, pairs.px + shift[0], pairs.py + shift[1]) < 0)
-        edge = (inside[pairs.i] != inside[pairs.j]).astype(dtype) * pairs.w
-
-        def half_cost(th):
-            r = sd(th, pairs.mx + shift[0], pairs.my + shift[1]) * edge
-            return 0.5 * jnp.sum(r * r)
-
-        half, g = jax.value_and_grad(half_cost)(theta)
-        return g, 2 * half, jnp.sum(edge > 0)
-
-    return jax.vmap(force)(shifts.astype(dtype))
+    return tuple(jax.vmap(one)(v) for v in edges)
 
 
 @jax.jit

@@ -162,9 +162,10 @@ def _support_xy(sil, nx, ny):
     return jnp.maximum(h_e, nx * a[0] + ny * a[1])
 
 
-def signed_distance(sil, px, py):
+def signed_distance_and_normal(sil, px, py):
     """Signed distance (pixels, negative inside) from ideal pixel coordinates to the
-    silhouette, for pixel arrays of any shape.
+    silhouette, for pixel arrays of any shape, and the maximising normal (n_x, n_y): the unit
+    normal of the nearest edge point, the distance's gradient in the pixel's coordinates.
 
     The maximising normal n* of max_n (n.x - h_K(n)) is found without derivatives with
     respect to the cone: a sampled search (`_N_DIRECTIONS` directions plus the two exact
@@ -282,7 +283,13 @@ def signed_distance(sil, px, py):
     is_tangent = from_search & (arg >= sampled.shape[0])
     n_x = jnp.where(is_tangent, jnp.where(second, live[1, 0], live[0, 0]), n_x)
     n_y = jnp.where(is_tangent, jnp.where(second, live[1, 1], live[0, 1]), n_y)
-    return n_x * px + n_y * py - _support_xy(sil, n_x, n_y)
+    return n_x * px + n_y * py - _support_xy(sil, n_x, n_y), n_x, n_y
+
+
+def signed_distance(sil, px, py):
+    """Signed distance (pixels, negative inside) from ideal pixel coordinates to the
+    silhouette, for pixel arrays of any shape (`signed_distance_and_normal`)."""
+    return signed_distance_and_normal(sil, px, py)[0]
 
 
 def render_soft_mask(

@@ -93,22 +93,29 @@ def test_depth_std_covers_the_error_over_rolls_and_placements(view):
     assert_covers(np.concatenate(z))
 
 
-def test_mask_std_covers_the_error_over_rolls_and_placements():
-    """fit_masks, two clean views 100 degrees apart, 6 rolls and placements of each: the std
-    covers the error, with the grid's cut of each edge counted as one error along the whole
-    edge (`_programs.mask_grid_forces`), not as independent edge points."""
+def test_mask_std_matches_the_error_over_placements_of_the_grid():
+    """fit_masks, two clean views 100 degrees apart (rolled at random, then held), the pixel grid
+    placed anew 10 times: the RMS of z over the components is within [0.41, 1.39], so the std
+    neither misses the error nor is more than 1.5x what it calls for. Tolerance: 10 placements
+    of about 3 independent directions each give the RMS a sampling spread of about
+    1 / sqrt(2 * 30) = 13%; the bounds are 1 / 1.5 and 1, three of those outside. Treating the
+    edge points as independent, as the std did before the grid's cut of each edge was counted
+    as one error along it (`_covariance.mask_grid_forces`), gave an RMS of about 2 here.
+    (Over random geometries the error's distribution has heavier tails than a Gaussian: a
+    single placement may land at 4 std; bench_coverage measures that.)"""
     rng = np.random.default_rng(20261221)
+    views = ((1.0, 0.3, 0.6), (-0.4, 1.0, 0.3))
+    rolls = rng.uniform(0, 2 * math.pi, len(views))
     z = []
-    for _ in range(6):
-        cams = [
-            rolled_camera(v, rng.uniform(0, 2 * math.pi), rng.uniform(-0.5, 0.5, 2))
-            for v in ((1.0, 0.3, 0.6), (-0.4, 1.0, 0.3))
-        ]
+    for _ in range(10):
+        cams = [rolled_camera(v, a, rng.uniform(-0.5, 0.5, 2)) for v, a in zip(views, rolls)]
         masks = [np.asarray(_render_mask(TRUTH, c)) for c in cams]
         fit = conefit.fit_masks(masks, cams, dtype=jnp.float32)
         assert fit.converged, fit.message
         z.append(components(fit, TRUTH))
-    assert_covers(np.concatenate(z))
+    z = np.concatenate(z)
+    rms = float(np.sqrt(np.mean(z**2)))
+    assert 0.41 <= rms <= 1.39 and np.abs(z).max() <= 6, (rms, float(np.abs(z).max()))
 
 
 def test_demo_shows_the_truth_within_its_error_bars():
@@ -127,9 +134,10 @@ def test_demo_shows_the_truth_within_its_error_bars():
 
 
 def test_grid_forces_match_the_grid_moved_exactly(monkeypatch):
-    """`_covariance.depth_grid_forces` moves each band pixel's signed distance along the edge
-    normal and rescales its Jacobian row by the sigmoid's slope; the reference moves the band
-    pixels themselves, measures their exact signed distances to the fitted silhouette, and
+    """`_covariance.depth_grid_forces` moves each band pixel's signed distance (read back from
+    its residual) along the edge normal (by differences between neighbouring band pixels) and
+    rescales its Jacobian row by the sigmoid's slope; the reference moves the band pixels
+    themselves, measures their exact signed distances to the fitted silhouette, and
     differentiates the band's cost there (`jax.grad`). The first-order move is exact for a
     straight edge and off by s^2 / (2 R) px for an edge of curvature radius R px (here R > 20
     px, s < 0.71 px: under 0.013 px), so the grid terms they give should agree closely; measured
@@ -139,17 +147,26 @@ def test_grid_forces_match_the_grid_moved_exactly(monkeypatch):
     from conefit._render import signed_distance, silhouette
 
     seen = {}
-    band_distances, grid_forces = _fit.band_distances, _fit.depth_grid_forces
+    cone_jacobian, outcome, grid_forces = (
+        _fit.cone_jacobian,
+        _fit.depth_outcome,
+        _fit.depth_grid_forces,
+    )
 
-    def spy_distances(model, data, theta):
-        seen.update(model=model, data=data, theta=theta)
-        return band_distances(model, data, theta)
+    def spy_jacobian(model, theta):  # the parameterisation J is in, at the solution
+        seen.update(model=model, theta=theta)
+        return cone_jacobian(model, theta)
+
+    def spy_outcome(problem, J, res, Jc, cone, data, *rest):
+        seen["data"] = data
+        return outcome(problem, J, res, Jc, cone, data, *rest)
 
     def spy_forces(*args, **kwargs):
-        seen["forces"] = grid_forces(*args, **kwargs)
-        return seen["forces"]
+        seen["forces"] = grid_forces(*args, **kwargs)[0]
+        return grid_forces(*args, **kwargs)
 
-    monkeypatch.setattr(_fit, "band_distances", spy_distances)
+    monkeypatch.setattr(_fit, "cone_jacobian", spy_jacobian)
+    monkeypatch.setattr(_fit, "depth_outcome", spy_outcome)
     monkeypatch.setattr(_fit, "depth_grid_forces", spy_forces)
     cam = rolled_camera((1.0, 0.3, 0.6), 0.3, (0.2, -0.1))
     clean = np.asarray(_render_depth(TRUTH, cam))

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -329,6 +330,30 @@ def test_clean_mask_drops_specks_fills_holes_keeps_thin_tip():
     ring[5:35, 5:35] = True
     ring[15:25, 0:25] = False
     assert not clean_mask(ring)[0][20, 10]
+
+
+def test_regression_flipped_edge_pixels_do_not_grow_the_mask():
+    """Edge pixels (inside or outside, with a 3x3 neighbour of the other value) flipped at
+    random, 10% of them, on 200 random ellipses: the cleaned mask's area changes by 0.03 +-
+    0.011 pixels per flipped pixel on average (measured). With 4-connected holes the pixels
+    flipped off just inside at a corner were filled back and those flipped on just outside
+    kept: +0.165, a bias outward that no error bar covers. Tolerance 0.06, three of the mean's
+    standard errors above the measured value."""
+    yy, xx = np.mgrid[0:120, 0:160]
+    rng = np.random.default_rng(0)
+    kernel = np.ones((3, 3), np.uint8)
+    change = flipped = 0
+    for _ in range(200):
+        cx, cy = 80 + rng.uniform(-1, 1), 60 + rng.uniform(-1, 1)
+        a, b, t = rng.uniform(25, 45), rng.uniform(15, 35), rng.uniform(0, np.pi)
+        x = (xx - cx) * np.cos(t) + (yy - cy) * np.sin(t)
+        y = -(xx - cx) * np.sin(t) + (yy - cy) * np.cos(t)
+        m = (x / a) ** 2 + (y / b) ** 2 < 1
+        u8 = m.astype(np.uint8)
+        flips = (cv2.dilate(u8, kernel) != cv2.erode(u8, kernel)) & (rng.random(m.shape) < 0.1)
+        change += int(clean_mask(m ^ flips)[0].sum()) - int(m.sum())
+        flipped += int(flips.sum())
+    assert abs(change / flipped) <= 0.06, change / flipped
 
 
 def test_edge_points_are_within_half_a_pixel_of_the_true_edge():
