@@ -184,7 +184,8 @@ def _fibonacci_lattice(n: int, m: int) -> np.ndarray:
     return np.stack([(k + 0.5) / n, ((k * m) % n + 0.5) / n], axis=1) - 0.5
 
 
-# The pixel grid's placements the grid term averages over (`_programs.grid_forces`).
+# The pixel grid's placements the grid terms average over (`depth_grid_forces`,
+# `mask_grid_forces`).
 GRID_SHIFTS = _fibonacci_lattice(34, 21)
 
 
@@ -279,11 +280,12 @@ def mask_grid_forces(J_edge, weights, sd, nx, ny, horizontal, shifts=GRID_SHIFTS
 
 def grid_term(forces) -> np.ndarray:
     """B's share from the pixel grid: the mean of g g^T over the grid's placements, g the
-    band's pull J_s^T r_s at each (`_programs.grid_forces`). The valid mask samples the
-    silhouette at pixel centres, so the band residuals of the right cone are not zero but a
-    fixed function of where the grid cuts its edge; over the placements a scene can have
-    (uniform within a pixel) they are the error the fit inherits, in the same units as
-    var_d J_d^T J_d."""
+    silhouette residuals' pull J_s^T r_s at each (`depth_grid_forces`, `mask_grid_forces`).
+    A mask samples the silhouette at pixel centres, so even the right cone's silhouette
+    residuals are not zero but a fixed function of where the grid cuts its edge; over the
+    placements a scene can have (uniform within a pixel) they are the error the fit inherits,
+    in the same units as var_d J_d^T J_d. The mean square, not the variance: a pull that the
+    placements share is a bias, an error like the rest."""
     forces = np.asarray(forces, np.float64)
     return forces.T @ forces / max(len(forces), 1)
 

@@ -15,7 +15,7 @@ along the segment, of standard deviation 1/sqrt(12) = 0.29 px (less along the ed
 That is the residuals' nominal scale. The errors of neighbouring points are not independent:
 along a straight edge they are one sawtooth in where the grid cuts it, so the covariance
 takes them from the fitted silhouette cut by the grid at many placements
-(`_programs.mask_grid_forces`).
+(`_covariance.mask_grid_forces`).
 
 What one view cannot give: scaling the cone about the camera centre
 changes no pixel of its mask, so one mask leaves the scale along the camera ray free. A single

@@ -32,16 +32,16 @@ _render_mask = jax.jit(conefit.render_mask)
 SIZE, FOCAL, DISTANCE = (320, 240), 300.0, 1.0
 
 
-def rolled_camera(view, roll, shift, distance=DISTANCE):
+def rolled_camera(view, roll, shift, distance=DISTANCE, size=SIZE, focal=FOCAL):
     """A camera `distance` from the origin along `view`, looking at it, rolled by `roll`
     radians about its line of sight, its principal point moved by `shift` pixels."""
     d = unit(view)
     a = unit(np.cross(d, [0.0, 0.0, 1.0]))
     b = np.cross(d, a)
     up = math.cos(roll) * b + math.sin(roll) * a
-    w, h = SIZE
+    w, h = size
     return conefit.Camera.look_at(
-        distance * d, np.zeros(3), up, FOCAL, FOCAL,
+        distance * d, np.zeros(3), up, focal, focal,
         (w - 1) / 2 + shift[0], (h - 1) / 2 + shift[1], w, h,
     )  # fmt: skip
 
@@ -94,21 +94,25 @@ def test_depth_std_covers_the_error_over_rolls_and_placements(view):
 
 
 def test_mask_std_matches_the_error_over_placements_of_the_grid():
-    """fit_masks, two clean views 100 degrees apart (rolled at random, then held), the pixel grid
-    placed anew 10 times: the RMS of z over the components is within [0.41, 1.39], so the std
+    """fit_masks, three clean 640x480 views 1.6 m away (rolled at random, then held), the pixel
+    grid placed anew 10 times: the RMS of z over the components is within [0.41, 1.39], so the std
     neither misses the error nor is more than 1.5x what it calls for. Tolerance: 10 placements
     of about 3 independent directions each give the RMS a sampling spread of about
-    1 / sqrt(2 * 30) = 13%; the bounds are 1 / 1.5 and 1, three of those outside. Treating the
-    edge points as independent, as the std did before the grid's cut of each edge was counted
-    as one error along it (`_covariance.mask_grid_forces`), gave an RMS of about 2 here.
+    1 / sqrt(2 * 30) = 13%; the bounds are 1 / 1.5 and 1, three of those outside. Measured:
+    1.36 (the std a little small here). Treating the edge points as independent, as the std
+    did before the grid's cut of each edge was counted as one error along it
+    (`_covariance.mask_grid_forces`), gave 3.1, and a worst |z| of 7.8.
     (Over random geometries the error's distribution has heavier tails than a Gaussian: a
     single placement may land at 4 std; bench_coverage measures that.)"""
     rng = np.random.default_rng(20261221)
-    views = ((1.0, 0.3, 0.6), (-0.4, 1.0, 0.3))
+    views = ((1.0, 0.3, 0.6), (-0.6, 0.9, 0.2), (-0.5, -0.9, 0.4))
     rolls = rng.uniform(0, 2 * math.pi, len(views))
     z = []
     for _ in range(10):
-        cams = [rolled_camera(v, a, rng.uniform(-0.5, 0.5, 2)) for v, a in zip(views, rolls)]
+        cams = [
+            rolled_camera(v, a, rng.uniform(-0.5, 0.5, 2), 1.6, (640, 480), 500.0)
+            for v, a in zip(views, rolls)
+        ]
         masks = [np.asarray(_render_mask(TRUTH, c)) for c in cams]
         fit = conefit.fit_masks(masks, cams, dtype=jnp.float32)
         assert fit.converged, fit.message
