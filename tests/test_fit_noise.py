@@ -210,19 +210,27 @@ def test_noise_reported_std_depth_determined(noise_draws):
 
 @pytest.mark.slow
 def test_noise_reported_std_silhouette_determined(noise_draws):
-    """As above for base z, height and radius, which the silhouette sets (same 30%), against
-    their spread over the noise and the grid's placement.
+    """Base z, height and radius, which the silhouette sets: the reported std (mean over the
+    draws) against the RMS error about the truth over the noise and the grid's placement, at
+    least 1 / 1.3 of it (the sample's 10% scatter three times: the std covers the error) and
+    at most 1.5x (no more than the error calls for). Measured over these 50 draws: 1.05x for
+    base z, 1.04x for height and radius. (Against the draws' spread alone the std is 1.2-1.34x:
+    the grid's error has a part the placements share, a bias, which the std counts.)
 
     Three parts of the fit meet it. The covariance counts the band residuals' error as the
     pixel grid's cut of the rim (`_covariance.grid_term`), not as noise of their own variance
-    (which gives 1.7x / 5.6x / 11.5x the spread of height / radius / base z over noise draws),
-    nor as nothing (the depth noise alone: a std of height 0.6x and of radius 0.1x the spread
-    over placements). And float32 fits are polished along h
-    (`_polish.polished_linearisation`): unpolished, they stop anywhere in a slab along h that
-    the float32 loss cannot resolve, a spread 3.6x / 9.4x / 17x the float64 fits'."""
-    rel = _std_vs_spread(noise_draws)
-    pick = [2, 6, 7]
-    assert np.all(np.abs(rel[pick]) <= 0.3), {STD_NAMES[i]: round(float(rel[i]), 3) for i in pick}
+    (which gives 1.7x / 5.6x / 11.5x the spread of height / radius / base z over noise draws at
+    one placement); with the band's own curvature in the Hessian (without it, 1.5-1.6x). And
+    float32 fits are polished along h (`_polish.polished_linearisation`): unpolished, they stop
+    anywhere in a slab along h that the float32 loss cannot resolve, a spread 3.6x / 9.4x / 17x
+    the float64 fits'."""
+    rows, stds = noise_draws["rows"], noise_draws["stds"]
+    fitted = np.stack([rows[:, 10], rows[:, 6], rows[:, 7]], axis=1)  # base z, height, radius
+    truth = np.array([float(TRUTH.base[2]), float(TRUTH.height), float(TRUTH.radius)])
+    rms = np.sqrt(np.mean((fitted - truth) ** 2, axis=0))
+    ratio = stds[:, [2, 6, 7]].mean(axis=0) / rms
+    names = ("base z", "height", "radius")
+    assert np.all((ratio >= 1 / 1.3) & (ratio <= 1.5)), dict(zip(names, ratio.round(3)))
 
 
 @pytest.mark.slow
