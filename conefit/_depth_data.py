@@ -41,6 +41,12 @@ def pad_rows(a, n, value=0):
     return out
 
 
+def band_pixels(obs):
+    """(rows, cols) of the silhouette band's pixels, in the order of `DepthData`'s band
+    residuals (before a coarse stage's stride)."""
+    return np.nonzero(obs.band)
+
+
 def make_depth_data(
     obs, camera, dtype, weights, capped, silhouette_weight, sigma, stride=1
 ) -> DepthData:
@@ -51,7 +57,7 @@ def make_depth_data(
     w = w * ~obs.occluding[vi, ui]  # see `occluding_pixels` (none where capped)
     vi, ui, w = vi[::stride], ui[::stride], w[::stride]
     n = bucket(len(vi))
-    bi, bu = np.nonzero(obs.band)
+    bi, bu = band_pixels(obs)
     bi, bu = bi[::stride], bu[::stride]
     nb = bucket(len(bi))
     px, py = ideal_px(camera, obs.ray_x, obs.ray_y, bi, bu).T

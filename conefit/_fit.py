@@ -17,7 +17,7 @@ import numpy as np
 from ._camera import Camera
 from ._cone import Cone
 from ._covariance import band_distances, depth_covariance, depth_grid_forces, grid_term
-from ._depth_data import DepthProblem
+from ._depth_data import DepthProblem, band_pixels
 from ._depth_starts import Start, depth_starts
 from ._disc import disc_height_bound, planar_ambiguous
 from ._linearise import polished_jacobian
@@ -192,6 +192,23 @@ def _outcome(problem: DepthProblem, s: _Solution, steps: int) -> FitResult:
     return fit_result(cone, std, result, steps, rms, unidentified, fit_details)
 
 
+def _band_grid(problem: DepthProblem, J, res, data, nd, band_w):
+    """`depth_covariance`'s `grid`: (B_grid, the band rows' curvature) from the band at the
+    solution (`_covariance.band_distances`, `depth_grid_forces`, `grid_term`); None where
+    `data` holds a coarse subsample of the band."""
+    rows, cols = band_pixels(problem.obs)
+    if len(rows) != int(band_w.sum()):
+        return None
+    nb, sigma, weight = len(band_w), float(data.sigma), problem.silhouette_weight
+    band_res = res[2 * nd : 2 * nd + nb]
+    observed = np.asarray(data.band_obs, np.float64)
+    shape = problem.obs.band.shape
+    sd, nx, ny = band_distances(band_res, observed, rows, cols, shape, sigma, weight)
+    live = band_w * (band_res != 0)  # 0 where the model reaches behind the camera
+    forces, curvature = depth_grid_forces(J[2 * nd : 2 * nd + nb], sd, nx, ny, sigma, live, weight)
+    return grid_term(forces), curvature
+
+
 def depth_outcome(problem: DepthProblem, J, res, Jc, cone, data, start: Start, solver_result,
                   misfit, wrong):  # fmt: skip
     """(std, unidentified, result, rms, height bound) of one image's fit at `cone` (also
@@ -206,18 +223,7 @@ def depth_outcome(problem: DepthProblem, J, res, Jc, cone, data, start: Start, s
     nd = len(data.depth_obs)
     depth_w = np.asarray(data.depth_w, np.float64)
     band_w = np.asarray(data.band_w) > 0
-    nb, sigma, weight = len(band_w), float(data.sigma), problem.silhouette_weight
-    rows, cols = np.nonzero(problem.obs.band)  # the band's order in `make_depth_data`
-    band_res = res[2 * nd : 2 * nd + nb]
-    grid = None
-    if len(rows) == int(band_w.sum()):  # every band pixel (not a coarse subsample)
-        observed = np.asarray(data.band_obs, np.float64)
-        shape = problem.obs.band.shape
-        sd, nx, ny = band_distances(band_res, observed, rows, cols, shape, sigma, weight)
-        live = band_w * (band_res != 0)  # 0 where the model reaches behind the camera
-        Jb = J[2 * nd : 2 * nd + nb]
-        forces, curvature = depth_grid_forces(Jb, sd, nx, ny, sigma, live, weight)
-        grid = grid_term(forces), curvature
+    grid = _band_grid(problem, J, res, data, nd, band_w)
     std, unidentified, finite, rms = depth_covariance(
         J, res, Jc, cone, depth_w, band_w, nd, free, problem.silhouette_weight, grid
     )
