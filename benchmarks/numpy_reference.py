@@ -66,3 +66,46 @@ def textbook_intersect(base, axis, height, radius, origins, directions, capped=T
             ok = (t_cap > 0) & (np.sum(P * P, axis=1) <= r2)
             best = np.where(ok & (t_cap < best), t_cap, best)
     return best
+
+
+def local_frame_intersect(base, axis, height, radius, origins, directions, capped=True):
+    """`textbook_intersect` done the way a careful numpy author would for speed and accuracy.
+
+    The rays are moved into the cone's own frame (apex at the origin, axis along -z, so the
+    nappe is x^2 + y^2 = k^2 z^2 with k = r / h and -h <= z <= 0), each coordinate is its own
+    contiguous array (structure of arrays, no (N, 3) reductions), and the roots come from the
+    cancellation-free pair q = -(b' + sign(b') sqrt(b'^2 - a c)), c / q and q / a. One thread,
+    whole-array numpy calls in the inputs' dtype. Same arguments and return as
+    `textbook_intersect`.
+    """
+    dtype = np.result_type(origins, directions)
+    u = np.asarray(axis, np.float64)
+    u = u / np.linalg.norm(u)
+    # An orthonormal frame (e1, e2, -u): local z runs from the apex (z = 0) down to the base.
+    e1 = np.cross(u, [1.0, 0, 0] if abs(u[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    frame = np.stack([e1, e2, -u]).astype(dtype)
+    apex = (np.asarray(base, np.float64) + height * u).astype(dtype)
+    o = np.asarray(origins, dtype).reshape(-1, 3) - apex
+    d = np.asarray(directions, dtype).reshape(-1, 3)
+    ox, oy, oz = (o @ frame.T).T.copy()
+    dx, dy, dz = (d @ frame.T).T.copy()
+    h, k2 = dtype.type(height), dtype.type((radius / height) ** 2)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        a = dx * dx + dy * dy - k2 * dz * dz
+        b = ox * dx + oy * dy - k2 * oz * dz
+        c = ox * ox + oy * oy - k2 * oz * oz
+        sq = np.sqrt(b * b - a * c)
+        q = -(b + np.copysign(sq, b))
+        best = np.full(dx.shape, np.inf, dtype)
+        for t in (c / q, q / a):
+            z = oz + t * dz
+            ok = (t > 0) & (z >= 0) & (z <= h)
+            best = np.where(ok & (t < best), t, best)
+        if capped:
+            t_cap = (h - oz) / dz
+            x, y = ox + t_cap * dx, oy + t_cap * dy
+            ok = (t_cap > 0) & (x * x + y * y <= k2 * h * h)
+            best = np.where(ok & (t_cap < best), t_cap, best)
+    return best

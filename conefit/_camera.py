@@ -345,6 +345,46 @@ class Camera(eqx.Module):
         return camera.undistort(u, v)
 
 
+def map_pixel_rays(camera: Camera, dtype, fn):
+    """`fn(x, y)` over every pixel's ray (`camera.pixel_rays(dtype)`), for image-sized work.
+
+    Where the camera has no distortion (a run-time branch), the rays are `(u - cx) / fx` and
+    `(v - cy) / fy` computed inside `fn`'s own loop: XLA fuses them into it instead of writing
+    two image-sized arrays and reading them back (1.3x faster for `render_depth`,
+    benchmarks/bench_render.py). The derivative with respect to `dist` is still that of the
+    undistortion at zero distortion (`_rays_at_zero_distortion`), so both branches agree in value
+    and derivative.
+    """
+
+    def pinhole(camera):
+        cam = jax.tree.map(lambda a: a.astype(dtype), camera)
+        u = jnp.arange(cam.width, dtype=dtype)[None, :]
+        v = jnp.arange(cam.height, dtype=dtype)[:, None]
+        xd, yd = jnp.broadcast_arrays((u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy)
+        return fn(*_rays_at_zero_distortion(cam.dist, xd, yd))
+
+    def lens(camera):
+        return fn(*camera.pixel_rays(dtype))
+
+    return jax.lax.cond(jnp.any(camera.dist != 0), lens, pinhole, camera)
+
+
+@jax.custom_jvp
+def _rays_at_zero_distortion(dist, xd, yd):
+    """The undistorted `(xd, yd)` where `dist` is zero: `(xd, yd)` itself."""
+    return xd, yd
+
+
+@_rays_at_zero_distortion.defjvp
+def _rays_at_zero_distortion_jvp(primals, tangents):
+    # distort(dist, x, y) = (xd, yd) has the identity as its (x, y) Jacobian at dist = 0, so the
+    # inverse moves by d(xd, yd) - d(distort)/d(dist) . d(dist).
+    dist, xd, yd = primals
+    d_dist, d_xd, d_yd = tangents
+    _, (move_x, move_y) = jax.jvp(lambda k: _distort(k, xd, yd), (dist,), (d_dist,))
+    return (xd, yd), (d_xd - move_x, d_yd - move_y)
+
+
 # ---------------------------------------------------------------------- distortion model
 
 

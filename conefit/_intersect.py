@@ -21,9 +21,12 @@ over a trailing axis of length 3.
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._cone import Cone, float_dtype
@@ -261,13 +264,29 @@ def intersect(
     fields, the origins and the directions; values and derivatives are never NaN. At a
     tangent (grazing) ray `dt/d(angle)` is unbounded; it is returned finite. The computation
     runs in the promoted dtype of the cone and the rays (float32 stays float32).
+
+    Compiled: the first call for given shapes, dtypes and `capped` compiles a program, later
+    calls with other values reuse it.
     """
+    for name, x in (("origins", origins), ("directions", directions)):
+        shape = np.shape(x)
+        if len(shape) == 0 or shape[-1] != 3:
+            raise ValueError(f"`{name}` must have shape (*batch, 3), got {shape}.")
+    return _intersect(cone, origins, directions, check_capped(capped))
+
+
+def check_capped(capped) -> bool:
+    """`capped` as the Python bool that selects a compiled program."""
+    if not isinstance(capped, (bool, np.bool_)):
+        raise TypeError(f"`capped` must be True or False, got {capped!r}.")
+    return bool(capped)
+
+
+@functools.partial(jax.jit, static_argnames="capped")
+def _intersect(cone, origins, directions, capped):
     dtype = float_dtype(cone.base, origins, directions)
     origins = jnp.asarray(origins, dtype)
     directions = jnp.asarray(directions, dtype)
-    for name, x in (("origins", origins), ("directions", directions)):
-        if x.ndim == 0 or x.shape[-1] != 3:
-            raise ValueError(f"`{name}` must have shape (*batch, 3), got {x.shape}.")
     # A tree map, not Cone(...): the fields may be tracers or cotangent-like values.
     cone = jax.tree.map(lambda x: jnp.asarray(x, dtype), cone)
     frame = cone_frame(cone.base, cone.axis, cone.height, cone.radius)

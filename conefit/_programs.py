@@ -19,7 +19,7 @@ from ._depth_residuals import count_real, depth_residual_parts, depth_residuals
 from ._mask_residuals import count_mask_real, mask_residuals
 from ._model import tangent_basis
 from ._polish import depth_sees_height, polish_keeps, polish_update
-from ._render import render_mask, signed_distance_and_normal, silhouette
+from ._render import signed_distance_and_normal, silhouette
 from ._solve import jacfwd_in, linearise_normal, solve_scaled
 
 
@@ -106,10 +106,6 @@ def cone_jacobian(model, theta):
 def pixel_rays_at(camera):
     """`camera.pixel_rays()`, compiled (`_observation.pixel_rays_host` caches the result)."""
     return camera.pixel_rays()
-
-
-# The rendered-mask check of every fit's result (`_verdict.silhouette_disagreement`).
-render_mask_jit = jax.jit(render_mask, static_argnames="capped")
 
 
 @eqx.filter_jit

@@ -13,13 +13,16 @@ pixel x to K is max over unit n of (n.x - h_K(n)), outside and inside alike.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._camera import Camera
-from ._cone import Cone, float_dtype
-from ._intersect import cone_frame, dot, intersect_soa
+from ._camera import Camera, map_pixel_rays
+from ._cone import Cone, float_dtype, is_concrete
+from ._intersect import check_capped, cone_frame, dot, intersect_soa
 
 # Sampled support directions (the two exact tangent lines from the apex are added to these),
 # then Newton steps from the best of them (`signed_distance`).
@@ -64,23 +67,37 @@ def render_depth(
     **Returns:** `(camera.height, camera.width)` array of depths in metres (z along the optical
     axis, not distance along the ray), 0 where the ray misses. Differentiable with respect to
     the cone and camera where the pixel stays on the same surface part.
+
+    Compiled: the first call for an image size, dtype and `capped` compiles a program (under a
+    second), later calls with other cone or camera values reuse it.
     """
+    return _render_depth(cone, camera, check_capped(capped))
+
+
+@functools.partial(jax.jit, static_argnames="capped")
+def _render_depth(cone, camera, capped):
     dtype = _common_dtype(cone, camera)
     frame = camera_frame(cone, camera, dtype)
-    x, y = camera.pixel_rays(dtype)
-    t, _, part = _hits_along(frame, x, y, capped)
-    return jnp.where(part > 0, t, 0)
+
+    def depth(x, y):
+        t, _, part = _hits_along(frame, x, y, capped)
+        return jnp.where(part > 0, t, 0)
+
+    return map_pixel_rays(camera, dtype, depth)
 
 
 def render_mask(cone: Cone, camera: Camera, *, capped: bool = True) -> Bool[Array, "height width"]:
     """Render the silhouette: a `(camera.height, camera.width)` bool array, True where a
     pixel centre's ray hits the cone. Its derivative is zero almost everywhere: for fitting,
-    use `render_soft_mask`."""
+    use `render_soft_mask`. Compiled like `render_depth`."""
+    return _render_mask(cone, camera, check_capped(capped))
+
+
+@functools.partial(jax.jit, static_argnames="capped")
+def _render_mask(cone, camera, capped):
     dtype = _common_dtype(cone, camera)
     frame = camera_frame(cone, camera, dtype)
-    x, y = camera.pixel_rays(dtype)
-    _, _, part = _hits_along(frame, x, y, capped)
-    return part > 0
+    return map_pixel_rays(camera, dtype, lambda x, y: _hits_along(frame, x, y, capped)[2] > 0)
 
 
 def silhouette(cone: Cone, camera: Camera, dtype):
@@ -315,16 +332,34 @@ def render_soft_mask(
     image pixels where the distortion is mild). A cone that reaches behind the camera plane
     (z <= 0) has no such silhouette; there the result is the hard mask as 0/1 floats, with a
     zero derivative.
+
+    Compiled like `render_depth`; `sigma` is a value of the program, not part of it, so a new
+    `sigma` does not compile again.
     """
+    if is_concrete(sigma) and not np.all(np.asarray(sigma) > 0):
+        raise ValueError(f"`sigma` must be a positive number of pixels, got {sigma!r}.")
+    return _render_soft_mask(cone, camera, sigma)
+
+
+@jax.jit
+def _render_soft_mask(cone, camera, sigma):
     dtype = _common_dtype(cone, camera)
     sil = silhouette(cone, camera, dtype)
-    x, y = camera.pixel_rays(dtype)
-    cam = jax.tree.map(lambda v: jnp.asarray(v, dtype), camera)
-    px, py = cam.fx * x + cam.cx, cam.fy * y + cam.cy
-    sd = signed_distance(sil, px, py)
-    soft = jax.nn.sigmoid(-sd / sigma)
-    hard = render_mask(cone, camera).astype(dtype)
-    return jnp.where(sil["in_front"], soft, hard)
+
+    def soft(operands):
+        cone, camera, sigma = operands
+        x, y = camera.pixel_rays(dtype)
+        cam = jax.tree.map(lambda v: jnp.asarray(v, dtype), camera)
+        px, py = cam.fx * x + cam.cx, cam.fy * y + cam.cy
+        sd = signed_distance(silhouette(cone, camera, dtype), px, py)
+        return jax.nn.sigmoid(-sd / jnp.asarray(sigma, dtype))
+
+    def hard(operands):
+        cone, camera, _ = operands
+        return _render_mask(cone, camera, True).astype(dtype)
+
+    # A branch, not a select: only one of the two images is computed.
+    return jax.lax.cond(sil["in_front"], soft, hard, (cone, camera, sigma))
 
 
 def extended_depth(frame, x, y, capped: bool):

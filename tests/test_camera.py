@@ -17,6 +17,7 @@ import pytest
 
 import conefit
 from conefit import Camera
+from conefit._camera import map_pixel_rays
 
 # Kept local so that this file depends on nothing but conefit and OpenCV.
 EPS = {np.dtype(d): float(np.finfo(d).eps) for d in (np.float32, np.float64)}
@@ -337,6 +338,24 @@ def test_pixel_rays_grad_is_finite_under_jit(dtype):
         want = central_jvp(lambda s: loss(_perturb(camera, direction, s)), 0.0, 1.0, FD_STEP)
         got = sum(jnp.vdot(g, d) for g, d in zip(jax.tree.leaves(grad), jax.tree.leaves(direction)))
         np.testing.assert_allclose(got, want, rtol=FD_RTOL)
+
+
+def test_fused_pixel_rays_jvp_at_zero_distortion_matches_central_differences(x64):
+    """`map_pixel_rays`' branch for a camera without distortion has the derivative of the
+    undistortion, `dist` included: a central difference steps into the lens branch."""
+    camera, _ = _camera("none", np.float64)
+    direction = _random_direction(camera, 13)
+    direction = eqx.tree_at(lambda c: c.dist, direction, jnp.full(8, 0.05))
+
+    @jax.jit
+    def f(s):
+        cam = _perturb(camera, direction, s)
+        return map_pixel_rays(cam, jnp.float64, lambda x, y: jnp.stack([x, y]))
+
+    value, jvp = jax.jit(lambda: jax.jvp(f, (0.0,), (1.0,)))()
+    np.testing.assert_array_equal(value, jnp.stack(pixel_rays(camera)))
+    fd = central_jvp(f, 0.0, 1.0, FD_STEP)
+    np.testing.assert_allclose(jvp, fd, rtol=0, atol=FD_RTOL * float(jnp.abs(jvp).max()))
 
 
 # ---------------------------------------------------------------------- constructors

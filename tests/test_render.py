@@ -51,23 +51,13 @@ N_DIRECTIONS = 256
 # inputs moves an edge (eps32 * 4 m of camera-frame coordinates * fx / z).
 DELTA = 1e-3
 
-# Jitted once here: each computation compiles once per dtype (and `capped`), not per call.
-# `capped` is always passed on, as jit keys its cache on the static arguments given.
-_render_depth = jax.jit(conefit.render_depth, static_argnames="capped")
-_render_mask = jax.jit(conefit.render_mask, static_argnames="capped")
-render_soft_mask = jax.jit(conefit.render_soft_mask)
+render_depth = conefit.render_depth
+render_mask = conefit.render_mask
+render_soft_mask = conefit.render_soft_mask
 silhouette = jax.jit(_silhouette, static_argnums=2)
 signed_distance = jax.jit(
     lambda cone, camera, px, py: _signed_distance(_silhouette(cone, camera, px.dtype), px, py)
 )
-
-
-def render_depth(cone, camera, capped=True):
-    return _render_depth(cone, camera, capped=capped)
-
-
-def render_mask(cone, camera, capped=True):
-    return _render_mask(cone, camera, capped=capped)
 
 
 project = jax.jit(lambda camera, points: camera.project(points))
@@ -913,3 +903,53 @@ def test_signed_distance_of_a_nearly_flat_rim(elevation_deg):
     assert near.sum() > 50
     # float32 pixel coordinates of the hull points used by OpenCV: 100 px * eps32 = 1e-5 px.
     assert np.max(np.abs(got - ref)[near]) < 1e-3, np.max(np.abs(got - ref)[near])
+
+
+# ---------------------------------------------------------------------- compiled public calls
+
+
+def _program_count(fn):
+    return fn._cache_size()
+
+
+def test_public_renders_compile_once_per_size_and_capped():
+    """Called directly, each render runs one compiled program per image size, dtype and
+    `capped`: new cone and camera values (and a new `sigma`) reuse it."""
+    from conefit import _render
+
+    scene = SCENES["above"]
+    programs = (_render._render_depth, _render._render_mask, _render._render_soft_mask)
+    calls = (
+        lambda cone, cam, k: conefit.render_depth(cone, cam, capped=True),
+        lambda cone, cam, k: conefit.render_mask(cone, cam, capped=False),
+        lambda cone, cam, k: conefit.render_soft_mask(cone, cam, sigma=0.5 + k),
+    )
+    for program, call in zip(programs, calls):
+        call(scene.cone(np.float32), scene.camera(np.float32), 0)
+        before = _program_count(program)
+        for k in range(1, 3):
+            moved = dataclasses.replace(scene, height=scene.height * (1 + 0.1 * k), cx=CX + k)
+            out = call(moved.cone(np.float32), moved.camera(np.float32), k)
+            assert out.shape == (H, W)
+        assert _program_count(program) == before
+
+
+def test_public_intersect_compiles_once_per_shape():
+    from conefit import _intersect
+
+    cone = SCENES["above"].cone(np.float32)
+    rays = np.ones((4, 3), np.float32)
+    conefit.intersect(cone, np.zeros_like(rays), rays)
+    before = _program_count(_intersect._intersect)
+    conefit.intersect(cone, np.zeros_like(rays), 2 * rays)
+    assert _program_count(_intersect._intersect) == before
+
+
+def test_render_arguments_checked_by_name():
+    cone, camera = SCENES["above"].cone(np.float32), SCENES["above"].camera(np.float32)
+    with pytest.raises(TypeError, match="`capped`"):
+        conefit.render_depth(cone, camera, capped="yes")
+    with pytest.raises(ValueError, match="`sigma`"):
+        conefit.render_soft_mask(cone, camera, sigma=0.0)
+    with pytest.raises(ValueError, match="`directions`"):
+        conefit.intersect(cone, np.zeros((4, 3)), np.ones((4, 2)))
