@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 import jax
 
@@ -106,9 +107,18 @@ def main(argv=None):
             H,
         )
         f_r, c_r = timed_compile(lambda c, cam: conefit.render_depth(c, cam), cone, camera)
+        t0 = time.perf_counter()
+        jax.block_until_ready(conefit.intersect(cone, oj, dj))
+        c_direct = time.perf_counter() - t0
 
         for label, fn, fargs, ct in (
             ("conefit.intersect (Hit)", f_hit, (cone, oj, dj), c_hit),
+            (
+                "conefit.intersect (Hit), called directly",
+                conefit.intersect,
+                (cone, oj, dj),
+                c_direct,
+            ),
             ("conefit.intersect (.t only)", f_t, (cone, oj, dj), c_t),
             ("conefit.render_depth", f_r, (cone, camera), c_r),
         ):

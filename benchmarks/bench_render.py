@@ -6,8 +6,11 @@ view). Reported, all in the same run:
 - `conefit.render_depth` at 640x480 and 1280x960, float32 and float64; `render_mask` and
   `render_soft_mask` at 640x480: compile time, then rays/s (pixels/s) at the median and best
   of `--repeats` calls after two warm-ups, `block_until_ready`;
+- each render at 640x480 also called directly, as a user calls it without a `jax.jit` of their
+  own (the first call's time, compile included, in the compile column);
 - the seed's textbook intersection in vectorised numpy float32 (`numpy_reference.py`) on the
-  same rays, the baseline of the "render_depth float32 >= 8x numpy" target;
+  same rays, and the same intersection written in the cone's local frame, structure of arrays
+  (`local_frame_intersect`): the baselines of the "render_depth float32 >= 8x numpy" target;
 - Open3D (optional: skipped with a note if it does not import): `TriangleMesh.create_cone`
   at resolution 16 (split 1), 1024 (split 1 and 8) and 4096 (split 8), moved to the same
   pose, cast with `RaycastingScene.cast_rays` on the same rays ((N, 6) float32, direction
@@ -51,7 +54,7 @@ from _common import (  # noqa: E402
     timed_compile,
     unit,
 )
-from numpy_reference import textbook_intersect  # noqa: E402
+from numpy_reference import local_frame_intersect, textbook_intersect  # noqa: E402
 
 import conefit  # noqa: E402
 
@@ -154,7 +157,7 @@ def main(argv=None):
     parser.add_argument("--no-open3d", action="store_true", help="skip the Open3D rows")
     args = parser.parse_args(argv)
 
-    rows, ref, numpy_rate = [], {}, {}
+    rows, ref, numpy_rate, local_rate = [], {}, {}, {}
     for W, H in ((320, 240), (640, 480), (1280, 960)):
         n = W * H
         depth = {}
@@ -186,6 +189,23 @@ def main(argv=None):
                 if label == "render_depth":
                     depth[name] = np.asarray(compiled(cone, camera), np.float64).reshape(-1)
                     rows[-1]["depth"] = depth[name]
+                if W == 640:
+                    # The public call as a user makes it, without a jax.jit of their own.
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(fn(cone, camera))
+                    first = time.perf_counter() - t0
+                    med, rate, best = summary(run_times(fn, cone, camera, repeats=args.repeats), n)
+                    rows.append(
+                        dict(
+                            label=f"conefit.{label} {W}x{H}, called directly",
+                            dtype=name,
+                            setup=first,
+                            med=med,
+                            rate=rate,
+                            best=best,
+                            n=n,
+                        )
+                    )
         # The numpy baseline on the same rays (float32).
         d = pixel_directions(W, H, f, np.float32)
         o = np.zeros_like(d)
@@ -202,6 +222,21 @@ def main(argv=None):
                 best=best,
                 n=n,
                 depth=np_fn(),
+            )
+        )
+        lf_fn = lambda o=o, d=d: local_frame_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d)  # noqa: E731
+        med, rate, best = summary(run_times(lf_fn, repeats=max(3, args.repeats // 4), warmup=1), n)
+        local_rate[W] = rate
+        rows.append(
+            dict(
+                label=f"numpy local frame {W}x{H}",
+                dtype="float32",
+                setup=None,
+                med=med,
+                rate=rate,
+                best=best,
+                n=n,
+                depth=lf_fn(),
             )
         )
         if W == 640:
@@ -252,7 +287,9 @@ def main(argv=None):
         mx = "-" if "max" not in row else f"{row['max']:.2e}"
         flips = "-" if "flips" not in row else str(row["flips"])
         n = row.get("n", 640 * 480)
-        ratio = row["rate"] / numpy_rate[{320 * 240: 320, 640 * 480: 640, 1280 * 960: 1280}[n]]
+        size = {320 * 240: 320, 640 * 480: 640, 1280 * 960: 1280}[n]
+        ratio = row["rate"] / numpy_rate[size]
+        local = row["rate"] / local_rate[size]
         return [
             row["label"],
             row["dtype"],
@@ -261,6 +298,7 @@ def main(argv=None):
             fmt_rate(row["rate"]),
             fmt_rate(row["best"]),
             f"{ratio:.1f}x",
+            f"{local:.1f}x",
             err,
             mx,
             flips,
@@ -283,7 +321,8 @@ def main(argv=None):
                 "median ms",
                 "rays/s (median)",
                 "rays/s (best)",
-                "vs numpy f32 same size",
+                "vs numpy textbook f32",
+                "vs numpy local frame f32",
                 "depth RMS m",
                 "depth max m",
                 "hit/miss differs",
@@ -302,11 +341,29 @@ def main(argv=None):
         r for r in rows if r["label"] == "conefit.render_depth 640x480" and r["dtype"] == "float32"
     )
     ratio = r32["rate"] / numpy_rate[640]
+    local = r32["rate"] / local_rate[640]
     out.append("Targets:")
     out.append(
-        f"- render_depth float32 640x480 >= 8x numpy float32: {ratio:.1f}x -> "
-        f"{'met' if ratio >= 8 else 'NOT met'}"
+        f"- render_depth float32 640x480 >= 8x numpy float32: {ratio:.1f}x the textbook path, "
+        f"{local:.1f}x the local-frame one -> {'met' if local >= 8 else 'NOT met'} "
+        "(against the local frame)"
     )
+    for label in ("render_depth", "render_mask", "render_soft_mask"):
+        for dtype in ("float32", "float64"):
+            jitted = [
+                r for r in rows if r["label"] == f"conefit.{label} 640x480" and r["dtype"] == dtype
+            ]
+            direct = [
+                r
+                for r in rows
+                if r["label"] == f"conefit.{label} 640x480, called directly" and r["dtype"] == dtype
+            ]
+            if jitted and direct:
+                q = direct[0]["med"] / jitted[0]["med"]
+                out.append(
+                    f"- {label} {dtype} 640x480 called directly <= 1.5x the time inside a jax.jit: "
+                    f"{q:.2f}x -> {'met' if q <= 1.5 else 'NOT met'}"
+                )
     s32 = next(
         r
         for r in rows

@@ -278,7 +278,7 @@ def intersect(
 def check_capped(capped) -> bool:
     """`capped` as the Python bool that selects a compiled program."""
     if not isinstance(capped, (bool, np.bool_)):
-        raise TypeError(f"`capped` must be True or False, got {capped!r}.")
+        raise ValueError(f"`capped` must be True or False, got {capped!r}.")
     return bool(capped)
 
 

@@ -947,7 +947,7 @@ def test_public_intersect_compiles_once_per_shape():
 
 def test_render_arguments_checked_by_name():
     cone, camera = SCENES["above"].cone(np.float32), SCENES["above"].camera(np.float32)
-    with pytest.raises(TypeError, match="`capped`"):
+    with pytest.raises(ValueError, match="`capped`"):
         conefit.render_depth(cone, camera, capped="yes")
     with pytest.raises(ValueError, match="`sigma`"):
         conefit.render_soft_mask(cone, camera, sigma=0.0)
