@@ -91,6 +91,31 @@ COARSE_PIXELS = 2000
 MIN_PIXELS = 20
 
 
+# The depth noise level up to which `silhouette_weight` is used as given (`band_weight`): twice
+# the 1 mm its default is set for, so that images of about that noise, whose estimated noise
+# scatters by several percent about it, are fitted with the weight as given.
+BAND_WEIGHT_NOISE = 2e-3
+
+
+def band_weight(silhouette_weight: float, noise: float, robust: str | None = None) -> float:
+    """The silhouette band's weight (metres of depth a fully wrong pixel counts as) for depth
+    of noise level `noise`: `silhouette_weight` up to BAND_WEIGHT_NOISE, in proportion to the
+    noise above it, so that the band's pull against the depth residuals' stays what it is
+    there. The band is the only information along the slide of the base along the infinite
+    cone. Against depth noise of a centimetre, a band weighted for a millimetre is outweighed
+    by the depth residuals' own bias at the grazing limb, and the fitted silhouette of a
+    small far cone slides outward by half a pixel
+    (tests/test_calibration.py::test_regression_silhouette_holds_against_centimetre_depth_noise).
+
+    A robust fit (`robust` not None) keeps the weight as given: its depth residuals are those
+    of the inliers, whose noise the image's estimate, over every pixel, outliers included, does
+    not measure (30% of the pixels replaced by depths across 1.5 m read as 0.15 m of noise;
+    tests/test_adversarial.py::test_thirty_percent_outliers)."""
+    if robust is not None:
+        return silhouette_weight
+    return silhouette_weight * max(1.0, noise / BAND_WEIGHT_NOISE)
+
+
 @dataclasses.dataclass(frozen=True)
 class DepthProblem:
     """One depth image, observed and made into residual data: what every stage of `fit_depth`
@@ -120,6 +145,7 @@ class DepthProblem:
                 f"`depth` has {n_valid} valid pixels; a cone fit needs at least {MIN_PIXELS}."
             )
         stride = max(1, n_valid // COARSE_PIXELS)
+        silhouette_weight = band_weight(silhouette_weight, obs.noise, robust)
         make = lambda k: make_depth_data(
             obs, camera, options.dtype, None, options.capped, silhouette_weight, sigma, k
         )

@@ -79,7 +79,10 @@ def fit_depth(
     - `sigma`: soft-silhouette edge width, pixels.
     - `silhouette_weight`: how many metres of depth residual a fully wrong silhouette pixel
       counts as (default 5e-5: a twentieth of a millimetre, small enough not to bias what the
-      depth determines; the silhouette matters only along directions depth cannot see).
+      depth determines; the silhouette matters only along directions depth cannot see), for
+      depth noise up to 2 mm; above it, in proportion to the noise level (`noise` or the
+      image's estimate), so that the silhouette keeps its pull against noisier depth (not for
+      `robust` fits, whose inliers' noise the image's estimate does not measure).
     - `noise`: the depth's noise level (standard deviation, metres) the fit is judged
       against: it is converged only where the depth residuals' rms is within 3x of it, and a
       depth that is a plane to within 1.5x of it is taken for a disc seen alone. It weighs no

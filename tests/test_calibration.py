@@ -167,3 +167,36 @@ def test_grid_forces_match_the_grid_moved_exactly(monkeypatch):
     frobenius = np.linalg.norm(B - B_ref) / np.linalg.norm(B_ref)
     print("std ratio", ratio, "relative Frobenius", frobenius)
     assert np.all(np.abs(ratio - 1) <= 0.05) and frobenius <= 0.1, (ratio, frobenius)
+
+
+def test_regression_silhouette_holds_against_centimetre_depth_noise():
+    """A small far cone (0.22 m at 2.6 m, 1160 pixels, a pixel 5.2 mm there; cap hidden, so the
+    silhouette alone fixes the slide of the base along the cone) under 10 mm depth noise:
+    with the band weighted as for 1 mm noise, the depth residuals' bias at the grazing limb
+    slid the fitted silhouette half a pixel outward in every draw (radius 2.4-3.4 mm too
+    large, 10-14 std). The band's weight now grows with the noise (`_depth_data.band_weight`):
+    the radius within a quarter of a pixel's footprint, every component within 3 std.
+    The scene is bench_coverage's (seed 11, scene 21), rebuilt here."""
+    eye = [-1.0500240670532666, -2.2537685472696607, -0.812704807286803]
+    up = [0.23225381855487548, -0.7877493321525466, -0.5705340949144895]
+    f32 = lambda x: np.asarray(x, np.float32)
+    camera = conefit.Camera.look_at(
+        f32(eye), f32([0, 0, 0]), f32(up), f32(500), f32(500), f32(319.5), f32(239.5), 640, 480
+    )
+    truth = conefit.Cone(
+        f32([0.037287804986507064, 0.09620981045193938, -0.03284157020654915]),
+        f32([-0.34435410722674326, -0.8885007684582201, 0.30329298258486803]),
+        f32(0.216566634194112),
+        f32(0.11025814804319681),
+    )
+    clean = np.asarray(_render_depth(truth, camera), np.float64)
+    hit = clean > 0
+    footprint = float(np.median(clean[hit])) / 500
+    for k in range(3):
+        rng = np.random.default_rng([99, k])
+        depth = np.where(hit, clean + rng.normal(0, 10e-3, clean.shape), 0).astype(np.float32)
+        fit = conefit.fit_depth(depth, camera)
+        assert bool(fit.converged), fit.message
+        assert abs(float(fit.cone.radius - truth.radius)) < 0.25 * footprint
+        z = components(fit, truth)
+        assert len(z) == 8 and np.all(np.abs(z) < 3), z
