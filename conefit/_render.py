@@ -68,8 +68,8 @@ def render_depth(
     axis, not distance along the ray), 0 where the ray misses. Differentiable with respect to
     the cone and camera where the pixel stays on the same surface part.
 
-    Compiled: the first call for an image size, dtype and `capped` compiles a program (under a
-    second), later calls with other cone or camera values reuse it.
+    Compiled: the first call for an image size, dtype and `capped` compiles a program (1-2 s
+    on 2 cores), later calls with other cone or camera values reuse it.
     """
     return _render_depth(cone, camera, check_capped(capped))
 
