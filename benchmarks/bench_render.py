@@ -209,36 +209,26 @@ def main(argv=None):
         # The numpy baseline on the same rays (float32).
         d = pixel_directions(W, H, f, np.float32)
         o = np.zeros_like(d)
-        np_fn = lambda o=o, d=d: textbook_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d)  # noqa: E731
-        med, rate, best = summary(run_times(np_fn, repeats=max(3, args.repeats // 4), warmup=1), n)
-        numpy_rate[W] = rate
-        rows.append(
-            dict(
-                label=f"numpy textbook {W}x{H}",
-                dtype="float32",
-                setup=None,
-                med=med,
-                rate=rate,
-                best=best,
-                n=n,
-                depth=np_fn(),
+        for label, impl, rates in (
+            ("numpy textbook", textbook_intersect, numpy_rate),
+            ("numpy local frame", local_frame_intersect, local_rate),
+        ):
+            np_fn = lambda o=o, d=d, impl=impl: impl(BASE, AXIS, HEIGHT, RADIUS, o, d)  # noqa: E731
+            times = run_times(np_fn, repeats=max(3, args.repeats // 4), warmup=1)
+            med, rate, best = summary(times, n)
+            rates[W] = rate
+            rows.append(
+                dict(
+                    label=f"{label} {W}x{H}",
+                    dtype="float32",
+                    setup=None,
+                    med=med,
+                    rate=rate,
+                    best=best,
+                    n=n,
+                    depth=np_fn(),
+                )
             )
-        )
-        lf_fn = lambda o=o, d=d: local_frame_intersect(BASE, AXIS, HEIGHT, RADIUS, o, d)  # noqa: E731
-        med, rate, best = summary(run_times(lf_fn, repeats=max(3, args.repeats // 4), warmup=1), n)
-        local_rate[W] = rate
-        rows.append(
-            dict(
-                label=f"numpy local frame {W}x{H}",
-                dtype="float32",
-                setup=None,
-                med=med,
-                rate=rate,
-                best=best,
-                n=n,
-                depth=lf_fn(),
-            )
-        )
         if W == 640:
             # The soft mask as numpy + OpenCV code would make it: the textbook hard mask, its
             # signed distance from two distance transforms, a sigmoid (sigma = 1 px).
