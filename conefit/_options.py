@@ -15,6 +15,7 @@ import optimistix as optx
 from . import _solvers
 from ._camera import Camera
 from ._cone import Cone
+from ._intersect import check_capped
 from ._model import Free
 from ._result import FIELDS
 
@@ -48,8 +49,7 @@ class FitOptions:
         """Check and resolve the shared options. `dtype` None takes `data_dtype` where it is
         float32 or float64, else JAX's default float; float64 without `jax_enable_x64` is
         float32. `init` is not checked here (`check_init`), only whether `fixed` has one."""
-        if not isinstance(capped, (bool, np.bool_)):
-            raise ValueError(f"`capped` must be True or False, got {capped!r}.")
+        capped = check_capped(capped)
         for name, value in (("max_steps", max_steps), ("max_rounds", max_rounds)):
             if (
                 isinstance(value, (bool, np.bool_))
@@ -75,7 +75,7 @@ class FitOptions:
             solver=make_solver(solver, rtol, atol, verbose, dtype),
             fixed=fixed,
             free=Free.without(fixed),
-            capped=bool(capped),
+            capped=capped,
             max_steps=int(max_steps),
             max_rounds=int(max_rounds),
             progress=_PROGRESS[single],
