@@ -315,11 +315,12 @@ class Camera(eqx.Module):
         calibrated field of view) the inverse is not unique and the result is some preimage,
         or the best iterate found; it is never NaN for finite inputs and a finite model.
         """
-        dtype = self.dtype
-        u, v = jnp.asarray(u, dtype), jnp.asarray(v, dtype)
-        xd = (u - self.cx) / self.fx
-        yd = (v - self.cy) / self.fy
-        return _undistort(self.dist, xd, yd)
+        return _undistort(self.dist, *self._normalised(u, v))
+
+    def _normalised(self, u, v):
+        """Pixel coordinates to distorted normalised ones, `((u - cx) / fx, (v - cy) / fy)`."""
+        u, v = jnp.asarray(u, self.dtype), jnp.asarray(v, self.dtype)
+        return (u - self.cx) / self.fx, (v - self.cy) / self.fy
 
     def pixel_rays(
         self, dtype=None
@@ -339,10 +340,13 @@ class Camera(eqx.Module):
         is baked into a compiled function.
         """
         camera = self if dtype is None else jax.tree.map(lambda a: a.astype(dtype), self)
-        u = jnp.arange(self.width, dtype=camera.dtype)[None, :]
-        v = jnp.arange(self.height, dtype=camera.dtype)[:, None]
-        u, v = jnp.broadcast_arrays(u, v)
-        return camera.undistort(u, v)
+        return camera.undistort(*camera._pixel_grid())
+
+    def _pixel_grid(self):
+        """`(u, v)`: every pixel centre's column and row, each of shape `(height, width)`."""
+        u = jnp.arange(self.width, dtype=self.dtype)[None, :]
+        v = jnp.arange(self.height, dtype=self.dtype)[:, None]
+        return jnp.broadcast_arrays(u, v)
 
 
 def map_pixel_rays(camera: Camera, dtype, fn):
@@ -358,10 +362,7 @@ def map_pixel_rays(camera: Camera, dtype, fn):
 
     def pinhole(camera):
         cam = jax.tree.map(lambda a: a.astype(dtype), camera)
-        u = jnp.arange(cam.width, dtype=dtype)[None, :]
-        v = jnp.arange(cam.height, dtype=dtype)[:, None]
-        xd, yd = jnp.broadcast_arrays((u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy)
-        return fn(*_rays_at_zero_distortion(cam.dist, xd, yd))
+        return fn(*_rays_at_zero_distortion(cam.dist, *cam._normalised(*cam._pixel_grid())))
 
     def lens(camera):
         return fn(*camera.pixel_rays(dtype))

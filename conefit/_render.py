@@ -346,20 +346,17 @@ def _render_soft_mask(cone, camera, sigma):
     dtype = _common_dtype(cone, camera)
     sil = silhouette(cone, camera, dtype)
 
-    def soft(operands):
-        cone, camera, sigma = operands
+    def soft():
         x, y = camera.pixel_rays(dtype)
         cam = jax.tree.map(lambda v: jnp.asarray(v, dtype), camera)
         px, py = cam.fx * x + cam.cx, cam.fy * y + cam.cy
-        sd = signed_distance(silhouette(cone, camera, dtype), px, py)
-        return jax.nn.sigmoid(-sd / jnp.asarray(sigma, dtype))
+        return jax.nn.sigmoid(-signed_distance(sil, px, py) / jnp.asarray(sigma, dtype))
 
-    def hard(operands):
-        cone, camera, _ = operands
+    def hard():
         return _render_mask(cone, camera, True).astype(dtype)
 
     # A branch, not a select: only one of the two images is computed.
-    return jax.lax.cond(sil["in_front"], soft, hard, (cone, camera, sigma))
+    return jax.lax.cond(sil["in_front"], soft, hard)
 
 
 def extended_depth(frame, x, y, capped: bool):
