@@ -125,28 +125,24 @@ def open3d_rows(directions, z_ref, repeats):
         times = run_times(
             lambda scene=scene: scene.cast_rays(rays_t)["t_hit"].numpy(), repeats=repeats, warmup=1
         )
-        med, rate, best = summary(times, rays.shape[0])
         rms, mx, rel, flips = depth_errors(z, z_ref)
-        rows.append(
-            dict(
-                label=f"Open3D cast_rays, resolution {resolution}, split {split} "
-                f"({np.asarray(mesh.triangles).shape[0]} triangles)",
-                dtype="float32",
-                setup=setup,
-                med=med,
-                rate=rate,
-                best=best,
-                rms=rms,
-                max=mx,
-                rel=rel,
-                flips=flips,
-            )
+        label = (
+            f"Open3D cast_rays, resolution {resolution}, split {split} "
+            f"({np.asarray(mesh.triangles).shape[0]} triangles)"
         )
+        extra = dict(rms=rms, max=mx, rel=rel, flips=flips)
+        rows.append(timing_row(label, "float32", setup, times, rays.shape[0], **extra))
     return (
         rows,
         f"Open3D {o3d.__version__} (its own thread pool; "
         f"all {len(__import__('os').sched_getaffinity(0))} cores).",
     )
+
+
+def timing_row(label, dtype, setup, times, n, **extra):
+    """A row of the table: median and best rays/s of `times` over `n` rays, and `extra`."""
+    med, rate, best = summary(times, n)
+    return dict(label=label, dtype=dtype, setup=setup, med=med, rate=rate, best=best, n=n, **extra)
 
 
 def main(argv=None):
@@ -172,20 +168,8 @@ def main(argv=None):
                 ]
             for label, fn in fns:
                 compiled, ct = timed_compile(fn, cone, camera)
-                med, rate, best = summary(
-                    run_times(compiled, cone, camera, repeats=args.repeats), n
-                )
-                rows.append(
-                    dict(
-                        label=f"conefit.{label} {W}x{H}",
-                        dtype=name,
-                        setup=ct,
-                        med=med,
-                        rate=rate,
-                        best=best,
-                        n=n,
-                    )
-                )
+                times = run_times(compiled, cone, camera, repeats=args.repeats)
+                rows.append(timing_row(f"conefit.{label} {W}x{H}", name, ct, times, n))
                 if label == "render_depth":
                     depth[name] = np.asarray(compiled(cone, camera), np.float64).reshape(-1)
                     rows[-1]["depth"] = depth[name]
@@ -194,18 +178,9 @@ def main(argv=None):
                     t0 = time.perf_counter()
                     jax.block_until_ready(fn(cone, camera))
                     first = time.perf_counter() - t0
-                    med, rate, best = summary(run_times(fn, cone, camera, repeats=args.repeats), n)
-                    rows.append(
-                        dict(
-                            label=f"conefit.{label} {W}x{H}, called directly",
-                            dtype=name,
-                            setup=first,
-                            med=med,
-                            rate=rate,
-                            best=best,
-                            n=n,
-                        )
-                    )
+                    times = run_times(fn, cone, camera, repeats=args.repeats)
+                    direct = f"conefit.{label} {W}x{H}, called directly"
+                    rows.append(timing_row(direct, name, first, times, n))
         # The numpy baseline on the same rays (float32).
         d = pixel_directions(W, H, f, np.float32)
         o = np.zeros_like(d)
@@ -215,20 +190,8 @@ def main(argv=None):
         ):
             np_fn = lambda o=o, d=d, impl=impl: impl(BASE, AXIS, HEIGHT, RADIUS, o, d)  # noqa: E731
             times = run_times(np_fn, repeats=max(3, args.repeats // 4), warmup=1)
-            med, rate, best = summary(times, n)
-            rates[W] = rate
-            rows.append(
-                dict(
-                    label=f"{label} {W}x{H}",
-                    dtype="float32",
-                    setup=None,
-                    med=med,
-                    rate=rate,
-                    best=best,
-                    n=n,
-                    depth=np_fn(),
-                )
-            )
+            rows.append(timing_row(f"{label} {W}x{H}", "float32", None, times, n, depth=np_fn()))
+            rates[W] = rows[-1]["rate"]
         if W == 640:
             # The soft mask as numpy + OpenCV code would make it: the textbook hard mask, its
             # signed distance from two distance transforms, a sigmoid (sigma = 1 px).
@@ -243,21 +206,9 @@ def main(argv=None):
                 )
                 return 1 / (1 + np.exp(np.clip(sd, -80, 80).astype(np.float32)))
 
-            med, rate, best = summary(
-                run_times(np_soft, repeats=max(3, args.repeats // 4), warmup=1), n
-            )
-            soft_rate = rate
-            rows.append(
-                dict(
-                    label="numpy+OpenCV soft mask 640x480",
-                    dtype="float32",
-                    setup=None,
-                    med=med,
-                    rate=rate,
-                    best=best,
-                    n=n,
-                )
-            )
+            times = run_times(np_soft, repeats=max(3, args.repeats // 4), warmup=1)
+            rows.append(timing_row("numpy+OpenCV soft mask 640x480", "float32", None, times, n))
+            soft_rate = rows[-1]["rate"]
         ref[W] = depth["float64"]
         for row in rows:
             if "depth" in row and row.get("n") == n:
