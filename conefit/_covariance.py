@@ -10,9 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._mask_observation import EDGE_SIGMA
 from ._model import Free, flat_fields, make_cone
 from ._noise import MIN_CONVERGED_PIXELS
 from ._result import FIELDS, inf_fields
+from ._robust import TUKEY_EFFICIENT, tukey, tukey_curvature
 
 # A band pixel "sees the rim" when its soft mask changes by more than this per unit of
 # log(height) (the rim then moves by a pixel or more per few percent of height); fewer than
@@ -38,6 +40,15 @@ def _unit_diagonal_scale(M) -> np.ndarray:
     return np.where(a > 0, 1 / np.sqrt(np.where(a > 0, a, 1)), 0.0)
 
 
+def _determined(fisher):
+    """The Fisher matrix's correlation eigenbasis: (d, evals, evecs, null), d its unit-diagonal
+    scale, `null` the eigenvalues below eps^0.75 of the largest (`field_covariance`)."""
+    d = _unit_diagonal_scale(fisher)
+    evals, evecs = np.linalg.eigh(fisher * d[:, None] * d[None, :])
+    null = evals <= max(evals[-1], 1.0) * np.finfo(np.float64).eps ** 0.75
+    return d, evals, evecs, null
+
+
 def field_covariance(fisher, Jc, cone, sandwich=None):
     """Covariance of the Cone's fields from the parameters' Fisher information, and the
     fields the data do not determine. `sandwich`: None, or (A, B) for the covariance
@@ -54,10 +65,7 @@ def field_covariance(fisher, Jc, cone, sandwich=None):
     size = float(cone.height) + float(cone.radius)
     diag = np.diag(fisher)
     info = diag > 0
-    d = _unit_diagonal_scale(fisher)
-    corr = fisher * d[:, None] * d[None, :]
-    evals, evecs = np.linalg.eigh(corr)
-    null = evals <= max(evals[-1], 1.0) * np.finfo(np.float64).eps ** 0.75
+    d, evals, evecs, null = _determined(fisher)
     if sandwich is None:
         inv = np.where(null, 0.0, 1 / np.where(null, 1, evals))
         cov = (evecs * inv) @ evecs.T * d[:, None] * d[None, :]
@@ -254,28 +262,50 @@ def depth_grid_forces(J_band, sd, nx, ny, sigma, band_w, silhouette_weight, shif
     return (r * ratio) @ J_band, np.maximum(np.mean(curvature, axis=0), 0) * (band_w > 0)
 
 
-def mask_grid_forces(J_edge, weights, sd, nx, ny, horizontal, shifts=GRID_SHIFTS):
-    """One view's edge points' pull J_e^T r_e on the parameters with the pixel grid moved by
-    each of `shifts` (K, 2), the fitted cone taken as the truth: (K, p), and the mean square
-    residual (in the solver's weights) at each.
+def mask_grid_forces(J_edge, robust, sd, nx, ny, horizontal, scale, shifts=GRID_SHIFTS):
+    """One view's edge points' pull on the parameters with the pixel grid moved by each of
+    `shifts` (K, 2), the fitted cone taken as the truth: (forces (K, p), var_grid, curvature).
 
     An edge point is the midpoint of a pixel pair (horizontal or vertical) that the edge
     crosses; its residual is its signed distance to the edge. Moving the grid by s moves the
     crossing along the pair's axis a by (d + n.s) / n_a pixels (d the point's distance at the
     solution, n its edge normal), and the point steps by whole pixels with it, so the
-    residual becomes n_a wrap((d + n.s) / n_a), wrap(x) = x - round(x): the sawtooth that one
-    placement of the grid cuts along a whole edge, the same for every point of a straight one.
-    The Jacobian rows stay those of the points (the distance's derivative in the parameters
-    depends on the point through its edge normal only). `J_edge`, `weights`: the view's rows of
-    J and their weights (1 / EDGE_SIGMA times the robust weight; 0 on padding); `sd`, `nx`,
-    `ny`: `_programs.edge_normals` at the solution; `horizontal`: the pairs' axes."""
-    sd, nx, ny, w = (np.asarray(a, np.float64) for a in (sd, nx, ny, weights))
+    residual becomes r_s = n_a wrap((d + n.s) / n_a), wrap(x) = x - round(x): the sawtooth
+    that one placement of the grid cuts along a whole edge, the same for every point of a
+    straight one. The Jacobian rows stay those of the points (the distance's derivative in the
+    parameters depends on the point through its edge normal only).
+
+    The fit re-weights its points (Tukey's biweight at `scale`) until the weights settle, so
+    at each placement a point pulls with psi(r_s) = w(r_s)^2 r_s, its weight that of its own
+    residual there, and the fit's curvature along its row is psi'(r_s) averaged over the
+    placements (`_robust.tukey_curvature`). That holds for the points the sawtooth can explain,
+    |d| <= |n_a| / 2. A point past the sawtooth's reach (a flipped pixel's, segmentation
+    noise's) is not the grid's: it adds no pull here, and its curvature is psi' at its own
+    residual; `block_covariance` counts its error as independent noise.
+
+    `J_edge`: the view's rows of J (in the solver's weights: the robust weight over
+    EDGE_SIGMA); `robust`: the points' robust weights (0 on padding); `sd`, `nx`, `ny`:
+    `_programs.edge_normals` at the solution; `horizontal`: the pairs' axes. Returns the pulls
+    at each placement, the mean square of the residuals they stand for over the view's live
+    points (in the solver's units, `block_covariance`'s var_grid), and each row's factor in
+    the curvature A = J^T diag(curvature) J (0 on padding)."""
+    sd, nx, ny, robust = (np.asarray(a, np.float64) for a in (sd, nx, ny, robust))
     n_a = np.where(horizontal, nx, ny)
     n_a = np.where(np.abs(n_a) > 1e-9, n_a, 1e-9)
+    live = robust > 0
+    saw = live & (np.abs(sd) <= np.abs(n_a) / 2)
     t = (sd[None] + shifts[:, :1] * nx[None] + shifts[:, 1:] * ny[None]) / n_a[None]
-    r = n_a[None] * (t - np.round(t)) * w[None]
-    live = max(int(np.sum(w > 0)), 1)
-    return r @ J_edge, np.sum(r * r, axis=1) / live
+    r = n_a[None] * (t - np.round(t))
+    w2 = tukey(r, scale, TUKEY_EFFICIENT) ** 2
+    # psi(r_s) over the row's own weight: J_i = robust_i j_i / EDGE_SIGMA, so psi(r_s) j_i /
+    # EDGE_SIGMA^2 = res_s J_i with res_s as below, the residual the pull stands for.
+    own = np.where(live, robust, 1)
+    res = np.where(saw[None], w2 * r / (EDGE_SIGMA * own[None]), 0.0)
+    var_grid = float(np.sum(res**2)) / len(shifts) / max(int(live.sum()), 1)
+    at_own = tukey_curvature(sd, scale, TUKEY_EFFICIENT)
+    over_grid = np.mean(w2 * tukey_curvature(r, scale, TUKEY_EFFICIENT), axis=0) / own**2
+    curvature = np.where(saw, over_grid, at_own) * live
+    return res @ J_edge, var_grid, curvature
 
 
 def grid_term(forces) -> np.ndarray:
@@ -332,7 +362,20 @@ def depth_covariance(
     return std, unidentified, True, rms
 
 
-def block_covariance(J, res, blocks, Jc, cone, free: Free, grids=None):
+def _curvature_matrix(J, curvature, fisher):
+    """J^T diag(curvature) J (`block_covariance`), the negative factors taken as 0 where the
+    whole is not positive definite on the directions `fisher` determines."""
+    if curvature is None:
+        return J.T @ J
+    A = J.T @ (J * curvature[:, None])
+    d, _, evecs, null = _determined(fisher)
+    Q = evecs[:, ~null] * d[:, None]
+    if Q.shape[1] and np.linalg.eigvalsh(Q.T @ A @ Q)[0] > 0:
+        return A
+    return J.T @ (J * np.maximum(curvature, 0)[:, None])
+
+
+def block_covariance(J, res, blocks, Jc, cone, free: Free, grids=None, curvature=None):
     """(std, unidentified, finite) of a fit from its linearisation (J, res in the weights the
     solver minimised). Which directions are determined is read from the Gauss-Newton Fisher
     matrix with each block of residuals (`blocks`: (rows, live mask) pairs) scaled by its own
@@ -340,10 +383,13 @@ def block_covariance(J, res, blocks, Jc, cone, free: Free, grids=None):
 
     `grids`, one per block: None, or (B_grid, var_grid), the pixel grid's share of the block's
     errors (`grid_term` of its pulls over the grid's placements, and the mean square residual
-    it leaves). The covariance is then the sandwich A^-1 B A^-1, A = J^T J, B the sum over the
+    they stand for). The covariance is then the sandwich A^-1 B A^-1, B the sum over the
     blocks of B_grid + max(var - var_grid, 0) J_b^T J_b: the grid's error, coherent along an
     edge, and what the residuals show beyond it (flipped pixels, segmentation noise, depth
-    noise) as independent noise."""
+    noise) as independent noise. A = J^T diag(curvature) J, the curvature of the equations the
+    fit solves (`_robust.tukey_curvature` for re-weighted rows; None: 1 for every row, plain
+    least squares). Should A not be positive definite on the determined directions (many
+    residuals far out on the weight's slope), the negative factors are taken as 0."""
     scale = np.zeros(len(res))
     variances = []
     for rows, live in blocks:
@@ -362,6 +408,6 @@ def block_covariance(J, res, blocks, Jc, cone, free: Free, grids=None):
             Jb = J[rows][live]
             B_grid, var_grid = grid if grid is not None else (0.0, 0.0)
             B = B + B_grid + max(var - var_grid, 0.0) * Jb.T @ Jb
-        sandwich = (J.T @ J, B)
+        sandwich = (_curvature_matrix(J, curvature, fisher), B)
     std, unidentified = field_covariance(fisher, Jc, cone, sandwich)
     return std, tuple(sorted(unidentified, key=FIELDS.index)), True

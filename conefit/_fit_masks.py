@@ -119,7 +119,9 @@ def fit_masks(
     mask, the quantisation). `std` is a sandwich covariance whose edge errors are the pixel
     grid's cut of each view's edge, averaged over where the grid may lie (one error along a
     whole edge, not independent points: `_covariance.block_covariance`), plus what the edge
-    residuals show beyond it (flipped pixels, segmentation noise) as independent noise.
+    residuals show beyond it (flipped pixels, segmentation noise) as independent noise. Its
+    curvature is that of the re-weighted fit, whose weights follow the residuals
+    (`_robust.tukey_curvature`): a point far out on the weight's slope counts less.
 
     Raises `ValueError` naming the argument for masks and cameras in different numbers, a
     mask of the wrong size, an empty mask or one that touches all four borders, and for one
@@ -296,28 +298,39 @@ def _covariance(problem: MaskProblem, cone, weights):
         live = np.asarray(d.w) > 0
         blocks.append((slice(i, i + 2 * len(d.x)), np.concatenate([live, live])))
         i += 2 * len(d.x)
-    grids = [_edge_grid(problem, model, views, theta, J)] + [None] * len(views.depths)
+    edge_grid, edge_curvature = _edge_grid(problem, model, views, theta, J, cone)
+    grids = [edge_grid] + [None] * len(views.depths)
+    curvature = np.ones(len(res))
+    curvature[:ne] = edge_curvature
     Jc, cone_out = cone_jacobian(model, theta)
-    return cone_out, *block_covariance(J, res, blocks, Jc, cone_out, problem.options.free, grids)
+    free = problem.options.free
+    return cone_out, *block_covariance(J, res, blocks, Jc, cone_out, free, grids, curvature)
 
 
-def _edge_grid(problem: MaskProblem, model, views, theta, J):
-    """(B_grid, var_grid) of the edge points (`block_covariance`): each view's pulls over the
-    pixel grid's placements (`_covariance.mask_grid_forces`; the views' placements
-    independent, so their terms add) and the mean square edge residual they leave."""
-    B, square, count, row, k = 0.0, 0.0, 0, 0, 0
+def _edge_grid(problem: MaskProblem, model, views, theta, J, cone):
+    """((B_grid, var_grid), curvature) of the edge points (`block_covariance`): each view's
+    pulls over the pixel grid's placements (`_covariance.mask_grid_forces`, the re-weighting at
+    the scale `_edge_weights` takes; the views' placements independent, so their terms add),
+    the mean square residual they stand for, and the edge rows' curvature factors."""
+    per_view = problem.edge_residuals(cone)
+    B, square, count, row, k, curvature = 0.0, 0.0, 0, 0, 0, []
     for v, normals in zip(views.edges, edge_normals(model, views.edges, theta)):
         sd, nx, ny = (np.asarray(x, np.float64) for x in normals)
-        w = np.asarray(v.w, np.float64)
+        robust = np.asarray(v.w, np.float64) * EDGE_SIGMA
         for j in range(v.px.shape[0]):
-            obs, n = problem.masks[problem.view_order[k]], v.px.shape[1]
+            view = problem.view_order[k]
+            obs, n = problem.masks[view], v.px.shape[1]
             horizontal = np.zeros(n, bool)
             horizontal[: len(obs.u)] = obs.u % 1 != 0  # (u + 1/2, v): a pair along x
-            g, r2 = mask_grid_forces(J[row : row + n], w[j], sd[j], nx[j], ny[j], horizontal)
-            live = int(np.sum(w[j] > 0))
-            B, square, count = B + grid_term(g), square + r2.mean() * live, count + live
+            scale = robust_scale(per_view[view], EDGE_SIGMA)
+            g, var, c = mask_grid_forces(
+                J[row : row + n], robust[j], sd[j], nx[j], ny[j], horizontal, scale
+            )
+            live = int(np.sum(robust[j] > 0))
+            B, square, count = B + grid_term(g), square + var * live, count + live
+            curvature.append(c)
             row, k = row + n, k + 1
-    return B, square / max(count, 1)
+    return (B, square / max(count, 1)), np.concatenate(curvature)
 
 
 def _attempt(problem: MaskProblem, start, index: int) -> Attempt:

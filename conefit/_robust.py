@@ -38,6 +38,20 @@ def tukey(res, scale, c) -> np.ndarray:
     return np.where(x < 1, (1 - x**2) ** 2, 0.0)
 
 
+def tukey_curvature(res, scale, c) -> np.ndarray:
+    """How much each residual's row of J^T J counts in the curvature of a fit re-weighted by
+    `tukey(res, scale, c)` until the weights settle: psi'(r) / w(r)^2, with w Tukey's weight.
+
+    The solver minimises sum (w r)^2 at fixed weights, so the settled fit solves
+    sum psi(r_i) j_i = 0 with psi(r) = w(r)^2 r, and its sensitivity to the data is that of
+    this M-estimator: psi'(r) = w^2 (1 - 9 x^2) / (1 - x^2), x = |r| / (c scale). A residual
+    far out on the weight's slope counts less than its weight says (negative beyond x = 1/3:
+    moving the fit towards it lowers its weight faster than it closes the gap), and 0 from
+    c scales on."""
+    x = np.abs(res) / (c * scale)
+    return np.where(x < 1, (1 - 9 * x**2) / np.maximum(1 - x**2, 1e-300), 0.0)
+
+
 def irls_weights(res, scale_floor):
     """Tukey weights at 3 scales, the scale from about a thousand of the residuals (within a
     few per cent of the full median, all that a cut-off at 3 scales needs): the starts'
