@@ -349,7 +349,12 @@ class Camera(eqx.Module):
         return jnp.broadcast_arrays(u, v)
 
 
-def map_pixel_rays(camera: Camera, dtype, fn):
+# `map_pixel_rays`' tiles: the image is cut into this many rows and columns of tiles, so that
+# the loop over them costs the same few microseconds a tile at every image size.
+PIXEL_TILES = (8, 8)
+
+
+def map_pixel_rays(camera: Camera, dtype, fn, box=None):
     """`fn(x, y)` over every pixel's ray (`camera.pixel_rays(dtype)`), for image-sized work.
 
     Where the camera has no distortion (a run-time branch), the rays are `(u - cx) / fx` and
@@ -358,16 +363,55 @@ def map_pixel_rays(camera: Camera, dtype, fn):
     benchmarks/bench_render.py). The derivative with respect to `dist` is still that of the
     undistortion at zero distortion (`_rays_at_zero_distortion`), so both branches agree in value
     and derivative.
+
+    `box`: None, or `(lo, hi)`, two (2,) arrays of pixel coordinates (u, v) outside which `fn`
+    is known to be 0 (a silhouette's bounding box). Where the box leaves out part of the image,
+    the pinhole branch computes `fn` only on the `PIXEL_TILES` tiles that meet it (a `lax.cond`
+    per tile); where it holds the whole image, on every pixel at once.
     """
+
+    def whole(cam):
+        return fn(*_rays_at_zero_distortion(cam.dist, *cam._normalised(*cam._pixel_grid())))
 
     def pinhole(camera):
         cam = jax.tree.map(lambda a: a.astype(dtype), camera)
-        return fn(*_rays_at_zero_distortion(cam.dist, *cam._normalised(*cam._pixel_grid())))
+        if box is None:
+            return whole(cam)
+        lo, hi = box
+        size = jnp.array([cam.width, cam.height], lo.dtype)
+        holds_all = jnp.all(lo <= 0) & jnp.all(hi >= size - 1)
+        return jax.lax.cond(holds_all, whole, lambda c: _tiled(c, dtype, fn, box), cam)
 
     def lens(camera):
         return fn(*camera.pixel_rays(dtype))
 
     return jax.lax.cond(jnp.any(camera.dist != 0), lens, pinhole, camera)
+
+
+def _tiled(cam: Camera, dtype, fn, box):
+    """`map_pixel_rays`' pinhole branch, tile by tile, the tiles outside `box` left 0."""
+    lo, hi = box
+    (rows, cols), (H, W) = PIXEL_TILES, (cam.height, cam.width)
+    th, tw = -(-H // rows), -(-W // cols)
+    probe = jax.eval_shape(
+        fn, jax.ShapeDtypeStruct((th, tw), dtype), jax.ShapeDtypeStruct((th, tw), dtype)
+    )
+
+    def tile(k):
+        v0, u0 = (k // cols) * th, (k % cols) * tw
+        meets = (u0 <= hi[0]) & (u0 + tw - 1 >= lo[0]) & (v0 <= hi[1]) & (v0 + th - 1 >= lo[1])
+
+        def work():
+            u = (u0 + jnp.arange(tw)).astype(dtype)[None, :]
+            v = (v0 + jnp.arange(th)).astype(dtype)[:, None]
+            x, y = cam._normalised(*jnp.broadcast_arrays(u, v))
+            return fn(*_rays_at_zero_distortion(cam.dist, x, y))
+
+        return jax.lax.cond(meets, work, lambda: jnp.zeros(probe.shape, probe.dtype))
+
+    out = jax.lax.map(tile, jnp.arange(rows * cols))
+    out = out.reshape(rows, cols, th, tw).transpose(0, 2, 1, 3).reshape(rows * th, cols * tw)
+    return out[:H, :W]
 
 
 @jax.custom_jvp

@@ -30,6 +30,7 @@ import numpy as np
 import pytest
 
 import conefit
+from conefit import _render
 from conefit._render import signed_distance as _signed_distance
 from conefit._render import silhouette as _silhouette
 
@@ -769,6 +770,58 @@ def test_open_cone(dtype):
 # ---------------------------------------------------------------------- 7. transforms, dtypes, NaN
 
 
+# Every pixel at once (the derivative's path), the image `render_depth` computes tile by tile.
+_every_pixel = jax.jit(_render._depth_image, static_argnums=(2, 3))
+_box = jax.jit(_render.silhouette_box, static_argnums=2)
+
+
+def _small_and_cut(scene: Scene, dtype):
+    """Cones whose box leaves out most of the image: the scene's cone shrunk about its middle
+    (smaller than a tile, and a few tiles wide), and moved to straddle the image's border."""
+    cone = scene.cone(np.float64)
+    middle = np.asarray(cone.base) + 0.5 * float(cone.height) * np.asarray(cone.direction)
+    out = []
+    for scale, shift in ((0.05, 0.0), (0.3, 0.0), (0.3, 0.9)):
+        base = middle + scale * (np.asarray(cone.base) - middle)
+        base = base + shift * scene.R[0] * float(cone.height)  # along the image's u axis
+        out.append(conefit.Cone(
+            np.asarray(base, dtype), np.asarray(cone.direction, dtype),
+            np.asarray(scale * float(cone.height), dtype),
+            np.asarray(scale * float(cone.radius), dtype),
+        ))  # fmt: skip
+    return out
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_tiles_outside_the_silhouette_box_are_misses(dtype):
+    """`render_depth` and `render_mask` compute only the tiles that meet the silhouette's box:
+    the same image as every pixel at once (to a few roundings: another compilation of the same
+    rays), for the scenes in front of the camera, those reaching behind it (the box is then the
+    whole image), an image whose size the tiles do not divide, and small cones and cones cut by
+    the image's border, which leave most tiles out. Every hit pixel lies inside the box by more
+    than half a pixel of its 2-pixel margin: the box bounds the silhouette by the rim's
+    ellipse and the apex, not by the rendered pixels it is checked against."""
+    cases = []
+    for name in IN_FRONT + BEHIND:
+        scene = SCENES[name]
+        cones = [scene.cone(dtype)] + (_small_and_cut(scene, dtype) if name in IN_FRONT else [])
+        cases += [(scene, c) for c in cones]
+    odd = dataclasses.replace(SCENES["above"], width=W - 3, height_px=H - 5)
+    cases += [(odd, odd.cone(dtype))] + [(odd, c) for c in _small_and_cut(odd, dtype)]
+    tol = 8 * EPS[np.dtype(dtype)]
+    for scene, cone in cases:
+        camera = scene.camera(dtype)
+        depth = np.asarray(render_depth(cone, camera))
+        whole = np.asarray(_every_pixel(cone, camera, True, False))
+        np.testing.assert_allclose(depth, whole, rtol=tol, atol=0)
+        np.testing.assert_array_equal(np.asarray(render_mask(cone, camera)), whole > 0)
+        lo, hi = (np.asarray(b, np.float64) for b in _box(cone, camera, dtype))
+        v, u = np.nonzero(whole > 0)
+        inner = _render._BOX_MARGIN - 0.5
+        assert np.all((u >= lo[0] + inner) & (u <= hi[0] - inner)), (lo, hi, u.min(), u.max())
+        assert np.all((v >= lo[1] + inner) & (v <= hi[1] - inner)), (lo, hi, v.min(), v.max())
+
+
 def test_vmap_over_cones_equals_loop():
     scene = SCENES["above"]
     camera = scene.camera(jnp.float64)
@@ -915,8 +968,6 @@ def _program_count(fn):
 def test_public_renders_compile_once_per_size_and_capped():
     """Called directly, each render runs one compiled program per image size, dtype and
     `capped`: new cone and camera values (and a new `sigma`) reuse it."""
-    from conefit import _render
-
     scene = SCENES["above"]
     programs = (_render._render_depth, _render._render_mask, _render._render_soft_mask)
     calls = (
