@@ -350,8 +350,11 @@ class Camera(eqx.Module):
 
 
 # `map_pixel_rays`' tiles: the image is cut into this many rows and columns of tiles, so that
-# the loop over them costs the same few microseconds a tile at every image size.
+# the loop over them costs the same few microseconds a tile at every image size; images of
+# fewer pixels than this are not cut (their tiles would cost more in the loop than they save,
+# and the tiled program takes a second longer to compile).
 PIXEL_TILES = (8, 8)
+MIN_TILED_PIXELS = 1 << 16
 
 
 def map_pixel_rays(camera: Camera, dtype, fn, box=None):
@@ -365,9 +368,10 @@ def map_pixel_rays(camera: Camera, dtype, fn, box=None):
     and derivative.
 
     `box`: None, or `(lo, hi)`, two (2,) arrays of pixel coordinates (u, v) outside which `fn`
-    is known to be 0 (a silhouette's bounding box). Where the box leaves out part of the image,
-    the pinhole branch computes `fn` only on the `PIXEL_TILES` tiles that meet it (a `lax.cond`
-    per tile); where it holds the whole image, on every pixel at once.
+    is known to be 0 (a silhouette's bounding box). Where the box leaves out part of an image of
+    at least `MIN_TILED_PIXELS`, the pinhole branch computes `fn` only on the `PIXEL_TILES`
+    tiles that meet it (a `lax.cond` per tile); where it holds the whole image, on every pixel
+    at once.
     """
 
     def whole(cam):
@@ -375,7 +379,7 @@ def map_pixel_rays(camera: Camera, dtype, fn, box=None):
 
     def pinhole(camera):
         cam = jax.tree.map(lambda a: a.astype(dtype), camera)
-        if box is None:
+        if box is None or cam.width * cam.height < MIN_TILED_PIXELS:
             return whole(cam)
         lo, hi = box
         size = jnp.array([cam.width, cam.height], lo.dtype)

@@ -69,8 +69,9 @@ def render_depth(
     the cone and camera where the pixel stays on the same surface part.
 
     Compiled: the first call for an image size, dtype and `capped` compiles a program (2-3 s
-    on 2 cores), later calls with other cone or camera values reuse it. Without distortion, only
-    the tiles of the image (8 x 8 of them) that meet the silhouette's bounding box are computed,
+    on 2 cores), later calls with other cone or camera values reuse it. Without distortion, and
+    from 65536 pixels up, only the tiles of the image (8 x 8 of them) that meet the
+    silhouette's bounding box are computed,
     so a cone that covers a tenth of the frame renders 2-3x faster than one that fills it; under
     `jax.vmap`, and for derivatives, every pixel is computed at once.
     """
@@ -117,6 +118,15 @@ def _render_mask(cone, camera, capped):
     frame = camera_frame(cone, camera, dtype)
     hit = lambda x, y: _hits_along(frame, x, y, capped)[2] > 0
     return map_pixel_rays(camera, dtype, hit, silhouette_box(cone, camera, dtype))
+
+
+@functools.partial(jax.jit, static_argnames="capped")
+def mask_every_pixel(cone, camera, capped):
+    """`render_mask` computed on every pixel at once: one loop to compile instead of two, for
+    the fitters' verdict, which renders each image size once or twice a fit."""
+    dtype = _common_dtype(cone, camera)
+    frame = camera_frame(cone, camera, dtype)
+    return map_pixel_rays(camera, dtype, lambda x, y: _hits_along(frame, x, y, capped)[2] > 0)
 
 
 # `silhouette_box`'s margin, pixels: far more than the rounding of the rim's image in float32.
