@@ -350,11 +350,12 @@ class Camera(eqx.Module):
 
 
 # `map_pixel_rays`' tiles: the image is cut into this many rows and columns of tiles, so that
-# the loop over them costs the same few microseconds a tile at every image size; images of
-# fewer pixels than this are not cut (their tiles would cost more in the loop than they save,
-# and the tiled program takes a second longer to compile).
+# the loop over them costs the same few microseconds a tile at every image size. Images of
+# fewer pixels than this (below 640x480) are not cut: a whole render of 320x240 takes about a
+# millisecond, less than the tiled program's extra second of compiling would take back in a
+# thousand calls.
 PIXEL_TILES = (8, 8)
-MIN_TILED_PIXELS = 1 << 16
+MIN_TILED_PIXELS = 1 << 18
 
 
 def map_pixel_rays(camera: Camera, dtype, fn, box=None):

@@ -70,7 +70,7 @@ def render_depth(
 
     Compiled: the first call for an image size, dtype and `capped` compiles a program (2-3 s
     on 2 cores), later calls with other cone or camera values reuse it. Without distortion, and
-    from 65536 pixels up, only the tiles of the image (8 x 8 of them) that meet the
+    from 262144 pixels (640x480) up, only the tiles of the image (8 x 8 of them) that meet the
     silhouette's bounding box are computed,
     so a cone that covers a tenth of the frame renders 2-3x faster than one that fills it; under
     `jax.vmap`, and for derivatives, every pixel is computed at once.

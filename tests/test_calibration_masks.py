@@ -27,22 +27,31 @@ def test_mask_std_matches_the_error_over_placements_of_the_grid():
     (`_covariance.mask_grid_forces`), gave 3.1, and a worst |z| of 7.8.
     (Over random geometries the error's distribution has heavier tails than a Gaussian: a
     single placement may land at 4 std; bench_coverage measures that.)"""
-    rng = np.random.default_rng(20261221)
+    z = _z_over_placements(20261221, 10)
+    rms = float(np.sqrt(np.mean(z**2)))
+    assert 0.41 <= rms <= 1.39 and np.abs(z).max() <= 6, (rms, float(np.abs(z).max()))
+
+
+def _z_over_placements(seed, placements, edit=None):
+    """z of fit_masks on three 640x480 views of TRUTH 1.6 m away, rolled at random and then
+    held, the pixel grid placed anew `placements` times; each mask passed through
+    `edit(mask, rng)` first where given."""
+    rng = np.random.default_rng(seed)
     views = ((1.0, 0.3, 0.6), (-0.6, 0.9, 0.2), (-0.5, -0.9, 0.4))
     rolls = rng.uniform(0, 2 * math.pi, len(views))
     z = []
-    for _ in range(10):
+    for _ in range(placements):
         cams = [
             rolled_camera(v, a, rng.uniform(-0.5, 0.5, 2), 1.6, (640, 480), 500.0)
             for v, a in zip(views, rolls)
         ]
         masks = [np.asarray(_render_mask(TRUTH, c)) for c in cams]
+        if edit is not None:
+            masks = [edit(m, rng) for m in masks]
         fit = conefit.fit_masks(masks, cams, dtype=jnp.float32)
         assert fit.converged, fit.message
         z.append(components(fit, TRUTH))
-    z = np.concatenate(z)
-    rms = float(np.sqrt(np.mean(z**2)))
-    assert 0.41 <= rms <= 1.39 and np.abs(z).max() <= 6, (rms, float(np.abs(z).max()))
+    return np.concatenate(z)
 
 
 def test_tukey_curvature_is_the_reweighted_fits_psi_prime():
@@ -80,19 +89,6 @@ def test_regression_mask_std_counts_the_reweighting_of_flipped_edge_pixels():
     far out on Tukey's weight; a sandwich whose curvature took each point at its weight, as if
     the weights did not follow the residuals, gave 2.07 and a max of 5.3 (the re-weighted
     fit's curvature: `_robust.tukey_curvature`, `_covariance.mask_grid_forces`)."""
-    rng = np.random.default_rng(20261222)
-    views = ((1.0, 0.3, 0.6), (-0.6, 0.9, 0.2), (-0.5, -0.9, 0.4))
-    rolls = rng.uniform(0, 2 * math.pi, len(views))
-    z = []
-    for _ in range(8):
-        cams = [
-            rolled_camera(v, a, rng.uniform(-0.5, 0.5, 2), 1.6, (640, 480), 500.0)
-            for v, a in zip(views, rolls)
-        ]
-        masks = [_flip_edge_pixels(np.asarray(_render_mask(TRUTH, c)), 0.1, rng) for c in cams]
-        fit = conefit.fit_masks(masks, cams, dtype=jnp.float32)
-        assert fit.converged, fit.message
-        z.append(components(fit, TRUTH))
-    z = np.concatenate(z)
+    z = _z_over_placements(20261222, 8, lambda m, rng: _flip_edge_pixels(m, 0.1, rng))
     rms = float(np.sqrt(np.mean(z**2)))
     assert 0.41 <= rms <= 1.39 and np.abs(z).max() <= 6, (rms, float(np.abs(z).max()))

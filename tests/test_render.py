@@ -795,9 +795,9 @@ def _small_and_cut(scene: Scene, dtype):
 
 
 def _tiled_size(scene: Scene, dw=0, dh=0):
-    """The scene seen at 5x the resolution (320x240, `dw`, `dh` pixels more), large enough for
+    """The scene seen at 10x the resolution (640x480, `dw`, `dh` pixels more), large enough for
     the renders to cut it into tiles (`_camera.MIN_TILED_PIXELS`)."""
-    k = 5
+    k = 10
     out = dataclasses.replace(
         scene, width=k * W + dw, height_px=k * H + dh, fx=k * FX, fy=k * FY,
         cx=k * (CX + 0.5) - 0.5, cy=k * (CY + 0.5) - 0.5,
@@ -815,14 +815,16 @@ def test_tiles_outside_the_silhouette_box_are_misses(dtype):
     the image's border, which leave most tiles out. Every hit pixel lies inside the box by more
     than half a pixel of its 2-pixel margin: the box bounds the silhouette by the rim's
     ellipse and the apex, not by the rendered pixels it is checked against. The scenes at
-    320x240 (`_tiled_size`); vmapped, every pixel at once gives the same images."""
+    640x480 (`_tiled_size`; 643x485 for the size the tiles do not divide); vmapped, every pixel
+    at once gives the same images."""
     cases = []
     for name in IN_FRONT + BEHIND:
         scene = _tiled_size(SCENES[name])
         cones = [scene.cone(dtype)] + (_small_and_cut(scene, dtype) if name in IN_FRONT else [])
         cases += [(scene, c) for c in cones]
-    odd = _tiled_size(SCENES["above"], -3, -5)
-    cases += [(odd, odd.cone(dtype))] + [(odd, c) for c in _small_and_cut(odd, dtype)]
+    if np.dtype(dtype) == np.float32:  # the tiles' layout does not depend on the dtype
+        odd = _tiled_size(SCENES["above"], 3, 5)
+        cases += [(odd, odd.cone(dtype))] + [(odd, c) for c in _small_and_cut(odd, dtype)]
     tol = 8 * EPS[np.dtype(dtype)]
     for scene, cone in cases:
         camera = scene.camera(dtype)
