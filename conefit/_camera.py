@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from . import _tiles
 from ._cone import float_dtype, is_concrete
 
 # OpenCV's (k1, k2, p1, p2, k3, k4, k5, k6) model; `dist` is stored padded to this length.
@@ -349,15 +350,6 @@ class Camera(eqx.Module):
         return jnp.broadcast_arrays(u, v)
 
 
-# `map_pixel_rays`' tiles: the image is cut into this many rows and columns of tiles, so that
-# the loop over them costs the same few microseconds a tile at every image size. Images of
-# fewer pixels than this (below 640x480) are not cut: a whole render of 320x240 takes about a
-# millisecond, less than the tiled program's extra second of compiling would take back in a
-# thousand calls.
-PIXEL_TILES = (8, 8)
-MIN_TILED_PIXELS = 1 << 18
-
-
 def map_pixel_rays(camera: Camera, dtype, fn, box=None):
     """`fn(x, y)` over every pixel's ray (`camera.pixel_rays(dtype)`), for image-sized work.
 
@@ -370,7 +362,7 @@ def map_pixel_rays(camera: Camera, dtype, fn, box=None):
 
     `box`: None, or `(lo, hi)`, two (2,) arrays of pixel coordinates (u, v) outside which `fn`
     is known to be 0 (a silhouette's bounding box). Where the box leaves out part of an image of
-    at least `MIN_TILED_PIXELS`, the pinhole branch computes `fn` only on the `PIXEL_TILES`
+    at least `_tiles.MIN_TILED_PIXELS`, the pinhole branch computes `fn` only on the tiles
     tiles that meet it (a `lax.cond` per tile); where it holds the whole image, on every pixel
     at once.
     """
@@ -380,43 +372,18 @@ def map_pixel_rays(camera: Camera, dtype, fn, box=None):
 
     def pinhole(camera):
         cam = jax.tree.map(lambda a: a.astype(dtype), camera)
-        if box is None or cam.width * cam.height < MIN_TILED_PIXELS:
+        if box is None or cam.width * cam.height < _tiles.MIN_TILED_PIXELS:
             return whole(cam)
         lo, hi = box
         size = jnp.array([cam.width, cam.height], lo.dtype)
         holds_all = jnp.all(lo <= 0) & jnp.all(hi >= size - 1)
-        return jax.lax.cond(holds_all, whole, lambda c: _tiled(c, dtype, fn, box), cam)
+        tiled = lambda c: _tiles.by_tiles(c, dtype, fn, box, _rays_at_zero_distortion)
+        return jax.lax.cond(holds_all, whole, tiled, cam)
 
     def lens(camera):
         return fn(*camera.pixel_rays(dtype))
 
     return jax.lax.cond(jnp.any(camera.dist != 0), lens, pinhole, camera)
-
-
-def _tiled(cam: Camera, dtype, fn, box):
-    """`map_pixel_rays`' pinhole branch, tile by tile, the tiles outside `box` left 0."""
-    lo, hi = box
-    (rows, cols), (H, W) = PIXEL_TILES, (cam.height, cam.width)
-    th, tw = -(-H // rows), -(-W // cols)
-    probe = jax.eval_shape(
-        fn, jax.ShapeDtypeStruct((th, tw), dtype), jax.ShapeDtypeStruct((th, tw), dtype)
-    )
-
-    def tile(k):
-        v0, u0 = (k // cols) * th, (k % cols) * tw
-        meets = (u0 <= hi[0]) & (u0 + tw - 1 >= lo[0]) & (v0 <= hi[1]) & (v0 + th - 1 >= lo[1])
-
-        def work():
-            u = (u0 + jnp.arange(tw)).astype(dtype)[None, :]
-            v = (v0 + jnp.arange(th)).astype(dtype)[:, None]
-            x, y = cam._normalised(*jnp.broadcast_arrays(u, v))
-            return fn(*_rays_at_zero_distortion(cam.dist, x, y))
-
-        return jax.lax.cond(meets, work, lambda: jnp.zeros(probe.shape, probe.dtype))
-
-    out = jax.lax.map(tile, jnp.arange(rows * cols))
-    out = out.reshape(rows, cols, th, tw).transpose(0, 2, 1, 3).reshape(rows * th, cols * tw)
-    return out[:H, :W]
 
 
 @jax.custom_jvp

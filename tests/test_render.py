@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 
 import conefit
-from conefit import _camera, _render
+from conefit import _render, _tiles
 from conefit._render import signed_distance as _signed_distance
 from conefit._render import silhouette as _silhouette
 
@@ -796,13 +796,13 @@ def _small_and_cut(scene: Scene, dtype):
 
 def _tiled_size(scene: Scene, dw=0, dh=0):
     """The scene seen at 10x the resolution (640x480, `dw`, `dh` pixels more), large enough for
-    the renders to cut it into tiles (`_camera.MIN_TILED_PIXELS`)."""
+    the renders to cut it into tiles (`_tiles.MIN_TILED_PIXELS`)."""
     k = 10
     out = dataclasses.replace(
         scene, width=k * W + dw, height_px=k * H + dh, fx=k * FX, fy=k * FY,
         cx=k * (CX + 0.5) - 0.5, cy=k * (CY + 0.5) - 0.5,
     )  # fmt: skip
-    assert out.width * out.height_px >= _camera.MIN_TILED_PIXELS
+    assert out.width * out.height_px >= _tiles.MIN_TILED_PIXELS
     return out
 
 
