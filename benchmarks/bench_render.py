@@ -7,9 +7,7 @@ view). Reported, all in the same run:
   `render_soft_mask` at 640x480: compile time, then rays/s (pixels/s) at the median and best
   of `--repeats` calls after two warm-ups, `block_until_ready`;
 - each render at 640x480 also called directly, as a user calls it without a `jax.jit` of their
-  own (the first call's time, compile included, in the compile column); `render_depth` computes
-  only the tiles of the image that meet the silhouette's box, so float32 640x480 is also timed
-  on a cone that fills the frame (`FILL`), where every tile is computed;
+  own (the first call's time, compile included, in the compile column);
 - the seed's textbook intersection in vectorised numpy float32 (`numpy_reference.py`) on the
   same rays, and the same intersection written in the cone's local frame, structure of arrays
   (`local_frame_intersect`): the baselines of the "render_depth float32 >= 8x numpy" target;
@@ -59,9 +57,6 @@ from _common import (  # noqa: E402
 from numpy_reference import local_frame_intersect, textbook_intersect  # noqa: E402
 
 import conefit  # noqa: E402
-
-# A cone that every pixel's ray meets (base 0.6 m ahead, axis towards the camera).
-FILL = ([0.0, 0.0, 0.6], [0.0, 0.3, -1.0], 0.5, 0.8)
 
 
 def make_scene(W, H, dtype):
@@ -186,13 +181,6 @@ def main(argv=None):
                     times = run_times(fn, cone, camera, repeats=args.repeats)
                     direct = f"conefit.{label} {W}x{H}, called directly"
                     rows.append(timing_row(direct, name, first, times, n))
-            if W == 640 and name == "float32":
-                # render_depth computes only the tiles that meet the silhouette's box: a cone
-                # that fills the frame shows the cost of every ray.
-                fill = conefit.Cone(*(jnp.asarray(v, dtype) for v in FILL))
-                times = run_times(conefit.render_depth, fill, camera, repeats=args.repeats)
-                label = f"conefit.render_depth {W}x{H}, called directly, a cone filling the frame"
-                rows.append(timing_row(label, name, None, times, n))
         # The numpy baseline on the same rays (float32).
         d = pixel_directions(W, H, f, np.float32)
         o = np.zeros_like(d)

@@ -11,7 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from . import _tiles
 from ._cone import float_dtype, is_concrete
 
 # OpenCV's (k1, k2, p1, p2, k3, k4, k5, k6) model; `dist` is stored padded to this length.
@@ -350,7 +349,7 @@ class Camera(eqx.Module):
         return jnp.broadcast_arrays(u, v)
 
 
-def map_pixel_rays(camera: Camera, dtype, fn, box=None):
+def map_pixel_rays(camera: Camera, dtype, fn):
     """`fn(x, y)` over every pixel's ray (`camera.pixel_rays(dtype)`), for image-sized work.
 
     Where the camera has no distortion (a run-time branch), the rays are `(u - cx) / fx` and
@@ -359,26 +358,11 @@ def map_pixel_rays(camera: Camera, dtype, fn, box=None):
     benchmarks/bench_render.py). The derivative with respect to `dist` is still that of the
     undistortion at zero distortion (`_rays_at_zero_distortion`), so both branches agree in value
     and derivative.
-
-    `box`: None, or `(lo, hi)`, two (2,) arrays of pixel coordinates (u, v) outside which `fn`
-    is known to be 0 (a silhouette's bounding box). Where the box leaves out part of an image of
-    at least `_tiles.MIN_TILED_PIXELS`, the pinhole branch computes `fn` only on the tiles
-    tiles that meet it (a `lax.cond` per tile); where it holds the whole image, on every pixel
-    at once.
     """
-
-    def whole(cam):
-        return fn(*_rays_at_zero_distortion(cam.dist, *cam._normalised(*cam._pixel_grid())))
 
     def pinhole(camera):
         cam = jax.tree.map(lambda a: a.astype(dtype), camera)
-        if box is None or cam.width * cam.height < _tiles.MIN_TILED_PIXELS:
-            return whole(cam)
-        lo, hi = box
-        size = jnp.array([cam.width, cam.height], lo.dtype)
-        holds_all = jnp.all(lo <= 0) & jnp.all(hi >= size - 1)
-        tiled = lambda c: _tiles.by_tiles(c, dtype, fn, box, _rays_at_zero_distortion)
-        return jax.lax.cond(holds_all, whole, tiled, cam)
+        return fn(*_rays_at_zero_distortion(cam.dist, *cam._normalised(*cam._pixel_grid())))
 
     def lens(camera):
         return fn(*camera.pixel_rays(dtype))

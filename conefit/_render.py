@@ -68,32 +68,14 @@ def render_depth(
     axis, not distance along the ray), 0 where the ray misses. Differentiable with respect to
     the cone and camera where the pixel stays on the same surface part.
 
-    Compiled: the first call for an image size, dtype and `capped` compiles a program (2-3 s
-    on 2 cores), later calls with other cone or camera values reuse it. Without distortion, and
-    from 262144 pixels (640x480) up, only the tiles of the image (8 x 8 of them) that meet the
-    silhouette's bounding box are computed,
-    so a cone that covers a tenth of the frame renders 2-3x faster than one that fills it; under
-    `jax.vmap`, and for derivatives, every pixel is computed at once.
+    Compiled: the first call for an image size, dtype and `capped` compiles a program (1-2 s
+    on 2 cores), later calls with other cone or camera values reuse it.
     """
     return _render_depth(cone, camera, check_capped(capped))
 
 
 @functools.partial(jax.jit, static_argnames="capped")
 def _render_depth(cone, camera, capped):
-    # The image computed where the silhouette's box says a ray may hit (`silhouette_box`), its
-    # derivatives from every pixel at once: differentiated tile by tile, or through the branch
-    # between the two, the reverse pass keeps both sides' residuals and runs 1.6x slower for a
-    # cone that fills the frame.
-    boxed = jax.custom_jvp(lambda cone, camera: _depth_image(cone, camera, capped, True))
-    boxed.defjvp(
-        lambda primals, tangents: jax.jvp(
-            lambda cone, camera: _depth_image(cone, camera, capped, False), primals, tangents
-        )
-    )
-    return boxed(cone, camera)
-
-
-def _depth_image(cone, camera, capped, boxed):
     dtype = _common_dtype(cone, camera)
     frame = camera_frame(cone, camera, dtype)
 
@@ -101,8 +83,7 @@ def _depth_image(cone, camera, capped, boxed):
         t, _, part = _hits_along(frame, x, y, capped)
         return jnp.where(part > 0, t, 0)
 
-    box = silhouette_box(cone, camera, dtype) if boxed else None
-    return map_pixel_rays(camera, dtype, depth, box)
+    return map_pixel_rays(camera, dtype, depth)
 
 
 def render_mask(cone: Cone, camera: Camera, *, capped: bool = True) -> Bool[Array, "height width"]:
@@ -116,47 +97,7 @@ def render_mask(cone: Cone, camera: Camera, *, capped: bool = True) -> Bool[Arra
 def _render_mask(cone, camera, capped):
     dtype = _common_dtype(cone, camera)
     frame = camera_frame(cone, camera, dtype)
-    hit = lambda x, y: _hits_along(frame, x, y, capped)[2] > 0
-    return map_pixel_rays(camera, dtype, hit, silhouette_box(cone, camera, dtype))
-
-
-@functools.partial(jax.jit, static_argnames="capped")
-def mask_every_pixel(cone, camera, capped):
-    """`render_mask` computed on every pixel at once: one loop to compile instead of two, for
-    the fitters' verdict, which renders each image size once or twice a fit."""
-    dtype = _common_dtype(cone, camera)
-    frame = camera_frame(cone, camera, dtype)
     return map_pixel_rays(camera, dtype, lambda x, y: _hits_along(frame, x, y, capped)[2] > 0)
-
-
-# `silhouette_box`'s margin, pixels: far more than the rounding of the rim's image in float32.
-_BOX_MARGIN = 2.0
-
-
-def silhouette_box(cone: Cone, camera: Camera, dtype):
-    """`(lo, hi)`: the pixel coordinates (u, v) of a box that holds every pixel whose ray meets
-    the cone: the bounding box of the rim's image (centre +- sqrt of the ellipse's diagonal) and
-    the apex's, which bound the silhouette, their convex hull; `_BOX_MARGIN` pixels wider. The
-    whole image (and more) where the construction fails (part of the cone at or behind the
-    camera plane, or a degenerate cone whose box is not finite), and under `jax.vmap`: there the
-    box of each cone would make every per-tile branch of `map_pixel_rays` a select that computes
-    both sides (2x slower than the whole image at once), so the batch is rendered whole. Not
-    differentiated: it only decides where to compute."""
-
-    @jax.custom_batching.custom_vmap
-    def box(cone, camera):
-        sil = silhouette(cone, camera, dtype)
-        half = jnp.sqrt(jnp.maximum(jnp.diag(sil["S"]), 0))
-        lo = jnp.minimum(sil["c"] - half, sil["a"]) - _BOX_MARGIN
-        hi = jnp.maximum(sil["c"] + half, sil["a"]) + _BOX_MARGIN
-        ok = sil["in_front"] & jnp.all(jnp.isfinite(lo) & jnp.isfinite(hi))
-        return jnp.where(ok, lo, -jnp.inf), jnp.where(ok, hi, jnp.inf)
-
-    @box.def_vmap
-    def _whole_image(axis_size, in_batched, cone, camera):
-        return (jnp.full(2, -jnp.inf, dtype), jnp.full(2, jnp.inf, dtype)), (False, False)
-
-    return box(*jax.lax.stop_gradient((cone, camera)))
 
 
 def silhouette(cone: Cone, camera: Camera, dtype):

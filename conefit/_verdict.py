@@ -10,9 +10,8 @@ import cv2
 import numpy as np
 import optimistix as optx
 
-from ._intersect import check_capped
 from ._noise import MIN_CONVERGED_PIXELS
-from ._render import mask_every_pixel
+from ._render import render_mask
 from ._result import RESULTS
 
 
@@ -110,7 +109,7 @@ def silhouette_disagreement(cone, camera, mask, capped, distances=None) -> int:
     (tests/test_adversarial.py). `distances`: the L2 distance transforms of `mask`'s outside
     and inside, where the caller has them (`observe_depth` leaves out of both the invalid
     pixels that the valid ones enclose, which count neither way)."""
-    fit = np.asarray(mask_every_pixel(cone, camera, check_capped(capped)))
+    fit = np.asarray(render_mask(cone, camera, capped=capped))
     if distances is None:
         m = mask.astype(np.uint8)
         distances = (

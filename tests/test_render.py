@@ -30,7 +30,6 @@ import numpy as np
 import pytest
 
 import conefit
-from conefit import _render, _tiles
 from conefit._render import signed_distance as _signed_distance
 from conefit._render import silhouette as _silhouette
 
@@ -770,84 +769,6 @@ def test_open_cone(dtype):
 # ---------------------------------------------------------------------- 7. transforms, dtypes, NaN
 
 
-# Every pixel at once (the derivative's path), the image `render_depth` computes tile by tile.
-_every_pixel = jax.jit(
-    functools.partial(_render._depth_image, boxed=False), static_argnames="capped"
-)
-_box = jax.jit(_render.silhouette_box, static_argnums=2)
-
-
-def _small_and_cut(scene: Scene, dtype):
-    """Cones whose box leaves out most of the image: the scene's cone shrunk about its middle
-    (smaller than a tile, and a few tiles wide), and moved to straddle the image's border."""
-    cone = scene.cone(np.float64)
-    middle = np.asarray(cone.base) + 0.5 * float(cone.height) * np.asarray(cone.direction)
-    out = []
-    for scale, shift in ((0.05, 0.0), (0.3, 0.0), (0.3, 0.9)):
-        base = middle + scale * (np.asarray(cone.base) - middle)
-        base = base + shift * scene.R[0] * float(cone.height)  # along the image's u axis
-        out.append(conefit.Cone(
-            np.asarray(base, dtype), np.asarray(cone.direction, dtype),
-            np.asarray(scale * float(cone.height), dtype),
-            np.asarray(scale * float(cone.radius), dtype),
-        ))  # fmt: skip
-    return out
-
-
-def _tiled_size(scene: Scene, dw=0, dh=0):
-    """The scene seen at 10x the resolution (640x480, `dw`, `dh` pixels more), large enough for
-    the renders to cut it into tiles (`_tiles.MIN_TILED_PIXELS`)."""
-    k = 10
-    out = dataclasses.replace(
-        scene, width=k * W + dw, height_px=k * H + dh, fx=k * FX, fy=k * FY,
-        cx=k * (CX + 0.5) - 0.5, cy=k * (CY + 0.5) - 0.5,
-    )  # fmt: skip
-    assert out.width * out.height_px >= _tiles.MIN_TILED_PIXELS
-    return out
-
-
-@pytest.mark.parametrize("dtype", DTYPES)
-def test_tiles_outside_the_silhouette_box_are_misses(dtype):
-    """`render_depth` and `render_mask` compute only the tiles that meet the silhouette's box:
-    the same image as every pixel at once (to a few roundings: another compilation of the same
-    rays), for the scenes in front of the camera, those reaching behind it (the box is then the
-    whole image), an image whose size the tiles do not divide, and small cones and cones cut by
-    the image's border, which leave most tiles out. Every hit pixel lies inside the box by more
-    than half a pixel of its 2-pixel margin: the box bounds the silhouette by the rim's
-    ellipse and the apex, not by the rendered pixels it is checked against. The scenes at
-    640x480 (`_tiled_size`; 643x485 for the size the tiles do not divide); vmapped, every pixel
-    at once gives the same images."""
-    cases = []
-    for name in IN_FRONT + BEHIND:
-        scene = _tiled_size(SCENES[name])
-        cones = [scene.cone(dtype)] + (_small_and_cut(scene, dtype) if name in IN_FRONT else [])
-        cases += [(scene, c) for c in cones]
-    if np.dtype(dtype) == np.float32:  # the tiles' layout does not depend on the dtype
-        odd = _tiled_size(SCENES["above"], 3, 5)
-        cases += [(odd, odd.cone(dtype))] + [(odd, c) for c in _small_and_cut(odd, dtype)]
-    tol = 8 * EPS[np.dtype(dtype)]
-    for scene, cone in cases:
-        camera = scene.camera(dtype)
-        depth = np.asarray(render_depth(cone, camera))
-        whole = np.asarray(_every_pixel(cone, camera, capped=True))
-        np.testing.assert_allclose(depth, whole, rtol=tol, atol=0)
-        np.testing.assert_array_equal(np.asarray(render_mask(cone, camera)), whole > 0)
-        lo, hi = (np.asarray(b, np.float64) for b in _box(cone, camera, dtype))
-        v, u = np.nonzero(whole > 0)
-        inner = _render._BOX_MARGIN - 0.5
-        assert np.all((u >= lo[0] + inner) & (u <= hi[0] - inner)), (lo, hi, u.min(), u.max())
-        assert np.all((v >= lo[1] + inner) & (v <= hi[1] - inner)), (lo, hi, v.min(), v.max())
-    # Under vmap every pixel is computed at once (`silhouette_box`'s batching rule): the same
-    # images as one by one, whose tiles were skipped.
-    scene = _tiled_size(SCENES["above"])
-    cones = _small_and_cut(scene, dtype)
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *cones)
-    camera = scene.camera(dtype)
-    batched = jax.vmap(conefit.render_depth, in_axes=(0, None))(stacked, camera)
-    for i, cone in enumerate(cones):
-        np.testing.assert_allclose(batched[i], render_depth(cone, camera), rtol=tol, atol=0)
-
-
 def test_vmap_over_cones_equals_loop():
     scene = SCENES["above"]
     camera = scene.camera(jnp.float64)
@@ -994,6 +915,8 @@ def _program_count(fn):
 def test_public_renders_compile_once_per_size_and_capped():
     """Called directly, each render runs one compiled program per image size, dtype and
     `capped`: new cone and camera values (and a new `sigma`) reuse it."""
+    from conefit import _render
+
     scene = SCENES["above"]
     programs = (_render._render_depth, _render._render_mask, _render._render_soft_mask)
     calls = (
