@@ -245,11 +245,17 @@ def _solve_round(problem: MaskProblem, model, views):
     return solve_masks(o.solver, model, views, theta0, o.max_steps)
 
 
+def _edge_scale(res) -> float:
+    """The scale of one view's edge residuals (pixels) its Tukey weights take, floored at the
+    quantisation level."""
+    return robust_scale(res, EDGE_SIGMA)
+
+
 def _edge_weights(per_view) -> list[np.ndarray]:
-    """Tukey weights of each view's edge residuals, the scale floored at the quantisation
-    level: segmentation errors and flipped pixels next to the edge lose their pull, and a clean
-    mask keeps every point at full weight."""
-    return [tukey(r, robust_scale(r, EDGE_SIGMA), TUKEY_EFFICIENT) for r in per_view]
+    """Tukey weights of each view's edge residuals (`_edge_scale`): segmentation errors and
+    flipped pixels next to the edge lose their pull, and a clean mask keeps every point at
+    full weight."""
+    return [tukey(r, _edge_scale(r), TUKEY_EFFICIENT) for r in per_view]
 
 
 def mask_rounds(problem: MaskProblem, start):
@@ -284,9 +290,10 @@ class _Solution(NamedTuple):
     apex_hidden: bool
 
 
-def _covariance(problem: MaskProblem, cone, weights):
+def _covariance(problem: MaskProblem, cone, weights, per_view):
     """(cone, std, unidentified, finite) at `cone`: the Gauss-Newton covariance with each block
-    of residuals (all edges; each depth view) scaled by its own residual variance."""
+    of residuals (all edges; each depth view) scaled by its own residual variance. `per_view`:
+    `problem.edge_residuals(cone)`."""
     model = problem.model(cone)
     views = problem.weighted(weights)
     theta = initial_at(model, problem.options.param_dtype)
@@ -298,7 +305,7 @@ def _covariance(problem: MaskProblem, cone, weights):
         live = np.asarray(d.w) > 0
         blocks.append((slice(i, i + 2 * len(d.x)), np.concatenate([live, live])))
         i += 2 * len(d.x)
-    edge_grid, edge_curvature = _edge_grid(problem, model, views, theta, J, cone)
+    edge_grid, edge_curvature = _edge_grid(problem, model, views, theta, J, per_view)
     grids = [edge_grid] + [None] * len(views.depths)
     curvature = np.ones(len(res))
     curvature[:ne] = edge_curvature
@@ -307,12 +314,12 @@ def _covariance(problem: MaskProblem, cone, weights):
     return cone_out, *block_covariance(J, res, blocks, Jc, cone_out, free, grids, curvature)
 
 
-def _edge_grid(problem: MaskProblem, model, views, theta, J, cone):
+def _edge_grid(problem: MaskProblem, model, views, theta, J, per_view):
     """((B_grid, var_grid), curvature) of the edge points (`block_covariance`): each view's
     pulls over the pixel grid's placements (`_covariance.mask_grid_forces`, the re-weighting at
-    the scale `_edge_weights` takes; the views' placements independent, so their terms add),
-    the mean square residual they stand for, and the edge rows' curvature factors."""
-    per_view = problem.edge_residuals(cone)
+    each view's `_edge_scale` of its residuals `per_view`; the views' placements independent,
+    so their terms add), the mean square residual they stand for, and the edge rows' curvature
+    factors."""
     B, square, count, row, k, curvature = 0.0, 0.0, 0, 0, 0, []
     for v, normals in zip(views.edges, edge_normals(model, views.edges, theta)):
         sd, nx, ny = (np.asarray(x, np.float64) for x in normals)
@@ -322,7 +329,7 @@ def _edge_grid(problem: MaskProblem, model, views, theta, J, cone):
             obs, n = problem.masks[view], v.px.shape[1]
             horizontal = np.zeros(n, bool)
             horizontal[: len(obs.u)] = obs.u % 1 != 0  # (u + 1/2, v): a pair along x
-            scale = robust_scale(per_view[view], EDGE_SIGMA)
+            scale = _edge_scale(per_view[view])
             g, var, c = mask_grid_forces(
                 J[row : row + n], robust[j], sd[j], nx[j], ny[j], horizontal, scale
             )
@@ -341,9 +348,10 @@ def _attempt(problem: MaskProblem, start, index: int) -> Attempt:
     flat cone) that another start may resolve, gives the next start its chance."""
     free = problem.options.free
     cone, weights, steps, result = mask_rounds(problem, start)
-    res = np.concatenate(problem.edge_residuals(cone))
+    per_view = problem.edge_residuals(cone)
+    res = np.concatenate(per_view)
     misfit = 1.4826 * median(np.abs(res))
-    cone_out, std, unidentified, finite = _covariance(problem, cone, weights)
+    cone_out, std, unidentified, finite = _covariance(problem, cone, weights, per_view)
     apex_hidden = False
     if finite and not problem.depths and free.height:
         seen = max(float(apex_outside_rim(cone, cam)) for cam in problem.cameras)
