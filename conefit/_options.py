@@ -39,7 +39,7 @@ class FitOptions:
     max_steps: int
     max_rounds: int
     progress: float  # see `_PROGRESS`
-    min_reduction: float  # see `MIN_REDUCTION`
+    min_reduction: float  # the rounds' (`MIN_REDUCTION`)
 
     @classmethod
     def resolve(
@@ -64,8 +64,8 @@ class FitOptions:
         dtype = jnp.dtype(dtype)
         if dtype == jnp.float64 and not jax.config.jax_enable_x64:
             dtype = jnp.dtype(jnp.float32)
-        # Tolerances for any dtype narrower than float64; the stall threshold is float32's
-        # rounding (`MIN_REDUCTION`).
+        # Tolerances for any dtype narrower than float64; the rounds' Gauss-Newton threshold
+        # is float32's rounding (`MIN_REDUCTION`).
         single = bool(dtype != jnp.float64)
         tol = _TOLERANCE[single]
         rtol, atol = tol if rtol is None else rtol, tol if atol is None else atol
@@ -125,19 +125,32 @@ def make_solver(solver, rtol, atol, verbose, residual_dtype=jnp.float64):
     # little, and it runs at twice the speed of QR on the tall matrix.
     kwargs = dict(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
     if cls is not optx.GaussNewton:
-        kwargs["min_reduction"] = MIN_REDUCTION[jnp.dtype(residual_dtype) == jnp.float32]
+        single = jnp.dtype(residual_dtype) == jnp.float32
+        kwargs["min_reduction"] = kwargs["floor"] = LOSS_FLOOR[single]
     if verbose:
         kwargs["verbose"] = True
     return cls(**kwargs)
 
 
-# A rejected step whose predicted reduction of the loss is below this ends a solve
-# (`_solvers`). The fitters' losses are in units of the residuals' rms at the start of a round
-# (the noise level, in a refinement round), where a step that would move the fit by s
-# standard deviations predicts a reduction of s^2 / 2: 0.1 sigma for float32 residuals, whose
-# rounding leaves the loss uncertain by about that much (1e-2 of 1.4e4 for 2.5e4 residuals,
-# measured), 1e-4 sigma for float64.
+# The fitters' losses are in units of the residuals' rms at the start of a round (the noise
+# level, in a refinement round), where a step that would move the fit by s standard deviations
+# predicts a reduction of s^2 / 2.
+#
+# A round whose end the Gauss-Newton step would improve by less than this is not followed by
+# another (`_rounds.depth_rounds`): 0.1 sigma for float32 residuals, whose rounding leaves the
+# loss uncertain by about that much (1e-2 of 1.4e4 for 2.5e4 residuals, measured), 1e-4 sigma
+# for float64.
 MIN_REDUCTION = {True: 0.5 * 0.1**2, False: 0.5 * 1e-4**2}
+
+
+# The solvers' loss floor (`_solvers`): two accepted steps in a row that each lower the loss
+# by less than this end a solve, and so does a rejected step that promised less. 0.2: a step
+# moving the fit by 0.63 standard deviations. Not a rounding level, so the same for both
+# dtypes: the loss is piecewise smooth where pixels cross the model's rim or limb, and near
+# the minimum of bench_fit's 640x480 scenes the steps wander with gains of 0.004-0.4 while the
+# Gauss-Newton step promises 0.04-1.6 that does not come true (measured, float32). Steps
+# below 0.005 (float32's rounding) were what a solve stopped at before.
+LOSS_FLOOR = {True: 0.2, False: MIN_REDUCTION[False]}
 
 
 def check_noise(noise) -> float | None:

@@ -8,6 +8,12 @@ a compiled Jacobian (what `fit_depth` and `fit_masks` run: no solve program of t
   lower it is as likely to raise it, and the trust region would shrink step after rejected step
   until the loss is bitwise unchanged
   (`tests/test_solvers.py::test_float32_noise_floor_stops_without_rejection_loop`).
+- **A floor stop: two accepted steps in a row that each lower the loss by less than `floor`
+  end the solve.** The fits' losses are piecewise smooth: a pixel whose ray crosses the
+  model's rim or limb changes the slope of its residual there, and near the minimum the
+  Gauss-Newton model mistakes those kinks for curvature, so the steps wander at a loss a
+  fraction of a noise level above the best, where the Cauchy test (a max over every residual's
+  change) does not pass (`tests/test_solvers.py::test_floor_stop_ends_a_wandering_solve`).
 - **A first trust region of the caller's choice** (`with_initial_step`). optimistix starts at 1,
   damping 1 on the fitters' unit-norm columns; a refinement round starts next to the minimum,
   where the undamped Gauss-Newton step is right. A bad first step is rejected as usual.
@@ -92,6 +98,36 @@ def trust_region_update(xp, rules, first_step, loss_change, predicted, step_size
     return TrustRegionUpdate(accept, step_size, rejections)
 
 
+def floor_steps(xp, accept, first_step, loss_change, gauss_newton, floor, small):
+    """Accepted steps in a row (the first step not counted) that lowered the loss by less than
+    `floor` and after which the undamped Gauss-Newton step promises less than
+    FLOOR_GAUSS_NEWTON (`gauss_newton`, at the step's end), after the step just judged: `small`
+    before it, kept by a rejected step (numpy or jax.numpy values, `xp`). Far from the minimum
+    along a weak direction a damped step gains little too; the Gauss-Newton step then
+    promises much more."""
+    low = xp.logical_and(-loss_change < floor, gauss_newton < FLOOR_GAUSS_NEWTON)
+    low = xp.logical_and(xp.logical_not(first_step), low)
+    return xp.where(accept, xp.where(low, small + 1, 0), small)
+
+
+# The floor stop ends a solve after this many small accepted steps in a row (`floor_steps`),
+# each ending where the Gauss-Newton step promises less than FLOOR_GAUSS_NEWTON: a fit 2
+# standard deviations from the linear model's minimum (at the fits' loss floor the promise is
+# 0.04-1.6 and does not come true, bench_fit's scenes).
+FLOOR_STEPS = 2
+FLOOR_GAUSS_NEWTON = 2.0
+
+
+def gauss_newton_promise(xp, gram, grad):
+    """The loss reduction the undamped Gauss-Newton step promises, 0.5 g^T G^+ g, from the
+    normal equations (G = J^T J, g = J^T r); directions below 1e-12 of G's largest eigenvalue
+    (none seen by the data) promise nothing (`_linearise.gauss_newton_gain`'s rule)."""
+    lam, V = xp.linalg.eigh(gram)
+    g = V.T @ grad
+    seen = lam > 1e-12 * xp.maximum(lam[-1], 0)
+    return 0.5 * xp.sum(xp.where(seen, g * g / xp.where(seen, lam, 1), 0))
+
+
 def stalled(rejections, predicted, min_reduction):
     """The stall stop: the step just judged was rejected and promised a reduction of at most
     `min_reduction` (numpy, jax.numpy or Python values)."""
@@ -107,6 +143,7 @@ class _TrustRegionState(eqx.Module):
     step_size: jax.Array
     predicted_reduction: jax.Array  # of the step just judged (negative: a decrease)
     rejections: jax.Array  # consecutive rejected steps
+    small_steps: jax.Array  # `floor_steps` after the step just judged
 
 
 class _TrustRegion(optx.ClassicalTrustRegion):
@@ -119,6 +156,7 @@ class _TrustRegion(optx.ClassicalTrustRegion):
     )
     max_step_size: float = _MAX_STEP_SIZE
     rejected_step_size: float = _REJECTED_STEP_SIZE
+    floor: float = 0.0  # see `floor_steps`
 
     def rules(self) -> TrustRegionRules:
         return TrustRegionRules(
@@ -137,6 +175,7 @@ class _TrustRegion(optx.ClassicalTrustRegion):
             jnp.asarray(self.initial_step_size, dtype),
             jnp.zeros((), dtype),
             jnp.zeros((), jnp.int32),
+            jnp.zeros((), jnp.int32),
         )
 
     def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
@@ -151,10 +190,16 @@ class _TrustRegion(optx.ClassicalTrustRegion):
             state.step_size,
             state.rejections,
         )
+        J, r = f_eval_info.jac.as_matrix(), f_eval_info.residual
+        promise = gauss_newton_promise(jnp, J.T @ J, J.T @ r)
+        small = floor_steps(
+            jnp, update.accept, first_step, loss_change, promise, self.floor, state.small_steps
+        )
         new_state = _TrustRegionState(
             update.step_size.astype(state.step_size.dtype),
             jnp.asarray(predicted, state.predicted_reduction.dtype),
             update.rejections,
+            small.astype(state.small_steps.dtype),
         )
         return update.step_size, update.accept, RESULTS.successful, new_state
 
@@ -179,8 +224,9 @@ def _verbose(verbose):
 
 
 class _StallStop(optx.AbstractGaussNewton):
-    """A Gauss-Newton-type solver with this module's trust region and the stall stop (module
-    docstring); subclasses name their descent in `_descent`."""
+    """A Gauss-Newton-type solver with this module's trust region, the stall stop and the floor
+    stop (module docstring; the floor is the search's, `search.floor`); subclasses name their
+    descent in `_descent`."""
 
     rtol: float
     atol: float
@@ -199,13 +245,14 @@ class _StallStop(optx.AbstractGaussNewton):
         verbose=False,
         norm=optx.max_norm,
         min_reduction=0.0,
+        floor=0.0,
     ):
         self.rtol = rtol
         self.atol = atol
         self.min_reduction = min_reduction
         self.norm = norm
         self.descent = self._descent(linear_solver=linear_solver)
-        self.search = _TrustRegion()
+        self.search = _TrustRegion(floor=floor)
         self.verbose = _verbose(verbose)
 
     def terminate(self, fn, y, args, options, state, tags):
@@ -213,7 +260,7 @@ class _StallStop(optx.AbstractGaussNewton):
         # The search's state, not optimistix's step counters: both run on the same `accept`.
         search = state.search_state
         stop = stalled(search.rejections, search.predicted_reduction, self.min_reduction)
-        return done | stop, result
+        return done | stop | (search.small_steps >= FLOOR_STEPS), result
 
 
 class LevenbergMarquardt(_StallStop):
@@ -259,7 +306,7 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
     after each call and take the cores from the next Jacobian (`_fit._linearise_normal`).
 
     `theta0`: the start; `lin0`: `linearise(theta0)`; `n_real`: the number of non-padding
-    residuals; `solver`: a `LevenbergMarquardt` whose `rtol`, `atol`, `min_reduction`,
+    residuals; `solver`: a `LevenbergMarquardt` whose `rtol`, `atol`, `min_reduction`, floor,
     trust region (`initial_step_size` and the rest) and `verbose` are read.
 
     Returns (theta, result, steps, cost at theta0, cost at theta, `linearise` at theta) with
@@ -271,6 +318,7 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
     search = solver.search
     rules = TrustRegionRules(*(np.float64(c) for c in search.rules()))
     rtol, atol, min_reduction = float(solver.rtol), float(solver.atol), float(solver.min_reduction)
+    floor = float(search.floor)
     eps = np.finfo(jnp.result_type(float)).eps
 
     def normal_equations(lin):
@@ -301,7 +349,7 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
     raw = lin0
     y_eval = y
     step_size = np.float64(search.initial_step_size)
-    rejections = np.int64(0)
+    rejections = small = np.int64(0)
     first = True
     terminate = False
     steps = 0
@@ -319,8 +367,9 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
         # The predicted reduction 0.5 (|J dy + r|^2 - |r|^2), from the normal equations.
         dy = y_eval - y
         predicted = np.float64(0.5 * dy @ gram @ dy + dy @ grad)
+        loss_change = np.float64(loss_eval - loss)
         update = trust_region_update(
-            np, rules, first, np.float64(loss_eval - loss), predicted, step_size, rejections
+            np, rules, first, loss_change, predicted, step_size, rejections
         )
         accept, step_size, rejections = bool(update.accept), update.step_size, update.rejections
         solver.verbose(  # optimistix's fields, as its `verbose=True` prints them
@@ -343,8 +392,11 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
             JtJ, Jtr = normal_equations(raw_eval)
             gram, grad = JtJ * np.outer(col, col), Jtr * (col / rms0)
             y, r_acc, loss, raw = y_eval, r_eval, loss_eval, raw_eval
+            promise = float(gauss_newton_promise(np, gram, grad))
+            small = floor_steps(np, True, first, loss_change, promise, floor, small)
         else:
             terminate = bool(stalled(rejections, predicted, min_reduction))
+        terminate = terminate or bool(small >= FLOOR_STEPS)
         # The damped Newton step from the last accepted point (`optx.DampedNewtonDescent`).
         lm = 1 / step_size if step_size > eps else np.finfo(np.float64).max
         try:

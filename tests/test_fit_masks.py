@@ -207,23 +207,24 @@ def _noisy_depth(cam):
     return np.where(depth > 0, depth + 1e-3 * rng.standard_normal(depth.shape), 0.0)
 
 
-def test_float32_mask_fit_stops_at_float32_rounding(scene, monkeypatch):
-    """A float32 mask fit's solver stops on float32's stall threshold (a rejected step that
-    predicts less than 0.1 sigma of progress), not float64's: the options resolve once for
-    every fitter (`FitOptions.resolve`)."""
+def test_float32_mask_fit_stops_at_float32s_loss_floor(scene, monkeypatch):
+    """A float32 mask fit's solver stops at float32's loss floor (a rejected step that
+    predicts less than 0.2 of the loss, two accepted ones that gain less), not float64's: the
+    options resolve once for every fitter (`FitOptions.resolve`)."""
     from conefit import _options, _solvers
 
     cams, masks = scene
     seen = []
 
     def spy(linearise, theta0, lin0, n_real, solver, max_steps):
-        seen.append(solver.min_reduction)
+        seen.append((solver.min_reduction, solver.search.floor))
         raise _Stop
 
     monkeypatch.setattr(_solvers, "levenberg_marquardt_on_host", spy)
     with pytest.raises(_Stop):
         conefit.fit_masks(masks, cams, init=TRUTH, dtype=jnp.float32)
-    assert seen == [_options.MIN_REDUCTION[True]]
+    assert seen == [(_options.LOSS_FLOOR[True],) * 2]
+    assert _options.LOSS_FLOOR[True] != _options.LOSS_FLOOR[False]
 
 
 def test_open_cone_depth_view_starts_as_an_open_cone(scene, monkeypatch):

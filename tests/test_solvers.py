@@ -67,6 +67,83 @@ def test_float32_noise_floor_stops_without_rejection_loop():
     assert np.all(np.abs(err) < 0.1), err
 
 
+# A smooth least-squares problem of 4000 unit-noise residuals in 3 parameters, plus 60 residuals
+# with a kink (a steep hinge, its observation off by unit noise) within about a standard
+# deviation of the minimum: what the fits' rim and limb pixels are to their loss.
+_KINK_N, _KINK_M = 4000, 60
+_krng = np.random.default_rng(0)
+_KA = _krng.normal(size=(_KINK_N, 3))
+_KB = _krng.normal(size=_KINK_N)
+_KE = _krng.normal(size=(_KINK_M, 3))
+_KE /= np.linalg.norm(_KE, axis=1, keepdims=True)
+_KC = _KE @ np.linalg.lstsq(_KA, _KB, rcond=None)[0] + _krng.normal(0, 0.02, _KINK_M)
+_KO = _krng.normal(size=_KINK_M)
+
+
+def kinked_residuals(y, args):
+    """`_KINK_N` smooth residuals (mildly nonlinear) and `_KINK_M` kinked ones, noise units."""
+    z = jnp.asarray(_KA) @ y
+    smooth = z - jnp.asarray(_KB) + 0.05 * z * z
+    kinked = 20 * jax.nn.relu(jnp.asarray(_KE) @ y - jnp.asarray(_KC)) - jnp.asarray(_KO)
+    return jnp.concatenate([smooth, kinked])
+
+
+def test_floor_stop_ends_a_wandering_solve():
+    """Two accepted steps in a row that each gain less than the floor end a solve whose loss is
+    piecewise smooth near its minimum.
+
+    There the Gauss-Newton model takes the kinks for curvature: its steps promise gains that do
+    not come true, and the Cauchy test (on every residual's change) does not pass, so a
+    solve without the floor stop wanders for dozens of steps. With it the solve ends in a few,
+    at a loss within two floors of the wandering solve's end (the gains it gives up are each
+    below the floor), a fraction of a standard deviation from it (the float64 least-squares
+    covariance of the smooth residuals: 1 per residual)."""
+    y0 = jnp.asarray([0.3, -0.2, 0.1], jnp.float64)
+    solver = lambda floor: _solvers.with_initial_step(
+        _solvers.LevenbergMarquardt(
+            1e-6,
+            1e-6,
+            linear_solver=lx.Normal(lx.Cholesky()),
+            min_reduction=max(floor, 1e-8),
+            floor=floor,
+        ),
+        1e6,
+    )
+    plain = _solve(solver(0.0), kinked_residuals, y0, max_steps=300)
+    ours = _solve(solver(0.2), kinked_residuals, y0, max_steps=300)  # the fitters' float32 floor
+    assert ours.result == plain.result == optx.RESULTS.successful
+    assert int(plain.stats["num_steps"]) >= 20  # the wandering: else this test is moot
+    assert int(ours.stats["num_steps"]) <= 8, ours.stats["num_steps"]
+    loss = lambda y: 0.5 * float(jnp.sum(kinked_residuals(y, None) ** 2))
+    assert loss(ours.value) - loss(plain.value) <= 2 * 0.2
+    d = np.asarray(ours.value - plain.value)
+    cov = np.linalg.inv(_KA.T @ _KA)
+    assert float(d @ np.linalg.solve(cov, d)) ** 0.5 < 0.5  # Mahalanobis, standard deviations
+
+
+def test_floor_stop_waits_for_the_gauss_newton_step_along_a_weak_direction(monkeypatch):
+    """Small gains from damped steps do not stop a solve whose Gauss-Newton step still promises
+    more than FLOOR_GAUSS_NEWTON: a direction 2000x weaker than the other, from a start 2.45
+    standard deviations off along it (a promise of 3), under damping 1 (optimistix's first
+    trust region), where the first two steps gain 0.015 and 0.05. The solve reaches the
+    least-squares minimum (to 0.01 standard deviations); without the Gauss-Newton condition it
+    stops after those two steps, 2.4 standard deviations short."""
+    A = np.diag([100.0, 0.05])  # two residuals: standard deviations 0.01 and 20 in y
+    target = np.array([0.0, 2.45 / 0.05])
+    fn = lambda y, args: jnp.asarray(A) @ y - jnp.asarray(A @ target)
+    solver = _solvers.LevenbergMarquardt(
+        1e-10, 1e-10, linear_solver=lx.Normal(lx.Cholesky()), min_reduction=1e-8, floor=0.2
+    )
+    err = lambda sol: (np.asarray(sol.value) - target) * np.diag(A)  # standard deviations
+    sol = _solve(solver, fn, jnp.zeros(2, jnp.float64), max_steps=500)
+    assert sol.result == optx.RESULTS.successful
+    assert np.all(np.abs(err(sol)) < 0.01), err(sol)
+    monkeypatch.setattr(_solvers, "FLOOR_GAUSS_NEWTON", np.inf)
+    # (max_steps, a static argument, other than above: traced again, with the patched value.)
+    early = _solve(solver, fn, jnp.zeros(2, jnp.float64), max_steps=499)
+    assert np.abs(err(early)[1]) > 2, err(early)  # the condition is what waits
+
+
 def rosenbrock(y, args):
     return jnp.stack([10 * (y[1] - y[0] ** 2), 1 - y[0]])
 
@@ -225,7 +302,15 @@ _EXP = lambda y, args: jnp.exp(y) - 1
 
 
 @pytest.mark.parametrize(
-    "problem", ["float32 noise floor", "rosenbrock", "exp overshoot", "max steps"]
+    "problem",
+    [
+        "float32 noise floor",
+        "rosenbrock",
+        "exp overshoot",
+        "max steps",
+        "kinks",
+        "kinks, float32 floor",
+    ],
 )
 @pytest.mark.parametrize("initial_step", [1.0, 1e6])
 def test_host_loop_takes_optimistix_steps(problem, initial_step):
@@ -235,16 +320,21 @@ def test_host_loop_takes_optimistix_steps(problem, initial_step):
     solver in optimistix's loop inside a jit, both on `_solve.solve_scaled`'s scaled
     coordinates: the same number of steps and result, and the same point to rounding. The
     problems exercise accepted and rejected steps, the stall stop on a float32 noise floor, the
-    cap after a rejection from an undamped start, the Cauchy test, and `max_steps`."""
+    cap after a rejection from an undamped start, the Cauchy test, `max_steps`, and the floor
+    stop (on kinks, and on float32 rounding with the fitters' floor)."""
     lsolver = lx.Normal(lx.Cholesky())
-    fn, y0, tol, min_reduction, max_steps = {
-        "float32 noise floor": (noisy_float32_residuals, [3.0, -2.0, 1.0], 1e-3, 0.005, 200),
-        "rosenbrock": (rosenbrock, [-1.2, 1.0], 1e-10, 0.5 * 1e-4**2, 500),
-        "exp overshoot": (_EXP, [-3.0], 1e-10, 0.0, 200),
-        "max steps": (rosenbrock, [-1.2, 1.0], 1e-10, 0.0, 4),
+    fn, y0, tol, min_reduction, max_steps, floor = {
+        "float32 noise floor": (noisy_float32_residuals, [3.0, -2.0, 1.0], 1e-3, 0.005, 200, 0),
+        "rosenbrock": (rosenbrock, [-1.2, 1.0], 1e-10, 0.5 * 1e-4**2, 500, 0),
+        "exp overshoot": (_EXP, [-3.0], 1e-10, 0.0, 200, 0),
+        "max steps": (rosenbrock, [-1.2, 1.0], 1e-10, 0.0, 4, 0),
+        "kinks": (kinked_residuals, [0.3, -0.2, 0.1], 1e-6, 0.2, 300, 0.2),
+        "kinks, float32 floor": (noisy_float32_residuals, [3.0, -2.0, 1.0], 1e-6, 0.2, 200, 0.2),
     }[problem]
     solver = _solvers.with_initial_step(
-        _solvers.LevenbergMarquardt(tol, tol, linear_solver=lsolver, min_reduction=min_reduction),
+        _solvers.LevenbergMarquardt(
+            tol, tol, linear_solver=lsolver, min_reduction=min_reduction, floor=floor
+        ),
         initial_step,
     )
     y0 = jnp.asarray(y0, jnp.float64)
