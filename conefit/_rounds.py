@@ -115,18 +115,24 @@ def depth_rounds(problem: DepthProblem, start: Start, weights=None) -> Refined:
             full = problem.weighted(weights)
             if k < 2:
                 continue
-        if not (cost0 - cost1 > o.progress * cost0):
+        done = not (cost0 - cost1 > o.progress * cost0)
+        if problem.robust is not None or (k + 1 == o.max_rounds and not done):
+            if done:
+                break
+            continue
+        # `linearise_depth` at the round's end on the next round's axis: the next round's
+        # start, or the polish's where this was the last. Re-based where the solve ended at an
+        # accepted step (no new Jacobian).
+        at = problem.model(current, free)
+        theta_at = initial_at(at, o.param_dtype)
+        if accepted is not None and lin_end is not None:
+            lin = rebased(lin_end, model, theta, at, theta_at)
+        elif done:
             break
-        if problem.robust is None and k + 1 < o.max_rounds:
-            at = problem.model(current, free)
-            theta_at = initial_at(at, o.param_dtype)
-            if accepted is not None and lin_end is not None:
-                lin = rebased(lin_end, model, theta, at, theta_at)
-            else:
-                lin = linearise_depth(at, full, theta_at)
-            gain = 0.5 * gauss_newton_gain(*lin[2:]) * problem.n_real
-            if gain <= o.min_reduction * cost1:
-                return Refined(current, weights, full, steps, result, lin)
+        else:
+            lin = linearise_depth(at, full, theta_at)
+        if done or 0.5 * gauss_newton_gain(*lin[2:]) * problem.n_real <= o.min_reduction * cost1:
+            return Refined(current, weights, full, steps, result, lin)
     return Refined(current, weights, full, steps, result, None)
 
 
