@@ -74,6 +74,9 @@ def fit_depth(
       parameters scaled so that a unit step changes the residuals by one rms: "stop when a
       step moves less than this fraction of the noise level". Default 1e-6 for float64
       residuals, 1e-3 for float32 (whose rounding of ~1e4 residuals leaves no finer level).
+      A float32 solve also stops at the loss's floor (`_options.LOSS_FLOOR`): where steps
+      that each move the fit by less than about 0.6 standard deviations no longer lower
+      the loss as the linear model promises.
     - `max_steps`: solver steps per round.
     - `max_rounds`: at most this many rounds of (re-linearise the axis, re-scale, solve).
     - `sigma`: soft-silhouette edge width, pixels.

@@ -8,12 +8,14 @@ a compiled Jacobian (what `fit_depth` and `fit_masks` run: no solve program of t
   lower it is as likely to raise it, and the trust region would shrink step after rejected step
   until the loss is bitwise unchanged
   (`tests/test_solvers.py::test_float32_noise_floor_stops_without_rejection_loop`).
-- **A floor stop: two accepted steps in a row that each lower the loss by less than `floor`
-  end the solve.** The fits' losses are piecewise smooth: a pixel whose ray crosses the
-  model's rim or limb changes the slope of its residual there, and near the minimum the
-  Gauss-Newton model mistakes those kinks for curvature, so the steps wander at a loss a
-  fraction of a noise level above the best, where the Cauchy test (a max over every residual's
-  change) does not pass (`tests/test_solvers.py::test_floor_stop_ends_a_wandering_solve`).
+- **A floor stop: two accepted steps in a row that each lower the loss by less than `floor`,
+  and by less than the linear model predicted, end the solve** (`floor_steps`); the fitters
+  pass the same floor as the stall stop's `min_reduction`. The fits' losses are piecewise
+  smooth: a pixel whose ray crosses the model's rim or limb changes the slope of its residual
+  there, and near the minimum the Gauss-Newton model mistakes those kinks for curvature, so
+  the steps wander at a loss a fraction of a noise level above the best, where the Cauchy
+  test (a max over every residual's change) does not pass
+  (`tests/test_solvers.py::test_floor_stop_ends_a_wandering_solve`).
 - **A first trust region of the caller's choice** (`with_initial_step`). optimistix starts at 1,
   damping 1 on the fitters' unit-norm columns; a refinement round starts next to the minimum,
   where the undamped Gauss-Newton step is right. A bad first step is rejected as usual.
@@ -98,14 +100,17 @@ def trust_region_update(xp, rules, first_step, loss_change, predicted, step_size
     return TrustRegionUpdate(accept, step_size, rejections)
 
 
-def floor_steps(xp, accept, first_step, loss_change, gauss_newton, floor, small):
+def floor_steps(xp, accept, first_step, loss_change, predicted, gauss_newton, floor, small):
     """Accepted steps in a row (the first step not counted) that lowered the loss by less than
-    `floor` and after which the undamped Gauss-Newton step promises less than
-    FLOOR_GAUSS_NEWTON (`gauss_newton`, at the step's end), after the step just judged: `small`
-    before it, kept by a rejected step (numpy or jax.numpy values, `xp`). Far from the minimum
-    along a weak direction a damped step gains little too; the Gauss-Newton step then
-    promises much more."""
-    low = xp.logical_and(-loss_change < floor, gauss_newton < FLOOR_GAUSS_NEWTON)
+    `floor` and by less than the linear model predicted (`predicted`, negative: a decrease),
+    after which the undamped Gauss-Newton step promises less than FLOOR_GAUSS_NEWTON
+    (`gauss_newton`, at the step's end): `small` before the step just judged, kept by a
+    rejected step (numpy or jax.numpy values, `xp`). A step that gains more than predicted is
+    on a slope the model underrates (a slow slide along a weak direction), not at the floor;
+    and far from the minimum along a weak direction a damped step gains little too, while the
+    Gauss-Newton step promises much more."""
+    low = xp.logical_and(-loss_change < floor, loss_change > predicted)
+    low = xp.logical_and(low, gauss_newton < FLOOR_GAUSS_NEWTON)
     low = xp.logical_and(xp.logical_not(first_step), low)
     return xp.where(accept, xp.where(low, small + 1, 0), small)
 
@@ -193,7 +198,14 @@ class _TrustRegion(optx.ClassicalTrustRegion):
         J, r = f_eval_info.jac.as_matrix(), f_eval_info.residual
         promise = gauss_newton_promise(jnp, J.T @ J, J.T @ r)
         small = floor_steps(
-            jnp, update.accept, first_step, loss_change, promise, self.floor, state.small_steps
+            jnp,
+            update.accept,
+            first_step,
+            loss_change,
+            predicted,
+            promise,
+            self.floor,
+            state.small_steps,
         )
         new_state = _TrustRegionState(
             update.step_size.astype(state.step_size.dtype),
@@ -393,7 +405,7 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
             gram, grad = JtJ * np.outer(col, col), Jtr * (col / rms0)
             y, r_acc, loss, raw = y_eval, r_eval, loss_eval, raw_eval
             promise = float(gauss_newton_promise(np, gram, grad))
-            small = floor_steps(np, True, first, loss_change, promise, floor, small)
+            small = floor_steps(np, True, first, loss_change, predicted, promise, floor, small)
         else:
             terminate = bool(stalled(rejections, predicted, min_reduction))
         terminate = terminate or bool(small >= FLOOR_STEPS)

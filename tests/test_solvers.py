@@ -123,24 +123,29 @@ def test_floor_stop_ends_a_wandering_solve():
 
 def test_floor_stop_waits_for_the_gauss_newton_step_along_a_weak_direction(monkeypatch):
     """Small gains from damped steps do not stop a solve whose Gauss-Newton step still promises
-    more than FLOOR_GAUSS_NEWTON: a direction 2000x weaker than the other, from a start 2.45
-    standard deviations off along it (a promise of 3), under damping 1 (optimistix's first
-    trust region), where the first two steps gain 0.015 and 0.05. The solve reaches the
-    least-squares minimum (to 0.01 standard deviations); without the Gauss-Newton condition it
-    stops after those two steps, 2.4 standard deviations short."""
-    A = np.diag([100.0, 0.05])  # two residuals: standard deviations 0.01 and 20 in y
-    target = np.array([0.0, 2.45 / 0.05])
-    fn = lambda y, args: jnp.asarray(A) @ y - jnp.asarray(A @ target)
+    more than FLOOR_GAUSS_NEWTON: a direction 2000x weaker than the other (standard deviations
+    0.01 and 20), its residual slightly curved so that damped steps gain a little less than
+    the linear model predicts, from a start 2.45 standard deviations off along it (a promise
+    of 3), under damping 1 (optimistix's first trust region). The solve ends within
+    sqrt(2 floor) = 0.63 standard deviations of optimistix's own minimum (the floor stop's
+    reach: a step that would gain the floor moves the fit that far; measured 0.47); without
+    the Gauss-Newton condition it stops after three steps, over 2 standard deviations short."""
+    A = np.diag([100.0, 0.05])
+    target = jnp.asarray(A @ np.array([0.0, 2.45 / 0.05]))
+    fn = lambda y, args: jnp.asarray(A) @ y - target - 1e-4 * jnp.asarray([0.0, 1.0]) * y[1] ** 2
+    lsolver = lx.Normal(lx.Cholesky())
     solver = _solvers.LevenbergMarquardt(
-        1e-10, 1e-10, linear_solver=lx.Normal(lx.Cholesky()), min_reduction=1e-8, floor=0.2
+        1e-10, 1e-10, linear_solver=lsolver, min_reduction=1e-8, floor=0.2
     )
-    err = lambda sol: (np.asarray(sol.value) - target) * np.diag(A)  # standard deviations
-    sol = _solve(solver, fn, jnp.zeros(2, jnp.float64), max_steps=500)
-    assert sol.result == optx.RESULTS.successful
-    assert np.all(np.abs(err(sol)) < 0.01), err(sol)
+    y0 = jnp.zeros(2, jnp.float64)
+    ref = _solve(optx.LevenbergMarquardt(1e-12, 1e-12, linear_solver=lsolver), fn, y0, 500)
+    err = lambda sol: np.asarray(sol.value - ref.value) * np.diag(A)  # standard deviations
+    sol = _solve(solver, fn, y0, max_steps=500)
+    assert sol.result == ref.result == optx.RESULTS.successful
+    assert np.all(np.abs(err(sol)) < np.sqrt(2 * 0.2)), err(sol)
     monkeypatch.setattr(_solvers, "FLOOR_GAUSS_NEWTON", np.inf)
     # (max_steps, a static argument, other than above: traced again, with the patched value.)
-    early = _solve(solver, fn, jnp.zeros(2, jnp.float64), max_steps=499)
+    early = _solve(solver, fn, y0, max_steps=499)
     assert np.abs(err(early)[1]) > 2, err(early)  # the condition is what waits
 
 
