@@ -39,7 +39,7 @@ class FitOptions:
     max_steps: int
     max_rounds: int
     progress: float  # see `_PROGRESS`
-    min_reduction: float  # the rounds' (`MIN_REDUCTION`)
+    min_reduction: float  # see `MIN_REDUCTION`
 
     @classmethod
     def resolve(
@@ -64,8 +64,8 @@ class FitOptions:
         dtype = jnp.dtype(dtype)
         if dtype == jnp.float64 and not jax.config.jax_enable_x64:
             dtype = jnp.dtype(jnp.float32)
-        # Tolerances for any dtype narrower than float64; the rounds' Gauss-Newton threshold
-        # is float32's rounding (`MIN_REDUCTION`).
+        # Tolerances for any dtype narrower than float64; the stall threshold is float32's
+        # rounding (`MIN_REDUCTION`), the floor float32's (`LOSS_FLOOR`).
         single = bool(dtype != jnp.float64)
         tol = _TOLERANCE[single]
         rtol, atol = tol if rtol is None else rtol, tol if atol is None else atol
@@ -126,7 +126,7 @@ def make_solver(solver, rtol, atol, verbose, residual_dtype=jnp.float64):
     kwargs = dict(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
     if cls is not optx.GaussNewton:
         single = jnp.dtype(residual_dtype) == jnp.float32
-        kwargs["min_reduction"] = kwargs["floor"] = LOSS_FLOOR[single]
+        kwargs["min_reduction"], kwargs["floor"] = MIN_REDUCTION[single], LOSS_FLOOR[single]
     if verbose:
         kwargs["verbose"] = True
     return cls(**kwargs)
@@ -136,20 +136,22 @@ def make_solver(solver, rtol, atol, verbose, residual_dtype=jnp.float64):
 # level, in a refinement round), where a step that would move the fit by s standard deviations
 # predicts a reduction of s^2 / 2.
 #
-# A round whose end the Gauss-Newton step would improve by less than this is not followed by
+# A rejected step that predicted less than this ends a solve (the stall stop, `_solvers`), and
+# a round whose end the Gauss-Newton step would improve by less than this is not followed by
 # another (`_rounds.depth_rounds`): 0.1 sigma for float32 residuals, whose rounding leaves the
 # loss uncertain by about that much (1e-2 of 1.4e4 for 2.5e4 residuals, measured), 1e-4 sigma
 # for float64.
 MIN_REDUCTION = {True: 0.5 * 0.1**2, False: 0.5 * 1e-4**2}
 
 
-# The solvers' loss floor (`_solvers`): two accepted steps in a row that each lower the loss
-# by less than this end a solve, and so does a rejected step that promised less. 0.2: a step
-# moving the fit by 0.63 standard deviations. Not a rounding level, so the same for both
-# dtypes: the loss is piecewise smooth where pixels cross the model's rim or limb, and near
-# the minimum of bench_fit's 640x480 scenes the steps wander with gains of 0.004-0.4 while the
-# Gauss-Newton step promises 0.04-1.6 that does not come true (measured, float32). Steps
-# below 0.005 (float32's rounding) were what a solve stopped at before.
+# The solvers' loss floor (`_solvers.floor_steps`): two accepted steps in a row that each
+# lower the loss by less than this, and by less than the linear model predicted, while the
+# Gauss-Newton step promises less than 2, end a solve. 0.2: a step moving the fit by 0.63
+# standard deviations. The loss is piecewise smooth where pixels cross the model's rim or
+# limb, and near the minimum of bench_fit's 640x480 float32 scenes the steps wander with
+# gains of 0.004-0.4 while the Gauss-Newton step promises 0.04-1.6 that does not come true.
+# float64 keeps its stall threshold as its floor (a floor of 0.2 would leave the float64 fit
+# 0.6 std from the float32 one along the height's slide).
 LOSS_FLOOR = {True: 0.2, False: MIN_REDUCTION[False]}
 
 

@@ -9,12 +9,11 @@ a compiled Jacobian (what `fit_depth` and `fit_masks` run: no solve program of t
   until the loss is bitwise unchanged
   (`tests/test_solvers.py::test_float32_noise_floor_stops_without_rejection_loop`).
 - **A floor stop: two accepted steps in a row that each lower the loss by less than `floor`,
-  and by less than the linear model predicted, end the solve** (`floor_steps`); the fitters
-  pass the same floor as the stall stop's `min_reduction`. The fits' losses are piecewise
-  smooth: a pixel whose ray crosses the model's rim or limb changes the slope of its residual
-  there, and near the minimum the Gauss-Newton model mistakes those kinks for curvature, so
-  the steps wander at a loss a fraction of a noise level above the best, where the Cauchy
-  test (a max over every residual's change) does not pass
+  and by less than the linear model predicted, end the solve** (`floor_steps`). The fits'
+  losses are piecewise smooth: a pixel whose ray crosses the model's rim or limb changes the
+  slope of its residual there, and near the minimum the Gauss-Newton model mistakes those
+  kinks for curvature, so the steps wander at a loss a fraction of a noise level above the
+  best, where the Cauchy test (a max over every residual's change) does not pass
   (`tests/test_solvers.py::test_floor_stop_ends_a_wandering_solve`).
 - **A first trust region of the caller's choice** (`with_initial_step`). optimistix starts at 1,
   damping 1 on the fitters' unit-norm columns; a refinement round starts next to the minimum,

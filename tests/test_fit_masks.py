@@ -208,8 +208,8 @@ def _noisy_depth(cam):
 
 
 def test_float32_mask_fit_stops_at_float32s_loss_floor(scene, monkeypatch):
-    """A float32 mask fit's solver stops at float32's loss floor (a rejected step that
-    predicts less than 0.2 of the loss, two accepted ones that gain less), not float64's: the
+    """A float32 mask fit's solver stops on float32's stall threshold (a rejected step that
+    predicts less than 0.1 sigma of progress) and float32's loss floor, not float64's: the
     options resolve once for every fitter (`FitOptions.resolve`)."""
     from conefit import _options, _solvers
 
@@ -223,7 +223,7 @@ def test_float32_mask_fit_stops_at_float32s_loss_floor(scene, monkeypatch):
     monkeypatch.setattr(_solvers, "levenberg_marquardt_on_host", spy)
     with pytest.raises(_Stop):
         conefit.fit_masks(masks, cams, init=TRUTH, dtype=jnp.float32)
-    assert seen == [(_options.LOSS_FLOOR[True],) * 2]
+    assert seen == [(_options.MIN_REDUCTION[True], _options.LOSS_FLOOR[True])]
     assert _options.LOSS_FLOOR[True] != _options.LOSS_FLOOR[False]
 
 

@@ -94,7 +94,8 @@ def test_floor_stop_ends_a_wandering_solve():
 
     There the Gauss-Newton model takes the kinks for curvature: its steps promise gains that do
     not come true, and the Cauchy test (on every residual's change) does not pass, so a
-    solve without the floor stop wanders for dozens of steps. With it the solve ends in a few,
+    solve without the floor stop wanders until its stall stop ends it. With it the solve ends
+    sooner,
     at a loss within two floors of the wandering solve's end (the gains it gives up are each
     below the floor), a fraction of a standard deviation from it (the float64 least-squares
     covariance of the smooth residuals: 1 per residual)."""
@@ -104,7 +105,7 @@ def test_floor_stop_ends_a_wandering_solve():
             1e-6,
             1e-6,
             linear_solver=lx.Normal(lx.Cholesky()),
-            min_reduction=max(floor, 1e-8),
+            min_reduction=0.005,  # the fitters' float32 stall threshold
             floor=floor,
         ),
         1e6,
@@ -112,8 +113,10 @@ def test_floor_stop_ends_a_wandering_solve():
     plain = _solve(solver(0.0), kinked_residuals, y0, max_steps=300)
     ours = _solve(solver(0.2), kinked_residuals, y0, max_steps=300)  # the fitters' float32 floor
     assert ours.result == plain.result == optx.RESULTS.successful
-    assert int(plain.stats["num_steps"]) >= 20  # the wandering: else this test is moot
-    assert int(ours.stats["num_steps"]) <= 8, ours.stats["num_steps"]
+    # Measured 17 steps and 10, each bound 2 steps off: the plain solve's wandering (else this
+    # test is moot), ours ending it.
+    assert int(plain.stats["num_steps"]) >= 15
+    assert int(ours.stats["num_steps"]) <= 12, ours.stats["num_steps"]
     loss = lambda y: 0.5 * float(jnp.sum(kinked_residuals(y, None) ** 2))
     assert loss(ours.value) - loss(plain.value) <= 2 * 0.2
     d = np.asarray(ours.value - plain.value)
@@ -333,8 +336,8 @@ def test_host_loop_takes_optimistix_steps(problem, initial_step):
         "rosenbrock": (rosenbrock, [-1.2, 1.0], 1e-10, 0.5 * 1e-4**2, 500, 0),
         "exp overshoot": (_EXP, [-3.0], 1e-10, 0.0, 200, 0),
         "max steps": (rosenbrock, [-1.2, 1.0], 1e-10, 0.0, 4, 0),
-        "kinks": (kinked_residuals, [0.3, -0.2, 0.1], 1e-6, 0.2, 300, 0.2),
-        "kinks, float32 floor": (noisy_float32_residuals, [3.0, -2.0, 1.0], 1e-6, 0.2, 200, 0.2),
+        "kinks": (kinked_residuals, [0.3, -0.2, 0.1], 1e-6, 0.005, 300, 0.2),
+        "kinks, float32 floor": (noisy_float32_residuals, [3.0, -2.0, 1.0], 1e-6, 0.005, 200, 0.2),
     }[problem]
     solver = _solvers.with_initial_step(
         _solvers.LevenbergMarquardt(
