@@ -95,10 +95,9 @@ def test_floor_stop_ends_a_wandering_solve():
     There the Gauss-Newton model takes the kinks for curvature: its steps promise gains that do
     not come true, and the Cauchy test (on every residual's change) does not pass, so a
     solve without the floor stop wanders until its stall stop ends it. With it the solve ends
-    sooner,
-    at a loss within two floors of the wandering solve's end (the gains it gives up are each
-    below the floor), a fraction of a standard deviation from it (the float64 least-squares
-    covariance of the smooth residuals: 1 per residual)."""
+    sooner, at a loss within two floors of the wandering solve's end (the gains it gives up
+    are each below the floor), a fraction of a standard deviation from it (the float64
+    least-squares covariance of the smooth residuals: 1 per residual)."""
     y0 = jnp.asarray([0.3, -0.2, 0.1], jnp.float64)
     solver = lambda floor: _solvers.with_initial_step(
         _solvers.LevenbergMarquardt(
