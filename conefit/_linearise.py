@@ -22,6 +22,7 @@ from ._programs import (
     polish_keeps_at,
     polish_update_at,
 )
+from ._solvers import gauss_newton_promise
 
 
 def depth_residuals_at(model, data, theta) -> np.ndarray:
@@ -89,7 +90,4 @@ def gauss_newton_gain(JtJ, Jtr) -> float:
         return math.inf
     norms = np.sqrt(np.maximum(np.diag(G), 0))
     inv = 1 / np.where(norms > 0, norms, 1)
-    lam, V = np.linalg.eigh(G * np.outer(inv, inv))
-    g = V.T @ (Jtr * inv)
-    seen = lam > 1e-12 * max(float(lam[-1]), 0.0)
-    return float(np.sum(g[seen] ** 2 / lam[seen]))
+    return 2 * float(gauss_newton_promise(np, G * np.outer(inv, inv), Jtr * inv))

@@ -123,12 +123,13 @@ def depth_rounds(problem: DepthProblem, start: Start, weights=None) -> Refined:
         # `linearise_depth` at the round's end on the next round's axis: the next round's
         # start, or the polish's where this was the last. Re-based where the solve ended at an
         # accepted step (no new Jacobian).
+        ended = accepted is not None and lin_end is not None
+        if done and not ended:
+            break
         at = problem.model(current, free)
         theta_at = initial_at(at, o.param_dtype)
-        if accepted is not None and lin_end is not None:
+        if ended:
             lin = rebased(lin_end, model, theta, at, theta_at)
-        elif done:
-            break
         else:
             lin = linearise_depth(at, full, theta_at)
         if done or 0.5 * gauss_newton_gain(*lin[2:]) * problem.n_real <= o.min_reduction * cost1:
