@@ -355,17 +355,18 @@ def test_two_host_devices(scenes, init_fit, tmp_path):
                 np.testing.assert_allclose(z[f"{name}_std_{f}"][j], ref_std[f], rtol=1e-3, atol=0)
 
 
-def test_disc_seen_alone_in_a_batch(scenes):
-    """A disc seen alone (tests/test_adversarial.py's scene) in a batch with a cone: `fit_depth`
-    fits it with its height held (see `_disc.disc_start`), so the batch hands it to
-    `fit_depth` and its entry is that result exactly; the cone's entry is the batch's own,
-    against its single-image fit as in `test_matches_fit_depth`."""
+def test_disc_seen_alone_in_a_batch(scenes, per_camera):
+    """A disc seen alone (tests/test_adversarial.py's scene) in a batch with two cones:
+    `fit_depth` fits it with its height held (see `_disc.disc_start`), so the batch hands it to
+    `fit_depth` and its entry is that result exactly; the cones go through the batch as the
+    batch of those two alone (`per_camera`, the same computation: the same numbers), and so
+    against their single-image fits as in `test_matches_fit_depth`."""
     from .test_adversarial import _disc_scene
 
     depths, cams, singles = scenes
     _, disc_cam, _, disc_depth = _disc_scene()
     alone = conefit.fit_depth(disc_depth, disc_cam)
-    fit = conefit.fit_depth_batch(np.stack([disc_depth, depths[0]]), [disc_cam, cams[0]])
+    fit = conefit.fit_depth_batch(np.stack([disc_depth, *depths[:2]]), [disc_cam, *cams[:2]])
     cone, std = pick(fit, 0)
     for f in FIELDS:
         np.testing.assert_array_equal(cone[f], np.asarray(getattr(alone.cone, f)), err_msg=f)
@@ -377,5 +378,11 @@ def test_disc_seen_alone_in_a_batch(scenes):
         alone.steps,
     )
     assert fit.unidentified_names[0] == ("height",)
-    check_close(*pick(fit, 1), singles[0])
-    assert fit.message[1] == singles[0].message and fit.converged[1] == singles[0].converged
+    for i in range(2):
+        for f in FIELDS:
+            np.testing.assert_array_equal(
+                np.asarray(getattr(fit.cone, f))[i + 1], np.asarray(getattr(per_camera.cone, f))[i]
+            )
+        check_close(*pick(fit, i + 1), singles[i])
+        assert fit.message[i + 1] == singles[i].message
+        assert fit.converged[i + 1] == singles[i].converged
