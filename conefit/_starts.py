@@ -13,7 +13,7 @@ import numpy as np
 
 from ._camera import Camera
 from ._result import AdvisedError
-from ._robust import irls_weights
+from ._robust import irls_weights, median, tukey
 
 if TYPE_CHECKING:
     from ._observation import Observation
@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
 # Starts tried, best first, until one ends with noise-like residuals: up to 6 of the ranked
 # candidates, skipping any that nearly repeat one already taken (`distinct_starts`). Each axis
-# gives two candidates (`_cone_given_axis`, `cone_from_widths`), and the few best-ranked can
+# gives two candidates (`_cones_given_axes`, `cones_from_widths`), and the few best-ranked can
 # all be too short and end in one wrong minimum.
 MAX_STARTS = 6
 
@@ -180,72 +180,125 @@ def _axis_from_generatrices(points, V):
 
 
 def weighted_lstsq(A, b, w):
-    """argmin_x sum (w (A x - b))^2 for a tall A of two columns, from the 2x2 normal equations
-    (LAPACK's SVD-based lstsq costs far more and adds nothing at this conditioning: the
-    columns are a constant and an axial coordinate, or two unit-vector components), formed
-    from contiguous copies of the columns rather than `A.T @ A` on the strided matrix; a
-    singular system gives NaN, which the callers' finiteness checks drop
+    """argmin_x sum (w (A x - b))^2 for tall systems of two columns, A (..., M, 2) with b and
+    w (..., M): any leading axes are a batch of systems. From the 2x2 normal equations
+    (LAPACK's SVD-based lstsq costs far more and adds nothing at this conditioning: the columns
+    are a constant and an axial coordinate, or two unit-vector components); a singular system
+    gives NaN, which the callers' finiteness checks drop
     (tests/test_init.py::test_weighted_lstsq_against_lapack)."""
+    return _lstsq_columns(*_columns(A), b, w)
+
+
+def _columns(A):
+    """A's two columns as contiguous arrays (the dot products below run along them)."""
+    return np.ascontiguousarray(A[..., 0]), np.ascontiguousarray(A[..., 1])
+
+
+def _lstsq_columns(a0, a1, b, w):
     w2 = w * w
-    a0, a1 = np.ascontiguousarray(A[:, 0]), np.ascontiguousarray(A[:, 1])
     wa0, wa1 = w2 * a0, w2 * a1
-    m00, m01, m11 = wa0 @ a0, wa0 @ a1, wa1 @ a1
-    v0, v1 = wa0 @ b, wa1 @ b
+    m00, m01, m11 = np.vecdot(wa0, a0), np.vecdot(wa0, a1), np.vecdot(wa1, a1)
+    v0, v1 = np.vecdot(wa0, b), np.vecdot(wa1, b)
     det = m00 * m11 - m01 * m01
-    if not det > 1e-12 * abs(m00 * m11) or not det > 0:
-        return np.full(2, np.nan)
-    return np.array([m11 * v0 - m01 * v1, m00 * v1 - m01 * v0]) / det
+    ok = (det > 1e-12 * np.abs(m00 * m11)) & (det > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.stack([m11 * v0 - m01 * v1, m00 * v1 - m01 * v0], -1) / det[..., None]
+    return np.where(ok[..., None], x, np.nan)
 
 
-def _robust_lstsq(A, b, size, iterations=6):
-    """`weighted_lstsq` reweighted `iterations` times by Tukey weights of its residuals
-    A x - b (scale floored at 1e-4 of the scene's size); NaN once a system is singular."""
-    w = np.ones(len(b))
+# Rows up to this long take their medians from one sort of the batch; longer ones each from a
+# partition of its own entries (a sort of every padded row costs more than the loop).
+_SORT_MEDIAN_ROWS = 512
+
+
+def _median_rows(values, mask):
+    """Each row's median of its entries where `mask`, for a (K, M) batch (`_robust.median` row
+    by row: NaN where one of them is NaN or there are none)."""
+    count = mask.sum(-1)
+    nan = np.isnan(np.where(mask, values, 0.0)).any(-1) | (count == 0)
+    if values.shape[-1] > _SORT_MEDIAN_ROWS:
+        out = np.array([median(row[m]) for row, m in zip(values, mask)])
+        return np.where(nan, np.nan, out)
+    s = np.sort(np.where(mask, values, np.inf), axis=-1)
+    k = (count // 2)[..., None]
+    hi = np.take_along_axis(s, k, -1)[..., 0]
+    lo = np.take_along_axis(s, np.maximum(k - 1, 0), -1)[..., 0]
+    return np.where(nan, np.nan, np.where(count % 2 == 1, hi, (lo + hi) / 2))
+
+
+def _robust_lstsq(A, b, mask, size, iterations=6):
+    """`weighted_lstsq` of the rows where `mask`, for a (K, M, 2) batch of systems, reweighted
+    `iterations` times by Tukey weights of its residuals A x - b at 3 scales (`irls_weights`
+    system by system: the scale from every max(1, rows // 1000)-th row, floored at 1e-4 of
+    the scene's size); a system's answer is NaN from the pass at which it turns singular."""
+    a0, a1 = _columns(A)
+    count = mask.sum(-1)
+    step = np.maximum(1, count // 1000)[..., None]
+    sampled = mask & ((np.cumsum(mask, -1) - 1) % step == 0)
+    w = mask.astype(np.float64)
+    x = np.full(b.shape[:-1] + (2,), np.nan)
+    live = np.ones(b.shape[:-1], bool)
     for _ in range(iterations):
-        x = weighted_lstsq(A, b, w)
-        if not np.all(np.isfinite(x)):
+        step_x = _lstsq_columns(a0, a1, b, w)
+        x = np.where(live[..., None], step_x, x)
+        live &= np.isfinite(step_x).all(-1)
+        if not live.any():
             break
-        w = irls_weights(A @ x - b, 1e-4 * size)
+        res = a0 * x[..., :1] + a1 * x[..., 1:] - b
+        scale = np.maximum(1.4826 * _median_rows(np.abs(res), sampled), 1e-4 * size)
+        w = np.where(mask, tukey(res, scale[..., None], 3), 0.0)
     return x
 
 
-def _cone_given_axis(p, n, points_all, u, size):
-    """The cone with axis direction u that best explains the points and normals, or None.
+def _cones_given_axes(p, n, points_all, U, size):
+    """For each axis direction U[k], the cone about it that best explains the points and
+    normals, or None (a list, one per row of U).
 
     Seen along u, every normal line p + s n meets the axis (normals lie in meridian planes):
     a 2-D least-squares point. Then the radius about that axis falls linearly with the axial
     coordinate, rho = tan(alpha) (zeta_apex - zeta): a robust line fit gives alpha and the
-    apex. The height is the points' axial extent below the apex.
+    apex. The height is the points' axial extent below the apex. Every axis's fits run as one
+    batch of systems.
     """
-    # An orthonormal pair across u (`tangent_basis` in numpy: no dispatches).
-    e1 = np.cross(u, (1.0, 0.0, 0.0) if abs(u[0]) < 0.9 else (0.0, 1.0, 0.0))
-    e1 = e1 / np.linalg.norm(e1)
-    e = np.stack([e1, np.cross(u, e1)], axis=1)
-    P2, N2 = p @ e, n @ e
-    nlen = np.linalg.norm(N2, axis=1)
+    # An orthonormal pair across each u (`tangent_basis` in numpy: no dispatches).
+    ref = np.where((np.abs(U[:, 0]) < 0.9)[:, None], (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+    e1 = np.cross(U, ref)
+    e1 = e1 / np.linalg.norm(e1, axis=1, keepdims=True)
+    E = np.stack([e1, np.cross(U, e1)], axis=2)  # (K, 3, 2)
+    P2, N2 = _project(p, E), _project(n, E)
+    nlen = np.linalg.norm(N2, axis=2)
     keep = nlen > 0.1  # cap normals are along u: no meridian information
-    if keep.sum() < 10:
-        return None
-    perp = np.stack([-N2[keep, 1], N2[keep, 0]], 1) / nlen[keep, None]
-    c = _robust_lstsq(perp, np.sum(perp * P2[keep], 1), size)
-    q = points_all @ e - c
-    rho = np.linalg.norm(q, axis=1)
-    zeta = points_all @ u
-    a0, slope = _robust_lstsq(np.stack([np.ones_like(zeta), -zeta], 1), rho, size)
-    if not (slope > 1e-3 and np.isfinite(slope)):
-        return None
-    zeta_apex = a0 / slope
-    return _cone_below(e @ c + zeta_apex * u, u, zeta_apex, zeta, slope, size)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        perp = np.stack([-N2[..., 1], N2[..., 0]], 2) / nlen[..., None]
+    perp = np.where(keep[..., None], perp, 0.0)
+    c = _robust_lstsq(perp, np.sum(perp * P2, 2), keep, size)
+    rho = np.linalg.norm(_project(points_all, E) - c[:, None, :], axis=2)
+    zeta = U @ points_all.T
+    line = np.stack([np.ones_like(zeta), -zeta], 2)
+    a0, slope = _robust_lstsq(line, rho, np.ones(zeta.shape, bool), size).T
+    ok = (keep.sum(1) >= 10) & (slope > 1e-3) & np.isfinite(slope)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zeta_apex = a0 / slope
+    apex = np.einsum("kdj,kj->kd", E, c) + zeta_apex[:, None] * U
+    return _cones_below(apex, U, zeta_apex, zeta, slope, size, ok)
 
 
-def _cone_below(apex, u, zeta_apex, zeta, slope, size):
-    """The cone from `apex` down the axis u to the points' lowest axial coordinate (their
-    0.5th percentile of `zeta`), opening rho = slope * (zeta_apex - zeta); None if that height
-    is negligible against the scene's size."""
-    h = float(zeta_apex - np.percentile(zeta, 0.5))
-    if not (h > 1e-3 * size):
-        return None
-    return apex - h * u, u, h, h * slope
+def _project(x, E):
+    """The points x (N, 3) in each of the K planes E (K, 3, 2): (K, N, 2), one matrix product."""
+    K = len(E)
+    return (x @ E.transpose(1, 0, 2).reshape(3, 2 * K)).reshape(-1, K, 2).transpose(1, 0, 2)
+
+
+def _cones_below(apex, U, zeta_apex, zeta, slope, size, ok):
+    """Row k's cone from apex[k] down the axis U[k] to its points' lowest axial coordinate
+    (their 0.5th percentile of zeta[k]), opening rho = slope[k] (zeta_apex[k] - zeta); None
+    where not `ok` or that height is negligible against the scene's size."""
+    h = zeta_apex - np.percentile(zeta, 0.5, axis=-1)
+    ok = ok & (h > 1e-3 * size)
+    return [
+        (apex[k] - h[k] * U[k], U[k], float(h[k]), float(h[k]) * slope[k]) if ok[k] else None
+        for k in range(len(U))
+    ]
 
 
 # `cone_from_widths`: about this many points a slice along the axis, the passes that correct
@@ -256,69 +309,108 @@ _WIDTH_MIN_SINE = 0.3
 
 
 def cone_from_widths(points, u, size):
-    """The cone about an axis near u read from the object's width, or None.
+    """`cones_from_widths` for one axis near u: its cone, or None."""
+    return cones_from_widths(points, np.asarray(u, np.float64)[None], size)[0]
+
+
+def cones_from_widths(points, U, size):
+    """For each axis near U[k], the cone about it read from the object's width, or None (a
+    list, one per row of U; every axis's passes run as one batch).
 
     Across the axis and the line of sight (e_w = u x view), the visible points of a
     cross-section span its whole diameter, whichever side of the cone is seen: in slices
     along the axis, half the span is rho(zeta) = tan(alpha) (zeta_apex - zeta), a line fit
     that gives the apex and the opening. The span's midpoint, and the depth of the points
     near it put back on the section's circle, trace the axis: a line through them corrects
-    u and places the apex off the axis line. Unlike `_cone_given_axis` this needs no surface
+    u and places the apex off the axis line. Unlike `_cones_given_axes` this needs no surface
     normals, whose tilt against a needle's axis (its half-angle) drowns in their noise, and it
     is not misled by a visible cap (the disc spans the base's diameter too). Views within
     asin(_WIDTH_MIN_SINE) of the axis (widths undefined) give None.
     """
+    U = np.array(U, np.float64)
     view = points.mean(0)
     view = view / np.linalg.norm(view)
+    # Slices of equal counts along the axis (a remainder of < nb points left out), each
+    # sorted across it: its span from the 1st to the 99th percentile (by rank).
+    nb = int(np.clip(len(points) // _WIDTH_BIN_POINTS, 6, 60))
+    m = len(points) // nb
+    lo_rank, hi_rank = int(0.01 * (m - 1)), int(math.ceil(0.99 * (m - 1)))
+    rows = np.arange(len(U))  # the axes still being corrected
+    ends = {}  # row -> its last pass's (u, e_w, e_d, zeta, a0, slope, c0, c1)
     for it in range(_WIDTH_ITERATIONS):
+        u = U[rows]
         e_w = np.cross(u, view)
-        if not np.linalg.norm(e_w) > _WIDTH_MIN_SINE:
-            return None
-        e_w = e_w / np.linalg.norm(e_w)
+        norm_w = np.linalg.norm(e_w, axis=1)
+        seen = norm_w > _WIDTH_MIN_SINE
+        for k in rows[~seen]:
+            ends.pop(k, None)
+        rows, u, e_w = rows[seen], u[seen], e_w[seen] / norm_w[seen, None]
+        if not len(rows):
+            break
         e_d = np.cross(e_w, u)
-        e_d = e_d if e_d @ view > 0 else -e_d  # away from the camera
-        zeta, w, d = points @ u, points @ e_w, points @ e_d
-        # Slices of equal counts along the axis (a remainder of < nb points left out), each
-        # sorted across it: its span from the 1st to the 99th percentile (by rank).
-        nb = int(np.clip(len(points) // _WIDTH_BIN_POINTS, 6, 60))
-        m = len(points) // nb
-        order = np.argsort(zeta)[: nb * m].reshape(nb, m)
-        order = np.take_along_axis(order, np.argsort(w[order], axis=1), axis=1)
-        ws = w[order]
-        lo, hi = ws[:, int(0.01 * (m - 1))], ws[:, int(math.ceil(0.99 * (m - 1)))]
+        e_d = np.where((e_d @ view > 0)[:, None], e_d, -e_d)  # away from the camera
+        zeta, w, d = u @ points.T, e_w @ points.T, e_d @ points.T
+        order = np.argsort(zeta, axis=1)[:, : nb * m].reshape(len(rows), nb, m)
+        order = np.take_along_axis(order, np.argsort(_gather(w, order), axis=2), axis=2)
+        ws = _gather(w, order)
+        lo, hi = ws[..., lo_rank], ws[..., hi_rank]
         rho_b, mid_b = 0.5 * (hi - lo), 0.5 * (hi + lo)
-        s = (ws - mid_b[:, None]) / np.maximum(rho_b, 1e-300)[:, None]
+        s = (ws - mid_b[..., None]) / np.maximum(rho_b, 1e-300)[..., None]
         # The axis's depth behind each point seen near the middle (|s| < 0.8), put back on
-        # the section's circle; NaN rows (no such point) are left out of the line fit below.
+        # the section's circle; NaN slices (no such point) are left out of the line fit below.
         near = np.abs(s) < 0.8
         behind = np.where(
-            near, d[order] + rho_b[:, None] * np.sqrt(np.maximum(1 - s**2, 0)), np.inf
+            near, _gather(d, order) + rho_b[..., None] * np.sqrt(np.maximum(1 - s**2, 0)), np.inf
         )
-        behind.sort(axis=1)
-        count, rows = near.sum(1), np.arange(nb)
-        mid_rank = (
-            behind[rows, np.maximum(count - 1, 0) // 2] + behind[rows, count // 2 - (count == 0)]
-        )
-        d_b = np.where(count > 0, 0.5 * mid_rank, np.nan)  # the median of each row's finite ones
-        zb = np.median(zeta[order], axis=1)
-        a0, slope = _robust_lstsq(np.stack([np.ones_like(zb), -zb], 1), rho_b, size)
+        behind.sort(axis=2)
+        count = near.sum(2)
+        mid_rank = _pick(behind, np.maximum(count - 1, 0) // 2) + _pick(behind, count // 2)
+        d_b = np.where(count > 0, 0.5 * mid_rank, np.nan)  # the median of each slice's finite ones
+        zb = np.median(_gather(zeta, order), axis=2)
+        line = np.stack([np.ones_like(zb), -zb], 2)
+        a0, slope = _robust_lstsq(line, rho_b, np.ones(zb.shape, bool), size).T
         ok = np.isfinite(d_b)
-        if not (slope > 1e-3) or ok.sum() < 3:
-            return None
-        # The axis line: (mid, axis_d) = c0 + c1 zeta in the (e_w, e_d) plane.
-        c0, c1 = np.linalg.lstsq(
-            np.stack([np.ones(ok.sum()), zb[ok]], 1), np.stack([mid_b, d_b], 1)[ok], rcond=None
-        )[0]
-        if it == _WIDTH_ITERATIONS - 1:
-            break
-        u_new = u + c1[0] * e_w + c1[1] * e_d
-        u_new = u_new / np.linalg.norm(u_new)
-        if u_new @ u < math.cos(math.radians(20)):
-            break  # a correction this large is not one: keep the last axis
-        u = u_new
-    zeta_apex = a0 / slope
-    apex = (c0[0] + c1[0] * zeta_apex) * e_w + (c0[1] + c1[1] * zeta_apex) * e_d + zeta_apex * u
-    return _cone_below(apex, u, zeta_apex, zeta, slope, size)
+        going = []
+        for j, k in enumerate(rows):
+            if not (slope[j] > 1e-3) or ok[j].sum() < 3:
+                ends.pop(k, None)
+                continue
+            # The axis line: (mid, axis_d) = c0 + c1 zeta in the (e_w, e_d) plane.
+            c0, c1 = np.linalg.lstsq(
+                np.stack([np.ones(ok[j].sum()), zb[j, ok[j]]], 1),
+                np.stack([mid_b[j], d_b[j]], 1)[ok[j]],
+                rcond=None,
+            )[0]
+            ends[k] = (u[j], e_w[j], e_d[j], zeta[j], a0[j], slope[j], c0, c1)
+            if it == _WIDTH_ITERATIONS - 1:
+                continue
+            u_new = u[j] + c1[0] * e_w[j] + c1[1] * e_d[j]
+            u_new = u_new / np.linalg.norm(u_new)
+            if u_new @ u[j] >= math.cos(math.radians(20)):  # a larger correction is not one
+                U[k] = u_new
+                going.append(k)
+            # else: keep the last axis
+        rows = np.array(going, int)
+    out = [None] * len(U)
+    for k, (u, e_w, e_d, zeta, a0, slope, c0, c1) in ends.items():
+        zeta_apex = a0 / slope
+        apex = (c0[0] + c1[0] * zeta_apex) * e_w + (c0[1] + c1[1] * zeta_apex) * e_d + zeta_apex * u
+        out[k] = _cones_below(
+            apex[None], u[None], np.array([zeta_apex]), zeta[None], np.array([slope]), size,
+            np.array([True]),
+        )[0]  # fmt: skip
+    return out
+
+
+def _gather(values, order):
+    """values (R, M) at the indices order (R, nb, m): row r's values[r, order[r]]."""
+    R = len(values)
+    return np.take_along_axis(values, order.reshape(R, -1), 1).reshape(order.shape)
+
+
+def _pick(a, index):
+    """a (R, nb, m) at a per-slice index (R, nb)."""
+    return np.take_along_axis(a, index[..., None], 2)[..., 0]
 
 
 # `cone_from_cap`: the RANSAC trials and the subsample that scores them, the least share of
@@ -421,8 +513,8 @@ def initial_candidates(obs: Observation, rng, capped: bool = True):
 
     Axis candidates, each with both signs: the plane fit of the directions from the
     tangent-plane apex; the normal of the plane the normals lie on (n . u = sin(alpha));
-    the points' principal directions. For each, `_cone_given_axis` (from the normals) and
-    `cone_from_widths` (from the silhouette's width) fill in the rest; the tangent-plane
+    the points' principal directions. For each, `_cones_given_axes` (from the normals) and
+    `cones_from_widths` (from the silhouette's width) fill in the rest; the tangent-plane
     apex with its axis is a candidate of its own, and so is the cone on the image's largest
     plane taken as a visible cap (`cone_from_cap`).
     """
@@ -451,16 +543,17 @@ def initial_candidates(obs: Observation, rng, capped: bool = True):
     axes.append(n.mean(0) / max(np.linalg.norm(n.mean(0)), 1e-12))
     evecs = np.linalg.eigh(np.cov(points_all.T))[1]
     axes += [evecs[:, 2], evecs[:, 0]]
-    for a in axes:
-        for u in (a, -a):
-            u = u / np.linalg.norm(u)
-            candidates.append(_cone_given_axis(p, n, points_all, u, size))
-            # The same axis read from the silhouette's width instead of the normals: the
-            # start that finds needles seen from the side and cones seen past their cap.
-            candidates.append(cone_from_widths(points_all, u, size))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        U = np.array([u / np.linalg.norm(u) for a in axes for u in (a, -a)])
     cap = cone_from_cap(points_all, obs.noise, size, rng)
+    # Each axis read from the normals, and from the silhouette's width instead: the start that
+    # finds needles seen from the side and cones seen past their cap (and the cap's axis too).
+    given = _cones_given_axes(p, n, points_all, U, size)
+    widths = cones_from_widths(points_all, U if cap is None else np.vstack([U, cap[1]]), size)
+    for pair in zip(given, widths):
+        candidates += pair
     if cap is not None:
-        candidates += [cap, cone_from_widths(points_all, cap[1], size)]
+        candidates += [cap, widths[-1]]
     return [c for c in candidates if c is not None and all(np.all(np.isfinite(x)) for x in c)]
 
 

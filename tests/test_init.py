@@ -6,7 +6,7 @@ occluding rim's pixels), each against the true cone, and two such hard scenes en
 The candidates are starts, not fits: they need only land in the basin from which the
 refinement reaches the truth. Their tolerances are about twice what each method gives on the
 scenes below (measured figures in each test), tight enough that simpler methods fail them:
-`_starts._cone_given_axis` on the needle's principal axis puts its apex 1.2 m off (the tilt of
+`_starts._cones_given_axes` on the needle's principal axis puts its apex 1.2 m off (the tilt of
 a needle's normals against its axis, its half-angle, drowns in their noise), and the cap's
 moments with z^2 weights or from the whole 3-sigma band put the height 12% and 7.5% short.
 """
@@ -252,6 +252,87 @@ def test_weighted_lstsq_against_lapack():
         np.testing.assert_allclose(_starts.weighted_lstsq(A, b, w), ref, rtol=1e-9, atol=1e-12)
     A = np.stack([np.ones(50), np.ones(50)], 1)
     assert np.all(np.isnan(_starts.weighted_lstsq(A, np.ones(50), np.ones(50))))
+
+
+def test_median_rows_is_numpy_median_row_by_row():
+    """`_starts._median_rows` (a batch of masked rows: one sort of the batch for short rows, a
+    partition per row for long ones) gives `np.median` of each row's masked entries exactly:
+    odd and even counts, a single entry, NaN for a row with none or with a NaN among them."""
+    rng = np.random.default_rng(7)
+    for width in (60, _starts._SORT_MEDIAN_ROWS + 1, 3000):
+        values = rng.standard_normal((6, width))
+        mask = rng.random((6, width)) < np.array([0.9, 0.5, 0.1, 1.0, 0.0, 0.7])[:, None]
+        mask[1, :] = False
+        mask[1, 3] = True  # one entry
+        values[5, np.flatnonzero(mask[5])[2]] = np.nan
+        values[0, np.flatnonzero(~mask[0])[:3]] = np.nan  # outside the mask: ignored
+        got = _starts._median_rows(values, mask)
+        for k in range(6):
+            kept = values[k, mask[k]]
+            if len(kept) == 0 or np.isnan(kept).any():
+                assert math.isnan(got[k]), (width, k)
+            else:
+                assert got[k] == float(np.median(kept)), (width, k)
+
+
+def test_robust_lstsq_batch_against_a_system_by_system_irls():
+    """`_starts._robust_lstsq` on a batch of masked systems against an IRLS written system by
+    system with LAPACK's lstsq and `np.median` (Tukey weights at 3 scales, the scale from every
+    max(1, rows // 1000)-th kept row): 1e-9 relative, as `test_weighted_lstsq_against_lapack`
+    (six passes of it); a singular system gives NaN without touching the others."""
+    rng = np.random.default_rng(8)
+    K, M = 5, 2500
+    A = np.stack([np.ones((K, M)), rng.normal(0.3, 0.1, (K, M))], 2)
+    b = np.einsum("kmj,kj->km", A, rng.standard_normal((K, 2))) + 0.01 * rng.standard_normal((K, M))
+    b[:, :100] += 5.0  # outliers for the weights to drop
+    mask = rng.random((K, M)) < np.array([1.0, 0.6, 0.3, 0.9, 1.0])[:, None]
+    A[4, :, 1] = 1.0  # singular: both columns constant
+    got = _starts._robust_lstsq(A, b, mask, size=1.0)
+    for k in range(4):
+        a_k, b_k = A[k, mask[k]], b[k, mask[k]]
+        w = np.ones(len(b_k))
+        for _ in range(6):
+            x = np.linalg.lstsq(a_k * w[:, None], b_k * w, rcond=None)[0]
+            r = a_k @ x - b_k
+            scale = max(1.4826 * float(np.median(np.abs(r)[:: max(1, len(r) // 1000)])), 1e-4)
+            z = np.abs(r) / (3 * scale)
+            w = np.where(z < 1, (1 - z**2) ** 2, 0.0)
+        np.testing.assert_allclose(got[k], x, rtol=1e-9, atol=1e-12, err_msg=str(k))
+    assert np.all(np.isnan(got[4]))
+
+
+def test_batched_starts_are_each_axis_alone():
+    """`_cones_given_axes` and `cones_from_widths` fit every axis of a batch at once; each row
+    is what that axis gives alone (a batch of one), to rounding (1e-9 of the scene). Among
+    them the needle's principal axis and its reverse (one of them no cone from the width),
+    the view direction (no width) and a NaN axis (no cone): one row's failure does not reach
+    another's."""
+    _, cam, depth = _needle_scene()
+    p, n, points, size = _starts.surface_samples(
+        _observation.observe_depth(depth, cam, 1.0), np.random.default_rng(0)
+    )
+    u = np.linalg.eigh(np.cov(points.T))[1][:, 2]
+    view = points.mean(0) / np.linalg.norm(points.mean(0))
+    U = np.array([u, -u, view, [np.nan] * 3, unit([0.3, -0.2, 1.0])])
+    for batched, one in (
+        (_starts.cones_from_widths(points, U, size), _starts.cone_from_widths),
+        (
+            _starts._cones_given_axes(p, n, points, U, size),
+            lambda pts, a, s: _starts._cones_given_axes(p, n, pts, a[None], s)[0],
+        ),
+    ):
+        assert len(batched) == len(U)
+        for k, a in enumerate(U):
+            alone = one(points, a, size)
+            if alone is None:
+                assert batched[k] is None, k
+                continue
+            assert batched[k] is not None, k
+            for x, y in zip(batched[k], alone):
+                np.testing.assert_allclose(x, y, rtol=0, atol=1e-9 * size, err_msg=str(k))
+    widths = _starts.cones_from_widths(points, U, size)
+    assert (widths[0] is None) != (widths[1] is None)  # the width grows away from the apex
+    assert widths[2] is None and widths[3] is None
 
 
 def test_regression_small_object_keeps_the_best_of_its_starts():
