@@ -44,7 +44,7 @@ def pad_rows(a, n, value=0):
 def band_pixels(obs):
     """(rows, cols) of the silhouette band's pixels, in the order of `DepthData`'s band
     residuals (before a coarse stage's stride)."""
-    return np.nonzero(obs.band)
+    return obs.band_rc
 
 
 def make_depth_data(
@@ -52,7 +52,7 @@ def make_depth_data(
 ) -> DepthData:
     """Residual inputs for every valid pixel and band pixel, or every `stride`-th of them
     (the coarse stage: the same least-squares problem on a uniform subsample)."""
-    vi, ui = np.nonzero(obs.valid)
+    vi, ui = obs.valid_rc
     w = np.ones(len(vi)) if weights is None else weights
     w = w * ~obs.occluding[vi, ui]  # see `occluding_pixels` (none where capped)
     vi, ui, w = vi[::stride], ui[::stride], w[::stride]

@@ -90,7 +90,7 @@ def disc_start(obs: Observation, camera: Camera, init):
         base = R @ np.asarray(init.base, np.float64) + t
         u = R @ np.asarray(init.direction, np.float64)
         return base, (u if u @ base > 0 else -u), float(init.radius)
-    vi, ui = np.nonzero(obs.valid)
+    vi, ui = obs.valid_rc
     step = max(1, len(vi) // (4 * PLANE_SAMPLES))
     vi, ui = vi[::step], ui[::step]
     z = obs.depth[vi, ui]

@@ -121,7 +121,7 @@ def is_planar(obs: Observation, refit: bool = False) -> bool:
 
 def _plane_tests(obs: Observation) -> tuple[bool, bool]:
     """`is_planar(obs)` and `is_planar(obs, refit=True)`."""
-    vi, ui = np.nonzero(obs.valid)
+    vi, ui = obs.valid_rc
     if len(vi) < 3:
         return False, False
     step = max(1, len(vi) // PLANE_SAMPLES)

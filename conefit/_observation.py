@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import math
 import threading
 
@@ -46,6 +47,17 @@ class Observation:
     dist_in: np.ndarray
     planar: tuple | None = None  # `_plane_tests`, once asked
     noise_given: bool = False  # whether `noise` is the caller's, not the image's estimate
+
+    @functools.cached_property
+    def valid_rc(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of the valid pixels, row by row: `np.nonzero(valid)`, computed once for
+        the stages that read it (the residual data, the plane tests, the disc's start)."""
+        return np.nonzero(self.valid)
+
+    @functools.cached_property
+    def band_rc(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of the silhouette band's pixels: `np.nonzero(band)`, computed once."""
+        return np.nonzero(self.band)
 
 
 # The last few cameras' pixel rays on the host, by intrinsics: fits of a sequence of images
