@@ -214,11 +214,10 @@ _SORT_MEDIAN_ROWS = 512
 def _median_rows(values, mask):
     """Each row's median of its entries where `mask`, for a (K, M) batch (`_robust.median` row
     by row: NaN where one of them is NaN or there are none)."""
+    if values.shape[-1] > _SORT_MEDIAN_ROWS:
+        return np.array([median(row[m]) for row, m in zip(values, mask)])
     count = mask.sum(-1)
     nan = np.isnan(np.where(mask, values, 0.0)).any(-1) | (count == 0)
-    if values.shape[-1] > _SORT_MEDIAN_ROWS:
-        out = np.array([median(row[m]) for row, m in zip(values, mask)])
-        return np.where(nan, np.nan, out)
     s = np.sort(np.where(mask, values, np.inf), axis=-1)
     k = (count // 2)[..., None]
     hi = np.take_along_axis(s, k, -1)[..., 0]
