@@ -51,7 +51,8 @@ def depth_starts(problem: DepthProblem, init) -> Iterator[Start]:
     if init is not None:
         yield Start(jax.tree.map(lambda x: jnp.asarray(x, dtype), init), free)
         return
-    yield from _ranked_candidates(problem)
+    for start in _ranked_candidates(problem):  # device arrays for the starts tried, in turn
+        yield start._replace(cone=jax.tree.map(jnp.asarray, start.cone))
 
 
 def _disc_starts(problem: DepthProblem, init) -> list[Start]:
@@ -89,7 +90,10 @@ def _ranked_candidates(problem: DepthProblem) -> list[Start]:
     starts, costs = [], []
     for base_c, u_c, h, r in initial_candidates(problem.obs, np.random.default_rng(0), o.capped):
         base_w, u_w = to_world(problem.camera, base_c, u_c)
-        cand = make_cone(*(jnp.asarray(x, o.param_dtype) for x in (base_w, u_w, h, r)))
+        # numpy fields, which the compiled calls take as they are: the same numbers as device
+        # arrays made one by one (about 1 ms a candidate), made for the starts tried
+        # (`depth_starts`).
+        cand = make_cone(*(np.asarray(x, o.param_dtype) for x in (base_w, u_w, h, r)))
         model = problem.model(cand, o.free)
         lin = linearise_depth(model, problem.coarse, initial_at(model, o.param_dtype))
         res = np.asarray(lin[1], np.float64)

@@ -335,6 +335,33 @@ def test_batched_starts_are_each_axis_alone():
     assert widths[2] is None and widths[3] is None
 
 
+def test_ranked_starts_cost_what_device_array_starts_cost():
+    """`fit_depth` ranks its candidates with numpy-field cones (the compiled calls take them as
+    they are) and hands the starts it tries over as device arrays: the ranking's coarse
+    linearisation at a start (`Start.coarse`, which the coarse round begins from) is bit for
+    bit the one at its device-array cone, in float32 and float64."""
+    from conefit import _depth_data, _depth_starts, _options, _programs
+
+    depth = noisy(depth_of(TRUTH, HIDDEN), 4)
+    for dtype in (np.float32, np.float64):
+        options = _options.FitOptions.resolve(
+            dtype=None, data_dtype=np.dtype(dtype), solver=None, rtol=None, atol=None,
+            verbose=False, fixed=(), init=None, capped=True, max_steps=100, max_rounds=6,
+        )  # fmt: skip
+        problem = _depth_data.DepthProblem.build(
+            depth.astype(dtype), HIDDEN, options, sigma=1.0, silhouette_weight=5e-5,
+            robust=None, noise=None,
+        )  # fmt: skip
+        starts = list(_depth_starts.depth_starts(problem, None))
+        assert starts and all(isinstance(s.cone.base, jax.Array) for s in starts)
+        for start in starts[:2]:
+            model = problem.model(start.cone, options.free)
+            theta = _programs.initial_at(model, options.param_dtype)
+            fresh = _programs.linearise_depth(model, problem.coarse, theta)
+            for a, b in zip(start.coarse, fresh):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_regression_small_object_keeps_the_best_of_its_starts():
     """A small object's fit keeps its least-cost start: the minimum the fit from the truth finds.
 
