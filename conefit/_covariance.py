@@ -245,13 +245,16 @@ def depth_grid_forces(J_band, sd, nx, ny, sigma, band_w, silhouette_weight, shif
     distance's derivative in the parameters, changes with the nearest edge point, not with a
     sub-pixel move). `J_band`, `sd`, ...: the band rows of J (in the solver's weights) and
     `band_distances` at the solution."""
-    sd, nx, ny = (np.asarray(a, np.float64) for a in (sd, nx, ny))
+    # On the live rows only (padding and rows behind the camera pull with weight 0).
+    band_w = np.asarray(band_w, np.float64)
+    rows = np.flatnonzero(band_w > 0)
+    sd, nx, ny = (np.asarray(a, np.float64)[rows] for a in (sd, nx, ny))
     moved = sd[None] + shifts[:, :1] * nx[None] + shifts[:, 1:] * ny[None]
     soft, soft0 = _sigmoid(-moved / sigma), _sigmoid(-sd / sigma)
     slope, slope0 = soft * (1 - soft), soft0 * (1 - soft0)
     ratio = slope / np.where(slope0 > 0, slope0, 1)
     miss = soft - (moved < 0)
-    r = miss * (band_w * silhouette_weight)[None]
+    r = miss * (band_w[rows] * silhouette_weight)[None]
     # The band cost's curvature along each row over J_i J_i^T: 1 + (soft - observed) soft'' /
     # soft'^2 (soft'' / soft'^2 = (1 - 2 soft) / (soft (1 - soft)) for the sigmoid), the
     # Gauss-Newton term's share of the Hessian and the residual's own curvature; at
@@ -259,7 +262,9 @@ def depth_grid_forces(J_band, sd, nx, ny, sigma, band_w, silhouette_weight, shif
     curvature = (1 + miss * (1 - 2 * soft) / np.maximum(slope, 1e-300)) * ratio**2
     # Averaged over the placements: the expected cost's curvature, not negative where it is
     # minimised (a guard: single placements can leave a misclassified pixel's term below 0).
-    return (r * ratio) @ J_band, np.maximum(np.mean(curvature, axis=0), 0) * (band_w > 0)
+    row_curvature = np.zeros(len(band_w))
+    row_curvature[rows] = np.maximum(np.mean(curvature, axis=0), 0)
+    return (r * ratio) @ np.asarray(J_band)[rows], row_curvature
 
 
 def mask_grid_forces(J_edge, robust, sd, nx, ny, horizontal, scale, shifts=GRID_SHIFTS):
