@@ -29,8 +29,6 @@ from ._intersect import check_capped, cone_frame, dot, intersect_soa
 _N_DIRECTIONS = 32
 _N_ELLIPSE_NORMALS = 32
 _NEWTON_STEPS = 3
-# Above this many (pixel, direction) pairs the support search loops over directions.
-_VECTORISED_SEARCH_LIMIT = 1 << 22
 
 
 def _common_dtype(cone: Cone, camera: Camera):
@@ -222,23 +220,21 @@ def signed_distance_and_normal(sil, px, py):
     nx, ny = normals[:, 0], normals[:, 1]
 
     qx, qy = jax.lax.stop_gradient(px), jax.lax.stop_gradient(py)
-    if px.size * normals.shape[0] <= _VECTORISED_SEARCH_LIMIT:
-        # Few pixels (the fitter's silhouette band): one fused (directions, pixels) argmax.
-        f = nx[:, None] * qx.reshape(1, -1) + ny[:, None] * qy.reshape(1, -1) - support[:, None]
-        arg = jnp.argmax(f, axis=0).reshape(px.shape)
-        best = jnp.max(f, axis=0).reshape(px.shape)
-    else:
-        # A whole image: a loop over directions keeps memory at a few images.
-        def body(k, carry):
-            best, arg = carry
-            f = nx[k] * qx + ny[k] * qy - support[k]
-            better = f > best
-            return jnp.where(better, f, best), jnp.where(better, k, arg)
 
-        init = (jnp.full(px.shape, -jnp.inf, dtype), jnp.zeros(px.shape, jnp.int32))
-        # Unrolled: the loop body is a few flops a pixel, and XLA CPU runs a rolled loop of
-        # them several times slower (benchmarks/profile_render.py).
-        best, arg = jax.lax.fori_loop(0, normals.shape[0], body, init, unroll=8)
+    # A loop over directions, the running max and its index carried per pixel: memory stays
+    # at a few arrays of the pixels' size, and XLA CPU runs it about 6x faster than one
+    # (directions, pixels) argmax, a variadic reduction it does not vectorise (the fitter's
+    # 8192 band pixels in float32: 0.4 ms against 2.3 ms).
+    def body(k, carry):
+        best, arg = carry
+        f = nx[k] * qx + ny[k] * qy - support[k]
+        better = f > best  # the first maximum, as an argmax would take
+        return jnp.where(better, f, best), jnp.where(better, k, arg)
+
+    init = (jnp.full(px.shape, -jnp.inf, dtype), jnp.zeros(px.shape, jnp.int32))
+    # Unrolled: the loop body is a few flops a pixel, and XLA CPU runs a rolled loop of
+    # them several times slower (benchmarks/profile_render.py).
+    best, arg = jax.lax.fori_loop(0, normals.shape[0], body, init, unroll=8)
     n_x, n_y = nx[arg], ny[arg]
 
     score = lambda ax, ay: ax * qx + ay * qy - _support_xy(fixed, ax, ay)
