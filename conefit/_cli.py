@@ -384,11 +384,12 @@ def _add_fit_outputs(fit: argparse.ArgumentParser) -> None:
     fit.add_argument(
         "--batch-size",
         type=int,
-        default=8,
+        default=None,
         metavar="N",
         help="many images: fit up to N consecutive images of one size together "
-        "in one compiled call (default 8; 1: one by one). --robust and --verbose "
-        "fit one by one",
+        "in one compiled call (1: one by one). Default: 8 from 256 images on, or on a "
+        "GPU; below that one by one, which on a CPU is faster (the batch's programs take "
+        "longer to compile than they save). --robust and --verbose fit one by one",
     )
     fit.add_argument("--verbose", action="store_true", help="print the solver's progress")
     fit.add_argument("--quiet", action="store_true", help="print no summary and no progress bar")

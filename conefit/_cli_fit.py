@@ -41,7 +41,7 @@ def _expand_patterns(views):
 def cmd_fit(args) -> int:
     """`conefit fit`: the options checked, then one depth image, many, or views with masks."""
     scale = positive("--depth-scale", args.depth_scale)
-    if args.batch_size < 1:
+    if args.batch_size is not None and args.batch_size < 1:
         raise UsageError(f"--batch-size must be an integer >= 1, got {args.batch_size}")
     fixed = parse_fix(args.fix)
     if fixed and args.init is None:

@@ -10,6 +10,7 @@ import os
 import sys
 from collections.abc import Sequence
 
+import jax
 import numpy as np
 
 from ._cli_fitters import call_fitter, fit_record, load_fit_depth, load_fit_depth_batch
@@ -95,6 +96,25 @@ def _per_image_outputs(option: str, directory: str | None, paths: Sequence[str],
         writer_of[name] = path
         outputs[path] = target
     return outputs
+
+
+# `--batch-size`'s default (`batch_size_for`). On a CPU a batch of 8 640x480 images fits about
+# 1.35x the images per second of one-by-one fits once both are compiled (0.16 s an image
+# against 0.22 s), but a process spends 10-27 s more compiling the batch's programs, or loading
+# them from the cache and tracing them, than the one-image fitter's: 16 images took 19-27 s in
+# batches with a warm cache (48-67 s cold) where one by one took 10-13 s (30-39 s). One by one
+# is the faster up to some 200-500 images (benchmarks/RESULTS.md, bench_batch and
+# bench_cli_batch). Other backends take the batch, made for them.
+AUTO_BATCH_IMAGES = 256
+AUTO_BATCH_SIZE = 8
+
+
+def batch_size_for(n_images: int) -> int:
+    """`--batch-size` where none is given: AUTO_BATCH_SIZE for AUTO_BATCH_IMAGES images and more
+    or on a backend other than the CPU, else 1 (one by one)."""
+    if jax.default_backend() != "cpu" or n_images >= AUTO_BATCH_IMAGES:
+        return AUTO_BATCH_SIZE
+    return 1
 
 
 def _make_directory(option: str, directory: str | None) -> None:
@@ -243,7 +263,8 @@ def _read_chunk(chunk, cameras: dict, scale: float):
 
 def fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fixed) -> int:
     """Fit each depth image on its own (in batches of --batch-size images of one size with
-    `fit_depth_batch` where this build has it, else one by one with `fit_depth`); one JSON
+    `fit_depth_batch` where this build has it and the batch size is above 1, else one by one
+    with `fit_depth`; `batch_size_for` where --batch-size is not given); one JSON
     (and overlay) each, one CSV row each; an image that cannot be read or fitted is recorded
     in its row and the run goes on."""
     jsons, overlays = _check_many_outputs(args, paths, camera_paths)
@@ -257,13 +278,11 @@ def fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fix
     _make_directory("--overlay-dir", args.overlay_dir)
 
     fit_depth_batch = load_fit_depth_batch()
+    batch_size = batch_size_for(len(paths)) if args.batch_size is None else args.batch_size
     batched = (
-        fit_depth_batch is not None
-        and args.batch_size > 1
-        and args.robust is None
-        and not args.verbose
+        fit_depth_batch is not None and batch_size > 1 and args.robust is None and not args.verbose
     )
-    size = min(args.batch_size, len(paths)) if batched else 1
+    size = min(batch_size, len(paths)) if batched else 1
     fit_options = dict(init=init, fixed=fixed, capped=not args.open, noise=args.noise)
 
     def fit_one(depth, camera):

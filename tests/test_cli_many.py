@@ -496,6 +496,8 @@ def test_batch_refused_falls_back(capsys, fake_batch, fake_depth, tmp_path):
         "--camera",
         camera_b,
         "--quiet",
+        "--batch-size",
+        "8",
     )
     assert code == 1 and out == ""
     lines = err.splitlines()
@@ -520,6 +522,34 @@ def test_one_by_one(capsys, fake_batch, fake_depth, tmp_path, extra):
     paths = [_depth_file(tmp_path / f"{i}.npy", CAMERA, 0.5) for i in range(2)]
     code, _, _ = _run(capsys, "fit", *paths, "--camera", camera, "--quiet", *extra)
     assert code == 0 and fake_batch.calls == [] and len(fake_depth.calls) == 2
+
+
+def test_default_fits_one_by_one_on_a_cpu_below_the_crossover(
+    capsys, fake_batch, fake_depth, tmp_path
+):
+    """No --batch-size: on a CPU, fewer images than AUTO_BATCH_IMAGES are fitted one by one."""
+    camera, _ = _cameras(tmp_path)
+    paths = [_depth_file(tmp_path / f"{i}.npy", CAMERA, 0.5) for i in range(3)]
+    code, _, _ = _run(capsys, "fit", *paths, "--camera", camera, "--quiet")
+    assert code == 0 and fake_batch.calls == [] and len(fake_depth.calls) == 3
+
+
+@pytest.mark.parametrize("backend, threshold", [("cpu", 3), ("gpu", None)])
+def test_default_batches_from_the_crossover_or_off_the_cpu(
+    capsys, fake_batch, fake_depth, tmp_path, monkeypatch, backend, threshold
+):
+    """No --batch-size: AUTO_BATCH_IMAGES images and more, or a backend other than the CPU,
+    are fitted AUTO_BATCH_SIZE at a time (all three here in one batch)."""
+    from conefit import _cli_many
+
+    if threshold is not None:
+        monkeypatch.setattr(_cli_many, "AUTO_BATCH_IMAGES", threshold)
+    monkeypatch.setattr(_cli_many.jax, "default_backend", lambda: backend)
+    camera, _ = _cameras(tmp_path)
+    paths = [_depth_file(tmp_path / f"{i}.npy", CAMERA, 0.5) for i in range(3)]
+    code, _, _ = _run(capsys, "fit", *paths, "--camera", camera, "--quiet")
+    assert code == 0 and fake_depth.calls == []
+    assert [d.shape[0] for d, _, _ in fake_batch.calls] == [3]
 
 
 def test_batch_size_must_be_positive(capsys, fake_batch, tmp_path):
