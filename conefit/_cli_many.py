@@ -101,8 +101,8 @@ def _per_image_outputs(option: str, directory: str | None, paths: Sequence[str],
 # `--batch-size`'s default (`batch_size_for`). On a CPU a batch of 8 640x480 images fits about
 # 1.35x the images per second of one-by-one fits once both are compiled (0.16 s an image
 # against 0.22 s), but a process spends 10-27 s more compiling the batch's programs, or loading
-# them from the cache and tracing them, than the one-image fitter's: 16 images took 19-27 s in
-# batches with a warm cache (48-67 s cold) where one by one took 10-13 s (30-39 s). One by one
+# them from the cache and tracing them, than the one-image fitter's: 16 images took 27 s in
+# batches with a warm cache (67-69 s cold) where one by one took 13-17 s (39-49 s). One by one
 # is the faster up to some 200-500 images (benchmarks/RESULTS.md, bench_batch and
 # bench_cli_batch). Other backends take the batch, made for them.
 AUTO_BATCH_IMAGES = 256
