@@ -22,6 +22,8 @@ average and versions. Steps:
   a scipy point-fit baseline, peak memory) and the Pareto plot `benchmarks/pareto.png`;
 - `batch`: `bench_batch.py` (fit_depth_batch images per second for batch 1, 8, 64, one and two
   host devices, peak memory of a batch of 64);
+- `cli_batch`: `bench_cli_batch.py` (`conefit fit` over 16 images, in batches and one by one,
+  with an empty and a filled compilation cache; about 3 minutes);
 - `masks_table`, `masks_scenes`: `bench_masks.py` (time and error against views and
   resolution; convergence over 200 random scenes);
 - `init`: `bench_init.py` (fit_depth from no guess over 200 random scenes);
@@ -81,6 +83,7 @@ def steps(quick: bool):
             + (["--repeats", "1", "--sizes", "1", "8", "64"] if quick else []),
             "file",
         ),
+        ("cli_batch", ["bench_cli_batch.py", "--results", r], "file"),
         (
             "masks_table",
             ["bench_masks.py", "--table", "--repeats", "1" if quick else "3", "--out", r],
