@@ -13,7 +13,7 @@ import numpy as np
 
 from ._camera import Camera
 from ._result import AdvisedError
-from ._robust import irls_weights, median, tukey
+from ._robust import irls_weights, irls_weights_rows
 
 if TYPE_CHECKING:
     from ._observation import Observation
@@ -206,34 +206,12 @@ def _lstsq_columns(a0, a1, b, w):
     return np.where(ok[..., None], x, np.nan)
 
 
-# Rows up to this long take their medians from one sort of the batch; longer ones each from a
-# partition of its own entries (a sort of every padded row costs more than the loop).
-_SORT_MEDIAN_ROWS = 512
-
-
-def _median_rows(values, mask):
-    """Each row's median of its entries where `mask`, for a (K, M) batch (`_robust.median` row
-    by row: NaN where one of them is NaN or there are none)."""
-    if values.shape[-1] > _SORT_MEDIAN_ROWS:
-        return np.array([median(row[m]) for row, m in zip(values, mask)])
-    count = mask.sum(-1)
-    nan = np.isnan(np.where(mask, values, 0.0)).any(-1) | (count == 0)
-    s = np.sort(np.where(mask, values, np.inf), axis=-1)
-    k = (count // 2)[..., None]
-    hi = np.take_along_axis(s, k, -1)[..., 0]
-    lo = np.take_along_axis(s, np.maximum(k - 1, 0), -1)[..., 0]
-    return np.where(nan, np.nan, np.where(count % 2 == 1, hi, (lo + hi) / 2))
-
-
 def _robust_lstsq(A, b, mask, size, iterations=6):
     """`weighted_lstsq` of the rows where `mask`, for a (K, M, 2) batch of systems, reweighted
-    `iterations` times by Tukey weights of its residuals A x - b at 3 scales (`irls_weights`
-    system by system: the scale from every max(1, rows // 1000)-th row, floored at 1e-4 of
-    the scene's size); a system's answer is NaN from the pass at which it turns singular."""
+    `iterations` times by `irls_weights_rows` of its residuals A x - b (`irls_weights` system
+    by system, the scale floored at 1e-4 of the scene's size); a system's answer is NaN from
+    the pass at which it turns singular."""
     a0, a1 = _columns(A)
-    count = mask.sum(-1)
-    step = np.maximum(1, count // 1000)[..., None]
-    sampled = mask & ((np.cumsum(mask, -1) - 1) % step == 0)
     w = mask.astype(np.float64)
     x = np.full(b.shape[:-1] + (2,), np.nan)
     live = np.ones(b.shape[:-1], bool)
@@ -243,9 +221,7 @@ def _robust_lstsq(A, b, mask, size, iterations=6):
         live &= np.isfinite(step_x).all(-1)
         if not live.any():
             break
-        res = a0 * x[..., :1] + a1 * x[..., 1:] - b
-        scale = np.maximum(1.4826 * _median_rows(np.abs(res), sampled), 1e-4 * size)
-        w = np.where(mask, tukey(res, scale[..., None], 3), 0.0)
+        w = irls_weights_rows(a0 * x[..., :1] + a1 * x[..., 1:] - b, mask, 1e-4 * size)
     return x
 
 
@@ -391,13 +367,14 @@ def cones_from_widths(points, U, size):
             # else: keep the last axis
         rows = np.array(going, int)
     out = [None] * len(U)
-    for k, (u, e_w, e_d, zeta, a0, slope, c0, c1) in ends.items():
+    if ends:
+        u, e_w, e_d, zeta, a0, slope, c0, c1 = (np.array(v) for v in zip(*ends.values()))
         zeta_apex = a0 / slope
-        apex = (c0[0] + c1[0] * zeta_apex) * e_w + (c0[1] + c1[1] * zeta_apex) * e_d + zeta_apex * u
-        out[k] = _cones_below(
-            apex[None], u[None], np.array([zeta_apex]), zeta[None], np.array([slope]), size,
-            np.array([True]),
-        )[0]  # fmt: skip
+        at = lambda i: (c0[:, i] + c1[:, i] * zeta_apex)[:, None]
+        apex = at(0) * e_w + at(1) * e_d + zeta_apex[:, None] * u
+        cones = _cones_below(apex, u, zeta_apex, zeta, slope, size, np.ones(len(ends), bool))
+        for k, cone in zip(ends, cones):
+            out[k] = cone
     return out
 
 

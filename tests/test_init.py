@@ -255,18 +255,18 @@ def test_weighted_lstsq_against_lapack():
 
 
 def test_median_rows_is_numpy_median_row_by_row():
-    """`_starts._median_rows` (a batch of masked rows: one sort of the batch for short rows, a
+    """`_robust.median_rows` (a batch of masked rows: one sort of the batch for short rows, a
     partition per row for long ones) gives `np.median` of each row's masked entries exactly:
     odd and even counts, a single entry, NaN for a row with none or with a NaN among them."""
     rng = np.random.default_rng(7)
-    for width in (60, _starts._SORT_MEDIAN_ROWS + 1, 3000):
+    for width in (60, _robust._SORT_MEDIAN_ROWS + 1, 3000):
         values = rng.standard_normal((6, width))
         mask = rng.random((6, width)) < np.array([0.9, 0.5, 0.1, 1.0, 0.0, 0.7])[:, None]
         mask[1, :] = False
         mask[1, 3] = True  # one entry
         values[5, np.flatnonzero(mask[5])[2]] = np.nan
         values[0, np.flatnonzero(~mask[0])[:3]] = np.nan  # outside the mask: ignored
-        got = _starts._median_rows(values, mask)
+        got = _robust.median_rows(values, mask)
         for k in range(6):
             kept = values[k, mask[k]]
             if len(kept) == 0 or np.isnan(kept).any():
