@@ -525,9 +525,12 @@ def test_one_by_one(capsys, fake_batch, fake_depth, tmp_path, extra):
 
 
 def test_default_fits_one_by_one_on_a_cpu_below_the_crossover(
-    capsys, fake_batch, fake_depth, tmp_path
+    capsys, fake_batch, fake_depth, tmp_path, monkeypatch
 ):
     """No --batch-size: on a CPU, fewer images than AUTO_BATCH_IMAGES are fitted one by one."""
+    from conefit import _cli_many
+
+    monkeypatch.setattr(_cli_many.jax, "default_backend", lambda: "cpu")
     camera, _ = _cameras(tmp_path)
     paths = [_depth_file(tmp_path / f"{i}.npy", CAMERA, 0.5) for i in range(3)]
     code, _, _ = _run(capsys, "fit", *paths, "--camera", camera, "--quiet")
