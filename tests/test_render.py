@@ -905,6 +905,204 @@ def test_signed_distance_of_a_nearly_flat_rim(elevation_deg):
     assert np.max(np.abs(got - ref)[near]) < 1e-3, np.max(np.abs(got - ref)[near])
 
 
+# ---------------------------------------------------------------------- the fitter's depth
+
+
+# A nearly flat cone seen from above its cap: rays within its half-angle of the axis miss the
+# nappe without a nearest point (the lateral quadratic has no minimum), so their continued
+# depth is the apex's (`_render.extended_depth`).
+_FLAT = Scene(
+    **dict(_CONE, height=0.05, radius=0.6),
+    **dict(zip("Rt", look_at([0.6, -0.5, 2.4], [0.1, -0.2, 0.05], [0, 1, 0]))),
+)
+EXTENDED_SCENES = {
+    **{k: SCENES[k] for k in ("above", "below", "apex-on", "random-0", "crossing")},
+    "flat": _FLAT,
+}
+# Camera rays (x, y, 1) over the image (|x| <= 0.4), around it and far outside it (up to 88
+# degrees off the optical axis), so that every way of continuing the surface occurs: hits of
+# the lateral surface and the cap, the lateral surface and the base plane continued, the
+# nearest point of the lateral quadratic, the apex's depth, and a nearest point behind the
+# camera (clamped at depth 0).
+_RAY_GRID = np.concatenate(
+    [np.linspace(-0.4, 0.4, 40), np.linspace(-1.2, 1.2, 49), [-30, -8, -3, 3, 8, 30.0]]
+)
+EXTENDED_X, EXTENDED_Y = (a.ravel() for a in np.meshgrid(_RAY_GRID, _RAY_GRID))
+
+
+def _extended(cone, camera, x, y):
+    from conefit._render import camera_frame, extended_depth
+
+    dtype = x.dtype
+    return extended_depth(camera_frame(cone, camera, dtype), x, y, True)
+
+
+@jax.jit
+def _extended_equations(cone, camera, x, y):
+    from conefit._render import _extended_depth_values, camera_frame
+
+    return _extended_depth_values(camera_frame(cone, camera, x.dtype), x, y, True)[2]
+
+
+_extended_values = jax.jit(_extended)
+_extended_jvp = jax.jit(lambda primals, tangents: jax.jvp(_extended, primals, tangents))
+
+
+def _extended_problem(name, dtype):
+    """(cone, camera, x, y) of an extended-depth scene, and a seeded random tangent of the
+    cone and the rays."""
+    scene = EXTENDED_SCENES[name]
+    primals = (
+        scene.cone(dtype),
+        scene.camera(dtype),
+        jnp.asarray(EXTENDED_X, dtype),
+        jnp.asarray(EXTENDED_Y, dtype),
+    )
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    tangent = lambda a: jnp.asarray(rng.normal(size=np.shape(a)), dtype)
+    camera_tangent = jax.tree.map(jnp.zeros_like, primals[1])
+    tangents = (jax.tree.map(tangent, primals[0]), camera_tangent, *map(tangent, primals[2:]))
+    return primals, tangents
+
+
+@pytest.mark.parametrize("name", list(EXTENDED_SCENES))
+def test_extended_depth_derivatives_match_central_differences(name):
+    """The continued depth and gap move as float64 central differences of their values say,
+    by the cone and by the rays, on every way of continuing the surface.
+
+    The values come from the intersection's recentred quadratics; the derivatives from
+    implicit differentiation of the equation each depth satisfies, which shares no algebra
+    with them. Steps 1e-6 and 2e-6: where the two differences agree within 1e-7 of
+    (|difference| + 1), the smaller step's own error (truncation ~ step^2, so a third of their
+    disagreement, plus rounding eps |depth| / step ~ 1e-9) is below 4e-8, and the derivative
+    must agree with it within 1e-7 (a wrong derivative is off by O(1)). The rays left out
+    (at most 2%) lie within the step of grazing incidence, where the derivative diverges and
+    the differences with it, or of a kink (the rim, where the surface's continuation begins),
+    or change their way of continuing within the step.
+    """
+    primals, tangents = _extended_problem(name, jnp.float64)
+    equations = np.asarray(_extended_equations(*primals))
+    _, derivative = _extended_jvp(primals, tangents)
+
+    def shifted(step):
+        moved = jax.tree.map(lambda p, t: p + step * t, primals, tangents)
+        return moved, np.asarray(_extended_equations(*moved))
+
+    differences, same = [], equations == equations
+    for step in (1e-6, 2e-6):
+        plus, minus = shifted(step), shifted(-step)
+        same &= (plus[1] == equations) & (minus[1] == equations)
+        values = (
+            [np.asarray(v) for v in _extended_values(*plus[0])],
+            [np.asarray(v) for v in _extended_values(*minus[0])],
+        )
+        differences.append([(a - b) / (2 * step) for a, b in zip(*values)])
+    for k in range(2):
+        fd, fd2 = differences[0][k], differences[1][k]
+        scale = np.abs(fd) + 1
+        kept = same & (np.abs(fd - fd2) <= 1e-7 * scale)
+        assert (~kept).sum() <= 0.02 * kept.size, (~kept).sum()
+        err = np.abs(np.asarray(derivative[k]) - fd) / scale
+        assert np.all(err[kept] <= 1e-7), (k, err[kept].max(), equations[kept][err[kept].argmax()])
+        assert np.abs(fd[kept]).max() > 0.5  # the values move
+
+
+def test_extended_depth_scenes_cover_every_equation():
+    """The scenes of the test above between them continue the surface in all five ways
+    (`_render`: on the quadric, on the plane, nearest point, apex's depth, clamped)."""
+    from conefit import _render
+
+    seen = set()
+    for name in EXTENDED_SCENES:
+        primals, _ = _extended_problem(name, jnp.float64)
+        seen |= set(np.unique(np.asarray(_extended_equations(*primals))).tolist())
+    codes = (_render._ON_LATERAL, _render._ON_PLANE, _render._NEAREST, _render._APEX_DEPTH)
+    assert seen == {*codes, _render._FIXED}
+
+
+@pytest.mark.parametrize("name", list(EXTENDED_SCENES))
+def test_extended_depth_derivatives_in_float32_near_the_intersections(name):
+    """In float32 the implicit derivatives of the depths are about as accurate as the forward
+    pass through the intersection itself (`_hits_along` under `jax.jvp`: the arithmetic the
+    depths come from), both against the float64 derivative checked above, on the rays that hit
+    the cone: the largest and the 99th-percentile error relative to (|derivative| + 1) within
+    the larger of 3x the forward pass's and 5e-5.
+
+    Where the 5e-5 comes from: the implicit form evaluates the derivative at the float32 hit,
+    which lies eps32 |P| (3e-7 m at 2.4 m) along its ray from the float64 one, and p = P - apex
+    carries the same rounding; relative to the smallest scale of the surface's gradient (the
+    flat cone's height, 0.05 m) that is 6e-6, times the gradient's change across it (measured
+    2.4e-5 there, 15x the forward pass's; 1-2.5x it on the other scenes). The gaps'
+    derivatives within 1e-3 (the same rounding, amplified at grazing incidence: 6e-4 at most
+    here)."""
+    primals, tangents = _extended_problem(name, jnp.float64)
+    _, (ref_depth, ref_gap) = (np.asarray(a) for a in _extended_jvp(primals, tangents))
+    primals32, tangents32 = jax.tree.map(lambda a: a.astype(jnp.float32), (primals, tangents))
+    _, (depth, gap) = (np.asarray(a, np.float64) for a in _extended_jvp(primals32, tangents32))
+    hit, forward = (np.asarray(a) for a in _intersection_jvp(primals32, tangents32))
+    assert hit.sum() > 100
+
+    def errors(d, ref):
+        e = np.abs(d - ref) / (np.abs(ref) + 1)
+        return e.max(), np.quantile(e, 0.99)
+
+    implicit = errors(depth[hit], ref_depth[hit])
+    through_the_intersection = errors(forward.astype(np.float64)[hit], ref_depth[hit])
+    for mine, theirs in zip(implicit, through_the_intersection):
+        assert mine <= max(3 * theirs, 5e-5), (implicit, through_the_intersection)
+    assert errors(gap, ref_gap)[0] <= 1e-3
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("name", ["below", "crossing", "flat"])
+def test_extended_depth_reverse_mode_transposes_the_forward(name, dtype):
+    """Reverse mode through the implicit derivatives (the fitter's solvers only go forward;
+    a user's `jax.grad` of a loss on the residuals goes back): <w, J v> from `jax.jvp` equals
+    <J^T w, v> from `jax.vjp` for random v and w, to rounding (1e-12 of the sum of the
+    products' magnitudes in float64, 1e-4 in float32: the two orders of summation over 9025
+    rays), and the cotangents are finite on every ray, misses included."""
+    primals, tangents = _extended_problem(name, dtype)
+    rng = np.random.default_rng(1)
+    (depth, gap), (d_depth, d_gap) = _extended_jvp(primals, tangents)
+    w = [jnp.asarray(rng.normal(size=np.shape(a)), dtype) for a in (depth, gap)]
+    cotangents = _extended_vjp(primals, w)
+    forward = sum(
+        np.vdot(np.asarray(a, np.float64), np.asarray(b)) for a, b in zip(w, (d_depth, d_gap))
+    )
+    back, size = 0.0, 0.0
+    for c, t in zip(jax.tree.leaves(cotangents), jax.tree.leaves(tangents)):
+        c, t = np.asarray(c, np.float64), np.asarray(t, np.float64)
+        assert np.all(np.isfinite(c))
+        back += np.vdot(c, t)
+        size += np.abs(c * t).sum()
+    scale = size + sum(
+        np.abs(np.asarray(a, np.float64) * np.asarray(b)).sum() for a, b in zip(w, (d_depth, d_gap))
+    )
+    tol = 1e-12 if dtype == jnp.float64 else 1e-4
+    assert abs(forward - back) <= tol * scale, (forward, back, scale)
+
+
+@jax.jit
+def _extended_vjp(primals, cotangents):
+    return jax.vjp(_extended, *primals)[1](tuple(cotangents))
+
+
+@jax.jit
+def _intersection_jvp(primals, tangents):
+    """Which camera rays hit the cone, and the forward-mode derivative of their depth through
+    the intersection's own arithmetic (the recentred quadratic and the cap)."""
+    from conefit._render import _hits_along, camera_frame
+
+    def t(cone, x, y):
+        return _hits_along(camera_frame(cone, primals[1], x.dtype), x, y, True)[0]
+
+    cone, _, x, y = primals
+    dcone, _, dx, dy = tangents
+    depth, derivative = jax.jvp(t, (cone, x, y), (dcone, dx, dy))
+    hit = jnp.isfinite(depth)
+    return hit, jnp.where(hit, derivative, 0)
+
+
 # ---------------------------------------------------------------------- compiled public calls
 
 
