@@ -381,9 +381,11 @@ def extended_depth(frame, x, y, capped: bool):
     for every other ray.
 
     Returns `(depth, gap)`, metres. Their derivatives, by the frame and by the rays, are
-    implicit differentiation on the equation each depth satisfies (`_implicit_depth`), not
-    the forward pass through the recentred quadratics, which costs several times the depths
-    themselves once per derivative.
+    implicit differentiation on the equation each depth satisfies (`_implicit_depth`), at a
+    few operations per ray and derivative. `frame` must come from `cone_frame` (a unit axis
+    whose tangent is orthogonal to it, cos and sin of one angle): the derivative uses both.
+    First derivatives only: the second ones (a Hessian, a jvp of the jvp) are not those of the
+    depth.
     """
     depth, gap, _ = _extended_depth_values(frame, x, y, capped)
     return depth, gap
@@ -406,16 +408,18 @@ def _extended_depth_jvp(capped, primals, tangents):
 
 def _materialised(f, key, *args):
     """`f(*args)`, its outputs (and their tangents) written to memory before anything reads
-    them, on the CPU backend.
+    them, when tracing for the CPU backend.
 
     XLA CPU fuses an elementwise producer into each of its consumers and computes it again
     there: the intersections behind `extended_depth`'s depths once for each array and
-    derivative that reads them (a 640x480 fit's depth Jacobian takes 1.7-1.9x as long without
-    this, measured in the same hour). `jax.lax.optimization_barrier` does not survive its
-    pipeline; the branches of a conditional are computations of their own, so a `cond` whose
-    two branches are `f` is the barrier. `key` is any traced scalar: a predicate XLA cannot
-    fold. Under `vmap` with a batched `key` the cond is a select of two equal branches, so
-    other backends, which neither need the barrier nor keep the cond, call `f` directly.
+    derivative that reads them (a 640x480 fit's depth Jacobian takes 1.7-1.9x as long
+    without the barrier). `jax.lax.optimization_barrier` does not survive its pipeline; the
+    branches of a conditional are computations of their own, so a `cond` whose two branches
+    are `f` is the barrier. `key` is any traced scalar, a predicate XLA cannot fold.
+
+    Under `vmap` with a batched `key` (`_batch_programs`' vmapped calls) the cond becomes a
+    select of its two equal branches, which XLA merges: the values are the same and the
+    barrier is gone. Other backends do not fuse this way and get `f` directly.
     """
     if jax.default_backend() != "cpu":
         return f(*args)
@@ -519,9 +523,9 @@ def _implicit_depth(frame, x, y, depth, equation):
 
     half_slope = cos2 * dot(p, d) - p_par * d_u  # the quadric's derivative along d, halved
     G = pick(cos2 * dot(p, p) - p_par * p_par, s * d_u - dot(base, u), half_slope, p[2])
-    # dG / d depth and its scale |grad G| |d| for the floor: grad G is 2 (cos^2 p - p_par u)
-    # on the quadric, u on the plane, cos^2 d - d_u u for the nearest point, (0, 0, 1) at the
-    # apex's depth.
+    # dG / d depth and, for the floor, a bound on |grad G| |d|: grad G is
+    # 2 (cos^2 p - p_par u) on the quadric, u on the plane, cos^2 d - d_u u for the nearest
+    # point, (0, 0, 1) at the apex's depth.
     grad = tuple(cos2 * pi - p_par * ui for pi, ui in zip(p, u))
     slope = pick(2 * half_slope, d_u, cos2 * d2 - d_u * d_u, 1)
     scale = pick(2 * jnp.sqrt(dot(grad, grad) * d2), jnp.sqrt(d2), d2, 1)
@@ -529,6 +533,7 @@ def _implicit_depth(frame, x, y, depth, equation):
     floor = eps * scale + tiny
     slope = jnp.where(slope >= 0, jnp.maximum(slope, floor), jnp.minimum(slope, -floor))
     step = -G / slope
+    moves = moves & jnp.isfinite(step)  # so that the value stays `depth` (inf - inf is NaN)
     return depth + jnp.where(moves, step - jax.lax.stop_gradient(step), 0)
 
 
@@ -536,4 +541,5 @@ def _gap_moved(frame, x, y, depth, gap, equation):
     """`gap`, found without derivatives, given its derivative by `frame`, the rays and the
     ray's `depth` (which carries its own, `_implicit_depth`) where the ray misses the nappe."""
     moved = _gap_at(frame, x, y, depth)
-    return gap + jnp.where(equation >= _NEAREST, moved - jax.lax.stop_gradient(moved), 0)
+    missed = (equation >= _NEAREST) & jnp.isfinite(moved)
+    return gap + jnp.where(missed, moved - jax.lax.stop_gradient(moved), 0)

@@ -135,8 +135,8 @@ def linearise_normal(model, data, theta):
         lambda t: depth_residuals(t, (model, data)), theta, data.depth_obs.dtype
     )
     r = r.astype(theta.dtype)
-    # One Gram of [J r] gives both products: XLA CPU forms it 2-3x faster than J^T J and J^T r
-    # apart (0.7 ms against 1.7 ms at 640x480), the same numbers to float64 rounding.
+    # One Gram of [J r] gives both products, to float64 rounding: XLA CPU forms the one
+    # product 2-3x faster than the two (benchmarks/RESULTS.md, bench_residual's reading).
     A = jnp.concatenate([J_eval.astype(theta.dtype), r[:, None]], axis=1)
     M = A.T @ A
     p = J_eval.shape[1]

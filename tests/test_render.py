@@ -1004,6 +1004,12 @@ def test_extended_depth_derivatives_match_central_differences(name):
         assert (~kept).sum() <= 0.02 * kept.size, (~kept).sum()
         err = np.abs(np.asarray(derivative[k]) - fd) / scale
         assert np.all(err[kept] <= 1e-7), (k, err[kept].max(), equations[kept][err[kept].argmax()])
+        for code in np.unique(equations):
+            # Most rays of each way of continuing the scene has 20 or more of are checked, not
+            # only the easy ones.
+            rays = equations == code
+            if rays.sum() >= 20:
+                assert (kept & rays).sum() >= 0.8 * rays.sum(), (k, code, (kept & rays).sum())
         assert np.abs(fd[kept]).max() > 0.5  # the values move
 
 
@@ -1051,6 +1057,55 @@ def test_extended_depth_derivatives_in_float32_near_the_intersections(name):
     for mine, theirs in zip(implicit, through_the_intersection):
         assert mine <= max(3 * theirs, 5e-5), (implicit, through_the_intersection)
     assert errors(gap, ref_gap)[0] <= 1e-3
+
+
+@jax.jit
+def _frame_jvp(frame, d_frame, x, y):
+    from conefit._render import extended_depth
+
+    return jax.jvp(lambda f: extended_depth(f, x, y, True), (frame,), (d_frame,))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_extended_depth_values_the_same_with_and_without_derivatives(dtype):
+    """From one frame, the jvp's values are `extended_depth`'s own, bit for bit (a frame
+    computed under `jax.jvp` may itself round differently), and a vmap over cones gives each
+    cone's values and derivatives (to rounding, 1e-12 of the largest in float64 and 1e-5 in
+    float32: XLA orders a batch's arithmetic differently, and grazing rays amplify it)."""
+    from conefit._render import camera_frame, extended_depth
+
+    names = ("below", "flat")
+    problems = [_extended_problem(name, dtype) for name in names]
+    for primals, _ in problems:
+        cone, camera, x, y = primals
+        frame = jax.jit(camera_frame, static_argnums=2)(cone, camera, dtype)
+        d_frame = jax.tree.map(jnp.ones_like, frame)
+        plain = jax.jit(extended_depth, static_argnums=3)(frame, x, y, True)
+        with_jvp, _ = _frame_jvp(frame, d_frame, x, y)
+        for a, b in zip(plain, with_jvp):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *[(p[0], t[0]) for p, t in problems])
+    camera, x, y = problems[0][0][1:]
+    dx, dy = problems[0][1][2:]
+    camera_tangent = problems[0][1][1]
+    cones, d_cones = stacked
+    # One camera and one set of rays for both cones: the second problem's differ only in the
+    # cone and its tangent.
+    one = jax.jit(
+        jax.vmap(
+            lambda c, dc: jax.jvp(_extended, (c, camera, x, y), (dc, camera_tangent, dx, dy)),
+        )
+    )
+    (values, derivatives) = one(cones, d_cones)
+    tol = 1e-12 if dtype == jnp.float64 else 1e-5
+    for i, (primals, tangents) in enumerate(problems):
+        primals = (primals[0], camera, x, y)
+        tangents = (tangents[0], camera_tangent, dx, dy)
+        ref_values, ref_derivatives = _extended_jvp(primals, tangents)
+        for got, ref in zip((*values, *derivatives), (*ref_values, *ref_derivatives)):
+            got, ref = np.asarray(got[i], np.float64), np.asarray(ref, np.float64)
+            scale = max(np.abs(ref).max(), 1.0)
+            np.testing.assert_allclose(got, ref, rtol=0, atol=tol * scale)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
