@@ -349,7 +349,7 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
     cost0 = sum_squares(r)
     rms0 = max(math.sqrt(cost0 / int(n_real)), math.sqrt(np.finfo(r_dtype).tiny))
     norms = np.sqrt(np.maximum(np.diag(normal_equations(lin0)[0]), 0))
-    scale = rms0 / np.where(norms > 0, norms, 1)
+    scale = rms0 / np.where((norms > 0) & np.isfinite(norms), norms, 1)
     col = scale / rms0  # the scaled Jacobian is J * col, the scaled residuals r / rms0
 
     # The last accepted point: phi, its unscaled residuals, and the scaled normal equations'
@@ -374,7 +374,17 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
             result = RESULTS.singular
             break
         r_eval = np.asarray(raw_eval[1], np.float64)
-        loss_eval = 0.5 * sum_squares(r_eval) / (rms0 * rms0)
+        JtJ_eval, Jtr_eval = normal_equations(raw_eval)
+        if not (np.all(np.isfinite(JtJ_eval)) and np.all(np.isfinite(Jtr_eval))):
+            # A point whose linearisation is not finite (a float32 model's derivatives
+            # overflowing far from the data, a cone shrunk to a point) cannot be stepped from:
+            # it is rejected like one whose loss is, and from the start there is no step.
+            if first:
+                result = RESULTS.singular
+                break
+            loss_eval = np.inf
+        else:
+            loss_eval = 0.5 * sum_squares(r_eval) / (rms0 * rms0)
         # The predicted reduction 0.5 (|J dy + r|^2 - |r|^2), from the normal equations.
         dy = y_eval - y
         predicted = np.float64(0.5 * dy @ gram @ dy + dy @ grad)
@@ -400,8 +410,7 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
                 terminate = bool(
                     np.max(change / (atol * rms0 + rtol * np.abs(r_eval)), initial=0) < 1
                 )
-            JtJ, Jtr = normal_equations(raw_eval)
-            gram, grad = JtJ * np.outer(col, col), Jtr * (col / rms0)
+            gram, grad = JtJ_eval * np.outer(col, col), Jtr_eval * (col / rms0)
             y, r_acc, loss, raw = y_eval, r_eval, loss_eval, raw_eval
             promise = float(gauss_newton_promise(np, gram, grad))
             small = floor_steps(np, True, first, loss_change, predicted, promise, floor, small)

@@ -366,6 +366,54 @@ def test_host_loop_takes_optimistix_steps(problem, initial_step):
     np.testing.assert_array_equal(np.asarray(J), np.asarray(J_ref))
 
 
+def test_regression_host_loop_rejects_a_point_whose_jacobian_is_not_finite():
+    """A trial point whose linearisation is not finite is rejected, as one of large loss is,
+    and the solve goes on from the last accepted point; a start whose linearisation is not
+    finite returns the start, flagged singular. Before, the next Gauss-Newton promise took
+    the eigenvalues of a NaN matrix and `fit_depth` raised LinAlgError (a float32 cone that a
+    31-pixel fit shrank to a point, bench_init scene 38).
+
+    `exp(y) - 1` from y = -3 with an undamped first step overshoots to y = 16, where its loss
+    is e^32 and the step is rejected anyway: with the Jacobian made NaN beyond y = 5 the loop
+    takes the same steps to the same point (exactly: the same arithmetic on the same accepted
+    points)."""
+    from conefit import _solve
+
+    solver = _solvers.with_initial_step(
+        _solvers.LevenbergMarquardt(1e-10, 1e-10, linear_solver=lx.Normal(lx.Cholesky())), 1e6
+    )
+    y0 = jnp.asarray([-3.0], jnp.float64)
+    plain = jax.jit(lambda t: _solve.jacfwd_in(lambda s: _EXP(s, None), t, t.dtype))
+
+    visited = []
+
+    def nan_beyond_5(t):
+        visited.append(float(t[0]))
+        J, r = plain(t)
+        return jnp.where(t[0] > 5, jnp.nan, J), r
+
+    runs = [
+        _solvers.levenberg_marquardt_on_host(f, y0, f(y0), 1, solver, 200)
+        for f in (plain, nan_beyond_5)
+    ]
+    (theta_a, result_a, steps_a, *_), (theta_b, result_b, steps_b, *_) = runs
+    assert result_a == result_b == optx.RESULTS.successful
+    assert steps_a == steps_b and steps_a > 2
+    np.testing.assert_array_equal(np.asarray(theta_a), np.asarray(theta_b))
+    assert abs(float(theta_b[0])) < 1e-8
+    assert max(visited) > 5  # the NaN Jacobian was met
+
+    def nan_everywhere(t):
+        J, r = plain(t)
+        return J * jnp.nan, r
+
+    theta, result, steps, *_ = _solvers.levenberg_marquardt_on_host(
+        nan_everywhere, y0, nan_everywhere(y0), 1, solver, 200
+    )
+    assert result == optx.RESULTS.singular and steps == 0
+    np.testing.assert_array_equal(np.asarray(theta), np.asarray(y0))
+
+
 def test_host_loop_refuses_other_solvers():
     with pytest.raises(TypeError, match="LevenbergMarquardt"):
         _solvers.levenberg_marquardt_on_host(
