@@ -439,19 +439,15 @@ def _extended_depth_values(frame, x, y, capped):
     t, _, part = _hits_along(frame, x, y, False, extended=True)
     u, h, base, apex = frame["u"], frame["h"], frame["base"], frame["apex"]
     cos, sin = frame["cos"], frame["sin"]
-    d = (x, y, jnp.ones_like(x))
     lat = part > 0
     t_lat = jnp.where(lat, t, 0)
     along = dot((t_lat * x - apex[0], t_lat * y - apex[1], t_lat - apex[2]), u)
     # The base plane: (t (x, y, 1) - base) . u = 0.
-    d_u = dot(d, u)
+    d_u, d_perp, v_par, v_perp = _meridian_terms(frame, x, y)
     facing = d_u > 0  # the cap's outward normal -u faces the camera
     t_plane = dot(base, u) / jnp.where(facing, d_u, 1)
     use_plane = facing & (t_plane > 0) & lat & (along < -h)
     # The vertex of the lateral quadratic, for rays that miss (origin 0, apex frame).
-    v_par = dot(apex, u)
-    d_perp = (x - d_u * u[0], y - d_u * u[1], 1 - d_u * u[2])
-    v_perp = (apex[0] - v_par * u[0], apex[1] - v_par * u[1], apex[2] - v_par * u[2])
     qa = cos * cos * dot(d_perp, d_perp) - sin * sin * d_u * d_u
     qb = -(cos * cos * dot(d_perp, v_perp) - sin * sin * d_u * v_par)
     bowl = qa > 0  # otherwise the quadratic has no minimum: take the ray's point at the apex depth
@@ -468,14 +464,22 @@ def _extended_depth_values(frame, x, y, capped):
     return depth, jnp.where(real | lat, 0, gap), equation
 
 
-def _gap_at(frame, x, y, s):
-    """How far the point at depth `s` of ray (x, y, 1) lies outside the lower nappe, in the
-    meridian half-plane: rho cos(alpha) + zeta sin(alpha), floored at 0 (metres)."""
-    u, apex, cos, sin = frame["u"], frame["apex"], frame["cos"], frame["sin"]
+def _meridian_terms(frame, x, y):
+    """The ray direction d = (x, y, 1) and the apex v split along the axis u and across it:
+    (d.u, d_perp, v.u, v_perp)."""
+    u, apex = frame["u"], frame["apex"]
     d_u = dot((x, y, jnp.ones_like(x)), u)
     d_perp = (x - d_u * u[0], y - d_u * u[1], 1 - d_u * u[2])
     v_par = dot(apex, u)
     v_perp = (apex[0] - v_par * u[0], apex[1] - v_par * u[1], apex[2] - v_par * u[2])
+    return d_u, d_perp, v_par, v_perp
+
+
+def _gap_at(frame, x, y, s):
+    """How far the point at depth `s` of ray (x, y, 1) lies outside the lower nappe, in the
+    meridian half-plane: rho cos(alpha) + zeta sin(alpha), floored at 0 (metres)."""
+    cos, sin = frame["cos"], frame["sin"]
+    d_u, d_perp, v_par, v_perp = _meridian_terms(frame, x, y)
     zeta = s * d_u - v_par
     perp = tuple(s * di - vi for di, vi in zip(d_perp, v_perp))
     rho2 = dot(perp, perp)
@@ -508,7 +512,7 @@ def _implicit_depth(frame, x, y, depth, equation):
     dtype = depth.dtype
     eps, tiny = jnp.finfo(dtype).eps, jnp.finfo(dtype).tiny
     moves = equation != _FIXED
-    s = jnp.where(moves, depth, 0)
+    s = depth  # a fixed depth is 0
     d = (x, y, jnp.ones_like(x))
     u, apex, base = frame["u"], frame["apex"], frame["base"]
     cos2 = frame["cos"] * frame["cos"]
