@@ -41,6 +41,14 @@ _INIT_SMOOTH_PX = 2.0
 _INIT_SAMPLES = 3000
 
 
+# The fits repeated for every candidate axis (`_cones_given_axes`, `cones_from_widths`: each
+# (axes, points) in size) read a uniform subsample of this many of those points, and of the
+# normals. The cap's plane and disc moments and the apex's fits, once each, keep all
+# _INIT_SAMPLES: a cap's centre from a third of a thousand points is off by some 4% of its radius
+# (tests/test_init.py::test_cone_from_cap_on_a_visible_cap).
+_AXIS_SAMPLES = 1000
+
+
 # The baseline of `surface_samples`' finite differences, pixels, at _INIT_SMOOTH_PX.
 _INIT_BASELINE_PX = 4
 
@@ -524,13 +532,24 @@ def initial_candidates(obs: Observation, rng, capped: bool = True):
     cap = cone_from_cap(points_all, obs.noise, size, rng)
     # Each axis read from the normals, and from the silhouette's width instead: the start that
     # finds needles seen from the side and cones seen past their cap (and the cap's axis too).
-    given = _cones_given_axes(p, n, points_all, U, size)
-    widths = cones_from_widths(points_all, U if cap is None else np.vstack([U, cap[1]]), size)
+    p, n = _subsample(rng, _AXIS_SAMPLES, p, n)
+    (points,) = _subsample(rng, _AXIS_SAMPLES, points_all)
+    given = _cones_given_axes(p, n, points, U, size)
+    widths = cones_from_widths(points, U if cap is None else np.vstack([U, cap[1]]), size)
     for pair in zip(given, widths):
         candidates += pair
     if cap is not None:
         candidates += [cap, widths[-1]]
     return [c for c in candidates if c is not None and all(np.all(np.isfinite(x)) for x in c)]
+
+
+def _subsample(rng, k, *arrays):
+    """The same uniform choice of k rows of each of `arrays` (all of them where there are no
+    more than k), in their order."""
+    if len(arrays[0]) <= k:
+        return arrays
+    pick = np.sort(rng.choice(len(arrays[0]), k, replace=False))
+    return tuple(a[pick] for a in arrays)
 
 
 def distinct_starts(ranked, n, fields=lambda c: c):
