@@ -478,7 +478,7 @@ def _lock_step(problems, grid, coarse, full, starts):
             wrong = 0
             if np.all(np.isfinite(res[i])):
                 cone = make_cone(*(np.asarray(x) for x in current[i]))
-                distances = (pb.obs.dist_out, pb.obs.dist_in)
+                distances = pb.obs.distances
                 wrong = silhouette_disagreement(cone, pb.camera, pb.obs.valid, o.capped, distances)
             bad = is_bad(DEPTH, misfit, wrong, n)
             cost = float(np.sum(res[i] ** 2))

@@ -174,7 +174,7 @@ def _attempt(problem: DepthProblem, start: Start, index: int) -> Attempt:
     misfit = depth_misfit(res[:n], np.asarray(refined.data.depth_w, np.float64)[:n], obs.noise)
     wrong = 0
     if np.all(np.isfinite(res)):
-        distances = (obs.dist_out, obs.dist_in)
+        distances = obs.distances
         wrong = silhouette_disagreement(
             cone_of(model, theta), problem.camera, obs.valid, o.capped, distances
         )

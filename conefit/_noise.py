@@ -37,24 +37,27 @@ def depth_step(z) -> float:
     z = np.asarray(z, np.float64)
     if len(z) > _STEP_SAMPLES:
         z = z[:: len(z) // _STEP_SAMPLES]
-    step = _grid_step(z)
+    levels = np.unique(z)
+    step = _grid_step(levels, len(z))
     if step == 0 and len(z) and np.all(z > 0):
-        inverse = _grid_step(1 / z)
-        step = inverse * float(np.median(z)) ** 2
+        # np.unique(1 / z) from z's own levels: 1 / x is monotone in floating point too, so
+        # the reversed reciprocals are sorted, and only their repeats need to go.
+        inverse = 1 / levels[::-1]
+        inverse = inverse[np.concatenate([[True], inverse[1:] != inverse[:-1]])]
+        step = _grid_step(inverse, len(z)) * float(np.median(z)) ** 2
     return step
 
 
-def _grid_step(z) -> float:
-    """The step q of the grid the values `z` lie on, every one of them a + k q for an integer
-    k (k up to 65535), or 0 if they are not on one. The step is read from the gaps between
-    distinct values: their mean among those under 1.5x the least (a float32 copy rounds each
-    level by up to 6e-8 relative, 1e-4 of a millimetre step at 1 m and 1e-3 of a 0.1 mm one;
-    the mean of adjacent gaps telescopes, where their median is off by one rounding), then a
-    line through (k, level) fixes it; the levels must lie within _STEP_TOLERANCE steps of that
-    line. Values with float noise have a least gap near their rounding, and more than 65536
-    such gaps across their span: 0."""
-    levels = np.unique(z)
-    if len(levels) == 2 and len(z) >= 20:
+def _grid_step(levels, n) -> float:
+    """The step q of the grid that n values lie on (`levels`: their distinct values, sorted),
+    every one of them a + k q for an integer k (k up to 65535), or 0 if they are not on one.
+    The step is read from the gaps between distinct values: their mean among those under 1.5x
+    the least (a float32 copy rounds each level by up to 6e-8 relative, 1e-4 of a millimetre
+    step at 1 m and 1e-3 of a 0.1 mm one; the mean of adjacent gaps telescopes, where their
+    median is off by one rounding), then a line through (k, level) fixes it; the levels must
+    lie within _STEP_TOLERANCE steps of that line. Values with float noise have a least gap
+    near their rounding, and more than 65536 such gaps across their span: 0."""
+    if len(levels) == 2 and n >= 20:
         return float(levels[1] - levels[0])  # a flat patch square to the view, in two steps
     if len(levels) < 3:
         return 0.0

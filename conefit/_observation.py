@@ -9,6 +9,7 @@ import dataclasses
 import functools
 import math
 import threading
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -21,6 +22,17 @@ from ._programs import pixel_rays_at
 # Half-planes of the observed silhouette's convex hull (`_observed_hull`) that `hull_hinge`
 # tests against: a fixed number, so that `DepthData` has one static shape for every image.
 _HULL_EDGES = 128
+
+
+class Distances(NamedTuple):
+    """L2 distance transforms (`cv2.DIST_L2`, 5x5 mask) of a silhouette's outside (`out`: each
+    pixel's distance from the silhouette) and inside (`inside`: from the background), on the
+    window `box` of the image that holds the silhouette with at least 2 pixels around it (the
+    whole image where `box` is): every pixel outside `box` lies more than 1.5 px outside."""
+
+    out: np.ndarray
+    inside: np.ndarray
+    box: tuple[slice, slice]
 
 
 @dataclasses.dataclass
@@ -41,10 +53,8 @@ class Observation:
     occluding: (
         np.ndarray
     )  # (H, W) bool: within _OCCLUSION_PX of a depth jump inside the object (open cones)
-    dist_out: (
-        np.ndarray
-    )  # (H, W) float32: L2 distance transforms of ~valid and of valid (`silhouette_disagreement`)
-    dist_in: np.ndarray
+    distances: Distances  # of the observed silhouette, on `box` (`silhouette_disagreement`)
+    box: tuple[slice, slice]  # the valid pixels' bounding box, grown by `box_margin`
     planar: tuple | None = None  # `_plane_tests`, once asked
     noise_given: bool = False  # whether `noise` is the caller's, not the image's estimate
 
@@ -124,19 +134,23 @@ def observe_depth(
     check_background_value(depth, valid)
     depth = np.where(valid, depth, 0.0)
     x, y = pixel_rays_host(camera)
+    width = 3 * sigma + 2
+    b = int(math.ceil(width))  # the band's reach, whole pixels
+    # Everything below looks at most b pixels past a valid pixel (the band, the distance
+    # transforms within its width, the dilations), or only at valid pixels and their
+    # neighbours (the noise, the occluding edges): it runs on the valid pixels' bounding box
+    # grown by b + 2 (`box`), the same numbers as on the whole image at a fraction of it.
+    box = valid_box(valid, b + 2)
+    v, z = valid[box], depth[box]
     # Invalid pixels inside the hull of the valid ones see the cone (`enclosed_pixels`): they are
     # neither background nor depth. The silhouette's pixels are those of `valid | enclosed`,
     # and the band leaves the enclosed ones out: read as background, a dropout inside the
     # object would pull the rim towards the hole and fail the rendered-mask check
     # (tests/test_fit.py::test_lost_depth_inside_the_object_is_not_background).
-    hull = _valid_hull(valid, x, y, camera)
-    enclosed = enclosed_pixels(valid, x, y, camera, hull)
-    m = (valid | enclosed).astype(np.uint8)
-    dist_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
-    dist_in = cv2.distanceTransform(m, cv2.DIST_L2, 5)
-    width = 3 * sigma + 2
-    b = int(math.ceil(width))  # the band's reach, whole pixels
-    band = np.where(valid, dist_in <= width, dist_out <= width) & ~enclosed
+    hull = _valid_hull(valid, x, y, camera, box)
+    enclosed = enclosed_pixels(valid, x, y, camera, hull)[box]
+    distances = silhouette_distances(v | enclosed, box)
+    band = np.where(v, distances.inside <= width, distances.out <= width) & ~enclosed
     # Nor the pixels within the band's width of where lost depth inside the hull meets invalid
     # pixels outside it: where lost depth (an occluder masked out) crosses the silhouette's
     # edge, the valid pixels' hull closes the gap with a chord, inside the cone's curved edge
@@ -148,17 +162,18 @@ def observe_depth(
     # more from the band.
     if enclosed.any():
         cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-        crossing = enclosed & cv2.dilate((~valid & ~enclosed).astype(np.uint8), cross).astype(bool)
+        crossing = enclosed & cv2.dilate((~v & ~enclosed).astype(np.uint8), cross).astype(bool)
         if crossing.any():
             disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * b + 1, 2 * b + 1))
             band &= ~cv2.dilate(crossing.astype(np.uint8), disc).astype(bool)
     # Where the object reaches the image border its silhouette is not seen: the pixels there
     # say nothing about where the cone ends, so they are left out of the band.
-    border = np.zeros_like(valid)
-    border[:b] = border[-b:] = True
-    border[:, :b] = border[:, -b:] = True
+    H, W = valid.shape
+    rows = np.arange(H)[box[0], None]
+    cols = np.arange(W)[None, box[1]]
+    border = (rows < b) | (rows >= H - b) | (cols < b) | (cols >= W - b)
     near_cut = cv2.dilate(
-        (valid & border).astype(np.uint8), np.ones((2 * b + 1, 2 * b + 1), np.uint8)
+        (v & border).astype(np.uint8), np.ones((2 * b + 1, 2 * b + 1), np.uint8)
     ).astype(bool)
     band &= ~near_cut
     # Floored at _NOISE_FLOOR of the depth: a plane rendered in float64 has second differences
@@ -168,33 +183,64 @@ def observe_depth(
     # sensor's disparity, see `depth_step`), whose error, uniform in [-q/2, q/2], is
     # q / sqrt(12) rms: on a smooth surface most second differences of such depths are 0
     # (tests/test_fit.py::test_depth_rounded_to_a_grid_converges).
+    zv = z[v]
     given = noise is not None
     if not given:
         noise = max(
-            image_noise(depth, valid),
-            _NOISE_FLOOR * (float(np.median(depth[valid])) if valid.any() else 0.0),
-            depth_step(depth[valid]) / math.sqrt(12),
+            image_noise(z, v),
+            _NOISE_FLOOR * (float(np.median(zv)) if len(zv) else 0.0),
+            depth_step(zv) / math.sqrt(12),
         )
     hull_n, hull_d = _observed_hull(valid, x, y, camera, hull)
     touches = valid[0].any() or valid[-1].any() or valid[:, 0].any() or valid[:, -1].any()
-    z_floor = -1e30 if touches or not valid.any() else FRONT_FLOOR * float(depth[valid].min())
+    z_floor = -1e30 if touches or not len(zv) else FRONT_FLOOR * float(zv.min())
     # Only an open cone can hide part of itself inside its silhouette (see `occluding_pixels`).
-    occluding = np.zeros_like(valid) if capped else occluding_pixels(depth, valid, noise)
+    occluding = np.zeros_like(valid)
+    if not capped:
+        occluding[box] = occluding_pixels(z, v, noise)
+    band_full = np.zeros_like(valid)
+    band_full[box] = band
     return Observation(
         valid,
         depth,
         x,
         y,
-        band,
+        band_full,
         noise,
         hull_n,
         hull_d,
         z_floor,
         bool(touches),
         occluding,
-        dist_out,
-        dist_in,
+        distances,
+        box,
         noise_given=given,
+    )
+
+
+def valid_box(valid, margin) -> tuple[slice, slice]:
+    """The bounding box of `valid`'s True pixels grown by `margin` (clipped to the image): row
+    and column slices; the whole image where none is True."""
+    rows, cols = np.nonzero(valid.any(1))[0], np.nonzero(valid.any(0))[0]
+    if not len(rows):
+        return np.s_[:, :]
+    H, W = valid.shape
+    return (
+        slice(max(rows[0] - margin, 0), min(rows[-1] + margin + 1, H)),
+        slice(max(cols[0] - margin, 0), min(cols[-1] + margin + 1, W)),
+    )
+
+
+def silhouette_distances(silhouette, box) -> Distances:
+    """`Distances` of a silhouette held whole in the window `box` of the image (`silhouette`: that
+    window, bool), at least 2 pixels from the window's edges except where they are the image's.
+    Within the window they are the whole image's transforms to the bit wherever a pixel lies
+    within the window's margin of the silhouette (a shortest 5x5-mask path between two pixels
+    stays within their bounding box; the farthest pixels' sums can round differently), and the
+    inside's everywhere."""
+    m = silhouette.astype(np.uint8)
+    return Distances(
+        cv2.distanceTransform(1 - m, cv2.DIST_L2, 5), cv2.distanceTransform(m, cv2.DIST_L2, 5), box
     )
 
 
@@ -282,14 +328,16 @@ def ideal_px(camera, ray_x, ray_y, rows, cols):
     return np.stack([fx * ray_x[rows, cols] + cx, fy * ray_y[rows, cols] + cy], axis=-1)
 
 
-def _valid_hull(valid, ray_x, ray_y, camera):
+def _valid_hull(valid, ray_x, ray_y, camera, box=np.s_[:, :]):
     """(rows, cols, ideal pixel positions) of the valid pixels on the edge of their set, and the
     indices of those on its convex hull (`cv2.convexHull` of the float32 positions), None where
-    there are fewer than 3: what `enclosed_pixels` and `_observed_hull` both start from."""
-    edge = valid & ~cv2.erode(
-        valid.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0
-    ).astype(bool)
+    there are fewer than 3: what `enclosed_pixels` and `_observed_hull` both start from. `box`:
+    a window of the image that holds every valid pixel, with a pixel around them except at the
+    image's border (`valid_box`), for the erosion to run on."""
+    v = valid[box]
+    edge = v & ~cv2.erode(v.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0).astype(bool)
     vi, ui = np.nonzero(edge)
+    vi, ui = vi + (box[0].start or 0), ui + (box[1].start or 0)
     pts = ideal_px(camera, ray_x, ray_y, vi, ui)
     if len(pts) < 3:
         return vi, ui, pts, None

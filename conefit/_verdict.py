@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import dataclasses
 
-import cv2
 import numpy as np
 import optimistix as optx
 
 from ._noise import MIN_CONVERGED_PIXELS
+from ._observation import silhouette_distances, valid_box
 from ._render import render_mask
 from ._result import RESULTS
 
@@ -106,15 +106,18 @@ def silhouette_disagreement(cone, camera, mask, capped, distances=None) -> int:
     from the observed edge. The misfit test sees only the observed pixels and the band only
     pixels near the observed edge: a needle fitted with its axis flipped (apex where the base
     is) explains both while its rendered silhouette covers other pixels
-    (tests/test_adversarial.py). `distances`: the L2 distance transforms of `mask`'s outside
-    and inside, where the caller has them (`observe_depth` leaves out of both the invalid
-    pixels that the valid ones enclose, which count neither way)."""
+    (tests/test_adversarial.py). `distances`: the silhouette's `Distances`, where the caller
+    has them (`observe_depth` leaves out of both the invalid pixels that the valid ones
+    enclose, which count neither way); they hold every pixel of `mask`."""
     fit = np.asarray(render_mask(cone, camera, capped=capped))
     if distances is None:
-        m = mask.astype(np.uint8)
-        distances = (
-            cv2.distanceTransform(1 - m, cv2.DIST_L2, 5),
-            cv2.distanceTransform(m, cv2.DIST_L2, 5),
-        )
-    d_out, d_in = distances
-    return int(np.sum(fit & (d_out > 1.5)) + np.sum(~fit & mask & (d_in > 1.5)))
+        box = valid_box(mask, 2)
+        distances = silhouette_distances(mask[box], box)
+    box = distances.box
+    inside = fit[box]
+    # Outside the box every pixel lies more than 1.5 px from the silhouette.
+    outside = int(np.sum(fit)) - int(np.sum(inside))
+    return outside + int(
+        np.sum(inside & (distances.out > 1.5))
+        + np.sum(~inside & mask[box] & (distances.inside > 1.5))
+    )

@@ -531,6 +531,56 @@ def test_enclosed_against_opencv_point_polygon_test():
         assert not got[valid].any()
 
 
+def test_observation_on_the_valid_box_is_the_whole_image():
+    """`observe_depth` works on the valid pixels' box (`Observation.box`): its distance
+    transforms are OpenCV's on the whole image wherever they are read (the band's width; the
+    inside's everywhere), no pixel outside the box lies within the band's width of the
+    silhouette, and `silhouette_disagreement` counts what the whole image's transforms count.
+    Scenes: the object with a dropout and an occluder across its edge, cut by the image's left
+    border, and pushed into the bottom-right corner; cones off the truth, so that the count is
+    not 0."""
+    import cv2
+
+    from conefit._verdict import silhouette_disagreement
+
+    clean = depth_of(TRUTH, VISIBLE)
+    vi, ui = np.nonzero(clean > 0)
+    cv_, cu = int(np.median(vi)), int(np.median(ui))
+    holes = clean.copy()
+    holes[cv_ - 4 : cv_ + 4, cu - 4 : cu + 4] = 0
+    holes[vi.min() - 2 : vi.min() + 10, cu - 15 : cu] = 0
+    cut = np.where(np.arange(W)[None] < cu, 0.0, clean)
+    corner = np.zeros_like(clean)
+    dv, du = H - 1 - vi.max() + 6, W - 1 - ui.max() + 6
+    corner[dv:, du:] = clean[: H - dv, : W - du]
+    moved = [
+        conefit.Cone(TRUTH.base + np.array([0.03, -0.02, 0.01]), TRUTH.axis, 0.5, 0.12),
+        conefit.Cone(TRUTH.base, np.array([0.3, 0.1, 1.0]), 0.35, 0.2),
+    ]
+    for depth in (holes, cut, corner):
+        for sigma in (1.0, 2.5):
+            obs = _observation.observe_depth(depth, VISIBLE, sigma)
+            x, y = (np.asarray(a, np.float64) for a in VISIBLE.pixel_rays())
+            m = (obs.valid | _observation.enclosed_pixels(obs.valid, x, y, VISIBLE)).astype(
+                np.uint8
+            )
+            out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 5)
+            inside = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+            box, width = obs.box, 3 * sigma + 2
+            near = out[box] <= width + 2
+            np.testing.assert_array_equal(obs.distances.out[near], out[box][near])
+            np.testing.assert_array_equal(obs.distances.inside, inside[box])
+            outside_box = np.ones(m.shape, bool)
+            outside_box[box] = False
+            assert np.all(out[outside_box] > width)  # the band's reach, and the 1.5 px
+            for cone in moved:
+                fit = np.asarray(conefit.render_mask(cone, VISIBLE))
+                whole = int(np.sum(fit & (out > 1.5)) + np.sum(~fit & obs.valid & (inside > 1.5)))
+                got = silhouette_disagreement(cone, VISIBLE, obs.valid, True, obs.distances)
+                assert got == whole and whole > 0, (got, whole)
+        assert obs.box != np.s_[:, :]  # a window, not the whole image
+
+
 @pytest.mark.parametrize("background", [1e10, 65.535])
 def test_background_value_left_in_is_refused(background):
     """A background value left in the image is refused with a ValueError that names it.
