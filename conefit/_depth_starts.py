@@ -87,7 +87,7 @@ def _ranked_candidates(problem: DepthProblem) -> list[Start]:
     `linearise_depth`, which the coarse round compiles anyway (a residuals-only program would
     be one more compile), and the winner's coarse round starts from it."""
     o = problem.options
-    starts, costs = [], []
+    starts = []
     for base_c, u_c, h, r in initial_candidates(problem.obs, np.random.default_rng(0), o.capped):
         base_w, u_w = to_world(problem.camera, base_c, u_c)
         # numpy fields, which the compiled calls take as they are: the same numbers as device
@@ -96,10 +96,14 @@ def _ranked_candidates(problem: DepthProblem) -> list[Start]:
         cand = make_cone(*(np.asarray(x, o.param_dtype) for x in (base_w, u_w, h, r)))
         model = problem.model(cand, o.free)
         lin = linearise_depth(model, problem.coarse, initial_at(model, o.param_dtype))
-        res = np.asarray(lin[1], np.float64)
+        starts.append(Start(cand, o.free, coarse=lin))
+    # Read once every candidate's linearisation is dispatched: each runs while the host makes
+    # the next one's call.
+    costs = []
+    for start in starts:
+        res = np.asarray(start.coarse[1], np.float64)
         if problem.robust is not None:
             res = np.sort(res**2)[: int(0.9 * len(res))]
-        starts.append(Start(cand, o.free, coarse=lin))
         costs.append(float(np.sum(res**2)))
     ranked = rank_starts(
         starts, costs, MAX_STARTS, lambda s: (s.cone.base, s.cone.direction, s.cone.height,
