@@ -349,7 +349,11 @@ class Camera(eqx.Module):
         return jnp.broadcast_arrays(u, v)
 
 
-def map_pixel_rays(camera: Camera, dtype, fn):
+# `map_pixel_rays` with `rows`: rows of pixels per block.
+BLOCK_ROWS = 16
+
+
+def map_pixel_rays(camera: Camera, dtype, fn, rows=None):
     """`fn(x, y)` over every pixel's ray (`camera.pixel_rays(dtype)`), for image-sized work.
 
     Where the camera has no distortion (a run-time branch), the rays are `(u - cx) / fx` and
@@ -358,16 +362,42 @@ def map_pixel_rays(camera: Camera, dtype, fn):
     benchmarks/bench_render.py). The derivative with respect to `dist` is still that of the
     undistortion at zero distortion (`_rays_at_zero_distortion`), so both branches agree in value
     and derivative.
+
+    `rows`: `(lo, hi)`, pixel rows (run-time values) outside which `fn` is 0 (False): without
+    distortion the image is then traced in blocks of BLOCK_ROWS rows, and a block wholly
+    outside them is 0 without tracing its rays (a NaN bound skips nothing). `fn` must work
+    element by element.
     """
 
     def pinhole(camera):
         cam = jax.tree.map(lambda a: a.astype(dtype), camera)
+        if rows is not None:
+            return _pinhole_blocks(cam, fn, *rows)
         return fn(*_rays_at_zero_distortion(cam.dist, *cam._normalised(*cam._pixel_grid())))
 
     def lens(camera):
         return fn(*camera.pixel_rays(dtype))
 
     return jax.lax.cond(jnp.any(camera.dist != 0), lens, pinhole, camera)
+
+
+def _pinhole_blocks(cam, fn, lo, hi):
+    """`map_pixel_rays`' pinhole branch in blocks of BLOCK_ROWS rows, those outside [lo, hi] 0."""
+    H, W = cam.height, cam.width
+    blocks = -(-H // BLOCK_ROWS)
+    u = jnp.arange(W, dtype=cam.dtype)[None, :]
+
+    def block(b):
+        first = b * BLOCK_ROWS
+        v = (first + jnp.arange(BLOCK_ROWS)).astype(cam.dtype)[:, None]
+        x, y = _rays_at_zero_distortion(cam.dist, *cam._normalised(*jnp.broadcast_arrays(u, v)))
+        out = jax.eval_shape(fn, x, y)
+        v0 = first.astype(cam.dtype)
+        outside = (v0 + (BLOCK_ROWS - 1) < lo) | (v0 > hi)
+        return jax.lax.cond(outside, lambda: jnp.zeros(out.shape, out.dtype), lambda: fn(x, y))
+
+    image = jax.lax.map(block, jnp.arange(blocks))
+    return image.reshape((blocks * BLOCK_ROWS, W) + image.shape[3:])[:H]
 
 
 @jax.custom_jvp

@@ -81,7 +81,7 @@ def _render_depth(cone, camera, capped):
         t, _, part = _hits_along(frame, x, y, capped)
         return jnp.where(part > 0, t, 0)
 
-    return map_pixel_rays(camera, dtype, depth)
+    return map_pixel_rays(camera, dtype, depth, image_rows(cone, camera, dtype))
 
 
 def render_mask(cone: Cone, camera: Camera, *, capped: bool = True) -> Bool[Array, "height width"]:
@@ -95,7 +95,28 @@ def render_mask(cone: Cone, camera: Camera, *, capped: bool = True) -> Bool[Arra
 def _render_mask(cone, camera, capped):
     dtype = _common_dtype(cone, camera)
     frame = camera_frame(cone, camera, dtype)
-    return map_pixel_rays(camera, dtype, lambda x, y: _hits_along(frame, x, y, capped)[2] > 0)
+    hit = lambda x, y: _hits_along(frame, x, y, capped)[2] > 0
+    return map_pixel_rays(camera, dtype, hit, image_rows(cone, camera, dtype))
+
+
+# How far past the rows of the cone's image (pixels) `image_rows` reaches: the bounds' own
+# rounding is some eps |c| pixels, the rays' hit tests near the rim a few eps of the depth.
+_ROWS_SLACK_PX = 2.0
+
+
+def image_rows(cone, camera, dtype):
+    """(lo, hi): ideal pixel rows that hold every pixel whose ray can meet the cone, from the
+    exact bounds of its silhouette (`silhouette`: the rim's ellipse, its centre c and shape S,
+    reaches rows c_y +- sqrt(S_yy), and the apex's image a_y), widened by _ROWS_SLACK_PX; the
+    whole line (-inf, inf) unless the cone lies wholly in front of the camera. The renders
+    skip the rows outside (`map_pixel_rays`)."""
+    sil = silhouette(cone, camera, dtype)
+    c, a = sil["c"], sil["a"]
+    half = jnp.sqrt(jnp.maximum(sil["S"][1, 1], 0))
+    lo = jnp.minimum(c[1] - half, a[1]) - _ROWS_SLACK_PX
+    hi = jnp.maximum(c[1] + half, a[1]) + _ROWS_SLACK_PX
+    inf = jnp.asarray(jnp.inf, dtype)
+    return jnp.where(sil["in_front"], lo, -inf), jnp.where(sil["in_front"], hi, inf)
 
 
 def silhouette(cone: Cone, camera: Camera, dtype):

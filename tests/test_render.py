@@ -791,6 +791,54 @@ def test_vmap_over_cones_equals_loop():
         )
 
 
+def test_renders_skip_only_rows_the_cone_cannot_reach(monkeypatch):
+    """Without distortion `render_depth` and `render_mask` trace only the blocks of rows within
+    the rows of the cone's image (`_render.image_rows`, `_camera.map_pixel_rays`). On 40 random
+    cones about a camera at the origin (10 blocks of rows; cones in view, across the image's
+    border, partly behind the camera, seen along the axis, capped and open) they hit exactly
+    the pixels where `conefit.intersect` on every pixel's ray hits, no pixel of a skipped
+    block is one, and the depths are those of the same render with nothing skipped to float32
+    rounding (the same arithmetic fused into other loops: measured up to 12 eps of the depth,
+    where the quadratic's discriminant cancels; 32 eps allowed). Every cone skips some block or
+    reaches behind the camera (the test is not moot)."""
+    from conefit import _camera, _render
+
+    w, h = 64, 10 * _camera.BLOCK_ROWS
+    cam = conefit.Camera(60.0, 60.0, (w - 1) / 2, (h - 1) / 2, w, h)
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(u.shape)], -1)
+    rays = jnp.asarray(rays, jnp.float32)
+    rng = np.random.default_rng(7)
+    cones = []
+    for k in range(40):
+        base = rng.normal([0.0, 0.0, 2.0], [0.6, 1.2, 1.0])
+        axis = -base if k % 8 == 0 else rng.normal(size=3)  # k % 8 == 0: seen along the axis
+        height, radius = rng.uniform(0.1, 1.5), rng.uniform(0.05, 0.8)
+        fields = (base, axis, height, radius)
+        cones.append(conefit.Cone(*(jnp.asarray(x, jnp.float32) for x in fields)))
+    rendered = [(render_depth(c, cam, capped=k % 3 != 0), k % 3 != 0) for k, c in enumerate(cones)]
+    inf = jnp.asarray(jnp.inf, jnp.float32)
+    monkeypatch.setattr(_render, "image_rows", lambda cone, camera, dtype: (-inf, inf))
+    whole = jax.jit(_render._render_depth.__wrapped__, static_argnames="capped")
+    skipped = 0
+    for cone, (depth, capped) in zip(cones, rendered):
+        depth = np.asarray(depth)
+        want = np.asarray(conefit.intersect(cone, jnp.zeros(3), rays, capped=capped).part) > 0
+        np.testing.assert_array_equal(depth > 0, want)
+        mask = np.asarray(conefit.render_mask(cone, cam, capped=capped))
+        np.testing.assert_array_equal(mask, want)
+        full = np.asarray(whole(cone, cam, capped))
+        np.testing.assert_allclose(depth, full, rtol=32 * EPS[np.dtype("float32")], atol=0)
+        monkeypatch.undo()
+        lo, hi = (float(x) for x in _render.image_rows(cone, cam, jnp.float32))
+        monkeypatch.setattr(_render, "image_rows", lambda cone, camera, dtype: (-inf, inf))
+        first = np.arange(0, h, _camera.BLOCK_ROWS)
+        outside = (first + _camera.BLOCK_ROWS - 1 < lo) | (first > hi)
+        assert not want[np.repeat(outside, _camera.BLOCK_ROWS)[:h]].any()
+        skipped += bool(outside.any()) or not np.isfinite(lo)
+    assert skipped == len(cones)
+
+
 @pytest.mark.parametrize("name", ["above", "below-lens"])
 def test_float32_stays_float32_under_x64(name):
     assert jax.config.jax_enable_x64
