@@ -11,6 +11,9 @@ view). Reported, all in the same run:
 - the seed's textbook intersection in vectorised numpy float32 (`numpy_reference.py`) on the
   same rays, and the same intersection written in the cone's local frame, structure of arrays
   (`local_frame_intersect`): the baselines of the "render_depth float32 >= 8x numpy" target;
+- a cone filling the frame (5x the size, its base 0.3 m lower) at 640x480 float32 with its own
+  local-frame numpy baseline: the renders skip the row blocks outside the cone's image, and
+  here there are none;
 - Open3D (optional: skipped with a note if it does not import): `TriangleMesh.create_cone`
   at resolution 16 (split 1), 1024 (split 1 and 8) and 4096 (split 8), moved to the same
   pose, cast with `RaycastingScene.cast_rays` on the same rays ((N, 6) float32, direction
@@ -216,6 +219,23 @@ def main(argv=None):
                     row.pop("depth"), ref[W]
                 )
 
+    # A cone that fills the frame (the scene's cone 5x the size, its base 0.3 m lower): the
+    # renders skip the rows outside the cone's image, here none, so this is the per-ray rate.
+    fill_rows = []
+    cone, camera, f = make_scene(640, 480, np.float32)
+    big = (np.asarray(BASE) + (0.0, 0.3, 0.0), AXIS, 5 * HEIGHT, 5 * RADIUS)
+    cone = conefit.Cone(*(jnp.asarray(x, np.float32) for x in big))
+    compiled, ct = timed_compile(conefit.render_depth, cone, camera)
+    times = run_times(compiled, cone, camera, repeats=args.repeats)
+    hits = np.asarray(compiled(cone, camera)) > 0
+    rows_hit, pixels_hit = int(hits.any(axis=1).sum()), int(hits.sum())
+    fill_rows.append(timing_row("conefit.render_depth 640x480", "float32", ct, times, 640 * 480))
+    d = pixel_directions(640, 480, f, np.float32)
+    np_fn = lambda d=d: local_frame_intersect(*big, np.zeros_like(d), d)  # noqa: E731
+    times = run_times(np_fn, repeats=max(3, args.repeats // 4), warmup=1)
+    fill_rows.append(timing_row("numpy local frame 640x480", "float32", None, times, 640 * 480))
+    fill_ratio = fill_rows[0]["rate"] / fill_rows[1]["rate"]
+
     o3d_rows, note = ([], "Open3D skipped (--no-open3d).")
     if not args.no_open3d:
         _, _, f = make_scene(640, 480, np.float32)
@@ -276,7 +296,28 @@ def main(argv=None):
         "Depth errors are against conefit.render_depth float64 at the same size, "
         "on pixels both hit.",
         "",
+        f"The cone filling the frame (5x the size, height {5 * HEIGHT:g} m, radius "
+        f"{5 * RADIUS:g} m, its base 0.3 m lower): its image on {rows_hit} of the 480 rows and "
+        f"{pixels_hit} of the 307200 pixels, so that the renders skip no block of rows.",
+        "",
     ]
+    out.append(
+        table(
+            ("path", "dtype", "compile / setup s", "median ms", "rays/s (median)", "vs numpy"),
+            [
+                [
+                    r["label"],
+                    r["dtype"],
+                    "-" if r["setup"] is None else f"{r['setup']:.2f}",
+                    f"{r['med'] * 1e3:.2f}",
+                    fmt_rate(r["rate"]),
+                    f"{r['rate'] / fill_rows[1]['rate']:.1f}x",
+                ]
+                for r in fill_rows
+            ],
+        )
+    )
+    out.append("")
 
     r32 = next(
         r for r in rows if r["label"] == "conefit.render_depth 640x480" and r["dtype"] == "float32"
@@ -287,7 +328,8 @@ def main(argv=None):
     out.append(
         f"- render_depth float32 640x480 >= 8x numpy float32: {ratio:.1f}x the textbook path, "
         f"{local:.1f}x the local-frame one -> {'met' if local >= 8 else 'NOT met'} "
-        "(against the local frame)"
+        f"(against the local frame); the cone filling the frame {fill_ratio:.1f}x -> "
+        f"{'met' if fill_ratio >= 8 else 'NOT met'}"
     )
     for label in ("render_depth", "render_mask", "render_soft_mask"):
         for dtype in ("float32", "float64"):
