@@ -62,12 +62,18 @@ class Observation:
     def valid_rc(self) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols) of the valid pixels, row by row: `np.nonzero(valid)`, computed once for
         the stages that read it (the residual data, the plane tests, the disc's start)."""
-        return np.nonzero(self.valid)
+        return self._nonzero_in_box(self.valid)
 
     @functools.cached_property
     def band_rc(self) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols) of the silhouette band's pixels: `np.nonzero(band)`, computed once."""
-        return np.nonzero(self.band)
+        return self._nonzero_in_box(self.band)
+
+    def _nonzero_in_box(self, image) -> tuple[np.ndarray, np.ndarray]:
+        """`np.nonzero(image)` of an image whose True pixels all lie in `box`, from the box
+        alone (row by row there is row by row in the image)."""
+        rows, cols = np.nonzero(image[self.box])
+        return rows + (self.box[0].start or 0), cols + (self.box[1].start or 0)
 
 
 # The last few cameras' pixel rays on the host, by intrinsics: fits of a sequence of images
