@@ -54,7 +54,6 @@ class Observation:
         np.ndarray
     )  # (H, W) bool: within _OCCLUSION_PX of a depth jump inside the object (open cones)
     distances: Distances  # of the observed silhouette, on `box` (`silhouette_disagreement`)
-    box: tuple[slice, slice]  # the valid pixels' bounding box, grown by `box_margin`
     planar: tuple | None = None  # `_plane_tests`, once asked
     noise_given: bool = False  # whether `noise` is the caller's, not the image's estimate
 
@@ -62,18 +61,18 @@ class Observation:
     def valid_rc(self) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols) of the valid pixels, row by row: `np.nonzero(valid)`, computed once for
         the stages that read it (the residual data, the plane tests, the disc's start)."""
-        return self._nonzero_in_box(self.valid)
+        return nonzero_in(self.valid[self.box], self.box)
 
     @functools.cached_property
     def band_rc(self) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols) of the silhouette band's pixels: `np.nonzero(band)`, computed once."""
-        return self._nonzero_in_box(self.band)
+        return nonzero_in(self.band[self.box], self.box)
 
-    def _nonzero_in_box(self, image) -> tuple[np.ndarray, np.ndarray]:
-        """`np.nonzero(image)` of an image whose True pixels all lie in `box`, from the box
-        alone (row by row there is row by row in the image)."""
-        rows, cols = np.nonzero(image[self.box])
-        return rows + (self.box[0].start or 0), cols + (self.box[1].start or 0)
+    @property
+    def box(self) -> tuple[slice, slice]:
+        """The valid pixels' bounding box, grown by the band's reach + 2 (`observe_depth`):
+        every valid and band pixel lies in it."""
+        return self.distances.box
 
 
 # The last few cameras' pixel rays on the host, by intrinsics: fits of a sequence of images
@@ -219,7 +218,6 @@ def observe_depth(
         bool(touches),
         occluding,
         distances,
-        box,
         noise_given=given,
     )
 
@@ -235,6 +233,14 @@ def valid_box(valid, margin) -> tuple[slice, slice]:
         slice(max(rows[0] - margin, 0), min(rows[-1] + margin + 1, H)),
         slice(max(cols[0] - margin, 0), min(cols[-1] + margin + 1, W)),
     )
+
+
+def nonzero_in(window, box) -> tuple[np.ndarray, np.ndarray]:
+    """`np.nonzero(window)` of the window `box` of an image, as the image's rows and columns
+    (row by row in the window is row by row in the image): the image's own `np.nonzero` where
+    its True pixels all lie in the window."""
+    rows, cols = np.nonzero(window)
+    return rows + (box[0].start or 0), cols + (box[1].start or 0)
 
 
 def silhouette_distances(silhouette, box) -> Distances:
@@ -342,8 +348,7 @@ def _valid_hull(valid, ray_x, ray_y, camera, box=np.s_[:, :]):
     image's border (`valid_box`), for the erosion to run on."""
     v = valid[box]
     edge = v & ~cv2.erode(v.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0).astype(bool)
-    vi, ui = np.nonzero(edge)
-    vi, ui = vi + (box[0].start or 0), ui + (box[1].start or 0)
+    vi, ui = nonzero_in(edge, box)
     pts = ideal_px(camera, ray_x, ray_y, vi, ui)
     if len(pts) < 3:
         return vi, ui, pts, None
@@ -387,14 +392,10 @@ def enclosed_pixels(valid, ray_x, ray_y, camera, hull=None) -> np.ndarray:
     # bends the ideal hull's edges further out than that (a long straight edge near the image's
     # border), some enclosed pixels are missed and stay background: information lost, never a
     # background pixel taken for the cone.
-    rows, cols = np.nonzero(valid.any(1))[0], np.nonzero(valid.any(0))[0]
-    H, W = valid.shape
-    r0, r1 = max(rows[0] - 3, 0), min(rows[-1] + 4, H)
-    c0, c1 = max(cols[0] - 3, 0), min(cols[-1] + 4, W)
-    qi, qu = np.nonzero(~valid[r0:r1, c0:c1])
+    box = valid_box(valid, 3)
+    qi, qu = nonzero_in(~valid[box], box)
     if len(qi) == 0:
         return out
-    qi, qu = qi + r0, qu + c0
     q = ideal_px(camera, ray_x, ray_y, qi, qu)
     k = np.searchsorted(ang, np.arctan2(q[:, 1] - c[1], q[:, 0] - c[0]), side="right") - 1
     k = np.where(k < 0, len(v) - 1, k)

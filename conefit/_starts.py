@@ -6,18 +6,14 @@ every fitter applies to its candidates (`rank_starts`, `distinct_starts`)."""
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from ._camera import Camera
+from ._observation import Observation, valid_box
 from ._result import AdvisedError
 from ._robust import irls_weights, irls_weights_rows
-
-if TYPE_CHECKING:
-    from ._observation import Observation
-
 
 # Starts tried, best first, until one ends with noise-like residuals: up to 6 of the ranked
 # candidates, skipping any that nearly repeat one already taken (`distinct_starts`). Each axis
@@ -71,13 +67,7 @@ def surface_samples(obs: Observation, rng):
     # Everything below looks at most _INIT_CROP_MARGIN pixels past a valid pixel (the blurs'
     # kernels, the erosion, the finite differences), so it runs on the valid pixels' bounding
     # box grown by that margin: the same numbers as on the whole image, at a fraction of it.
-    rows, cols = np.nonzero(obs.valid.any(1))[0], np.nonzero(obs.valid.any(0))[0]
-    H, W = obs.valid.shape
-    m = _INIT_CROP_MARGIN
-    crop = np.s_[
-        max(rows[0] - m, 0) : min(rows[-1] + m + 1, H),
-        max(cols[0] - m, 0) : min(cols[-1] + m + 1, W),
-    ]
+    crop = valid_box(obs.valid, _INIT_CROP_MARGIN)
     valid, depth, ray_x, ray_y = obs.valid[crop], obs.depth[crop], obs.ray_x[crop], obs.ray_y[crop]
     z = depth.astype(np.float32)
     zm = cv2.medianBlur(z, 5).astype(np.float64)
