@@ -816,12 +816,14 @@ def test_renders_skip_only_rows_the_cone_cannot_reach(monkeypatch):
         height, radius = rng.uniform(0.1, 1.5), rng.uniform(0.05, 0.8)
         fields = (base, axis, height, radius)
         cones.append(conefit.Cone(*(jnp.asarray(x, jnp.float32) for x in fields)))
-    rendered = [(render_depth(c, cam, capped=k % 3 != 0), k % 3 != 0) for k, c in enumerate(cones)]
+    caps = [k % 3 != 0 for k in range(len(cones))]
+    rendered = [render_depth(c, cam, capped=k) for c, k in zip(cones, caps)]
+    bounds = [[float(b) for b in _render.image_rows(c, cam, jnp.float32)] for c in cones]
     inf = jnp.asarray(jnp.inf, jnp.float32)
     monkeypatch.setattr(_render, "image_rows", lambda cone, camera, dtype: (-inf, inf))
     whole = jax.jit(_render._render_depth.__wrapped__, static_argnames="capped")
     skipped = 0
-    for cone, (depth, capped) in zip(cones, rendered):
+    for cone, depth, capped, (lo, hi) in zip(cones, rendered, caps, bounds):
         depth = np.asarray(depth)
         want = np.asarray(conefit.intersect(cone, jnp.zeros(3), rays, capped=capped).part) > 0
         np.testing.assert_array_equal(depth > 0, want)
@@ -829,9 +831,6 @@ def test_renders_skip_only_rows_the_cone_cannot_reach(monkeypatch):
         np.testing.assert_array_equal(mask, want)
         full = np.asarray(whole(cone, cam, capped))
         np.testing.assert_allclose(depth, full, rtol=32 * EPS[np.dtype("float32")], atol=0)
-        monkeypatch.undo()
-        lo, hi = (float(x) for x in _render.image_rows(cone, cam, jnp.float32))
-        monkeypatch.setattr(_render, "image_rows", lambda cone, camera, dtype: (-inf, inf))
         first = np.arange(0, h, _camera.BLOCK_ROWS)
         outside = (first + _camera.BLOCK_ROWS - 1 < lo) | (first > hi)
         assert not want[np.repeat(outside, _camera.BLOCK_ROWS)[:h]].any()
