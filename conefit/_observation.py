@@ -27,8 +27,9 @@ _HULL_EDGES = 128
 class Distances(NamedTuple):
     """L2 distance transforms (`cv2.DIST_L2`, 5x5 mask) of a silhouette's outside (`out`: each
     pixel's distance from the silhouette) and inside (`inside`: from the background), on the
-    window `box` of the image that holds the silhouette with at least 2 pixels around it (the
-    whole image where `box` is): every pixel outside `box` lies more than 1.5 px outside."""
+    window `box` of the image (the whole image where the silhouette is empty) that holds the
+    silhouette with at least 2 pixels around it: every pixel outside `box` lies more than
+    1.5 px outside."""
 
     out: np.ndarray
     inside: np.ndarray
