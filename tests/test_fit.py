@@ -557,10 +557,10 @@ def test_observation_on_the_valid_box_is_the_whole_image():
         conefit.Cone(TRUTH.base + np.array([0.03, -0.02, 0.01]), TRUTH.axis, 0.5, 0.12),
         conefit.Cone(TRUTH.base, np.array([0.3, 0.1, 1.0]), 0.35, 0.2),
     ]
+    x, y = (np.asarray(a, np.float64) for a in VISIBLE.pixel_rays())
     for depth in (holes, cut, corner):
         for sigma in (1.0, 2.5):
             obs = _observation.observe_depth(depth, VISIBLE, sigma)
-            x, y = (np.asarray(a, np.float64) for a in VISIBLE.pixel_rays())
             m = (obs.valid | _observation.enclosed_pixels(obs.valid, x, y, VISIBLE)).astype(
                 np.uint8
             )
