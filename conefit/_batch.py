@@ -426,7 +426,7 @@ def _rounds(problems, grid, coarse, full, current, active, steps) -> dict:
     that holds for every image in it."""
     o = problems[0].options
     results = {i: optx.RESULTS.successful for i in active}
-    strided = [i for i in active if problems[i].stride > 1]
+    strided = [i for i in active if problems[i].has_coarse_stage]
     if strided:
         nxt, finite, _, n, cost0, cost1 = _solve(problems, grid, current, coarse)
         for i in strided:
@@ -437,7 +437,7 @@ def _rounds(problems, grid, coarse, full, current, active, steps) -> dict:
     for k in range(o.max_rounds):
         if not running:
             break
-        warm = k > 0 or all(problems[i].stride > 1 for i in running)
+        warm = k > 0 or all(problems[i].has_coarse_stage for i in running)
         nxt, finite, result, n, cost0, cost1 = _solve(problems, grid, current, full, warm)
         still = []
         for i in running:

@@ -23,14 +23,15 @@ _RIM_SENSITIVITY = 1.0
 _MIN_RIM_PIXELS = 20
 
 
-def capped_hidden_slide(J, nd, silhouette_weight, G_depth) -> bool:
+def capped_hidden_slide(J, nd, silhouette_weight, G_depth, band_stride=1) -> bool:
     """Whether the depth residuals leave log h (the last parameter) to the silhouette and
-    fewer than _MIN_RIM_PIXELS band pixels respond to it. `G_depth`: J^T J of the depth and
-    gap rows (J[:2 nd]), whose diagonal holds their columns' squared norms."""
+    fewer than _MIN_RIM_PIXELS of the image's band pixels respond to it (J's band rows, every
+    `band_stride`-th of them, each counted for `band_stride`). `G_depth`: J^T J of the depth
+    and gap rows (J[:2 nd]), whose diagonal holds their columns' squared norms."""
     diag = np.maximum(np.diag(G_depth), 0)
     depth_info = math.sqrt(diag[-1]) / max(math.sqrt(float(np.sum(diag[:-1]))), 1e-300)
     sees_rim = np.abs(J[2 * nd :, -1]) / silhouette_weight > _RIM_SENSITIVITY
-    return depth_info < 1e-6 and int(sees_rim.sum()) < _MIN_RIM_PIXELS
+    return depth_info < 1e-6 and int(sees_rim.sum()) * band_stride < _MIN_RIM_PIXELS
 
 
 def _unit_diagonal_scale(M) -> np.ndarray:
@@ -326,7 +327,7 @@ def grid_term(forces) -> np.ndarray:
 
 
 def depth_covariance(
-    J, res, Jc, cone, depth_w, band_w, nd, free: Free, silhouette_weight, grid=None
+    J, res, Jc, cone, depth_w, band_w, nd, free: Free, silhouette_weight, grid=None, band_stride=1
 ):
     """(std, unidentified, finite, rms) of a depth fit from its linearisation at the solution
     (J, res in the layout of `depth_residuals`; Jc, cone: `cone_jacobian` there).
@@ -337,7 +338,8 @@ def depth_covariance(
     valid pixels is exact), not noise: scaled by their own variance, as a plain Gauss-Newton
     covariance would, they overstate the std of height, radius and base z several times
     (tests/test_fit_noise.py). Which directions are determined is read from the Gauss-Newton
-    Fisher matrix with the band scaled to unit variance (`field_covariance`)."""
+    Fisher matrix with the band scaled to unit variance (`field_covariance`). `band_stride`:
+    J holds every `band_stride`-th band pixel (`capped_hidden_slide`)."""
     real_d = depth_w > 0
     r_depth = res[:nd][real_d] / depth_w[real_d]
     rms = float(np.sqrt(np.mean(r_depth**2)))
@@ -357,7 +359,7 @@ def depth_covariance(
         A = A + (Jb * (curvature - 1)[:, None]).T @ Jb
         B = B + B_grid
     std, unidentified = field_covariance(fisher, Jc, cone, (A, B))
-    if free.height and capped_hidden_slide(J, nd, silhouette_weight, G_d + G_g):
+    if free.height and capped_hidden_slide(J, nd, silhouette_weight, G_d + G_g, band_stride):
         # The slide along the infinite cone is seen only through the rim, and (almost) no band
         # pixel sees the rim (outside the image, or behind the cone): the silhouette's
         # "information" on height is an artefact of where the model's rim grazes a few pixels.

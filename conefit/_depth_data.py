@@ -13,6 +13,7 @@ from . import _jit_cache
 from ._camera import Camera
 from ._depth_residuals import DepthData
 from ._model import Model
+from ._noise import MIN_CONVERGED_PIXELS
 from ._observation import Observation, ideal_px, observe_depth
 from ._options import FitOptions
 from ._programs import tangent_basis_at
@@ -48,17 +49,31 @@ def band_pixels(obs):
 
 
 def make_depth_data(
-    obs, camera, dtype, weights, capped, silhouette_weight, sigma, stride=1
+    obs, camera, dtype, weights, capped, silhouette_weight, sigma, stride=1, random_band=False
 ) -> DepthData:
-    """Residual inputs for every valid pixel and band pixel, or every `stride`-th of them
-    (the coarse stage: the same least-squares problem on a uniform subsample)."""
+    """Residual inputs for every valid pixel and band pixel, or a uniform subsample of one in
+    `stride` of them (the same least-squares problem): every `stride`-th valid pixel, and
+    every `stride`-th band pixel (the coarse stage) or, `random_band`, as many drawn at random
+    (`fit_depth`'s `max_pixels`). `weights`: None, or robust weights of the pixels taken, in
+    order."""
     vi, ui = obs.valid_rc
+    vi, ui = vi[::stride], ui[::stride]
     w = np.ones(len(vi)) if weights is None else weights
     w = w * ~obs.occluding[vi, ui]  # see `occluding_pixels` (none where capped)
-    vi, ui, w = vi[::stride], ui[::stride], w[::stride]
     n = bucket(len(vi))
     bi, bu = band_pixels(obs)
-    bi, bu = bi[::stride], bu[::stride]
+    if random_band and stride > 1:
+        # Every k-th band pixel in the image's order is a lattice that aliases with the edge:
+        # on bench_fit's scene (k = 11) it pulled the fitted silhouette outward by 0.2 px, at
+        # 2 std and the same in every noise draw. Drawn at random, the subsample's error is
+        # the pixel grid's, which the covariance's grid term counts
+        # (tests/test_fit_noise.py::test_max_pixels_error_bars_cover_the_error). Seeded by the
+        # band's size: a fit is the same every time it runs.
+        rng = np.random.default_rng(len(bi))
+        pick = np.sort(rng.choice(len(bi), -(-len(bi) // stride), replace=False))
+        bi, bu = bi[pick], bu[pick]
+    else:
+        bi, bu = bi[::stride], bu[::stride]
     nb = bucket(len(bi))
     px, py = ideal_px(camera, obs.ray_x, obs.ray_y, bi, bu).T
     # Cast by numpy (the same rounding), then handed over: `jnp.asarray` of an array of another
@@ -91,6 +106,32 @@ COARSE_PIXELS = 2000
 MIN_PIXELS = 20
 
 
+def check_max_pixels(max_pixels) -> int | None:
+    """`fit_depth`'s `max_pixels`: None, or an integer of at least MIN_CONVERGED_PIXELS (fewer
+    and no fit could be judged converged on its misfit)."""
+    if max_pixels is None:
+        return None
+    if (
+        isinstance(max_pixels, (bool, np.bool_))
+        or not isinstance(max_pixels, (int, np.integer))
+        or max_pixels < MIN_CONVERGED_PIXELS
+    ):
+        raise ValueError(
+            f"`max_pixels` must be None or an integer of at least {MIN_CONVERGED_PIXELS} (the "
+            f"fewest pixels a fit's misfit is judged on), got {max_pixels!r}."
+        )
+    return int(max_pixels)
+
+
+def strides(n_valid: int, max_pixels: int | None) -> tuple[int, int]:
+    """(the coarse stage's stride, the fit's): the fit reads one in k of the `n_valid` pixels,
+    k the least that leaves at most `max_pixels` (1 for None); the coarse stage one in
+    n_valid // COARSE_PIXELS, and no fewer than the fit (the same data, and no coarse round,
+    where the fit's subsample is no larger than the coarse one)."""
+    fit = 1 if max_pixels is None else max(1, -(-n_valid // max_pixels))
+    return max(fit, n_valid // COARSE_PIXELS), fit
+
+
 # The depth noise level up to which `silhouette_weight` is used as given (`band_weight`): twice
 # the 1 mm its default is set for, so that images of about that noise, whose estimated noise
 # scatters by several percent about it, are fitted with the weight as given.
@@ -119,7 +160,9 @@ def band_weight(silhouette_weight: float, noise: float, robust: str | None = Non
 @dataclasses.dataclass(frozen=True)
 class DepthProblem:
     """One depth image, observed and made into residual data: what every stage of `fit_depth`
-    reads. `coarse` holds every `stride`-th pixel, `data` all of them."""
+    reads. `coarse` holds one in `stride` of the pixels, `data` one in `fit_stride` (all of
+    them unless `fit_depth`'s `max_pixels` asks for fewer; `coarse` is `data` where the two
+    strides are equal)."""
 
     options: FitOptions
     camera: Camera
@@ -133,35 +176,50 @@ class DepthProblem:
     data: DepthData
     coarse_real: int
     n_real: int
+    fit_stride: int
+    n_fit: int  # the pixels `data` holds (its real depth rows, first in its layout)
 
     @classmethod
-    def build(cls, depth, camera, options, *, sigma, silhouette_weight, robust, noise):
-        """Observe `depth` (`observe_depth`) and make its coarse and full residual data; a
-        `ValueError` under MIN_PIXELS valid pixels."""
+    def build(
+        cls, depth, camera, options, *, sigma, silhouette_weight, robust, noise, max_pixels=None
+    ):
+        """Observe `depth` (`observe_depth`) and make its coarse and fit residual data (every
+        pixel, or at most `max_pixels` of them: `strides`); a `ValueError` under MIN_PIXELS
+        valid pixels."""
         obs = observe_depth(depth, camera, sigma, options.capped, noise)
         n_valid = int(obs.valid.sum())
         if n_valid < MIN_PIXELS:
             raise ValueError(
                 f"`depth` has {n_valid} valid pixels; a cone fit needs at least {MIN_PIXELS}."
             )
-        stride = max(1, n_valid // COARSE_PIXELS)
+        stride, fit_stride = strides(n_valid, max_pixels)
         silhouette_weight = band_weight(silhouette_weight, obs.noise, robust)
-        make = lambda k: make_depth_data(
-            obs, camera, options.dtype, None, options.capped, silhouette_weight, sigma, k
-        )
-        coarse, data = make(stride), make(1)
+        make = lambda k, random_band=False: make_depth_data(
+            obs, camera, options.dtype, None, options.capped, silhouette_weight, sigma, k,
+            random_band,
+        )  # fmt: skip
+        data = make(fit_stride, True)
+        coarse = data if stride == fit_stride else make(stride)
         _jit_cache.before_compiling(coarse, data)
         return cls(
             options, camera, obs, sigma, silhouette_weight, robust, n_valid, stride, coarse,
-            data, count_real_host(coarse), count_real_host(data),
+            data, count_real_host(coarse), count_real_host(data), fit_stride,
+            len(obs.valid_rc[0][::fit_stride]),
         )  # fmt: skip
 
+    @property
+    def has_coarse_stage(self) -> bool:
+        """Whether `coarse` is a smaller subsample than `data` (a coarse round runs first)."""
+        return self.stride > self.fit_stride
+
     def weighted(self, weights) -> DepthData:
-        """`data` with the depth residuals weighted by `weights` (robust fits)."""
+        """`data` with the depth residuals weighted by `weights` (robust fits; one weight per
+        pixel of `data`)."""
         o = self.options
         return make_depth_data(
-            self.obs, self.camera, o.dtype, weights, o.capped, self.silhouette_weight, self.sigma
-        )
+            self.obs, self.camera, o.dtype, weights, o.capped, self.silhouette_weight, self.sigma,
+            self.fit_stride, True,
+        )  # fmt: skip
 
     def real_count(self, data: DepthData) -> int:
         """The non-padding residuals of `data` (counted once for `coarse` and `data`)."""

@@ -17,13 +17,13 @@ import numpy as np
 from ._camera import Camera
 from ._cone import Cone
 from ._covariance import band_distances, depth_covariance, depth_grid_forces, grid_term
-from ._depth_data import DepthProblem, band_pixels
+from ._depth_data import DepthProblem, band_pixels, check_max_pixels
 from ._depth_starts import Start, depth_starts
 from ._disc import disc_height_bound, planar_ambiguous
 from ._linearise import polished_jacobian
 from ._noise import MIN_CONVERGED_PIXELS, depth_misfit
 from ._options import FitOptions, check_camera, check_init, check_noise, positive_number
-from ._programs import cone_jacobian, cone_of, initial_at
+from ._programs import band_edges_at, cone_jacobian, cone_of, initial_at
 from ._result import RESULTS, FitResult, details, fit_result, inf_fields
 from ._rounds import Attempt, depth_rounds, depth_weights, run_attempts
 from ._verdict import DEPTH, is_bad, silhouette_disagreement, verdict
@@ -45,6 +45,7 @@ def fit_depth(
     sigma: float = 1.0,
     silhouette_weight: float = 5e-5,
     noise: float | None = None,
+    max_pixels: int | None = None,
     dtype=None,
     verbose: bool = False,
 ) -> FitResult:
@@ -100,6 +101,13 @@ def fit_depth(
       triangle mesh, whose flat facets depart from the cone by up to r (1 - cos(pi / N))
       for N facets around (0.2 mm for a 64-facet mesh of radius 0.15 m) while their second
       differences are 0.
+    - `max_pixels`: `None` (the default) fits every valid pixel; an integer (at least 300)
+      fits every k-th of them, and every k-th pixel of the silhouette band, k the least that
+      leaves at most `max_pixels` depth pixels: the same least-squares problem on a uniform
+      subsample, faster (no coarse round once it is no larger than the coarse stage's 2000
+      pixels), with error bars that grow as sqrt(k) and are computed for the subsample. The
+      starts and the silhouette check still read the whole image. What it buys on this
+      project's scenes: docs/performance.md.
     - `dtype`: the floating dtype of the residual evaluation (default: `depth`'s if it is a
       float32/float64 array, else JAX's default float). The solver's own parameter vector is
       JAX's default float (float64 with `jax_enable_x64`), which works around optimistix
@@ -132,7 +140,7 @@ def fit_depth(
         silhouette_weight=positive_number(
             "silhouette_weight", silhouette_weight, "positive (metres)"
         ),
-        robust=robust, noise=check_noise(noise),
+        robust=robust, noise=check_noise(noise), max_pixels=check_max_pixels(max_pixels),
     )  # fmt: skip
     best, steps = run_attempts(depth_starts(problem, init), lambda s, k: _attempt(problem, s, k))
     return _outcome(problem, best.fit, steps)
@@ -169,9 +177,9 @@ def _attempt(problem: DepthProblem, start: Start, index: int) -> Attempt:
     theta0 = initial_at(model, o.param_dtype)
     theta, J, res = polished_jacobian(model, refined.data, theta0, refined.lin)
     J, res = np.asarray(J, np.float64), np.asarray(res, np.float64)
-    n = problem.n_valid
+    n, k = problem.n_valid, problem.n_fit
     # In the weights the residuals were formed with (robust ones, 0 on occluding pixels).
-    misfit = depth_misfit(res[:n], np.asarray(refined.data.depth_w, np.float64)[:n], obs.noise)
+    misfit = depth_misfit(res[:k], np.asarray(refined.data.depth_w, np.float64)[:k], obs.noise)
     wrong = 0
     if np.all(np.isfinite(res)):
         distances = obs.distances
@@ -198,18 +206,24 @@ def _outcome(problem: DepthProblem, s: _Solution, steps: int) -> FitResult:
     return fit_result(cone, std, result, steps, rms, unidentified, fit_details)
 
 
-def _band_grid(problem: DepthProblem, J, res, data, nd, band_w):
+def _band_grid(problem: DepthProblem, J, res, cone, data, nd, band_w):
     """`depth_covariance`'s `grid`: (B_grid, the band rows' curvature) from the band at the
-    solution (`_covariance.band_distances`, `depth_grid_forces`, `grid_term`); None where
-    `data` holds a coarse subsample of the band."""
-    rows, cols = band_pixels(problem.obs)
-    if len(rows) != int(band_w.sum()):
-        return None
+    solution `cone` (`depth_grid_forces`, `grid_term`). The distances and edge normals are
+    read back from the residuals and their neighbours' (`_covariance.band_distances`) where
+    the fit reads the whole band (None where `data` holds the coarse subsample instead), and
+    computed at the cone (`band_edges_at`, a program of its own) where it reads a subsample
+    (`max_pixels`)."""
     nb, sigma, weight = len(band_w), float(data.sigma), problem.silhouette_weight
     band_res = res[2 * nd : 2 * nd + nb]
-    observed = np.asarray(data.band_obs, np.float64)
-    shape = problem.obs.band.shape
-    sd, nx, ny = band_distances(band_res, observed, rows, cols, shape, sigma, weight)
+    if problem.fit_stride == 1:
+        rows, cols = band_pixels(problem.obs)
+        if len(rows) != int(band_w.sum()):
+            return None
+        observed = np.asarray(data.band_obs, np.float64)
+        shape = problem.obs.band.shape
+        sd, nx, ny = band_distances(band_res, observed, rows, cols, shape, sigma, weight)
+    else:
+        sd, nx, ny = (np.asarray(a, np.float64) for a in band_edges_at(cone, data))
     live = band_w * (band_res != 0)  # 0 where the model reaches behind the camera
     forces, curvature = depth_grid_forces(J[2 * nd : 2 * nd + nb], sd, nx, ny, sigma, live, weight)
     return grid_term(forces), curvature
@@ -229,10 +243,11 @@ def depth_outcome(problem: DepthProblem, J, res, Jc, cone, data, start: Start, s
     nd = len(data.depth_obs)
     depth_w = np.asarray(data.depth_w, np.float64)
     band_w = np.asarray(data.band_w) > 0
-    grid = _band_grid(problem, J, res, data, nd, band_w)
+    grid = _band_grid(problem, J, res, cone, data, nd, band_w)
     std, unidentified, finite, rms = depth_covariance(
-        J, res, Jc, cone, depth_w, band_w, nd, free, problem.silhouette_weight, grid
-    )
+        J, res, Jc, cone, depth_w, band_w, nd, free, problem.silhouette_weight, grid,
+        problem.fit_stride,
+    )  # fmt: skip
     unidentified, planar, bound = set(unidentified), False, np.nan
     flat = {f for f in ("axis", "height") if getattr(free, f)}
     if start.kind == "usual" and finite and flat and problem.n_valid >= MIN_CONVERGED_PIXELS:

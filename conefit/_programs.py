@@ -95,6 +95,19 @@ def edge_normals(model, edges, theta):
 
 
 @jax.jit
+def band_edges_at(cone, data):
+    """The signed distances (pixels) of `data`'s band pixels to `cone`'s silhouette and the unit
+    normals of its nearest edge points (`_covariance.depth_grid_forces`' `sd, nx, ny`), for a
+    band subsample (`fit_depth`'s `max_pixels`), whose pixels lack the neighbours that
+    `_covariance.band_distances` takes its normals from."""
+    dtype = data.band_px.dtype
+    cone = jax.tree.map(lambda x: jnp.asarray(x, dtype), cone)
+    return signed_distance_and_normal(
+        silhouette(cone, data.camera, dtype), data.band_px, data.band_py
+    )
+
+
+@jax.jit
 def cone_jacobian(model, theta):
     """(the Cone's fields' Jacobian in theta, as a Cone of Jacobians; the Cone) at theta."""
     dtype = theta.dtype

@@ -75,16 +75,17 @@ def depth_weights(problem: DepthProblem, cone, free, data) -> np.ndarray:
     `data`: the depth misfit itself)."""
     model = problem.model(cone, free)
     res = depth_residuals_at(model, data, initial_at(model, problem.options.param_dtype))
-    n = problem.n_valid
+    n = problem.n_fit
     return robust_weights(
         problem.robust, res[:n] / np.maximum(np.asarray(data.depth_w)[:n], 1e-300)
     )
 
 
 def depth_rounds(problem: DepthProblem, start: Start, weights=None) -> Refined:
-    """A coarse round, then rounds on every pixel (re-weighted between them for robust fits,
-    whose first three rounds all run), until a round no longer makes progress or a
-    Gauss-Newton step from its end promises less than the solver acts on
+    """A coarse round where the coarse data are a smaller subsample than the fit's, then
+    rounds on the fit's pixels (every one, or `fit_depth`'s `max_pixels`; re-weighted between
+    them for robust fits, whose first three rounds all run), until a round no longer makes
+    progress or a Gauss-Newton step from its end promises less than the solver acts on
     (`gauss_newton_gain`: the round that would find that out is skipped).
 
     `weights`: robust weights to start from (then no coarse round: the start is taken to be
@@ -92,7 +93,7 @@ def depth_rounds(problem: DepthProblem, start: Start, weights=None) -> Refined:
     o, free = problem.options, start.free
     steps, result, current = 0, optx.RESULTS.successful, start.cone
     full = problem.data if weights is None else problem.weighted(weights)
-    coarse_done = problem.stride > 1 and weights is None
+    coarse_done = problem.has_coarse_stage and weights is None
     if coarse_done:
         model = problem.model(current, free)
         theta, _, n, cost0, cost1, _ = solve_round(
@@ -100,7 +101,9 @@ def depth_rounds(problem: DepthProblem, start: Start, weights=None) -> Refined:
         )
         steps += int(n)
         current = accept(model, theta, cost0, cost1) or current
-    lin = None  # `linearise_depth` at `current` on `full`, where the stopping test formed it
+    # `linearise_depth` at `current` on `full`, where the stopping test formed it (or the
+    # ranking did, where the coarse data are the fit's own).
+    lin = start.coarse if full is problem.coarse else None
     for k in range(o.max_rounds):
         model = problem.model(current, free)
         warm = k > 0 or coarse_done
