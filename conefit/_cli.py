@@ -333,6 +333,14 @@ Fit a cone; print the fit with standard deviations.
         "--open", action="store_true", help="the cone has no base disc (default: capped)"
     )
     fit.add_argument(
+        "--max-pixels",
+        type=int,
+        metavar="N",
+        help="depth images alone: fit a uniform subsample of at most N of each image's valid "
+        "pixels (N >= 300), faster, with error bars that grow as the subsample shrinks "
+        "(default: every pixel); fits one by one",
+    )
+    fit.add_argument(
         "--noise",
         type=float,
         metavar="SIGMA",
@@ -389,7 +397,8 @@ def _add_fit_outputs(fit: argparse.ArgumentParser) -> None:
         help="many images: fit up to N consecutive images of one size together "
         "in one compiled call (1: one by one). Default: 8 from 256 images on, or on a "
         "GPU; below that one by one, which on a CPU is faster (the batch's programs take "
-        "longer to compile than they save). --robust and --verbose fit one by one",
+        "longer to compile than they save). --robust, --max-pixels and --verbose fit one by "
+        "one",
     )
     fit.add_argument("--verbose", action="store_true", help="print the solver's progress")
     fit.add_argument("--quiet", action="store_true", help="print no summary and no progress bar")

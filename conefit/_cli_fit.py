@@ -16,6 +16,7 @@ from ._io import InputError, check_outputs, write_all
 from ._io_camera import read_camera, read_cameras
 from ._io_cone import read_cone, write_json
 from ._io_images import read_depth, read_mask
+from ._noise import MIN_CONVERGED_PIXELS
 from ._overlay import write_overlay
 
 _GLOB = re.compile(r"[*?[]")
@@ -48,6 +49,11 @@ def cmd_fit(args) -> int:
         raise UsageError("--fix needs --init: fixed fields are held at the guess's values")
     if args.noise is not None:
         positive("--noise", args.noise)
+    if args.max_pixels is not None and args.max_pixels < MIN_CONVERGED_PIXELS:
+        raise UsageError(
+            f"--max-pixels must be an integer >= {MIN_CONVERGED_PIXELS} (the fewest pixels a "
+            f"fit is judged on), got {args.max_pixels}"
+        )
     views, any_pattern = _expand_patterns(args.views)
     if not views:
         raise UsageError(
@@ -98,6 +104,7 @@ def _fit_one(args, path: str, camera_path: str, scale: float, fixed) -> int:
         capped=not args.open,
         robust=args.robust,
         noise=args.noise,
+        max_pixels=args.max_pixels,
         verbose=args.verbose,
     )
 
@@ -143,8 +150,9 @@ def _check_views(args, views, camera_paths: Sequence[str]) -> list[str | None]:
                 f"{option} is for depth images fitted one by one; views with "
                 "--mask make one fit: use --json and --overlay"
             )
-    if args.robust is not None:
-        raise UsageError("--robust applies to fits of depth images alone, not with --mask")
+    for option, value in (("--robust", args.robust), ("--max-pixels", args.max_pixels)):
+        if value is not None:
+            raise UsageError(f"{option} applies to fits of depth images alone, not with --mask")
     masks = sum(kind == "mask" for kind, _ in views)
     if args.noise is not None and masks == len(views):
         raise UsageError(

@@ -280,15 +280,20 @@ def fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fix
     fit_depth_batch = load_fit_depth_batch()
     batch_size = batch_size_for(len(paths)) if args.batch_size is None else args.batch_size
     batched = (
-        fit_depth_batch is not None and batch_size > 1 and args.robust is None and not args.verbose
+        fit_depth_batch is not None
+        and batch_size > 1
+        and args.robust is None
+        and args.max_pixels is None
+        and not args.verbose
     )
     size = min(batch_size, len(paths)) if batched else 1
     fit_options = dict(init=init, fixed=fixed, capped=not args.open, noise=args.noise)
 
     def fit_one(depth, camera):
         return call_fitter(
-            fit_depth, depth, camera, **fit_options, robust=args.robust, verbose=args.verbose
-        )
+            fit_depth, depth, camera, **fit_options, robust=args.robust,
+            max_pixels=args.max_pixels, verbose=args.verbose,
+        )  # fmt: skip
 
     rows, counts = [], {"converged": 0, "not converged": 0, "failed": 0}
     progress = Progress(len(paths), sys.stderr, enabled=not args.quiet and isatty(sys.stderr))

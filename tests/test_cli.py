@@ -546,6 +546,8 @@ def test_fit_not_available(capsys, monkeypatch, scene, depth_png, tmp_path, comm
         (["--noise", "nan"], "--noise must be a finite number > 0, got nan"),
         (["--noise", "1mm"], "argument --noise: invalid float value: '1mm'"),
         (["--json", "{depth}"], "refusing to overwrite an input"),
+        (["--max-pixels", "299"], "--max-pixels must be an integer >= 300"),
+        (["--max-pixels", "2e3"], "argument --max-pixels: invalid int value: '2e3'"),
     ],
 )
 def test_fit_option_errors(capsys, fake_fit, scene, depth_png, extra, expected):
@@ -609,6 +611,8 @@ def test_fit_outputs(capsys, monkeypatch, scene, depth_png, tmp_path, converged)
         "--open",
         "--noise",
         "0.002",
+        "--max-pixels",
+        "5000",
         "--json",
         out_json,
         "--overlay",
@@ -622,6 +626,7 @@ def test_fit_outputs(capsys, monkeypatch, scene, depth_png, tmp_path, converged)
     assert depth.shape == (36, 48) and camera.width == 48
     assert kwargs["fixed"] == ("axis", "height") and kwargs["capped"] is False
     assert kwargs["robust"] == "huber" and kwargs["verbose"] is False and kwargs["noise"] == 0.002
+    assert kwargs["max_pixels"] == 5000
     assert isinstance(kwargs["init"], conefit.Cone)
 
     record = json.loads(out_json.read_text())

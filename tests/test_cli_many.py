@@ -130,7 +130,7 @@ def fake_batch(monkeypatch, fake_depth):
         ("--mask M2 --camera C2 D1 --camera C1", "m:M2 d:D1", "C2 C1"),
         # Positionals after options, abbreviations and --opt=value forms.
         (
-            "D1 D2 --camera C1 D3 --cam=C2 --ma M4 --camera C3 --camera C4",
+            "D1 D2 --camera C1 D3 --cam=C2 --mas M4 --camera C3 --camera C4",
             "d:D1 d:D2 d:D3 m:M4",
             "C1 C2 C3 C4",
         ),
@@ -516,12 +516,19 @@ def test_batch_refused_falls_back(capsys, fake_batch, fake_depth, tmp_path):
     ]
 
 
-@pytest.mark.parametrize("extra", [["--robust", "huber"], ["--verbose"], ["--batch-size", "1"]])
+@pytest.mark.parametrize(
+    "extra",
+    [["--robust", "huber"], ["--verbose"], ["--batch-size", "1"], ["--max-pixels", "1000"]],
+)
 def test_one_by_one(capsys, fake_batch, fake_depth, tmp_path, extra):
     camera, _ = _cameras(tmp_path)
     paths = [_depth_file(tmp_path / f"{i}.npy", CAMERA, 0.5) for i in range(2)]
-    code, _, _ = _run(capsys, "fit", *paths, "--camera", camera, "--quiet", *extra)
+    code, _, _ = _run(
+        capsys, "fit", *paths, "--camera", camera, "--quiet", "--batch-size", "8", *extra
+    )
     assert code == 0 and fake_batch.calls == [] and len(fake_depth.calls) == 2
+    expected = int(extra[1]) if extra[0] == "--max-pixels" else None
+    assert all(kwargs["max_pixels"] == expected for _, _, kwargs in fake_depth.calls)
 
 
 def test_default_fits_one_by_one_on_a_cpu_below_the_crossover(
@@ -786,6 +793,10 @@ def test_one_mask_view(capsys, fake_masks, views, tmp_path):
             "d2.npy: float32 array; a mask .npy must be bool or integer",
         ),
         ("--mask {m1} --camera {c1} --robust huber", "--robust applies to fits of depth images"),
+        (
+            "--mask {m1} --camera {c1} --max-pixels 1000",
+            "--max-pixels applies to fits of depth images",
+        ),
         (
             "--mask {m1} --camera {c1} --mask {m3} --camera {c1} --noise 0.001",
             "--noise is the depth images' noise level, and these views are all --mask views",
