@@ -1,6 +1,7 @@
 """Whether the reported std covers the error: coverage of |error / std| over random scenes.
 
     python benchmarks/bench_coverage.py --fitter depth --scenes 30 --draws 3
+    python benchmarks/bench_coverage.py --fitter depth --max-pixels 2000
     python benchmarks/bench_coverage.py --fitter masks --scenes 20
     python benchmarks/bench_coverage.py --fitter batch --scenes 16
     python benchmarks/bench_coverage.py --report        # the tables from the --jsonl records
@@ -114,12 +115,15 @@ def run_depth(args, out):
         for variant, depth in depth_variants(clean, rng, args.draws):
             t0 = time.perf_counter()
             try:
-                fit = conefit.fit_depth(depth.astype(np.float32), camera)
+                fit = conefit.fit_depth(
+                    depth.astype(np.float32), camera, max_pixels=args.max_pixels
+                )
             except ValueError as e:  # too few pixels: refused, nothing to score
                 print(f"scene {i} {variant}: {e}", flush=True)
                 continue
             extra = dict(cap_visible=params["cap_visible"], distance=params["distance"])
-            out(record("depth", i, variant, fit, truth, time.perf_counter() - t0, extra))
+            fitter = "depth" if args.max_pixels is None else f"depth max_pixels={args.max_pixels}"
+            out(record(fitter, i, variant, fit, truth, time.perf_counter() - t0, extra))
 
 
 def run_batch(args, out):
@@ -248,6 +252,9 @@ def main(argv=None):
     p.add_argument("--first", type=int, default=0)
     p.add_argument("--seed", type=int, default=11)
     p.add_argument("--draws", type=int, default=3)
+    p.add_argument(
+        "--max-pixels", type=int, default=None, help="`fit_depth`'s max_pixels (--fitter depth)"
+    )
     p.add_argument("--jsonl", default=os.path.join(os.path.dirname(__file__), "coverage.jsonl"))
     p.add_argument("--report", action="store_true", help="tables from --jsonl, no fitting")
     p.add_argument("--results", default=None, help="write the tables into this RESULTS.md")
@@ -277,8 +284,10 @@ def main(argv=None):
     with open(args.jsonl) as f:
         records = [json.loads(line) for line in f]
     lines = ["## Coverage of the reported std (`bench_coverage.py`)", ""] + machine_lines() + [""]
+    subsampled = sorted({r["fitter"] for r in records if r["fitter"].startswith("depth ")})
     for fitter, title in (
-        ("depth", "fit_depth"), ("batch", "fit_depth_batch"), ("masks", "fit_masks"),
+        ("depth", "fit_depth"), *((f, f"fit_depth, {f[6:]}") for f in subsampled),
+        ("batch", "fit_depth_batch"), ("masks", "fit_masks"),
     ):  # fmt: skip
         recs = [r for r in records if r["fitter"] == fitter]
         if recs:
