@@ -4,7 +4,8 @@ bench_fit.py's scene (640x480, f = 500, cap hidden, 1 mm noise; draws seeded as 
 fresh process: the first fit's wall time, the XLA backend compile time it contains (summed
 per jitted function, from JAX's monitoring events), then the median and least wall time of
 `--draws` more fits from no guess, with their solver steps; float32 and float64 depth, x64 on.
-No persistent compilation cache.
+No persistent compilation cache unless `--cache DIR` (then a second run shows what a process
+that finds its programs there spends: tracing, lowering and loading).
 
 Run: `python benchmarks/bench_compile.py [--checkout PATH] [--draws 5]`. For a before/after
 on a loaded machine, run two checkouts (`git worktree add /tmp/base REV`) alternately, twice,
@@ -34,17 +35,29 @@ def main(argv=None):
         "--checkout", default=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     )
     ap.add_argument("--draws", type=int, default=5)
+    ap.add_argument(
+        "--cache",
+        default=None,
+        help="JAX's persistent compilation cache directory (run twice: the second process "
+        "loads what the first compiled)",
+    )
     args = ap.parse_args(argv)
+    if args.cache:
+        jax.config.update("jax_compilation_cache_dir", args.cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     sys.path.insert(0, os.path.join(args.checkout, "benchmarks"))
     import bench_fit as bf
 
     import conefit
 
     compiles = collections.defaultdict(float)
+    stages = collections.defaultdict(float)  # tracing, lowering, compiling or loading
 
     def listener(name, duration, **kwargs):
         if name.endswith("backend_compile_duration"):
             compiles[kwargs.get("fun_name", "?")] += duration
+        stages[name.rsplit("/", 1)[-1]] += duration
 
     monitoring.register_event_duration_secs_listener(listener)
     cone, cam = bf.truth("hidden"), bf.camera("640x480")
@@ -54,6 +67,7 @@ def main(argv=None):
     )
     for dtype in (np.float32, np.float64):
         compiles.clear()
+        stages.clear()
         t0 = time.perf_counter()
         conefit.fit_depth(depths[0].astype(dtype), cam)
         first = time.perf_counter() - t0
@@ -70,6 +84,11 @@ def main(argv=None):
             f"({', '.join(f'{k} {v:.1f}' for k, v in top)}); "
             f"fit median {1e3 * statistics.median(times):.0f} ms, "
             f"min {1e3 * min(times):.0f} ms, steps {steps}",
+            flush=True,
+        )
+        print(
+            "  first fit's stages: "
+            + ", ".join(f"{k} {v:.2f} s" for k, v in sorted(stages.items(), key=lambda kv: -kv[1])),
             flush=True,
         )
 

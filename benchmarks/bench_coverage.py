@@ -121,7 +121,11 @@ def run_depth(args, out):
             except ValueError as e:  # too few pixels: refused, nothing to score
                 print(f"scene {i} {variant}: {e}", flush=True)
                 continue
-            extra = dict(cap_visible=params["cap_visible"], distance=params["distance"])
+            extra = dict(
+                cap_visible=params["cap_visible"],
+                distance=params["distance"],
+                pixels=int(np.count_nonzero(depth)),
+            )
             fitter = "depth" if args.max_pixels is None else f"depth max_pixels={args.max_pixels}"
             out(record(fitter, i, variant, fit, truth, time.perf_counter() - t0, extra))
 

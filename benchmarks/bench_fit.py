@@ -26,12 +26,12 @@ fitter then evaluates its residuals in float32):
   centre's depth (z / f) instead.
 
 Variants at 640x480 float32: solver "lm" (default), "gauss-newton", "dogleg"; rtol = atol =
-1e-2, 1e-3 (the float32 default), 1e-5; `max_pixels` 6000, 2000 and 500 (the fit on a
-uniform subsample of the pixels: the fast end of the trade, whose bound is the whole image's). Baseline in the same run: a hand-written
-`scipy.optimize.least_squares` fit of an infinite cone (apex, axis as two angles, half-angle)
-to the back-projected points by orthogonal point-to-surface distance, analytic Jacobian,
-started from the truth perturbed by 2 cm (apex), 5 degrees (axis) and 2 degrees (half-angle),
-or from conefit's own initialisation; it has no height or radius.
+1e-2, 1e-3 (the float32 default), 1e-5; `max_pixels` 6000, 4000 and 2000 (the fit on a uniform
+subsample of the pixels: the fast end of the trade, whose bound is the whole image's). Baseline
+in the same run: a hand-written `scipy.optimize.least_squares` fit of an infinite cone (apex,
+axis as two angles, half-angle) to the back-projected points by orthogonal point-to-surface
+distance, analytic Jacobian, started from the truth perturbed by 2 cm (apex), 5 degrees (axis)
+and 2 degrees (half-angle), or from conefit's own initialisation; it has no height or radius.
 
 Also: peak memory (max RSS of a separate process doing one fit, compile included) at
 640x480 and 1280x960, a breakdown of where a 640x480 float32 fit spends its time, and a
@@ -709,7 +709,7 @@ def main(argv=None):
                 ("640x480 float32 tol 1e-5", np.float32, dict(rtol=1e-5, atol=1e-5)),
                 ("640x480 float32 max_pixels 6000", np.float32, dict(max_pixels=6000)),
                 ("640x480 float32 max_pixels 2000", np.float32, dict(max_pixels=2000)),
-                ("640x480 float32 max_pixels 500", np.float32, dict(max_pixels=500)),
+                ("640x480 float32 max_pixels 4000", np.float32, dict(max_pixels=4000)),
             ]
         for name, dt, kw in configs:
             if want(name):

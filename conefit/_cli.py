@@ -337,7 +337,7 @@ Fit a cone; print the fit with standard deviations.
         type=int,
         metavar="N",
         help="depth images alone: fit a uniform subsample of at most N of each image's valid "
-        "pixels (N >= 300), faster, with error bars that grow as the subsample shrinks "
+        "pixels (N >= 2000), faster, with error bars that grow as the subsample shrinks "
         "(default: every pixel); fits one by one",
     )
     fit.add_argument(

@@ -12,11 +12,11 @@ from ._cli_fitters import call_fitter, fit_record, load_fit_depth, load_fit_mask
 from ._cli_many import fit_many
 from ._cli_options import UsageError, parse_fix, plural, positive
 from ._cli_report import fit_summary
+from ._depth_data import COARSE_PIXELS
 from ._io import InputError, check_outputs, write_all
 from ._io_camera import read_camera, read_cameras
 from ._io_cone import read_cone, write_json
 from ._io_images import read_depth, read_mask
-from ._noise import MIN_CONVERGED_PIXELS
 from ._overlay import write_overlay
 
 _GLOB = re.compile(r"[*?[]")
@@ -49,10 +49,10 @@ def cmd_fit(args) -> int:
         raise UsageError("--fix needs --init: fixed fields are held at the guess's values")
     if args.noise is not None:
         positive("--noise", args.noise)
-    if args.max_pixels is not None and args.max_pixels < MIN_CONVERGED_PIXELS:
+    if args.max_pixels is not None and args.max_pixels < COARSE_PIXELS:
         raise UsageError(
-            f"--max-pixels must be an integer >= {MIN_CONVERGED_PIXELS} (the fewest pixels a "
-            f"fit is judged on), got {args.max_pixels}"
+            f"--max-pixels must be an integer >= {COARSE_PIXELS} (the coarse stage's pixels; "
+            f"fewer buy no speed), got {args.max_pixels}"
         )
     views, any_pattern = _expand_patterns(args.views)
     if not views:

@@ -13,7 +13,6 @@ from . import _jit_cache
 from ._camera import Camera
 from ._depth_residuals import DepthData
 from ._model import Model
-from ._noise import MIN_CONVERGED_PIXELS
 from ._observation import Observation, ideal_px, observe_depth
 from ._options import FitOptions
 from ._programs import tangent_basis_at
@@ -107,18 +106,21 @@ MIN_PIXELS = 20
 
 
 def check_max_pixels(max_pixels) -> int | None:
-    """`fit_depth`'s `max_pixels`: None, or an integer of at least MIN_CONVERGED_PIXELS (fewer
-    and no fit could be judged converged on its misfit)."""
+    """`fit_depth`'s `max_pixels`: None, or an integer of at least COARSE_PIXELS. The fit reads
+    no fewer pixels than its coarse stage: below it a fit costs what its starts cost, and its
+    error bars stop covering the error (at 500 of bench_coverage's scenes' pixels 91.5% of the
+    components within 2 std and a largest |z| of 8.1, against 97.8% and 3.2 at 2000:
+    benchmarks/RESULTS.md)."""
     if max_pixels is None:
         return None
     if (
         isinstance(max_pixels, (bool, np.bool_))
         or not isinstance(max_pixels, (int, np.integer))
-        or max_pixels < MIN_CONVERGED_PIXELS
+        or max_pixels < COARSE_PIXELS
     ):
         raise ValueError(
-            f"`max_pixels` must be None or an integer of at least {MIN_CONVERGED_PIXELS} (the "
-            f"fewest pixels a fit's misfit is judged on), got {max_pixels!r}."
+            f"`max_pixels` must be None or an integer of at least {COARSE_PIXELS} (the coarse "
+            f"stage's pixels; fewer buy no speed), got {max_pixels!r}."
         )
     return int(max_pixels)
 
@@ -127,7 +129,8 @@ def strides(n_valid: int, max_pixels: int | None) -> tuple[int, int]:
     """(the coarse stage's stride, the fit's): the fit reads one in k of the `n_valid` pixels,
     k the least that leaves at most `max_pixels` (1 for None); the coarse stage one in
     n_valid // COARSE_PIXELS, and no fewer than the fit (the same data, and no coarse round,
-    where the fit's subsample is no larger than the coarse one)."""
+    where the fit's subsample is no larger than the coarse one: `max_pixels` close to
+    COARSE_PIXELS)."""
     fit = 1 if max_pixels is None else max(1, -(-n_valid // max_pixels))
     return max(fit, n_valid // COARSE_PIXELS), fit
 

@@ -101,13 +101,12 @@ def fit_depth(
       triangle mesh, whose flat facets depart from the cone by up to r (1 - cos(pi / N))
       for N facets around (0.2 mm for a 64-facet mesh of radius 0.15 m) while their second
       differences are 0.
-    - `max_pixels`: `None` (the default) fits every valid pixel; an integer (at least 300)
-      fits every k-th of them, and every k-th pixel of the silhouette band, k the least that
-      leaves at most `max_pixels` depth pixels: the same least-squares problem on a uniform
-      subsample, faster (no coarse round once it is no larger than the coarse stage's 2000
-      pixels), with error bars that grow as sqrt(k) and are computed for the subsample. The
-      starts and the silhouette check still read the whole image. What it buys on this
-      project's scenes: docs/performance.md.
+    - `max_pixels`: `None` (the default) fits every valid pixel; an integer (at least 2000,
+      the coarse stage's size) fits one in k of them, k the least that leaves at most
+      `max_pixels`, and as many of the silhouette band's pixels, drawn at random: the same
+      least-squares problem on a uniform subsample, faster, with error bars that grow about
+      as sqrt(k) and are computed for the subsample. The starts and the silhouette check still
+      read the whole image. What it buys on this project's scenes: docs/performance.md.
     - `dtype`: the floating dtype of the residual evaluation (default: `depth`'s if it is a
       float32/float64 array, else JAX's default float). The solver's own parameter vector is
       JAX's default float (float64 with `jax_enable_x64`), which works around optimistix

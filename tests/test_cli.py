@@ -546,7 +546,7 @@ def test_fit_not_available(capsys, monkeypatch, scene, depth_png, tmp_path, comm
         (["--noise", "nan"], "--noise must be a finite number > 0, got nan"),
         (["--noise", "1mm"], "argument --noise: invalid float value: '1mm'"),
         (["--json", "{depth}"], "refusing to overwrite an input"),
-        (["--max-pixels", "299"], "--max-pixels must be an integer >= 300"),
+        (["--max-pixels", "1999"], "--max-pixels must be an integer >= 2000"),
         (["--max-pixels", "2e3"], "argument --max-pixels: invalid int value: '2e3'"),
     ],
 )

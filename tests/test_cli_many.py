@@ -518,7 +518,7 @@ def test_batch_refused_falls_back(capsys, fake_batch, fake_depth, tmp_path):
 
 @pytest.mark.parametrize(
     "extra",
-    [["--robust", "huber"], ["--verbose"], ["--batch-size", "1"], ["--max-pixels", "1000"]],
+    [["--robust", "huber"], ["--verbose"], ["--batch-size", "1"], ["--max-pixels", "3000"]],
 )
 def test_one_by_one(capsys, fake_batch, fake_depth, tmp_path, extra):
     camera, _ = _cameras(tmp_path)
@@ -794,7 +794,7 @@ def test_one_mask_view(capsys, fake_masks, views, tmp_path):
         ),
         ("--mask {m1} --camera {c1} --robust huber", "--robust applies to fits of depth images"),
         (
-            "--mask {m1} --camera {c1} --max-pixels 1000",
+            "--mask {m1} --camera {c1} --max-pixels 3000",
             "--max-pixels applies to fits of depth images",
         ),
         (

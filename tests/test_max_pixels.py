@@ -16,7 +16,6 @@ import pytest
 
 import conefit
 from conefit import _covariance, _depth_data, _linearise, _options, _programs
-from conefit._noise import MIN_CONVERGED_PIXELS
 
 from .test_fit import HIDDEN, SIGMA, TRUTH, depth_of
 from .test_fit_noise import CRB_CAMERA, STD_NAMES, render_at
@@ -27,7 +26,7 @@ def hidden_scene():
     return depth_of(TRUTH, HIDDEN), HIDDEN
 
 
-@pytest.mark.parametrize("bad", [MIN_CONVERGED_PIXELS - 1, 0, -5, 2500.0, True, "2000"])
+@pytest.mark.parametrize("bad", [_depth_data.COARSE_PIXELS - 1, 0, -5, 2500.0, True, "2000"])
 def test_max_pixels_is_checked(bad, hidden_scene):
     depth, cam = hidden_scene
     with pytest.raises(ValueError, match="`max_pixels` must be None or an integer of at least"):
@@ -38,7 +37,7 @@ def test_strides_leave_at_most_max_pixels():
     """The fit's stride is the least that leaves at most `max_pixels`; the coarse stage's is
     never finer than the fit's."""
     for n_valid in (300, 1999, 2000, 5000, 21999, 22000, 307200):
-        for max_pixels in (None, 300, 2000, 6000, 10**6):
+        for max_pixels in (None, 2000, 2001, 6000, 10**6):
             coarse, fit = _depth_data.strides(n_valid, max_pixels)
             taken = len(range(0, n_valid, fit))
             if max_pixels is None:
@@ -50,7 +49,7 @@ def test_strides_leave_at_most_max_pixels():
 
 
 def test_subsample_reads_one_pixel_in_k(hidden_scene):
-    """With `max_pixels` below the coarse stage's size, the fit's data are its coarse data:
+    """With `max_pixels` at the coarse stage's size, the fit's data are its coarse data:
     one valid pixel in k, in order, and ceil(nb / k) distinct band pixels drawn at random."""
     depth, cam = hidden_scene
     options = _options.FitOptions.resolve(dtype=np.float64)
@@ -58,9 +57,9 @@ def test_subsample_reads_one_pixel_in_k(hidden_scene):
         depth, cam, options, sigma=1.0, silhouette_weight=5e-5, robust=None, noise=None,
         max_pixels=m,
     )  # fmt: skip
-    whole, sub = build(None), build(500)
+    whole, sub = build(None), build(2000)
     k = sub.fit_stride
-    assert k == math.ceil(whole.n_valid / 500) and sub.n_fit <= 500
+    assert k == math.ceil(whole.n_valid / 2000) > 1 and sub.n_fit <= 2000
     assert sub.coarse is sub.data and not sub.has_coarse_stage
     real_d = np.asarray(sub.data.depth_w) > 0
     assert int(real_d.sum()) == sub.n_fit
