@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from ._depth_residuals import count_real, depth_residual_parts, depth_residuals
+from ._executables import KeptOnDisk
 from ._mask_residuals import count_mask_real, mask_residuals
 from ._model import tangent_basis
 from ._polish import depth_sees_height, polish_keeps, polish_update
@@ -66,8 +67,10 @@ def depth_residual_parts_at(model, data, theta):
 
 
 # `linearise_normal` from the host, at every step of `fit_depth`'s solver: `jax.jit` for its
-# cheaper dispatch (see above). Returns `linearise_normal`'s four.
-linearise_depth = jax.jit(linearise_normal)
+# cheaper dispatch (see above), its executables kept on disk where JAX's compilation cache is
+# on (`_executables`: its tracing is the costliest of any program here). Returns
+# `linearise_normal`'s four.
+linearise_depth = KeptOnDisk(linearise_normal, jax.tree.structure((0, 0, 0, 0)))
 
 
 # J A for `rebased`, by XLA for the reason `linearise_normal` gives (a tiny program), in A's

@@ -1,0 +1,124 @@
+"""`_executables.KeptOnDisk`: the fit's Jacobian program written beside JAX's compilation cache
+and loaded by a later process without tracing, bit for bit the same program; a file that does
+not load is a miss, not an error, and nothing that does not run is written; the key tells apart
+what the program was compiled for.
+
+One subprocess, so that this test process's JAX never points at a persistent cache.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+from conefit import _executables
+
+_SCRIPT = textwrap.dedent(
+    """
+    import dataclasses, json, os, sys, types
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    import numpy as np
+    import conefit
+    from conefit import _depth_data, _executables, _options, _programs
+    from conefit._solve import linearise_normal
+
+    camera = conefit.Camera.look_at(
+        (1.0, 0.3, 0.8), (0.0, 0.0, 0.15), (0.0, 0.0, 1.0), 150.0, 150.0, 48.0, 36.0, 96, 72
+    )
+    cone = conefit.Cone(np.zeros(3), np.array([0.1, 0.0, 1.0]), 0.4, 0.15)
+    depth = np.asarray(jax.jit(conefit.render_depth)(cone, camera), np.float32)
+    options = _options.FitOptions.resolve(dtype=np.float32)
+    problem = _depth_data.DepthProblem.build(
+        depth, camera, options, sigma=1.0, silhouette_weight=5e-5, robust=None, noise=None
+    )
+    model = problem.model(cone, options.free)
+    theta = _programs.initial_at(model, options.param_dtype)
+    args = (model, problem.data, theta)
+    out_tree = jax.tree.structure((0, 0, 0, 0))
+    folder = os.path.join(sys.argv[1], _executables.SUBDIRECTORY)
+
+    writer = _executables.KeptOnDisk(linearise_normal, out_tree)
+    first = [np.asarray(a) for a in writer(*args)]
+    files = sorted(os.listdir(folder))
+
+    # A later process's instance: loads, and never lowers (traces) the program.
+    reader = _executables.KeptOnDisk(linearise_normal, out_tree)
+    def refuse(*a, **k):
+        raise AssertionError("traced")
+    reader._jit = types.SimpleNamespace(lower=refuse)
+    again = [np.asarray(a) for a in reader(*args)]
+    same = all(np.array_equal(a, b) for a, b in zip(first, again))
+    jitted = [np.asarray(a) for a in jax.jit(linearise_normal)(*args)]
+    as_jit = all(np.array_equal(a, b) for a, b in zip(first, jitted))
+
+    # A file cut short does not load: a miss, compiled again. That compile comes from JAX's
+    # cache, whose executables XLA CPU does not serialise whole: the file is then left empty
+    # (marked), or, should it serialise, written whole; either way what is there runs.
+    path = os.path.join(folder, files[0])
+    with open(path, "r+b") as f:
+        f.truncate(1000)
+    with open(path, "rb") as f:
+        broken = _executables.KeptOnDisk(linearise_normal, out_tree)._deserialize(f.read(), args)
+    recompiled = [np.asarray(a) for a in _executables.KeptOnDisk(linearise_normal, out_tree)(*args)]
+    size = os.path.getsize(path)
+    marked = size == 0
+    with open(path, "rb") as f:
+        whole = _executables.KeptOnDisk(linearise_normal, out_tree)._deserialize(f.read(), args)
+    replaced = marked or whole is not None
+    later = [np.asarray(a) for a in _executables.KeptOnDisk(linearise_normal, out_tree)(*args)]
+    rerun = all(np.array_equal(a, b) for a, b in zip(first, recompiled + later))
+
+    # What the program was compiled for is in the key: a static field, a dtype, a size.
+    key = _executables.executable_key("f", args)
+    open_data = dataclasses.replace(problem.data, capped=False)
+    other_keys = [
+        _executables.executable_key("f", (model, open_data, theta)),
+        _executables.executable_key("f", (model, problem.data, theta.astype(np.float32))),
+        _executables.executable_key("f", (model, _depth_data.make_depth_data(
+            problem.obs, camera, np.float32, None, True, 5e-5, 1.0, stride=4), theta)),
+        _executables.executable_key("g", args),
+    ]
+    print(json.dumps(dict(
+        files=len(files), same=same, as_jit=as_jit, broken=broken is None, rerun=rerun,
+        marked=marked, replaced=replaced,
+        distinct=len(set(other_keys + [key])) == 5,
+    )))
+    """
+)
+
+
+def test_executable_is_loaded_without_tracing_and_misses_on_a_bad_file(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-c", _SCRIPT, str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["files"] == 1, out
+    assert out["same"] and out["as_jit"], out
+    assert out["broken"] and out["distinct"], out
+    assert out["rerun"] and out["replaced"], out
+    print("the recompiled executable", "marked" if out["marked"] else "written whole")
+
+
+def test_fingerprint_follows_the_python_sources(tmp_path):
+    """The key's source digest changes with a byte of any module or a module's name, and not
+    with files that are not Python source."""
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "b.py").write_text("y = 2\n")
+    first = _executables.fingerprint(str(tmp_path))
+    (tmp_path / "notes.txt").write_text("not code")
+    assert _executables.fingerprint(str(tmp_path)) == first
+    (tmp_path / "b.py").write_text("y = 3\n")
+    edited = _executables.fingerprint(str(tmp_path))
+    assert edited != first
+    (tmp_path / "b.py").rename(tmp_path / "c.py")
+    assert _executables.fingerprint(str(tmp_path)) not in (first, edited)
+    assert len(_executables.source_fingerprint()) == 64
