@@ -80,14 +80,23 @@ class KeptOnDisk:
     executable that JAX loaded from its own cache without its kernels, and one loaded from
     such a file fails to run ("Function ... not found"). So a new executable is loaded back
     and run once on the call's arguments before it is written (where it fails, an empty file
-    marks the key, and later processes take the `jax.jit`), and a loaded one's first run is
-    checked the same way."""
+    marks the key, and later processes take the `jax.jit`: this folder deleted and JAX's cache
+    kept), and a loaded one's first run is checked the same way."""
 
     def __init__(self, fun, out_tree):
         self._jit = jax.jit(fun)
         self._name = f"{fun.__module__}.{fun.__qualname__}"
         self._out_tree = out_tree
         self._loaded = {}  # (treedef, abstract values) -> executable, or the jax.jit
+
+        # What is written is compiled under a name that carries the source's digest: JAX's
+        # cache, keyed by the program's text, then holds no copy of it from another release
+        # of conefit, whose executable would not serialise whole (above).
+        def versioned(*args):
+            return fun(*args)
+
+        versioned.__name__ = versioned.__qualname__ = f"{fun.__name__}_{source_fingerprint()[:16]}"
+        self._versioned = jax.jit(versioned)
 
     def __call__(self, *args):
         directory = jax.config.jax_compilation_cache_dir
@@ -121,7 +130,7 @@ class KeptOnDisk:
                 return jax.block_until_ready(loaded(*args)), loaded
             except Exception:  # a file that does not run is a miss, and is replaced
                 pass
-        compiled = self._jit.lower(*args).compile()
+        compiled = self._versioned.lower(*args).compile()
         out = compiled(*args)
         payload, _, _ = serialize_executable.serialize(compiled)
         back = self._deserialize(payload, args)

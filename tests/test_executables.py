@@ -1,7 +1,8 @@
 """`_executables.KeptOnDisk`: the fit's Jacobian program written beside JAX's compilation cache
 and loaded by a later process without tracing, bit for bit the same program; a file that does
-not load is a miss, not an error, and nothing that does not run is written; the key tells apart
-what the program was compiled for.
+not load is a miss, not an error, and nothing that does not run is written; another release's
+executable is written whole beside JAX's cache of this one's; the key tells apart what the
+program was compiled for.
 
 One subprocess, so that this test process's JAX never points at a persistent cache.
 """
@@ -83,7 +84,18 @@ _SCRIPT = textwrap.dedent(
             problem.obs, camera, np.float32, None, True, 5e-5, 1.0, stride=4), theta)),
         _executables.executable_key("g", args),
     ]
+    # Another release of conefit (another source digest) with JAX's cache kept: its
+    # executable is compiled afresh under its own name, and written whole.
+    _executables.source_fingerprint = lambda: "0" * 64
+    upgraded = _executables.KeptOnDisk(linearise_normal, out_tree)
+    after = [np.asarray(a) for a in upgraded(*args)]
+    new = [n for n in os.listdir(folder) if n not in files]
+    with open(os.path.join(folder, new[0]), "rb") as f:
+        upgraded_whole = len(new) == 1 and upgraded._deserialize(f.read(), args) is not None
+    upgraded_same = all(np.array_equal(a, b) for a, b in zip(first, after))
+
     print(json.dumps(dict(
+        upgraded_whole=upgraded_whole, upgraded_same=upgraded_same,
         files=len(files), same=same, as_jit=as_jit, broken=broken is None, rerun=rerun,
         marked=marked, replaced=replaced,
         distinct=len(set(other_keys + [key])) == 5,
@@ -105,6 +117,7 @@ def test_executable_is_loaded_without_tracing_and_misses_on_a_bad_file(tmp_path)
     assert out["same"] and out["as_jit"], out
     assert out["broken"] and out["distinct"], out
     assert out["rerun"] and out["replaced"], out
+    assert out["upgraded_whole"] and out["upgraded_same"], out
     print("the recompiled executable", "marked" if out["marked"] else "written whole")
 
 
