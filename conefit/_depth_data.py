@@ -66,7 +66,7 @@ def make_depth_data(
         # on bench_fit's scene (k = 11) it pulled the fitted silhouette outward by 0.2 px, at
         # 2 std and the same in every noise draw. Drawn at random, the subsample's error is
         # the pixel grid's, which the covariance's grid term counts
-        # (tests/test_fit_noise.py::test_max_pixels_error_bars_cover_the_error). Seeded by the
+        # (tests/test_max_pixels.py::test_max_pixels_error_bars_cover_the_error). Seeded by the
         # band's size: a fit is the same every time it runs.
         rng = np.random.default_rng(len(bi))
         pick = np.sort(rng.choice(len(bi), -(-len(bi) // stride), replace=False))
@@ -180,7 +180,6 @@ class DepthProblem:
     coarse_real: int
     n_real: int
     fit_stride: int
-    n_fit: int  # the pixels `data` holds (its real depth rows, first in its layout)
 
     @classmethod
     def build(
@@ -207,8 +206,13 @@ class DepthProblem:
         return cls(
             options, camera, obs, sigma, silhouette_weight, robust, n_valid, stride, coarse,
             data, count_real_host(coarse), count_real_host(data), fit_stride,
-            len(obs.valid_rc[0][::fit_stride]),
         )  # fmt: skip
+
+    @property
+    def n_fit(self) -> int:
+        """The pixels `data` holds, one in `fit_stride` of the valid ones (its real depth rows,
+        first in its layout)."""
+        return -(-self.n_valid // self.fit_stride)
 
     @property
     def has_coarse_stage(self) -> bool:
