@@ -99,6 +99,20 @@ def crb():
     )
 
 
+def placed_noisy_depths(draws, noise_seed, placement_seed):
+    """`draws` (camera, depth) pairs of CRB_CAMERA's scene: 1 mm of seeded noise on its
+    pixels, the pixel grid placed anew in each (the principal point moved by up to half a pixel
+    each way, seeded)."""
+    rng = np.random.default_rng(noise_seed)
+    placement = np.random.default_rng(placement_seed).uniform(-0.5, 0.5, (draws, 2))
+    for k in range(draws):
+        cam = dataclasses.replace(
+            CRB_CAMERA, cx=CRB_CAMERA.cx + placement[k, 0], cy=CRB_CAMERA.cy + placement[k, 1]
+        )
+        depth0 = render_at(TRUTH, cam)
+        yield cam, np.where(depth0 > 0, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
+
+
 @pytest.fixture(scope="module")
 def noise_draws(crb):
     """50 seeded draws of 1 mm noise on CRB_CAMERA's image (cap hidden), each with the pixel
@@ -109,16 +123,8 @@ def noise_draws(crb):
     (3), axis (3), height and radius. (The bound, computed at the unmoved grid, changes by
     far less than the tests' tolerances under a half-pixel move.)"""
     basis = crb["basis"]
-    rng = np.random.default_rng(20240604)
-    placement = np.random.default_rng(20261220).uniform(-0.5, 0.5, (N_DRAWS, 2))
     rows, stds, failed = [], [], []
-    for k in range(N_DRAWS):
-        cam = dataclasses.replace(
-            CRB_CAMERA, cx=CRB_CAMERA.cx + placement[k, 0], cy=CRB_CAMERA.cy + placement[k, 1]
-        )
-        depth0 = render_at(TRUTH, cam)
-        hit = depth0 > 0
-        noisy = np.where(hit, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
+    for k, (cam, noisy) in enumerate(placed_noisy_depths(N_DRAWS, 20240604, 20261220)):
         # float32, as a sensor delivers it (and twice as fast): its rounding, ~6e-8 m at 1 m,
         # is 1e-4 of the noise, far below what the bound comparison can see.
         fit = conefit.fit_depth(noisy.astype(np.float32), cam)

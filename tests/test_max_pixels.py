@@ -8,7 +8,6 @@ compilations they share.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -17,8 +16,8 @@ import pytest
 import conefit
 from conefit import _covariance, _depth_data, _linearise, _options, _programs
 
-from .test_fit import HIDDEN, SIGMA, TRUTH, depth_of
-from .test_fit_noise import CRB_CAMERA, STD_NAMES, render_at
+from .test_fit import HIDDEN, TRUTH, depth_of
+from .test_fit_noise import STD_NAMES, placed_noisy_depths
 
 
 @pytest.fixture(scope="module")
@@ -118,15 +117,8 @@ def subsample_draws():
     placed anew each draw (tests/test_fit_noise.py's `noise_draws`), each fitted with no init
     on MAX_PIXELS of its pixels: per draw base (3), unit axis (3), height, radius, and their
     reported std."""
-    rng = np.random.default_rng(20261221)
-    placement = np.random.default_rng(20261222).uniform(-0.5, 0.5, (N_DRAWS, 2))
     rows, stds, failed = [], [], []
-    for k in range(N_DRAWS):
-        cam = dataclasses.replace(
-            CRB_CAMERA, cx=CRB_CAMERA.cx + placement[k, 0], cy=CRB_CAMERA.cy + placement[k, 1]
-        )
-        depth0 = render_at(TRUTH, cam)
-        noisy = np.where(depth0 > 0, depth0 + SIGMA * rng.standard_normal(depth0.shape), 0.0)
+    for k, (cam, noisy) in enumerate(placed_noisy_depths(N_DRAWS, 20261221, 20261222)):
         fit = conefit.fit_depth(noisy.astype(np.float32), cam, max_pixels=MAX_PIXELS)
         if not fit.converged:
             failed.append((k, fit.message))
