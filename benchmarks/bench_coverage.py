@@ -289,9 +289,9 @@ def main(argv=None):
         records = [json.loads(line) for line in f]
     lines = ["## Coverage of the reported std (`bench_coverage.py`)", ""] + machine_lines() + [""]
     subsampled = sorted({r["fitter"] for r in records if r["fitter"].startswith("depth ")})
+    titled = [(f, f"fit_depth, {f.removeprefix('depth ')}") for f in subsampled]
     for fitter, title in (
-        ("depth", "fit_depth"), *((f, f"fit_depth, {f[6:]}") for f in subsampled),
-        ("batch", "fit_depth_batch"), ("masks", "fit_masks"),
+        ("depth", "fit_depth"), *titled, ("batch", "fit_depth_batch"), ("masks", "fit_masks"),
     ):  # fmt: skip
         recs = [r for r in records if r["fitter"] == fitter]
         if recs:
