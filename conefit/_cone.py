@@ -13,6 +13,18 @@ def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def to_device(x, dtype=None):
+    """`jnp.asarray(x, dtype)` for a host value (a numpy array or scalar, a Python number),
+    the same array and abstract value, without a compiled program: outside a trace
+    `jnp.asarray` of a host array runs a program of its own, compiled on first use for each
+    shape and dtype (some 25 ms each in a new process, a few ms from JAX's cache), and a fit
+    hands over a dozen such shapes. A JAX array is returned as it is where `dtype` is None or
+    its own."""
+    if isinstance(x, jax.Array) and (dtype is None or x.dtype == np.dtype(dtype)):
+        return x
+    return jax.device_put(x if dtype is None else np.asarray(x, dtype))
+
+
 def float_dtype(*xs):
     dtype = jnp.result_type(*xs)
     if not jnp.issubdtype(dtype, jnp.floating):

@@ -7,9 +7,9 @@ from __future__ import annotations
 import math
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from ._cone import to_device
 from ._mask_observation import EDGE_SIGMA
 from ._model import Free, flat_fields, make_cone
 from ._noise import MIN_CONVERGED_PIXELS
@@ -119,10 +119,10 @@ def field_covariance(fisher, Jc, cone, sandwich=None):
     for name in unidentified:
         std_fields[name] = np.full_like(std_fields[name], np.inf)
     std_cone = make_cone(
-        jnp.asarray(std_fields["base"]),
-        jnp.asarray(std_fields["axis"]),
-        jnp.asarray(std_fields["height"][0]),
-        jnp.asarray(std_fields["radius"][0]),
+        to_device(std_fields["base"]),
+        to_device(std_fields["axis"]),
+        to_device(std_fields["height"][0]),
+        to_device(std_fields["radius"][0]),
     )
     return std_cone, tuple(unidentified)
 
@@ -182,7 +182,8 @@ def _is_finite(*trees) -> bool:
 def _all_unknown(free: Free, cone):
     """Every free field unidentified, every std inf: a linearisation that is not finite."""
     unidentified = tuple(f for f, is_free in zip(FIELDS, free) if is_free)
-    return jax.tree.map(lambda x: jnp.full_like(jnp.asarray(x), jnp.inf), cone), unidentified
+    inf = lambda x: to_device(np.full_like(np.asarray(x), np.inf))
+    return jax.tree.map(inf, cone), unidentified
 
 
 def _fibonacci_lattice(n: int, m: int) -> np.ndarray:

@@ -6,11 +6,11 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from . import _jit_cache
 from ._camera import Camera
+from ._cone import to_device
 from ._depth_residuals import DepthData
 from ._model import Model
 from ._observation import Observation, ideal_px, observe_depth
@@ -75,10 +75,10 @@ def make_depth_data(
         bi, bu = bi[::stride], bu[::stride]
     nb = bucket(len(bi))
     px, py = ideal_px(camera, obs.ray_x, obs.ray_y, bi, bu).T
-    # Cast by numpy (the same rounding), then handed over: `jnp.asarray` of an array of another
-    # dtype dispatches a conversion for each field, each compiled on first use.
+    # Cast by numpy (the same rounding), then handed over (`to_device`: `jnp.asarray` would
+    # run a program, compiled on first use, for each shape and dtype).
     np_dtype = np.dtype(dtype)
-    arr = lambda a: jnp.asarray(np.asarray(a, np_dtype))
+    arr = lambda a: to_device(a, np_dtype)
     return DepthData(
         camera=jax.tree.map(arr, camera),
         depth_x=arr(pad_rows(obs.ray_x[vi, ui], n)),

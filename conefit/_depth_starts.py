@@ -8,9 +8,9 @@ from collections.abc import Iterator
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from ._cone import to_device
 from ._depth_data import DepthProblem
 from ._disc import (
     DISC_HEIGHT_FRACTION,
@@ -49,10 +49,10 @@ def depth_starts(problem: DepthProblem, init) -> Iterator[Start]:
     yield from _disc_starts(problem, init)
     free, dtype = problem.options.free, problem.options.param_dtype
     if init is not None:
-        yield Start(jax.tree.map(lambda x: jnp.asarray(x, dtype), init), free)
+        yield Start(jax.tree.map(lambda x: to_device(x, dtype), init), free)
         return
     for start in _ranked_candidates(problem):  # device arrays for the starts tried, in turn
-        yield start._replace(cone=jax.tree.map(jnp.asarray, start.cone))
+        yield start._replace(cone=jax.tree.map(to_device, start.cone))
 
 
 def _disc_starts(problem: DepthProblem, init) -> list[Start]:
@@ -70,7 +70,7 @@ def _disc_starts(problem: DepthProblem, init) -> list[Start]:
         u_c = np.asarray(camera.R, np.float64) @ np.asarray(init.direction, np.float64)
     bound = disc_height_bound(base_c, u_c, r0)
     base_w, u_w = to_world(camera, base_c, u_c)
-    cone = lambda h: make_cone(*(jnp.asarray(x, o.param_dtype) for x in (base_w, u_w, h, r0)))
+    cone = lambda h: make_cone(*(to_device(x, o.param_dtype) for x in (base_w, u_w, h, r0)))
     if "height" in o.fixed:
         return [Start(cone(float(init.height)), o.free, None, "disc")]
     h0 = min(r0 if init is None else float(init.height), DISC_HEIGHT_FRACTION * bound)

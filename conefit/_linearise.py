@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import math
 
-import jax.numpy as jnp
+import jax
 import numpy as np
 
+from ._cone import to_device
 from ._depth_data import count_real_host
 from ._model import flat_fields
 from ._polish import POLISH_STEPS, polish_start, polishes
@@ -41,13 +42,13 @@ def polished_jacobian(model, data, theta, lin=None):
     lin = linearise_depth(model, data, theta) if lin is None else lin
     if not polishes(data, model.free) or bool(depth_sees_height_at(lin[0], lin[1], data)):
         return (theta,) + tuple(lin[:2])
-    n_real = jnp.asarray(count_real_host(data), jnp.int32)
+    n_real = to_device(count_real_host(data), np.int32)
     state = polish_start(theta)
     for k in range(POLISH_STEPS + 2):
         J, r = (lin if k == 0 else linearise_depth(model, data, state[0]))[:2]
         if k == 0:
             J0, r0 = J, r
-        state = polish_update_at(jnp.asarray(k), state, J, r, n_real)
+        state = polish_update_at(to_device(k), state, J, r, n_real)
     if bool(polish_keeps_at(theta, state, r)):
         return state[1], J, r
     return theta, J0, r0
@@ -70,12 +71,12 @@ def rebased(lin, old, theta_old, new, theta_new):
         rcond=None,
     )[0]
     G, g = np.asarray(G, np.float64), np.asarray(g, np.float64)
-    dtype = jnp.asarray(G).dtype
+    dtype = jax.dtypes.canonicalize_dtype(G.dtype)
     return (
-        matmul_at(J_old, jnp.asarray(A, dtype)),
+        matmul_at(J_old, to_device(A, dtype)),
         r,
-        jnp.asarray(A.T @ G @ A, dtype),
-        jnp.asarray(A.T @ g, dtype),
+        to_device(A.T @ G @ A, dtype),
+        to_device(A.T @ g, dtype),
     )
 
 

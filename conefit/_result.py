@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._cone import Cone
+from ._cone import Cone, to_device
 from ._model import make_cone
 
 FIELDS = ("base", "axis", "height", "radius")
@@ -196,7 +196,7 @@ def fit_result(cone, std, result, steps, rms, unidentified, fit_details) -> FitR
     mask = np.array([f in unidentified for f in FIELDS])
     fields = (cone.base, cone.axis, cone.height, cone.radius)
     return FitResult(
-        cone=make_cone(*(jnp.asarray(x) for x in fields)),
+        cone=make_cone(*(to_device(x) for x in fields)),
         std=std,
         result=result,
         converged=np.asarray(bool(result == RESULTS.converged)),
@@ -216,9 +216,9 @@ def stacked(results) -> FitResult:
 
 def inf_fields(std: Cone, names) -> Cone:
     """`std` with the fields `names` set to inf."""
-    fields = {k: jnp.asarray(getattr(std, k)) for k in FIELDS}
+    fields = {k: to_device(getattr(std, k)) for k in FIELDS}
     for k in names:
-        fields[k] = jnp.full_like(fields[k], jnp.inf)
+        fields[k] = to_device(np.full_like(np.asarray(fields[k]), np.inf))
     return make_cone(*(fields[k] for k in FIELDS))
 
 

@@ -40,6 +40,8 @@ import numpy as np
 import optimistix as optx
 from optimistix import RESULTS
 
+from ._cone import to_device
+
 # Levenberg-Marquardt damping never below 1e-6 of the (unit) diagonal of the scaled normal
 # equations (Madsen, Nielsen and Tingleff's recommendation for a start near the minimum):
 # uncapped, the size grows 3.5x every good step, and each rejection then brings it down 4x only.
@@ -369,7 +371,7 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
         if first:
             raw_eval = lin0
         elif np.all(np.isfinite(y_eval)):
-            raw_eval = linearise(jnp.asarray(theta0_h + scale * y_eval, dtype))
+            raw_eval = linearise(to_device(theta0_h + scale * y_eval, dtype))
         else:  # a singular linear system (see below): nowhere left to step
             result = RESULTS.singular
             break
@@ -429,5 +431,5 @@ def levenberg_marquardt_on_host(linearise, theta0, lin0, n_real, solver, max_ste
     else:
         if not terminate:
             result = RESULTS.nonlinear_max_steps_reached
-    theta = jnp.asarray(theta0_h + scale * y, dtype)
+    theta = to_device(theta0_h + scale * y, dtype)
     return theta, result, steps, cost0, 2 * rms0 * rms0 * loss, raw
