@@ -5,11 +5,12 @@ JAX's persistent compilation cache (the `conefit` command turns it on) saves com
 process that finds a program there still traces and lowers it to look it up. For the fit's
 Jacobian program, `linearise_normal`, whose custom derivative's conditionals are traced under
 `jvp` and `vmap`, that is about 0.95 s at each of a fit's two problem sizes: half of what a
-second `conefit fit` spent before fitting (benchmarks/RESULTS.md, bench_compile). Where that
-cache is on, the executable itself is written beside it, keyed by what it was compiled for (the
-arguments' structure with their static fields, their abstract values, the JAX version, the
-backend and conefit's own source), and a later process loads it without tracing. Without the
-cache nothing is written and the program is an ordinary `jax.jit`.
+second `conefit fit` spent before fitting (benchmarks/RESULTS.md, bench_compile); the silhouette
+check's render takes 0.25 s, the smaller programs 20-100 ms each (`_programs` says which are
+kept). Where that cache is on, the executable itself is written beside it, keyed by what it
+was compiled for (the arguments' structure with their static fields, their abstract values,
+the JAX version, the backend and conefit's own source), and a later process loads it without
+tracing. Without the cache nothing is written and the program is an ordinary `jax.jit`.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import jax
 import jaxlib
 import numpy as np
 from jax.experimental import serialize_executable
+from jax.tree_util import PyTreeDef
 
 # The executables' folder inside JAX's compilation cache directory.
 SUBDIRECTORY = "conefit-executables"
@@ -72,9 +74,11 @@ def _same(a, b) -> bool:
 class KeptOnDisk:
     """`jax.jit(fun)`, whose executables are also kept in JAX's compilation cache directory
     (when one is set, `jax_compilation_cache_dir`) and loaded from there by later processes.
-    Positional arguments only; `out_tree` is the structure of `fun`'s outputs (stored with
-    nothing else, so that loading unpickles nothing). Calls under a trace (inside a user's
-    `jit` or `vmap`) go to the `jax.jit`.
+    Positional arguments only; `out_tree` is the structure of `fun`'s outputs, or a function
+    of no arguments that returns it (stored with nothing else, so that loading unpickles
+    nothing); `name` names the program in its key and in JAX's cache (`fun.__name__` by
+    default: give one where `fun` is a closure, say over a static argument). Calls under a
+    trace (inside a user's `jit` or `vmap`) go to the `jax.jit`.
 
     Nothing is written that does not load and give the same outputs: XLA CPU serialises an
     executable that JAX loaded from its own cache without its kernels, and one loaded from
@@ -83,9 +87,9 @@ class KeptOnDisk:
     marks the key, and later processes take the `jax.jit`: this folder deleted and JAX's cache
     kept), and a loaded one's first run is checked the same way."""
 
-    def __init__(self, fun, out_tree):
+    def __init__(self, fun, out_tree, name: str | None = None):
         self._jit = jax.jit(fun)
-        self._name = f"{fun.__module__}.{fun.__qualname__}"
+        self._name = f"{fun.__module__}.{name or fun.__qualname__}"
         self._out_tree = out_tree
         self._loaded = {}  # (treedef, abstract values) -> executable, or the jax.jit
 
@@ -95,7 +99,8 @@ class KeptOnDisk:
         def versioned(*args):
             return fun(*args)
 
-        versioned.__name__ = versioned.__qualname__ = f"{fun.__name__}_{source_fingerprint()[:16]}"
+        versioned.__name__ = f"{name or fun.__name__}_{source_fingerprint()[:16]}"
+        versioned.__qualname__ = versioned.__name__
         self._versioned = jax.jit(versioned)
 
     def __call__(self, *args):
@@ -145,7 +150,8 @@ class KeptOnDisk:
         """`payload` loaded as an executable for `args`, or None where it does not load."""
         try:
             in_tree = jax.tree.structure((args, {}))
-            return serialize_executable.deserialize_and_load(payload, in_tree, self._out_tree)
+            out_tree = self._out_tree if isinstance(self._out_tree, PyTreeDef) else self._out_tree()
+            return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
         except Exception:  # any failure to load is a cache miss, never the caller's error
             return None
 

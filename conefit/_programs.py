@@ -14,13 +14,14 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._depth_residuals import count_real, depth_residual_parts, depth_residuals
 from ._executables import KeptOnDisk
 from ._mask_residuals import count_mask_real, mask_residuals
-from ._model import tangent_basis
+from ._model import make_cone, tangent_basis
 from ._polish import depth_sees_height, polish_keeps, polish_update
-from ._render import signed_distance_and_normal, silhouette
+from ._render import _render_mask, signed_distance_and_normal, silhouette
 from ._solve import jacfwd_in, linearise_normal, solve_scaled
 
 
@@ -78,10 +79,14 @@ linearise_depth = KeptOnDisk(linearise_normal, jax.tree.structure((0, 0, 0, 0)))
 matmul_at = jax.jit(lambda J, A: J.astype(A.dtype) @ A)
 
 
-# The float32 height polish's steps, from the host (`_linearise.polished_jacobian`).
+# The float32 height polish's steps, from the host (`_linearise.polished_jacobian`). The
+# programs a fit calls a few times at most are kept on disk like `linearise_depth` (the test of
+# whether the polish runs here; `cone_jacobian`, `pixel_rays_at`, `render_mask_at` below): each
+# saves a later process 20-250 ms of tracing and lowering for some 50 us more a call. The
+# polish's steps, up to six a fit, stay a `jax.jit`.
 polish_update_at = jax.jit(polish_update)
 polish_keeps_at = jax.jit(polish_keeps)
-depth_sees_height_at = jax.jit(depth_sees_height)
+depth_sees_height_at = KeptOnDisk(depth_sees_height, jax.tree.structure(0))
 
 
 @jax.jit
@@ -110,18 +115,41 @@ def band_edges_at(cone, data):
     )
 
 
-@jax.jit
-def cone_jacobian(model, theta):
+def _cone_jacobian(model, theta):
     """(the Cone's fields' Jacobian in theta, as a Cone of Jacobians; the Cone) at theta."""
     dtype = theta.dtype
     f = lambda th: model.cone(th, dtype)
     return jax.jacfwd(f)(theta), f(theta)
 
 
-@jax.jit
-def pixel_rays_at(camera):
-    """`camera.pixel_rays()`, compiled (`_observation.pixel_rays_host` caches the result)."""
+def _two_cones():
+    """`_cone_jacobian`'s output structure."""
+    cone = make_cone(*(np.zeros(()),) * 4)
+    return jax.tree.structure((cone, cone))
+
+
+cone_jacobian = KeptOnDisk(_cone_jacobian, _two_cones, name="cone_jacobian")
+
+
+def _pixel_rays(camera):
+    """`camera.pixel_rays()` (`_observation.pixel_rays_host` caches the result)."""
     return camera.pixel_rays()
+
+
+pixel_rays_at = KeptOnDisk(_pixel_rays, jax.tree.structure((0, 0)), name="pixel_rays")
+
+
+def _render_mask_program(capped: bool):
+    """`render_mask(cone, camera, capped=capped)` kept on disk."""
+
+    def render(cone, camera):
+        return _render_mask(cone, camera, capped)
+
+    return KeptOnDisk(render, jax.tree.structure(0), name=f"render_mask_{capped}")
+
+
+# `render_mask` for the silhouette check (`_verdict.silhouette_disagreement`), by `capped`.
+render_mask_at = {capped: _render_mask_program(capped) for capped in (True, False)}
 
 
 @eqx.filter_jit

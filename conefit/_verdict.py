@@ -11,7 +11,7 @@ import optimistix as optx
 
 from ._noise import MIN_CONVERGED_PIXELS
 from ._observation import silhouette_distances, valid_box
-from ._render import render_mask
+from ._programs import render_mask_at
 from ._result import RESULTS
 
 
@@ -109,7 +109,7 @@ def silhouette_disagreement(cone, camera, mask, capped, distances=None) -> int:
     (tests/test_adversarial.py). `distances`: the silhouette's `Distances`, where the caller
     has them (`observe_depth` leaves out of both the invalid pixels that the valid ones
     enclose, which count neither way); they hold every pixel of `mask`."""
-    fit = np.asarray(render_mask(cone, camera, capped=capped))
+    fit = np.asarray(render_mask_at[capped](cone, camera))
     if distances is None:
         box = valid_box(mask, 2)
         distances = silhouette_distances(mask[box], box)

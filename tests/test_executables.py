@@ -2,7 +2,8 @@
 and loaded by a later process without tracing, bit for bit the same program; a file that does
 not load is a miss, not an error, and nothing that does not run is written; another release's
 executable is written whole beside JAX's cache of this one's; the key tells apart what the
-program was compiled for.
+program was compiled for; the smaller programs kept the same way (a closure by its name, an
+output structure given by a function) load as they were written.
 
 One subprocess, so that this test process's JAX never points at a persistent cache.
 """
@@ -43,9 +44,11 @@ _SCRIPT = textwrap.dedent(
     out_tree = jax.tree.structure((0, 0, 0, 0))
     folder = os.path.join(sys.argv[1], _executables.SUBDIRECTORY)
 
+    # (Building the problem wrote `pixel_rays_at`'s executable, one of the smaller programs.)
+    earlier = set(os.listdir(folder))
     writer = _executables.KeptOnDisk(linearise_normal, out_tree)
     first = [np.asarray(a) for a in writer(*args)]
-    files = sorted(os.listdir(folder))
+    files = sorted(set(os.listdir(folder)) - earlier)
 
     # A later process's instance: loads, and never lowers (traces) the program.
     reader = _executables.KeptOnDisk(linearise_normal, out_tree)
@@ -88,12 +91,33 @@ _SCRIPT = textwrap.dedent(
     _executables.source_fingerprint = lambda: "0" * 64
     upgraded = _executables.KeptOnDisk(linearise_normal, out_tree)
     after = [np.asarray(a) for a in upgraded(*args)]
-    new = [n for n in os.listdir(folder) if n not in files]
+    new = [n for n in os.listdir(folder) if n not in files and n not in earlier]
     with open(os.path.join(folder, new[0]), "rb") as f:
         upgraded_whole = len(new) == 1 and upgraded._deserialize(f.read(), args) is not None
     upgraded_same = all(np.array_equal(a, b) for a, b in zip(first, after))
 
+    # The smaller programs kept the same way: named closures (`render_mask` for each
+    # `capped`) and an output structure given by a function (`cone_jacobian`'s two Cones).
+    small = lambda: (
+        _programs._render_mask_program(True), _programs._render_mask_program(False),
+        _executables.KeptOnDisk(
+            _programs._cone_jacobian, _programs._two_cones, name="cone_jacobian"
+        ),
+    )
+    small_args = [(cone, camera), (cone, camera), (model, theta)]
+    before = set(os.listdir(folder))
+    written = [jax.tree.leaves(p(*a)) for p, a in zip(small(), small_args)]
+    small_files = len(set(os.listdir(folder)) - before)
+    loaded = []
+    for p, a in zip(small(), small_args):
+        p._jit = types.SimpleNamespace(lower=refuse)
+        loaded.append(jax.tree.leaves(p(*a)))
+    small_same = all(
+        np.array_equal(x, y) for w, l in zip(written, loaded) for x, y in zip(w, l)
+    )
+
     print(json.dumps(dict(
+        small_files=small_files, small_same=small_same,
         upgraded_whole=upgraded_whole, upgraded_same=upgraded_same,
         files=len(files), same=same, broken=broken is None, rerun=rerun,
         marked=marked, replaced=replaced,
@@ -117,6 +141,7 @@ def test_executable_is_loaded_without_tracing_and_misses_on_a_bad_file(tmp_path)
     assert out["broken"] and out["distinct"], out
     assert out["rerun"] and out["replaced"], out
     assert out["upgraded_whole"] and out["upgraded_same"], out
+    assert out["small_files"] == 3 and out["small_same"], out
     print("the recompiled executable", "marked" if out["marked"] else "written whole")
 
 
