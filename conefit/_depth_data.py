@@ -10,7 +10,6 @@ import numpy as np
 
 from . import _jit_cache
 from ._camera import Camera
-from ._cone import to_device
 from ._depth_residuals import DepthData
 from ._model import Model
 from ._observation import Observation, ideal_px, observe_depth
@@ -75,11 +74,12 @@ def make_depth_data(
         bi, bu = bi[::stride], bu[::stride]
     nb = bucket(len(bi))
     px, py = ideal_px(camera, obs.ray_x, obs.ray_y, bi, bu).T
-    # Cast by numpy (the same rounding), then handed over (`to_device`: `jnp.asarray` would
-    # run a program, compiled on first use, for each shape and dtype).
+    # Cast by numpy (the same rounding), then handed over in one `jax.device_put` of the whole
+    # tree (`to_device`: `jnp.asarray` would run a program, compiled on first use, for each
+    # shape and dtype; one transfer of every field costs about what one such call does each).
     np_dtype = np.dtype(dtype)
-    arr = lambda a: to_device(a, np_dtype)
-    return DepthData(
+    arr = lambda a: np.asarray(a, np_dtype)
+    data = DepthData(
         camera=jax.tree.map(arr, camera),
         depth_x=arr(pad_rows(obs.ray_x[vi, ui], n)),
         depth_y=arr(pad_rows(obs.ray_y[vi, ui], n)),
@@ -97,6 +97,7 @@ def make_depth_data(
         touches=arr(float(obs.touches)),
         capped=capped,
     )
+    return jax.device_put(data)
 
 
 # The coarse round and the start ranking run on about this many pixels, a uniform subsample.
