@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._cone import float_dtype, is_concrete
+from ._cone import float_dtype, is_concrete, numeric_list
 
 # OpenCV's (k1, k2, p1, p2, k3, k4, k5, k6) model; `dist` is stored padded to this length.
 _NUM_DIST = 8
@@ -86,15 +86,21 @@ class Camera(eqx.Module):
                 continue
             given[name] = _as_numeric(name, value)
         dtype = float_dtype(*given.values())
-        arrays = {k: jnp.asarray(v, dtype=dtype) for k, v in given.items()}
+        # Concrete values are cast and checked by numpy and handed over in one transfer
+        # (`to_device`'s reason: jnp.asarray, jnp.eye and jnp.pad each run a program of their
+        # own, compiled on first use); tracers by jnp.
+        concrete = all(is_concrete(v) for v in given.values())
+        xp = np if concrete else jnp
+        arrays = {k: xp.asarray(v, dtype=dtype) for k, v in given.items()}
         if "R" not in arrays:
-            arrays["R"] = jnp.eye(3, dtype=dtype)
+            arrays["R"] = xp.eye(3, dtype=dtype)
         if "t" not in arrays:
-            arrays["t"] = jnp.zeros(3, dtype=dtype)
-        arrays["dist"] = _pad_dist(arrays.get("dist", jnp.zeros(0, dtype=dtype)))
+            arrays["t"] = xp.zeros(3, dtype=dtype)
+        arrays["dist"] = _pad_dist(arrays.get("dist", xp.zeros(0, dtype=dtype)), xp)
         _check_shapes(arrays)
-        if all(is_concrete(v) for v in arrays.values()):
+        if concrete:
             _check_values(arrays)
+            arrays = jax.device_put(arrays)
         self.fx = arrays["fx"]
         self.fy = arrays["fy"]
         self.cx = arrays["cx"]
@@ -513,10 +519,7 @@ def _rodrigues(rvec):
 
 def _as_numeric(name, value):
     if isinstance(value, (list, tuple)):
-        try:
-            return jnp.asarray(value)
-        except (TypeError, ValueError):
-            raise ValueError(f"`{name}` must be numeric, got {value!r}.") from None
+        return numeric_list(name, value)
     if isinstance(value, (str, bytes)) or value is None:
         raise ValueError(f"`{name}` must be numeric, got {value!r}.")
     return value
@@ -538,12 +541,12 @@ def _as_size(name, value) -> int:
     return size
 
 
-def _pad_dist(dist):
+def _pad_dist(dist, xp):
     shape = dist.shape
     # OpenCV hands coefficients back as a (1, n) row; accept any shape with one long axis.
     if sum(d != 1 for d in shape) > 1:
         raise ValueError(f"`dist` must be a vector of coefficients, got shape {shape}.")
-    dist = jnp.reshape(dist, (-1,))
+    dist = xp.reshape(dist, (-1,))
     n = dist.shape[0]
     if n in (12, 14):
         raise ValueError(
@@ -555,7 +558,7 @@ def _pad_dist(dist):
             f"`dist` must have 0, 4, 5 or 8 coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]), "
             f"got {n}."
         )
-    return jnp.pad(dist, (0, _NUM_DIST - n))
+    return xp.pad(dist, (0, _NUM_DIST - n))
 
 
 def _check_shapes(arrays: dict) -> None:

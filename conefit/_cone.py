@@ -25,6 +25,18 @@ def to_device(x, dtype=None):
     return jax.device_put(x if dtype is None else np.asarray(x, dtype))
 
 
+def numeric_list(name: str, value) -> np.ndarray:
+    """A list or tuple of numbers (nested alike) as a numpy array, or a ValueError naming
+    `name`."""
+    try:
+        array = np.asarray(value)
+    except (TypeError, ValueError):
+        array = None
+    if array is None or array.dtype.kind not in "biuf":
+        raise ValueError(f"`{name}` must be numeric, got {value!r}.") from None
+    return array
+
+
 def float_dtype(*xs):
     dtype = jnp.result_type(*xs)
     if not jnp.issubdtype(dtype, jnp.floating):
@@ -69,17 +81,19 @@ class Cone(eqx.Module):
         fields = {"base": base, "axis": axis, "height": height, "radius": radius}
         for name, value in fields.items():
             if isinstance(value, (list, tuple)):
-                try:
-                    fields[name] = jnp.asarray(value)
-                except (TypeError, ValueError):
-                    raise ValueError(f"`{name}` must be numeric, got {value!r}.") from None
+                fields[name] = numeric_list(name, value)
             elif isinstance(value, (str, bytes)) or value is None:
                 raise ValueError(f"`{name}` must be numeric, got {value!r}.")
         dtype = float_dtype(*fields.values())
-        arrays = {k: jnp.asarray(v, dtype=dtype) for k, v in fields.items()}
+        # Concrete values are cast and checked by numpy and handed over in one transfer
+        # (`to_device`'s reason); tracers by jnp.
+        concrete = all(is_concrete(v) for v in fields.values())
+        xp = np if concrete else jnp
+        arrays = {k: xp.asarray(v, dtype=dtype) for k, v in fields.items()}
         _check_shapes(arrays)
-        if all(is_concrete(v) for v in arrays.values()):
+        if concrete:
             _check_values(arrays)
+            arrays = jax.device_put(arrays)
         self.base = arrays["base"]
         self.axis = arrays["axis"]
         self.height = arrays["height"]
