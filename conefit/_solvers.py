@@ -157,9 +157,7 @@ class _TrustRegion(optx.ClassicalTrustRegion):
     ceiling and shrink, keeping the judged step's predicted reduction and the rejections in a
     row in its state (for the stall stop)."""
 
-    initial_step_size: jax.Array = eqx.field(
-        default_factory=lambda: jnp.array(1.0), converter=jnp.asarray
-    )
+    initial_step_size: jax.Array = eqx.field(default_factory=lambda: 1.0, converter=to_device)
     max_step_size: float = _MAX_STEP_SIZE
     rejected_step_size: float = _REJECTED_STEP_SIZE
     floor: float = 0.0  # see `floor_steps`

@@ -15,11 +15,13 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 from conefit import _executables
 
 _SCRIPT = textwrap.dedent(
     """
-    import dataclasses, json, os, sys, types
+    import dataclasses, json, logging, os, re, sys, types
     import jax
     jax.config.update("jax_enable_x64", True)
     jax.config.update("jax_compilation_cache_dir", sys.argv[1])
@@ -34,6 +36,21 @@ _SCRIPT = textwrap.dedent(
     )
     cone = conefit.Cone(np.zeros(3), np.array([0.1, 0.0, 1.0]), 0.4, 0.15)
     depth = np.asarray(jax.jit(conefit.render_depth)(cone, camera), np.float32)
+
+    # What is traced from here to the first linearisation: host arrays reach JAX without a
+    # program of their own (`jnp.asarray` of a numpy array traces `stage`, once per shape).
+    traced = []
+    class Traced(logging.Handler):
+        def emit(self, record):
+            found = re.match(r"Finished tracing \\+? ?(?:transforming )?(\\S+) for",
+                             record.getMessage())
+            traced.extend(found.groups() if found else ())
+    logging.getLogger("jax").addHandler(Traced())
+    logging.getLogger("jax").setLevel(logging.DEBUG)
+    jax.config.update("jax_log_compiles", True)
+    conefit.Camera(150.0, 150.0, 48.0, 36.0, 96, 72, R=np.eye(3), t=[0.0, 0.0, 0.5])
+    conefit.Cone([0.0, 0.0, 0.0], np.array([0.0, 0.0, 1.0], np.float32), 0.4, 0.15)
+    built = list(traced)
     options = _options.FitOptions.resolve(dtype=np.float32)
     problem = _depth_data.DepthProblem.build(
         depth, camera, options, sigma=1.0, silhouette_weight=5e-5, robust=None, noise=None
@@ -48,6 +65,7 @@ _SCRIPT = textwrap.dedent(
     earlier = set(os.listdir(folder))
     writer = _executables.KeptOnDisk(linearise_normal, out_tree)
     first = [np.asarray(a) for a in writer(*args)]
+    jax.config.update("jax_log_compiles", False)
     files = sorted(set(os.listdir(folder)) - earlier)
 
     # A later process's instance: loads, and never lowers (traces) the program.
@@ -117,7 +135,7 @@ _SCRIPT = textwrap.dedent(
     )
 
     print(json.dumps(dict(
-        small_files=small_files, small_same=small_same,
+        small_files=small_files, small_same=small_same, built=built, traced=traced,
         upgraded_whole=upgraded_whole, upgraded_same=upgraded_same,
         files=len(files), same=same, broken=broken is None, rerun=rerun,
         marked=marked, replaced=replaced,
@@ -127,15 +145,21 @@ _SCRIPT = textwrap.dedent(
 )
 
 
-def test_executable_is_loaded_without_tracing_and_misses_on_a_bad_file(tmp_path):
+@pytest.fixture(scope="module")
+def script_out(tmp_path_factory):
+    """The script's findings, from one subprocess (its compiles are the tests' cost)."""
     proc = subprocess.run(
-        [sys.executable, "-c", _SCRIPT, str(tmp_path)],
+        [sys.executable, "-c", _SCRIPT, str(tmp_path_factory.mktemp("cache"))],
         capture_output=True,
         text=True,
         timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_executable_is_loaded_without_tracing_and_misses_on_a_bad_file(script_out):
+    out = script_out
     assert out["files"] == 1, out
     assert out["same"], out
     assert out["broken"] and out["distinct"], out
@@ -143,6 +167,14 @@ def test_executable_is_loaded_without_tracing_and_misses_on_a_bad_file(tmp_path)
     assert out["upgraded_whole"] and out["upgraded_same"], out
     assert out["small_files"] == 3 and out["small_same"], out
     print("the recompiled executable", "marked" if out["marked"] else "written whole")
+
+
+def test_host_arrays_reach_jax_without_programs_of_their_own(script_out):
+    # Building a Camera and a Cone from concrete values traces nothing; building the fit's
+    # problem and its first linearisation traces no `stage` (jnp.asarray of a host array).
+    assert script_out["built"] == [], script_out["built"]
+    traced = script_out["traced"]
+    assert "stage" not in traced and "linearise_normal" in traced, traced
 
 
 def test_fingerprint_follows_the_python_sources(tmp_path):
