@@ -75,7 +75,7 @@ class KeptOnDisk:
     """`jax.jit(fun)`, whose executables are also kept in JAX's compilation cache directory
     (when one is set, `jax_compilation_cache_dir`) and loaded from there by later processes.
     Positional arguments only; `out_tree` is the structure of `fun`'s outputs, or a function
-    of no arguments that returns it (stored with nothing else, so that loading unpickles
+    of the call's arguments that returns it (stored with nothing else, so that loading unpickles
     nothing); `name` names the program in its key and in JAX's cache (`fun.__name__` by
     default: give one where `fun` is a closure, say over a static argument). Calls under a
     trace (inside a user's `jit` or `vmap`) go to the `jax.jit`.
@@ -150,7 +150,9 @@ class KeptOnDisk:
         """`payload` loaded as an executable for `args`, or None where it does not load."""
         try:
             in_tree = jax.tree.structure((args, {}))
-            out_tree = self._out_tree if isinstance(self._out_tree, PyTreeDef) else self._out_tree()
+            out_tree = self._out_tree
+            if not isinstance(out_tree, PyTreeDef):
+                out_tree = out_tree(*args)
             return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
         except Exception:  # any failure to load is a cache miss, never the caller's error
             return None

@@ -89,8 +89,7 @@ polish_keeps_at = jax.jit(polish_keeps)
 depth_sees_height_at = KeptOnDisk(depth_sees_height, jax.tree.structure(0))
 
 
-@jax.jit
-def edge_normals(model, edges, theta):
+def _edge_normals(model, edges, theta):
     """For each `EdgeView` (views stacked), the unit normals of the fitted silhouette's edge
     nearest each edge point, and the points' signed distances (`_covariance.mask_grid_forces`)."""
 
@@ -100,6 +99,14 @@ def edge_normals(model, edges, theta):
         return signed_distance_and_normal(sil, v.px, v.py)
 
     return tuple(jax.vmap(one)(v) for v in edges)
+
+
+def _edge_normals_structure(model, edges, theta):
+    """`_edge_normals`' output structure: one (distances, normals' x, y) per `EdgeView`."""
+    return jax.tree.structure(tuple((0, 0, 0) for _ in edges))
+
+
+edge_normals = KeptOnDisk(_edge_normals, _edge_normals_structure, name="edge_normals")
 
 
 @jax.jit
@@ -122,7 +129,7 @@ def _cone_jacobian(model, theta):
     return jax.jacfwd(f)(theta), f(theta)
 
 
-def _two_cones():
+def _two_cones(*args):
     """`_cone_jacobian`'s output structure."""
     cone = make_cone(*(np.zeros(()),) * 4)
     return jax.tree.structure((cone, cone))
@@ -183,32 +190,44 @@ def solve_masks(solver, model, views, theta0, max_steps):
     )
 
 
-@jax.jit
-def mask_cost(model, views, theta):
+# The mask fitter's host-called programs are kept on disk like the depth fit's (`KeptOnDisk`):
+# tracing and lowering them took a second `conefit fit --mask` of three views some 2.5 s.
+
+
+def _mask_cost(model, views, theta):
     """The mask fit's sum of squares at theta (the starts' ranking)."""
     r = mask_residuals(theta, (model, views))
     return jnp.sum(r * r)
 
 
-@jax.jit
-def mask_residuals_at(model, views, theta):
+mask_cost = KeptOnDisk(_mask_cost, jax.tree.structure(0), name="mask_cost")
+
+
+def _mask_residuals(model, views, theta):
     """`mask_residuals` from the host, compiled: evaluated eagerly, they dispatch hundreds of
     small operations."""
     return mask_residuals(theta, (model, views))
 
 
-@jax.jit
-def linearise_masks(model, views, theta):
+mask_residuals_at = KeptOnDisk(_mask_residuals, jax.tree.structure(0), name="mask_residuals")
+
+
+def _linearise_masks(model, views, theta):
     """(J, residuals) of `mask_residuals` from one forward pass, in the residuals' dtype
     (`jacfwd_in`)."""
     return jacfwd_in(lambda t: mask_residuals(t, (model, views)), theta, views.edges[0].px.dtype)
 
 
-@eqx.filter_jit
-def ideal_pixels_at(camera, u, v):
+linearise_masks = KeptOnDisk(_linearise_masks, jax.tree.structure((0, 0)), name="linearise_masks")
+
+
+def _ideal_pixels(camera, u, v):
     """Ideal (undistorted) pixel coordinates of the image pixels (u, v)."""
     x, y = camera.undistort(u, v)
     return camera.fx * x + camera.cx, camera.fy * y + camera.cy
+
+
+ideal_pixels_at = KeptOnDisk(_ideal_pixels, jax.tree.structure((0, 0)), name="ideal_pixels")
 
 
 # The parameterisation's axis basis, from the host (each new start and round builds a `Model`).

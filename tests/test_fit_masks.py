@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 
 import conefit
+from conefit import _fit_masks, _programs
 from conefit._mask_observation import clean_mask, edge_points
 
 TRUTH = conefit.Cone(np.array([0.02, -0.01, 0.0]), np.array([0.1, 0.05, 1.0]), 0.4, 0.15)
@@ -94,6 +95,21 @@ def test_three_views_no_guess(scene):
         np.all(np.isfinite(np.asarray(x))) and np.all(np.asarray(x) > 0)
         for x in (r.std.base, r.std.height, r.std.radius)
     )
+
+
+def test_kept_edge_normals_load_with_the_programs_output_structure(scene, monkeypatch):
+    # `edge_normals` is kept on disk (`_executables.KeptOnDisk`), and a kept executable loads
+    # with the output structure `_edge_normals_structure` gives, without tracing: it must be
+    # the traced program's, one triple per edge group of the views.
+    cams, masks = scene
+    calls = []
+    real = _fit_masks.edge_normals
+    monkeypatch.setattr(_fit_masks, "edge_normals", lambda *a: calls.append(a) or real(*a))
+    conefit.fit_masks(masks, cams, dtype=jnp.float32)
+    assert calls
+    for args in calls:
+        traced = jax.tree.structure(jax.eval_shape(_programs._edge_normals, *args))
+        assert traced == _programs._edge_normals_structure(*args)
 
 
 def test_three_views_flipped_pixels(scene):
