@@ -182,8 +182,7 @@ def _is_finite(*trees) -> bool:
 def _all_unknown(free: Free, cone):
     """Every free field unidentified, every std inf: a linearisation that is not finite."""
     unidentified = tuple(f for f, is_free in zip(FIELDS, free) if is_free)
-    inf = lambda x: to_device(np.full_like(np.asarray(x), np.inf))
-    return jax.tree.map(inf, cone), unidentified
+    return inf_fields(cone, FIELDS), unidentified
 
 
 def _fibonacci_lattice(n: int, m: int) -> np.ndarray:

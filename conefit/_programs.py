@@ -191,7 +191,7 @@ def solve_masks(solver, model, views, theta0, max_steps):
 
 
 # The mask fitter's host-called programs are kept on disk like the depth fit's (`KeptOnDisk`):
-# tracing and lowering them took a second `conefit fit --mask` of three views some 2.5 s.
+# tracing and lowering them costs a second `conefit fit --mask` of three views some 2.5 s.
 
 
 def _mask_cost(model, views, theta):

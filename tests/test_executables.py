@@ -68,11 +68,14 @@ _SCRIPT = textwrap.dedent(
     jax.config.update("jax_log_compiles", False)
     files = sorted(set(os.listdir(folder)) - earlier)
 
-    # A later process's instance: loads, and never lowers (traces) the program.
+    # A later process's instance: loads, and never lowers (traces) the program, neither by
+    # its `jax.jit` nor by the versioned one it compiles what it writes with.
     reader = _executables.KeptOnDisk(linearise_normal, out_tree)
     def refuse(*a, **k):
         raise AssertionError("traced")
-    reader._jit = types.SimpleNamespace(lower=refuse)
+    def no_tracing(program):
+        program._jit = program._versioned = types.SimpleNamespace(lower=refuse)
+    no_tracing(reader)
     again = [np.asarray(a) for a in reader(*args)]
     same = all(np.array_equal(a, b) for a, b in zip(first, again))
 
@@ -128,7 +131,7 @@ _SCRIPT = textwrap.dedent(
     small_files = len(set(os.listdir(folder)) - before)
     loaded = []
     for p, a in zip(small(), small_args):
-        p._jit = types.SimpleNamespace(lower=refuse)
+        no_tracing(p)
         loaded.append(jax.tree.leaves(p(*a)))
     small_same = all(
         np.array_equal(x, y) for w, l in zip(written, loaded) for x, y in zip(w, l)
