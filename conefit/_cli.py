@@ -345,7 +345,8 @@ Fit a cone; print the fit with standard deviations.
         action="store_true",
         help="many depth images of one cone, in order (frames of a sequence): each image's "
         "fit starts from the previous image's where that one converged (faster: no "
-        "starting cones to search), and an image whose fit from there does not converge "
+        "starting cones to search; an image that fails, unreadable or with no valid "
+        "pixels, is passed over), and an image whose fit from there does not converge "
         "is fitted again from --init or from no guess; fits one by one",
     )
     fit.add_argument(

@@ -269,7 +269,9 @@ def fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fix
     (and overlay) each, one CSV row each; an image that cannot be read or fitted is recorded
     in its row and the run goes on. With --track, one by one, each image from the last
     converged fit where there is one (benchmarks/bench_track.py: what it buys), again from
-    --init or no guess where that fit does not converge."""
+    --init or no guess where that fit does not converge; an image that does not converge
+    either way hands the next one no start, one that fails (unreadable, no valid pixels)
+    leaves it as it was."""
     jsons, overlays = _check_many_outputs(args, paths, camera_paths)
     fit_depth = load_fit_depth()
     if fit_depth is None:
@@ -303,8 +305,7 @@ def fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fix
     track = {"cone": None, "again": 0}
 
     def fit_tracked(depth, camera):
-        previous, track["cone"] = track["cone"], None
-        result = None
+        previous, result = track["cone"], None
         if previous is not None:
             # The fixed fields stay --init's, not the previous fit's rounding of them.
             start = Cone(**{f: getattr(init if f in fixed else previous, f) for f in FIELDS})
@@ -312,13 +313,13 @@ def fit_many(args, paths: Sequence[str], camera_paths: Sequence[str], scale, fix
                 result = fit_from(depth, camera, start)
             except UsageError:
                 pass  # the fit from --init or no guess says what is wrong
-            if result is None or not bool(result.converged):
-                track["again"] += 1
-                result = None
-        if result is None:
+        again = previous is not None and (result is None or not bool(result.converged))
+        if result is None or again:
+            # An image no fit can take (no valid pixels: a dropped frame) raises here and, like
+            # one that cannot be read, leaves the start to the next image as it was.
             result = fit_from(depth, camera, init)
-        if bool(result.converged):
-            track["cone"] = result.cone
+            track["again"] += again
+        track["cone"] = result.cone if bool(result.converged) else None
         return result
 
     fit_one = fit_tracked if args.track else lambda depth, camera: fit_from(depth, camera, init)

@@ -577,6 +577,23 @@ def test_track(capsys, monkeypatch, tmp_path):
     )
 
 
+def test_track_passes_over_an_image_the_fit_refuses(capsys, fake_depth, tmp_path):
+    """--track: an image the fitter refuses (0.53, as one with no valid pixels: a dropped
+    frame) fails in its row, is not counted as fitted again, and leaves the next image the
+    last converged fit as its start."""
+    camera, _ = _cameras(tmp_path)
+    values = (0.50, 0.53, 0.52)
+    paths = [_depth_file(tmp_path / f"{i}.npy", CAMERA, v) for i, v in enumerate(values)]
+    code, out, err = _run(capsys, "fit", *paths, "--camera", camera, "--track")
+    starts = [kwargs["init"] for _, _, kwargs in fake_depth.calls]
+    # 0.53 from 0.50's fit, refused, and from no guess, refused; 0.52 from 0.50's fit.
+    assert [None if s is None else round(float(s.height), 4) for s in starts] == [
+        None, 0.25, None, 0.25,
+    ]  # fmt: skip
+    assert code == 1 and err.startswith(f"conefit fit: {paths[1]}: `depth` has 3 valid pixels")
+    assert out.splitlines()[-1] == "3 images: 2 converged, 0 did not converge, 1 failed"
+
+
 class _FakeDriftingFitDepth(_FakeTrackedFitDepth):
     """_FakeTrackedFitDepth whose fits give the radius 1e-3 off the start's, as if rounding
     moved a fixed field."""
