@@ -22,7 +22,7 @@ from ._disc import (
 from ._model import Free, make_cone
 from ._programs import initial_at, linearise_depth
 from ._result import AdvisedError
-from ._starts import MAX_STARTS, initial_candidates, rank_starts, to_world
+from ._starts import MAX_STARTS, rank_starts, staged_candidates, to_world
 
 
 class Start(NamedTuple):
@@ -80,37 +80,66 @@ def _disc_starts(problem: DepthProblem, init) -> list[Start]:
     return starts
 
 
-def _ranked_candidates(problem: DepthProblem) -> list[Start]:
+# A tangent-plane cone (`staged_candidates`' first stage) whose cost on the coarse pixels is
+# at most this many times that of residuals at the noise level (the noise's variance a depth
+# pixel) is tried before the other candidates are derived: its depth residuals' rms is then
+# within 1.7x of the noise, the start inside the basin, and the rest (some two thirds of the
+# starts' work and their coarse linearisations) are needed only where its fit is refused.
+EARLY_COST = 3.0
+
+
+def _ranked_candidates(problem: DepthProblem) -> Iterator[Start]:
     """The image's candidate cones ranked by the fit's cost at their start on the coarse
     pixels (trimmed of the worst 10% of residuals for robust fits, so that outliers do not
-    choose the start), less near repeats, at most MAX_STARTS. The cost comes from
-    `linearise_depth`, which the coarse round compiles anyway (a residuals-only program would
-    be one more compile), and the winner's coarse round starts from it."""
+    choose the start), less near repeats, at most MAX_STARTS, formed as they are asked for.
+    The cost comes from `linearise_depth`, which the coarse round compiles anyway (a
+    residuals-only program would be one more compile), and the winner's coarse round starts
+    from it. A least-squares fit tries a tangent-plane cone within EARLY_COST of the noise
+    first, and derives and ranks the other candidates only if that is not enough (the cone
+    tried is not tried again)."""
     o = problem.options
-    starts = []
-    for base_c, u_c, h, r in initial_candidates(problem.obs, np.random.default_rng(0), o.capped):
-        base_w, u_w = to_world(problem.camera, base_c, u_c)
-        # numpy fields, which the compiled calls take as they are: the same numbers as device
-        # arrays made one by one (about 1 ms a candidate), made for the starts tried
-        # (`depth_starts`).
-        cand = make_cone(*(np.asarray(x, o.param_dtype) for x in (base_w, u_w, h, r)))
-        model = problem.model(cand, o.free)
-        lin = linearise_depth(model, problem.coarse, initial_at(model, o.param_dtype))
-        starts.append(Start(cand, o.free, coarse=lin))
-    # Read once every candidate's linearisation is dispatched: each runs while the host makes
-    # the next one's call.
+    first, rest = staged_candidates(problem.obs, np.random.default_rng(0), o.capped)
+    starts = [_candidate(problem, c) for c in first]
+    early = None
+    if problem.robust is None and starts:
+        costs = _costs(problem, starts)
+        floor = -(-problem.n_valid // problem.stride) * problem.obs.noise**2
+        best = int(np.argmin(costs))
+        if costs[best] <= EARLY_COST * floor:
+            early = starts[best]
+            yield early
+    starts += [_candidate(problem, c) for c in rest()]
+    ranked = rank_starts(
+        starts, _costs(problem, starts), MAX_STARTS, lambda s: (s.cone.base, s.cone.direction,
+                                                                s.cone.height, s.cone.radius)
+    )  # fmt: skip
+    if not ranked and early is None:
+        raise AdvisedError(
+            "`depth`: no starting cone could be derived from the image; {advice}.", "init"
+        )
+    yield from [s for s in ranked if s is not early][: MAX_STARTS - (early is not None)]
+
+
+def _candidate(problem: DepthProblem, camera_cone) -> Start:
+    """A candidate (camera frame) as a `Start` with its coarse linearisation dispatched."""
+    o = problem.options
+    base_w, u_w = to_world(problem.camera, camera_cone[0], camera_cone[1])
+    # numpy fields, which the compiled calls take as they are: the same numbers as device
+    # arrays made one by one (about 1 ms a candidate), made for the starts tried
+    # (`depth_starts`).
+    cand = make_cone(*(np.asarray(x, o.param_dtype) for x in (base_w, u_w, *camera_cone[2:])))
+    model = problem.model(cand, o.free)
+    lin = linearise_depth(model, problem.coarse, initial_at(model, o.param_dtype))
+    return Start(cand, o.free, coarse=lin)
+
+
+def _costs(problem: DepthProblem, starts) -> list[float]:
+    """Each start's cost on the coarse pixels (read once every linearisation is dispatched:
+    each runs while the host makes the next one's call)."""
     costs = []
     for start in starts:
         res = np.asarray(start.coarse[1], np.float64)
         if problem.robust is not None:
             res = np.sort(res**2)[: int(0.9 * len(res))]
         costs.append(float(np.sum(res**2)))
-    ranked = rank_starts(
-        starts, costs, MAX_STARTS, lambda s: (s.cone.base, s.cone.direction, s.cone.height,
-                                              s.cone.radius)
-    )  # fmt: skip
-    if not ranked:
-        raise AdvisedError(
-            "`depth`: no starting cone could be derived from the image; {advice}.", "init"
-        )
-    return ranked
+    return costs

@@ -490,8 +490,19 @@ def initial_candidates(obs: Observation, rng, capped: bool = True):
     the points' principal directions. For each, `_cones_given_axes` (from the normals) and
     `cones_from_widths` (from the silhouette's width) fill in the rest; the tangent-plane
     apex with its axis is a candidate of its own, and so is the cone on the image's largest
-    plane taken as a visible cap (`cone_from_cap`).
+    plane taken as a visible cap (`cone_from_cap`). The list of `staged_candidates`' two
+    stages.
     """
+    first, rest = staged_candidates(obs, rng, capped)
+    return first + rest()
+
+
+def staged_candidates(obs: Observation, rng, capped: bool = True):
+    """`initial_candidates` in two stages: (the tangent-plane cones, a function that derives
+    the rest). The first stage is some third of the work (the samples, no axis fits, no search
+    for a cap): where one of its cones already explains the image, a fitter may try it before
+    deriving the rest (`_depth_starts`). The second continues from the first's samples and
+    random state, so the two together are `initial_candidates`' list, in its order."""
     p, n, points_all, size = surface_samples(obs, rng)
     if len(p) < _MIN_NORMALS:
         # A needle or a speck a pixel or two wide: no surface normals to start from (every
@@ -502,34 +513,43 @@ def initial_candidates(obs: Observation, rng, capped: bool = True):
             "to derive a starting cone from; {advice}.",
             "init",
         )
-    candidates = [cone_from_apex(_apex_from_tangent_planes(p, n, size), points_all, size)]
-    u_g = candidates[0][1]
+    first = [cone_from_apex(_apex_from_tangent_planes(p, n, size), points_all, size)]
+    u_g = first[0][1]
     # An open cone seen into its open end spoils the least-squares apex (`apex_by_ransac`).
     # Only there: on capped cones the extra start can change which of two equally good ends a
     # solve reaches, and at one of them a single rim pixel's depth, on the cap, dominates the
     # covariance (tests/test_fit_noise.py::test_regression_no_draw_reports_an_outlier_std).
     V = None if capped else apex_by_ransac(p, n, size, rng)
     if V is not None:
-        candidates.append(cone_from_apex(V, points_all, size))
-    axes = [u_g]
-    cov_n = np.cov(n.T)
-    axes.append(np.linalg.eigh(cov_n)[1][:, 0])
-    axes.append(n.mean(0) / max(np.linalg.norm(n.mean(0)), 1e-12))
-    evecs = np.linalg.eigh(np.cov(points_all.T))[1]
-    axes += [evecs[:, 2], evecs[:, 0]]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        U = np.array([u / np.linalg.norm(u) for a in axes for u in (a, -a)])
-    cap = cone_from_cap(points_all, obs.noise, size, rng)
-    # Each axis read from the normals, and from the silhouette's width instead: the start that
-    # finds needles seen from the side and cones seen past their cap (and the cap's axis too).
-    p, n = _subsample(rng, _AXIS_SAMPLES, p, n)
-    (points,) = _subsample(rng, _AXIS_SAMPLES, points_all)
-    given = _cones_given_axes(p, n, points, U, size)
-    widths = cones_from_widths(points, U if cap is None else np.vstack([U, cap[1]]), size)
-    for pair in zip(given, widths):
-        candidates += pair
-    if cap is not None:
-        candidates += [cap, widths[-1]]
+        first.append(cone_from_apex(V, points_all, size))
+
+    def rest():
+        axes = [u_g]
+        cov_n = np.cov(n.T)
+        axes.append(np.linalg.eigh(cov_n)[1][:, 0])
+        axes.append(n.mean(0) / max(np.linalg.norm(n.mean(0)), 1e-12))
+        evecs = np.linalg.eigh(np.cov(points_all.T))[1]
+        axes += [evecs[:, 2], evecs[:, 0]]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            U = np.array([u / np.linalg.norm(u) for a in axes for u in (a, -a)])
+        cap = cone_from_cap(points_all, obs.noise, size, rng)
+        # Each axis read from the normals, and from the silhouette's width instead: the start
+        # that finds needles seen from the side and cones seen past their cap (and the cap's
+        # axis too).
+        p_axis, n_axis = _subsample(rng, _AXIS_SAMPLES, p, n)
+        (points,) = _subsample(rng, _AXIS_SAMPLES, points_all)
+        given = _cones_given_axes(p_axis, n_axis, points, U, size)
+        widths = cones_from_widths(points, U if cap is None else np.vstack([U, cap[1]]), size)
+        candidates = [c for pair in zip(given, widths) for c in pair]
+        if cap is not None:
+            candidates += [cap, widths[-1]]
+        return _finite(candidates)
+
+    return _finite(first), rest
+
+
+def _finite(candidates):
+    """The candidates that are not None and whose fields are all finite."""
     return [c for c in candidates if c is not None and all(np.all(np.isfinite(x)) for x in c)]
 
 
