@@ -382,7 +382,9 @@ def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
     stride = max(1, int(obs.valid.sum()) // _depth_data.COARSE_PIXELS)
     coarse = _depth_data.make_depth_data(obs, cam, dtype, None, True, 5e-5, 1.0, stride)
     t2 = time.perf_counter()
-    cands = _starts.initial_candidates(obs, np.random.default_rng(0))
+    first, rest = _starts.staged_candidates(obs, np.random.default_rng(0))
+    t_first = time.perf_counter()
+    cands = first + rest()
     t3 = time.perf_counter()
     best, best_cost = None, np.inf
     for base_c, u_c, h, r in cands:
@@ -405,6 +407,7 @@ def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
                 observe=t1 - t0,
                 make_data=t2 - t1,
                 candidates=t3 - t2,
+                first_stage=t_first - t2,
                 ranking=t4 - t3,
                 n_candidates=len(cands),
                 obs=obs,
@@ -450,6 +453,7 @@ def breakdown(depth, cam, repeats=5):
         observe=med("observe"),
         make_data=med("make_data"),
         candidates=med("candidates"),
+        first_stage=med("first_stage"),
         ranking=med("ranking"),
         rays_cached=t_rays_cached,
         rays_fresh=t_rays_fresh,
@@ -850,6 +854,12 @@ def report(rows, bounds, bd, mem, lines, args, wall, have_plot):
                     [
                         "initial candidates (`_starts.initial_candidates`, numpy/OpenCV)",
                         f"{1e3 * bd['candidates']:.1f}",
+                    ],
+                    [
+                        "of which the tangent-plane cones (`_starts.staged_candidates`' first "
+                        "stage: `fit_depth` refines one within `EARLY_COST` of the noise "
+                        "before deriving the rest)",
+                        f"{1e3 * bd['first_stage']:.1f}",
                     ],
                     [
                         f"ranking {bd['n_candidates']} candidates by the fit's cost on the "

@@ -23,6 +23,7 @@ from ._model import Free, make_cone
 from ._programs import initial_at, linearise_depth
 from ._result import AdvisedError
 from ._starts import MAX_STARTS, rank_starts, staged_candidates, to_world
+from ._verdict import DEPTH
 
 
 class Start(NamedTuple):
@@ -81,11 +82,12 @@ def _disc_starts(problem: DepthProblem, init) -> list[Start]:
 
 
 # A tangent-plane cone (`staged_candidates`' first stage) whose cost on the coarse pixels is
-# at most this many times that of residuals at the noise level (the noise's variance a depth
-# pixel) is tried before the other candidates are derived: its depth residuals' rms is then
-# within 1.7x of the noise, the start inside the basin, and the rest (some two thirds of the
-# starts' work and their coarse linearisations) are needed only where its fit is refused.
-EARLY_COST = 3.0
+# at most this many times that of residuals at the noise level (its variance a depth pixel)
+# is refined before the other candidates are derived: its depth rms is then within the
+# misfit test's 3x of the noise (`_verdict.DEPTH`), as a converged fit's must be, and the rest
+# (some two thirds of the starts' work, and their coarse linearisations) are needed only where
+# its fit is refused.
+EARLY_COST = DEPTH.misfit**2
 
 
 def _ranked_candidates(problem: DepthProblem) -> Iterator[Start]:
@@ -95,7 +97,7 @@ def _ranked_candidates(problem: DepthProblem) -> Iterator[Start]:
     The cost comes from `linearise_depth`, which the coarse round compiles anyway (a
     residuals-only program would be one more compile), and the winner's coarse round starts
     from it. A least-squares fit tries a tangent-plane cone within EARLY_COST of the noise
-    first, and derives and ranks the other candidates only if that is not enough (the cone
+    first, and derives and ranks the other candidates only if its fit is refused (the cone
     tried is not tried again)."""
     o = problem.options
     first, rest = staged_candidates(problem.obs, np.random.default_rng(0), o.capped)

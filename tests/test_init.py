@@ -396,3 +396,58 @@ def test_regression_small_object_keeps_the_best_of_its_starts():
         ref = conefit.fit_depth(depth, cam, init=cone)
         assert not fit.converged  # the small-object rule
         assert fit.rms <= 1.001 * ref.rms, (seed, fit.rms, ref.rms)
+
+
+# ----------------------------------------------------------------------------- the early start
+
+
+def _spied_rest(monkeypatch):
+    """`staged_candidates` as `_depth_starts` calls it, recording each call of its second stage."""
+    from conefit import _depth_starts
+
+    calls = []
+
+    def staged(*args, **kwargs):
+        first, rest = _starts.staged_candidates(*args, **kwargs)
+        return first, lambda: calls.append(1) or rest()
+
+    monkeypatch.setattr(_depth_starts, "staged_candidates", staged)
+    return calls
+
+
+def test_early_start_fits_without_deriving_the_other_candidates(monkeypatch):
+    """With the cap hidden the tangent-plane cone explains the coarse pixels to within
+    EARLY_COST of the noise (its cost 2.2-3.7x that of noise-level residuals over three noise
+    draws of this scene), and its fit is refined before any other candidate is derived; with
+    the cap in view (its normals spoil the tangent planes) every candidate is derived and
+    ranked as before. Tolerance: bench_init's success test, and converged."""
+    calls = _spied_rest(monkeypatch)
+    depth = noisy(depth_of(TRUTH, HIDDEN), 4).astype(np.float32)
+    assert_bench_init_success(conefit.fit_depth(depth, HIDDEN), TRUTH)
+    assert calls == []
+    cone, cam, depth = _cap_scene()
+    assert_bench_init_success(conefit.fit_depth(depth, cam), cone)
+    assert calls == [1]
+
+
+def test_refused_early_start_falls_back_to_the_ranked_candidates(monkeypatch):
+    """Where the early start's fit is refused the other candidates are derived, ranked and
+    tried, the early one not again: the cap-in-view scene with EARLY_COST so large that its
+    spoilt tangent-plane cone (120-170 degrees off, `test_regression_cap_visible_fitted_from_
+    no_guess`) is tried first. Tolerance: bench_init's success test, and converged."""
+    from conefit import _depth_starts, _fit
+
+    calls = _spied_rest(monkeypatch)
+    monkeypatch.setattr(_depth_starts, "EARLY_COST", 1e12)
+    tried = []
+    attempt = _fit._attempt
+    monkeypatch.setattr(
+        _fit,
+        "_attempt",
+        lambda problem, start, k: tried.append(start) or attempt(problem, start, k),
+    )
+    cone, cam, depth = _cap_scene()
+    assert_bench_init_success(conefit.fit_depth(depth, cam), cone)
+    assert calls == [1] and len(tried) >= 2
+    axes = [np.asarray(s.cone.direction, np.float64) for s in tried]
+    assert all(axes[0] @ a < 1 - 1e-12 for a in axes[1:])  # the early start is not tried again
