@@ -43,14 +43,14 @@ from ._batch_programs import AXIS, SPEC, linearise_all, rank_all, solve_all
 from ._camera import Camera
 from ._cone import Cone
 from ._depth_data import DepthProblem, bucket
-from ._depth_starts import Start
+from ._depth_starts import Start, after_early, early_start
 from ._disc import disc_seen_alone
 from ._fit import depth_outcome, fit_depth
 from ._model import make_cone
 from ._noise import MIN_CONVERGED_PIXELS, depth_misfit
 from ._options import WARM_STEP_SIZE, FitOptions, check_noise, positive_number
 from ._result import FIELDS, AdvisedError, FitResult, details, fit_result, stacked
-from ._starts import MAX_CANDIDATES, MAX_STARTS, initial_candidates, rank_starts, to_world
+from ._starts import MAX_CANDIDATES, MAX_STARTS, rank_starts, staged_candidates, to_world
 from ._verdict import DEPTH, is_bad, silhouette_disagreement
 
 
@@ -364,10 +364,12 @@ def _starts(problems, grid, coarse, inits) -> list[list[tuple]]:
     if inits is not None:
         return [[c] for c in inits]
     options = problems[0].options
-    cands = []
+    cands, firsts = [], []
     for i, p in enumerate(problems):
         with _naming(i):
-            found = initial_candidates(p.obs, np.random.default_rng(0), options.capped)
+            first, rest = staged_candidates(p.obs, np.random.default_rng(0), options.capped)
+            found = first + rest()
+        firsts.append(len(first))
         cs = []
         for base_c, u_c, h, r in found:
             base_w, u_w = to_world(p.camera, base_c, u_c)
@@ -387,13 +389,17 @@ def _starts(problems, grid, coarse, inits) -> list[list[tuple]]:
     costs = np.asarray(rank_all(grid.mesh, options.free, cones, coarse), np.float64)
     starts = []
     for i, cs in enumerate(cands):
-        ranked = rank_starts(cs, [float(c) for c in costs[i, : len(cs)]], MAX_STARTS)
-        if not ranked:
+        cost = [float(c) for c in costs[i, : len(cs)]]
+        ranked = rank_starts(cs, cost, MAX_STARTS)
+        # `fit_depth`'s early start first (`_depth_starts.early_start`), where it has one.
+        k = early_start(problems[i], cost[: firsts[i]])
+        early = None if k is None else cs[k]
+        if not ranked and early is None:
             raise AdvisedError(
                 f"`depths[{i}]`: no starting cone could be derived from the image; {{advice}}.",
                 "init",
             )
-        starts.append(ranked)
+        starts.append(([early] if early is not None else []) + after_early(ranked, early))
     return starts
 
 

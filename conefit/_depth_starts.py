@@ -102,14 +102,10 @@ def _ranked_candidates(problem: DepthProblem) -> Iterator[Start]:
     o = problem.options
     first, rest = staged_candidates(problem.obs, np.random.default_rng(0), o.capped)
     starts = [_candidate(problem, c) for c in first]
-    early = None
-    if problem.robust is None and starts:
-        costs = _costs(problem, starts)
-        floor = -(-problem.n_valid // problem.stride) * problem.obs.noise**2
-        best = int(np.argmin(costs))
-        if costs[best] <= EARLY_COST * floor:
-            early = starts[best]
-            yield early
+    k = early_start(problem, _costs(problem, starts)) if problem.robust is None else None
+    early = None if k is None else starts[k]
+    if early is not None:
+        yield early
     starts += [_candidate(problem, c) for c in rest()]
     ranked = rank_starts(
         starts, _costs(problem, starts), MAX_STARTS, lambda s: (s.cone.base, s.cone.direction,
@@ -119,7 +115,26 @@ def _ranked_candidates(problem: DepthProblem) -> Iterator[Start]:
         raise AdvisedError(
             "`depth`: no starting cone could be derived from the image; {advice}.", "init"
         )
-    yield from [s for s in ranked if s is not early][: MAX_STARTS - (early is not None)]
+    yield from after_early(ranked, early)
+
+
+def early_start(problem: DepthProblem, costs) -> int | None:
+    """Which of the first stage's candidates (their coarse `costs`) is tried before the rest
+    are derived: the cheapest, where it is within EARLY_COST of noise-level residuals on the
+    coarse pixels (a least-squares fit's; `fit_depth_batch` orders its starts alike)."""
+    if not len(costs):
+        return None
+    floor = -(-problem.n_valid // problem.stride) * problem.obs.noise**2
+    best = int(np.argmin(costs))
+    return best if costs[best] <= EARLY_COST * floor else None
+
+
+def after_early(ranked: list, early) -> list:
+    """The ranked starts to try after the early one (None: all of them), less it: at most
+    MAX_STARTS in all."""
+    if early is None:
+        return ranked
+    return [s for s in ranked if s is not early][: MAX_STARTS - 1]
 
 
 def _candidate(problem: DepthProblem, camera_cone) -> Start:
