@@ -22,6 +22,8 @@ average and versions. Steps:
   a scipy point-fit baseline, peak memory) and the Pareto plot `benchmarks/pareto.png`;
 - `track`: `bench_track.py` (fit_depth on a moving cone, each frame from the previous fit,
   beside the same frames from no guess; about 10 minutes);
+- `starts`: `bench_starts.py` (fit_depth from no guess with its early start and with every
+  starting cone ranked first, alternated; about 5 minutes);
 - `batch`: `bench_batch.py` (fit_depth_batch images per second for batch 1, 8, 64, one and two
   host devices, peak memory of a batch of 64);
 - `cli_batch`: `bench_cli_batch.py` (`conefit fit` over 16 images, in batches and one by one,
@@ -82,6 +84,11 @@ def steps(quick: bool):
         (
             "track",
             ["bench_track.py", "--frames", "4" if quick else "16", "--results", r],
+            "file",
+        ),
+        (
+            "starts",
+            ["bench_starts.py", "--draws", "3" if quick else "10", "--results", r],
             "file",
         ),
         (
