@@ -382,9 +382,12 @@ def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
     stride = max(1, int(obs.valid.sum()) // _depth_data.COARSE_PIXELS)
     coarse = _depth_data.make_depth_data(obs, cam, dtype, None, True, 5e-5, 1.0, stride)
     t2 = time.perf_counter()
-    first, rest = _starts.staged_candidates(obs, np.random.default_rng(0))
+    stages, every = _starts.staged_candidates(obs, np.random.default_rng(0))
+    stages[0]()
     t_first = time.perf_counter()
-    cands = first + rest()
+    stages[1]()
+    t_cap = time.perf_counter()
+    cands = every()
     t3 = time.perf_counter()
     best, best_cost = None, np.inf
     for base_c, u_c, h, r in cands:
@@ -408,6 +411,7 @@ def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
                 make_data=t2 - t1,
                 candidates=t3 - t2,
                 first_stage=t_first - t2,
+                cap_stage=t_cap - t_first,
                 ranking=t4 - t3,
                 n_candidates=len(cands),
                 obs=obs,
@@ -454,6 +458,7 @@ def breakdown(depth, cam, repeats=5):
         make_data=med("make_data"),
         candidates=med("candidates"),
         first_stage=med("first_stage"),
+        cap_stage=med("cap_stage"),
         ranking=med("ranking"),
         rays_cached=t_rays_cached,
         rays_fresh=t_rays_fresh,
@@ -860,6 +865,10 @@ def report(rows, bounds, bd, mem, lines, args, wall, have_plot):
                         "stage: `fit_depth` refines one within `EARLY_COST` of the noise "
                         "before deriving the rest)",
                         f"{1e3 * bd['first_stage']:.1f}",
+                    ],
+                    [
+                        "and the cap's cone (its second stage, tried next the same way)",
+                        f"{1e3 * bd['cap_stage']:.1f}",
                     ],
                     [
                         f"ranking {bd['n_candidates']} candidates by the fit's cost on the "

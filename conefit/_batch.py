@@ -367,9 +367,12 @@ def _starts(problems, grid, coarse, inits) -> list[list[tuple]]:
     cands, firsts = [], []
     for i, p in enumerate(problems):
         with _naming(i):
-            first, rest = staged_candidates(p.obs, np.random.default_rng(0), options.capped)
-            found = first + rest()
-        firsts.append(len(first))
+            stages, every = staged_candidates(p.obs, np.random.default_rng(0), options.capped)
+            found = every()
+        # Where each stage's cones are in the list (`fit_depth`'s early start is one of them).
+        firsts.append(
+            [[k for k, c in enumerate(found) if any(c is f for f in st())] for st in stages]
+        )
         cs = []
         for base_c, u_c, h, r in found:
             base_w, u_w = to_world(p.camera, base_c, u_c)
@@ -392,8 +395,12 @@ def _starts(problems, grid, coarse, inits) -> list[list[tuple]]:
         cost = [float(c) for c in costs[i, : len(cs)]]
         ranked = rank_starts(cs, cost, MAX_STARTS)
         # `fit_depth`'s early start first (`_depth_starts.early_start`), where it has one.
-        k = early_start(problems[i], cost[: firsts[i]])
-        early = None if k is None else cs[k]
+        early = None
+        for at in firsts[i]:
+            k = early_start(problems[i], [cost[j] for j in at])
+            if k is not None:
+                early = cs[at[k]]
+                break
         if not ranked and early is None:
             raise AdvisedError(
                 f"`depths[{i}]`: no starting cone could be derived from the image; {{advice}}.",

@@ -81,12 +81,12 @@ def _disc_starts(problem: DepthProblem, init) -> list[Start]:
     return starts
 
 
-# A tangent-plane cone (`staged_candidates`' first stage) whose cost on the coarse pixels is
-# at most this many times that of residuals at the noise level (its variance a depth pixel)
-# is refined before the other candidates are derived: its depth rms is then within the
-# misfit test's 3x of the noise (`_verdict.DEPTH`), as a converged fit's must be, and the rest
-# (some two thirds of the starts' work, and their coarse linearisations) are needed only where
-# its fit is refused.
+# A cone of `staged_candidates`' first stage (a tangent-plane cone, the cap's) whose cost on
+# the coarse pixels is at most this many times that of residuals at the noise level (its
+# variance a depth pixel) is refined before the other candidates are derived: its depth rms is
+# then within the misfit test's 3x of the noise (`_verdict.DEPTH`), as a converged fit's must
+# be, and the rest (the per-axis fits, some half of the starts' work, and their coarse
+# linearisations) are needed only where its fit is refused.
 EARLY_COST = DEPTH.misfit**2
 
 
@@ -96,17 +96,23 @@ def _ranked_candidates(problem: DepthProblem) -> Iterator[Start]:
     choose the start), less near repeats, at most MAX_STARTS, formed as they are asked for.
     The cost comes from `linearise_depth`, which the coarse round compiles anyway (a
     residuals-only program would be one more compile), and the winner's coarse round starts
-    from it. A least-squares fit tries a tangent-plane cone within EARLY_COST of the noise
-    first, and derives and ranks the other candidates only if its fit is refused (the cone
-    tried is not tried again)."""
+    from it. A least-squares fit tries a first-stage cone (tangent planes, the cap) within
+    EARLY_COST of the noise first, and derives and ranks the other candidates only if its fit is
+    refused (the cone tried is not tried again)."""
     o = problem.options
-    first, rest = staged_candidates(problem.obs, np.random.default_rng(0), o.capped)
-    starts = [_candidate(problem, c) for c in first]
-    k = early_start(problem, _costs(problem, starts)) if problem.robust is None else None
-    early = None if k is None else starts[k]
-    if early is not None:
-        yield early
-    starts += [_candidate(problem, c) for c in rest()]
+    stages, every = staged_candidates(problem.obs, np.random.default_rng(0), o.capped)
+    made, early = [], None
+    for stage in stages if problem.robust is None else ():
+        new = [(c, _candidate(problem, c)) for c in stage()]
+        made += new
+        k = early_start(problem, _costs(problem, [s for _, s in new]))
+        if k is not None:
+            early = new[k][1]
+            yield early
+            break
+    # The stages' starts as they are (their linearisations formed), the rest new.
+    starts = [next((s for f, s in made if f is c), None) or _candidate(problem, c)
+              for c in every()]  # fmt: skip
     ranked = rank_starts(
         starts, _costs(problem, starts), MAX_STARTS, lambda s: (s.cone.base, s.cone.direction,
                                                                 s.cone.height, s.cone.radius)

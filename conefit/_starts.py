@@ -490,19 +490,20 @@ def initial_candidates(obs: Observation, rng, capped: bool = True):
     the points' principal directions. For each, `_cones_given_axes` (from the normals) and
     `cones_from_widths` (from the silhouette's width) fill in the rest; the tangent-plane
     apex with its axis is a candidate of its own, and so is the cone on the image's largest
-    plane taken as a visible cap (`cone_from_cap`). The list of `staged_candidates`' two
-    stages.
+    plane taken as a visible cap (`cone_from_cap`). `staged_candidates`' whole list.
     """
-    first, rest = staged_candidates(obs, rng, capped)
-    return first + rest()
+    return staged_candidates(obs, rng, capped)[1]()
 
 
 def staged_candidates(obs: Observation, rng, capped: bool = True):
-    """`initial_candidates` in two stages: (the tangent-plane cones, a function that derives
-    the rest). The first stage is some third of the work (the samples, no axis fits, no search
-    for a cap): where one of its cones already explains the image, a fitter may try it before
-    deriving the rest (`_depth_starts`). The second continues from the first's samples and
-    random state, so the two together are `initial_candidates`' list, in its order."""
+    """`initial_candidates` in stages: (stages, every). `stages` are functions, to be called in
+    order, each returning its stage's cones: the tangent-plane cones (the samples and two
+    small fits, some third of the work), then the cap's (its plane search); `every()` returns
+    the whole list, calling the stages not called yet and holding their cones (the same
+    objects), in `initial_candidates`' order. Where a stage's cone already explains the image,
+    a fitter may try it before deriving the rest (`_depth_starts`): the per-axis fits, some
+    half of the work, follow only in `every`. Each stage continues from the one before's
+    samples and random state, so the list is the same however far the stages were taken."""
     p, n, points_all, size = surface_samples(obs, rng)
     if len(p) < _MIN_NORMALS:
         # A needle or a speck a pixel or two wide: no surface normals to start from (every
@@ -513,17 +514,25 @@ def staged_candidates(obs: Observation, rng, capped: bool = True):
             "to derive a starting cone from; {advice}.",
             "init",
         )
-    first = [cone_from_apex(_apex_from_tangent_planes(p, n, size), points_all, size)]
-    u_g = first[0][1]
+    tangent = [cone_from_apex(_apex_from_tangent_planes(p, n, size), points_all, size)]
+    u_g = tangent[0][1]
     # An open cone seen into its open end spoils the least-squares apex (`apex_by_ransac`).
     # Only there: on capped cones the extra start can change which of two equally good ends a
     # solve reaches, and at one of them a single rim pixel's depth, on the cap, dominates the
     # covariance (tests/test_fit_noise.py::test_regression_no_draw_reports_an_outlier_std).
     V = None if capped else apex_by_ransac(p, n, size, rng)
     if V is not None:
-        first.append(cone_from_apex(V, points_all, size))
+        tangent.append(cone_from_apex(V, points_all, size))
+    found = []  # the cap's cone (or None), once its stage has run
 
-    def rest():
+    def cap_stage():
+        if not found:
+            found.append(cone_from_cap(points_all, obs.noise, size, rng))
+        return _finite(found)
+
+    def every():
+        cap_stage()
+        cap = found[0]
         axes = [u_g]
         cov_n = np.cov(n.T)
         axes.append(np.linalg.eigh(cov_n)[1][:, 0])
@@ -532,7 +541,6 @@ def staged_candidates(obs: Observation, rng, capped: bool = True):
         axes += [evecs[:, 2], evecs[:, 0]]
         with np.errstate(divide="ignore", invalid="ignore"):
             U = np.array([u / np.linalg.norm(u) for a in axes for u in (a, -a)])
-        cap = cone_from_cap(points_all, obs.noise, size, rng)
         # Each axis read from the normals, and from the silhouette's width instead: the start
         # that finds needles seen from the side and cones seen past their cap (and the cap's
         # axis too).
@@ -540,12 +548,13 @@ def staged_candidates(obs: Observation, rng, capped: bool = True):
         (points,) = _subsample(rng, _AXIS_SAMPLES, points_all)
         given = _cones_given_axes(p_axis, n_axis, points, U, size)
         widths = cones_from_widths(points, U if cap is None else np.vstack([U, cap[1]]), size)
-        candidates = [c for pair in zip(given, widths) for c in pair]
+        candidates = tangent + [c for pair in zip(given, widths) for c in pair]
         if cap is not None:
             candidates += [cap, widths[-1]]
         return _finite(candidates)
 
-    return _finite(first), rest
+    tangent_stage = _finite(tangent)
+    return (lambda: tangent_stage, cap_stage), every
 
 
 def _finite(candidates):

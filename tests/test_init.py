@@ -402,14 +402,16 @@ def test_regression_small_object_keeps_the_best_of_its_starts():
 
 
 def _spied_rest(monkeypatch):
-    """`staged_candidates` as `_depth_starts` calls it, recording each call of its second stage."""
+    """`staged_candidates` as `_depth_starts` calls it, recording each stage it runs: "tangent",
+    "cap", and "every" for the whole list."""
     from conefit import _depth_starts
 
     calls = []
 
     def staged(*args, **kwargs):
-        first, rest = _starts.staged_candidates(*args, **kwargs)
-        return first, lambda: calls.append(1) or rest()
+        stages, every = _starts.staged_candidates(*args, **kwargs)
+        spy = lambda name, f: lambda: calls.append(name) or f()
+        return (spy("tangent", stages[0]), spy("cap", stages[1])), spy("every", every)
 
     monkeypatch.setattr(_depth_starts, "staged_candidates", staged)
     return calls
@@ -419,15 +421,17 @@ def test_early_start_fits_without_deriving_the_other_candidates(monkeypatch):
     """With the cap hidden the tangent-plane cone explains the coarse pixels to within
     EARLY_COST of the noise (its cost 2.2-3.7x that of noise-level residuals over three noise
     draws of this scene), and its fit is refined before any other candidate is derived; with
-    the cap in view (its normals spoil the tangent planes) every candidate is derived and
-    ranked as before. Tolerance: bench_init's success test, and converged."""
+    the cap in view its normals spoil the tangent planes and the cap's cone is the one refined,
+    again before the per-axis candidates. Tolerance: bench_init's success test, and
+    converged."""
     calls = _spied_rest(monkeypatch)
     depth = noisy(depth_of(TRUTH, HIDDEN), 4).astype(np.float32)
     assert_bench_init_success(conefit.fit_depth(depth, HIDDEN), TRUTH)
-    assert calls == []
+    assert calls == ["tangent"]
+    calls.clear()
     cone, cam, depth = _cap_scene()
     assert_bench_init_success(conefit.fit_depth(depth, cam), cone)
-    assert calls == [1]
+    assert calls == ["tangent", "cap"]
 
 
 def test_refused_early_start_falls_back_to_the_ranked_candidates(monkeypatch):
@@ -448,6 +452,6 @@ def test_refused_early_start_falls_back_to_the_ranked_candidates(monkeypatch):
     )
     cone, cam, depth = _cap_scene()
     assert_bench_init_success(conefit.fit_depth(depth, cam), cone)
-    assert calls == [1] and len(tried) >= 2
+    assert calls == ["tangent", "every"] and len(tried) >= 2
     axes = [np.asarray(s.cone.direction, np.float64) for s in tried]
     assert all(axes[0] @ a < 1 - 1e-12 for a in axes[1:])  # the early start is not tried again
