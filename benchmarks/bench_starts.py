@@ -1,12 +1,12 @@
-"""`fit_depth` from no guess with its early start (a tangent-plane cone that already explains
-the image is refined before the other starting cones are derived) against the same fits with
-it switched off, alternated draw by draw in one process.
+"""`fit_depth` from no guess with its early start (a tangent-plane cone, or the cap's, that
+already explains the image is refined before the other starting cones are derived) against the
+same fits with it switched off, alternated draw by draw in one process.
 
 The early start (`conefit._depth_starts.EARLY_COST`): `fit_depth` derives the tangent-plane
-cones first (`_starts.staged_candidates`), and where one of them explains the coarse pixels to
-within the misfit test's 3x of the noise in rms, it is refined before the other candidates
-(the axis fits, the cap's plane, their coarse linearisations) are derived; they are derived and
-ranked only if its fit is refused. Switched off (EARLY_COST set to -inf) every candidate is
+cones first, then the cap's (`_starts.staged_candidates`' stages), and where one of them
+explains the coarse pixels to within the misfit test's 3x of the noise in rms, it is refined
+before the per-axis candidates (and their coarse linearisations) are derived; they are derived
+and ranked only if its fit is refused. Switched off (EARLY_COST set to -inf) every candidate is
 derived and ranked first: the code before the early start, the same candidates and the same
 fits bit for bit.
 

@@ -63,8 +63,9 @@ def fit_depth(
       the apex; axes from the normals and the points' principal directions, each completed
       from the normals and from the silhouette's width; the largest round plane taken as the
       cap), ranks them by the fit's cost and refines the best until one explains the depth;
-      a least-squares fit refines a tangent-plane cone whose depth residuals would already pass
-      the misfit test below first, before the others are derived (`_depth_starts.EARLY_COST`).
+      a least-squares fit refines a tangent-plane cone, or else the cap's, whose depth
+      residuals would already pass the misfit test below first, before the per-axis candidates
+      are derived (`_depth_starts.EARLY_COST`).
     - `fixed`: names of Cone fields (`"base"`, `"axis"`, `"height"`, `"radius"`) held at
       `init`'s values.
     - `capped`: whether the base disc is part of the object (False: an open cone).
