@@ -81,9 +81,9 @@ def _disc_starts(problem: DepthProblem, init) -> list[Start]:
     return starts
 
 
-# A cone of `staged_candidates`' first stage (a tangent-plane cone, the cap's) whose cost on
-# the coarse pixels is at most this many times that of residuals at the noise level (its
-# variance a depth pixel) is refined before the other candidates are derived: its depth rms is
+# A cone of one of `staged_candidates`' stages (the tangent-plane cones, then the cap's) whose
+# cost on the coarse pixels is at most this many times that of residuals at the noise level
+# (its variance a depth pixel) is refined before the next stages are derived: its depth rms is
 # then within the misfit test's 3x of the noise (`_verdict.DEPTH`), as a converged fit's must
 # be, and the rest (the per-axis fits, some half of the starts' work, and their coarse
 # linearisations) are needed only where its fit is refused.
@@ -125,9 +125,9 @@ def _ranked_candidates(problem: DepthProblem) -> Iterator[Start]:
 
 
 def early_start(problem: DepthProblem, costs) -> int | None:
-    """Which of the first stage's candidates (their coarse `costs`) is tried before the rest
-    are derived: the cheapest, where it is within EARLY_COST of noise-level residuals on the
-    coarse pixels (a least-squares fit's; `fit_depth_batch` orders its starts alike)."""
+    """Which of a stage's candidates (their coarse `costs`) is tried before the next stages are
+    derived: the cheapest, where it is within EARLY_COST of noise-level residuals on the coarse
+    pixels (a least-squares fit's; `fit_depth_batch` orders its starts alike)."""
     if not len(costs):
         return None
     floor = -(-problem.n_valid // problem.stride) * problem.obs.noise**2
