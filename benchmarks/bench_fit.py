@@ -203,6 +203,26 @@ def rms(xs):
     return math.sqrt(sum(x * x for x in xs) / len(xs)) if xs else float("nan")
 
 
+def bound_ratios(fit_cone, cone, bound, footprint):
+    """A fit's errors over `crb`'s bound: the apex, the axis and the opening, and the height
+    over its bound, or in pixel footprints (`footprint` metres) where no depth pixel sees it."""
+    e = param_errors(fit_cone, cone)
+    return dict(
+        apex=e["apex"] / bound["apex"],
+        axis=e["axis"] / bound["axis"],
+        alpha=e["alpha"] / bound["alpha"],
+        height=e["height"] / (bound["height"] or footprint),
+    )
+
+
+def ratio_cells(records, cap):
+    """Table cells: the RMS over `records` (`bound_ratios`' dicts) of each ratio, the height in
+    pixel footprints (" px") with the cap hidden, over its bound ("x") with it in view."""
+    cells = [f"{rms([r[k] for r in records]):.2f}" for k in ("apex", "axis", "alpha")]
+    height = f"{rms([r['height'] for r in records]):.3f}"
+    return cells + [height + (" px" if cap == "hidden" else "x")]
+
+
 # ----------------------------------------------------------------------------- conefit runs
 
 
@@ -372,7 +392,7 @@ def run_scipy(name, depths, cam, cone, bound, start, loss="linear", seed=0):
 def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
     """The starting cone `fit_depth(depth, cam)` would use (a copy of its candidate ranking,
     through private helpers of conefit: a diagnostic that breaks loudly if they move)."""
-    from conefit import _depth_data, _model, _observation, _programs, _starts
+    from conefit import _depth_data, _model, _observation, _programs, _ranking, _starts
 
     t0 = time.perf_counter()
     obs = _observation.observe_depth(depth, cam, 1.0)
@@ -391,7 +411,7 @@ def conefit_start(depth, cam, dtype=jnp.float64, _timings=None):
     t3 = time.perf_counter()
     best, best_cost = None, np.inf
     for base_c, u_c, h, r in cands:
-        base_w, u_w = _starts.to_world(cam, base_c, u_c)
+        base_w, u_w = _ranking.to_world(cam, base_c, u_c)
         cand = _model.make_cone(*(jnp.asarray(x, jnp.float64) for x in (base_w, u_w, h, r)))
         model = _model.Model(
             cand, _model.tangent_basis(cand.direction), _model.Free(True, True, True, True)

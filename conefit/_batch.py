@@ -49,8 +49,9 @@ from ._fit import depth_outcome, fit_depth
 from ._model import make_cone
 from ._noise import MIN_CONVERGED_PIXELS, depth_misfit
 from ._options import WARM_STEP_SIZE, FitOptions, check_noise, positive_number
+from ._ranking import MAX_STARTS, rank_starts, to_world
 from ._result import FIELDS, AdvisedError, FitResult, details, fit_result, stacked
-from ._starts import MAX_CANDIDATES, MAX_STARTS, rank_starts, staged_candidates, to_world
+from ._starts import MAX_CANDIDATES, staged_candidates
 from ._verdict import DEPTH, is_bad, silhouette_disagreement
 
 
@@ -364,13 +365,13 @@ def _starts(problems, grid, coarse, inits) -> list[list[tuple]]:
     if inits is not None:
         return [[c] for c in inits]
     options = problems[0].options
-    cands, firsts = [], []
+    cands, stage_indices = [], []
     for i, p in enumerate(problems):
         with _naming(i):
             stages, every = staged_candidates(p.obs, np.random.default_rng(0), options.capped)
             found = every()
         # Where each stage's cones are in the list (`fit_depth`'s early start is one of them).
-        firsts.append(
+        stage_indices.append(
             [[k for k, c in enumerate(found) if any(c is f for f in st())] for st in stages]
         )
         cs = []
@@ -396,7 +397,7 @@ def _starts(problems, grid, coarse, inits) -> list[list[tuple]]:
         ranked = rank_starts(cs, cost, MAX_STARTS)
         # `fit_depth`'s early start first (`_depth_starts.early_start`), where it has one.
         early = None
-        for at in firsts[i]:
+        for at in stage_indices[i]:
             k = early_start(problems[i], [cost[j] for j in at])
             if k is not None:
                 early = cs[at[k]]

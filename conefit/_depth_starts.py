@@ -21,8 +21,9 @@ from ._disc import (
 )
 from ._model import Free, make_cone
 from ._programs import initial_at, linearise_depth
+from ._ranking import MAX_STARTS, rank_starts, to_world
 from ._result import AdvisedError
-from ._starts import MAX_STARTS, rank_starts, staged_candidates, to_world
+from ._starts import staged_candidates
 from ._verdict import DEPTH
 
 

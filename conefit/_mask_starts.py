@@ -14,8 +14,9 @@ from ._camera import Camera
 from ._mask_observation import MaskObservation, touches_borders
 from ._model import make_cone
 from ._programs import ideal_pixels_at, initial_at, mask_cost
+from ._ranking import rank_starts, to_world
 from ._result import AdvisedError
-from ._starts import initial_candidates, rank_starts, to_world
+from ._starts import initial_candidates
 
 # Visual-hull grid for the initialisation, points a side.
 _HULL_GRID = 40

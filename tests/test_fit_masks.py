@@ -266,7 +266,7 @@ def test_open_cone_depth_view_starts_as_an_open_cone(scene, monkeypatch):
 
 def test_mask_starts_are_distinct(scene):
     """No start of a mask fit nearly repeats an earlier one (axes within 2 degrees, apices
-    within 2% of the height, heights and radii within 5%: `_starts.distinct_starts`), and there
+    within 2% of the height, heights and radii within 5%: `_ranking.distinct_starts`), and there
     are at most as many as the docstring of fit_masks says it tries."""
     from conefit._fit_masks import MaskProblem
     from conefit._mask_starts import MAX_MASK_STARTS, mask_starts

@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 import conefit
-from conefit import _observation, _robust, _starts
+from conefit import _observation, _ranking, _robust, _starts
 
 from .test_adversarial import _needle_scene, assert_bench_init_success
 from .test_fit import HIDDEN, TRUTH, VISIBLE, depth_of, unit
@@ -179,9 +179,9 @@ def test_distinct_starts_skips_twins_and_keeps_the_order():
     tilted = (np.zeros(3), tilt(3.0), 0.4, 0.1)
     longer = (np.zeros(3), u, 0.44, 0.1)
     flipped = (np.zeros(3), -u, 0.4, 0.1)
-    picked = list(_starts.distinct_starts([a, twin, tilted, longer, flipped], 3))
+    picked = list(_ranking.distinct_starts([a, twin, tilted, longer, flipped], 3))
     assert [p is q for p, q in zip(picked, [a, tilted, longer])] == [True] * 3
-    assert len(list(_starts.distinct_starts([a, twin, tilted, longer, flipped], 9))) == 4
+    assert len(list(_ranking.distinct_starts([a, twin, tilted, longer, flipped], 9))) == 4
 
 
 # ----------------------------------------------------------------------------- end to end
