@@ -42,7 +42,15 @@ from conefit import _depth_starts  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from bench_fit import NOISE, camera, crb, noisy_depths, param_errors, rms, truth  # noqa: E402
+from bench_fit import (  # noqa: E402
+    NOISE,
+    bound_ratios,
+    camera,
+    crb,
+    noisy_depths,
+    ratio_cells,
+    truth,
+)
 from bench_init import machine_lines, replace_section, table  # noqa: E402
 
 MODES = ("early start", "all ranked first")
@@ -88,22 +96,17 @@ def run_scene(cap, draws, seed, kw, cam):
                 continue
             r = rec[mode]
             r["time"].append(dt)
-            r["err"].append(param_errors(fit.cone, cone))
+            r["err"].append(bound_ratios(fit.cone, cone, bound, footprint))
             r["converged"] += bool(fit.converged)
             r["taken"].append(taken[0])
     rows = []
     for mode in MODES:
         r = rec[mode]
-        e = r["err"]
-        height = rms([x["height"] for x in e]) / (bound["height"] or footprint)
         rows.append([
             f"cap {cap}", "every pixel" if not kw else f"max_pixels {kw['max_pixels']}", mode,
             f"{1e3 * statistics.median(r['time']):.0f}", f"{1e3 * min(r['time']):.0f}",
             f"{sum(r['taken'])}/{len(r['taken'])}", f"{r['converged']}/{len(r['time'])}",
-            f"{rms([x['apex'] for x in e]) / bound['apex']:.2f}",
-            f"{rms([x['axis'] for x in e]) / bound['axis']:.2f}",
-            f"{rms([x['alpha'] for x in e]) / bound['alpha']:.2f}",
-            f"{height:.3f}" + (" px" if cap == "hidden" else "x"),
+            *ratio_cells(r["err"], cap),
         ])  # fmt: skip
     ratio = statistics.median(rec[MODES[0]]["time"]) / statistics.median(rec[MODES[1]]["time"])
     return rows, ratio

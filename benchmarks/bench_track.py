@@ -56,9 +56,10 @@ from bench_fit import (  # noqa: E402
     HEIGHT,
     NOISE,
     RADIUS,
+    bound_ratios,
     camera,
     crb,
-    param_errors,
+    ratio_cells,
     rms,
     truth,
     unit,
@@ -127,13 +128,9 @@ def run_scene(cap, frames, step, turn, seed, kw, cam, render):
         bound = crb(cone, cam)
         footprint = float(np.asarray(cam.world_to_camera(cone.base))[2]) / float(cam.fx)
         for mode, f, t in (("tracked", fit, dt), ("no guess", base_fit, base_dt)):
-            e = param_errors(f.cone, cone)
             rec[mode].append(dict(
-                time=t, converged=bool(f.converged),
-                apex=e["apex"] / bound["apex"], axis=e["axis"] / bound["axis"],
-                alpha=e["alpha"] / bound["alpha"],
-                height=e["height"] / (bound["height"] or footprint),
-                z=base_z(f, cone),
+                time=t, converged=bool(f.converged), z=base_z(f, cone),
+                **bound_ratios(f.cone, cone, bound, footprint),
             ))  # fmt: skip
     return rec, fallbacks
 
@@ -146,9 +143,7 @@ def summarise(cap, config, mode, recs, fallbacks):
         f"{1e3 * statistics.median(t):.0f}", f"{1e3 * min(t):.0f}",
         f"{sum(r['converged'] for r in recs)}/{len(recs)}",
         str(fallbacks) if mode == "tracked" else "-",
-        f"{rms([r['apex'] for r in recs]):.2f}", f"{rms([r['axis'] for r in recs]):.2f}",
-        f"{rms([r['alpha'] for r in recs]):.2f}",
-        f"{rms([r['height'] for r in recs]):.3f}" + (" px" if cap == "hidden" else "x"),
+        *ratio_cells(recs, cap),
         f"{rms(z):.2f}",
     ]  # fmt: skip
 
